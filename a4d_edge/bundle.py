@@ -1,0 +1,397 @@
+"""Signed axis bundles (DESIGN §5): the unit a discovery peer pushes to robots.
+
+A bundle is a set of named files: ``manifest.json``, ``manifest.sig`` (Ed25519 over the
+manifest's exact bytes) and the arrays ``axis_pos.npy``, ``axis_neg.npy``, ``calib_x.npy``,
+``calib_y.npy`` (plus ``model.onnx`` for a *model bundle*, whose encoder changed). The
+manifest lists the sha256 and size of every other file, so the signature covers them all.
+
+On disk a bundle is a directory of those files or one packed file (``.a4db``):
+``b"A4DBNDL1"``, a u32 file count, then per file a u16 name length, the name, a u64
+size and the bytes. The packed form is what travels over Zenoh.
+
+:func:`verify` checks, in this order, and raises :class:`BundleRejected` with a distinct
+``reason`` for each failure: container framing (``truncated``, ``malformed``), the
+signature (``unsigned``, ``untrusted_key``, ``bad_signature``), the manifest
+(``bad_manifest``), every file's hash (``hash_mismatch``), the arrays (``bad_arrays``),
+and against the running system: ``fingerprint_mismatch``, ``dim_mismatch``, ``not_newer``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import shutil
+import struct
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .fsutil import atomic_write_bytes
+from .keys import SigningKey, TrustedKeys
+from .method import AxisSet, CalibrationTables, check_tau
+from .vocabulary import AffordancePrompt
+
+FORMAT = "a4d.bundle/v1"
+MAGIC = b"A4DBNDL1"
+MANIFEST = "manifest.json"
+SIGNATURE = "manifest.sig"
+ARRAY_FILES = ("axis_pos.npy", "axis_neg.npy", "calib_x.npy", "calib_y.npy")
+MODEL_FILE = "model.onnx"
+MAX_FILES = 16
+MAX_NAME = 64
+ALLOWED_FILES = {MANIFEST, SIGNATURE, *ARRAY_FILES, MODEL_FILE}
+
+REASONS = (
+    "truncated", "malformed", "unsigned", "untrusted_key", "bad_signature", "bad_manifest",
+    "hash_mismatch", "bad_arrays", "fingerprint_mismatch", "dim_mismatch", "not_newer",
+)
+
+
+class BundleRejected(ValueError):
+    """A bundle failed a check; ``reason`` is one of :data:`REASONS`, ``detail`` says what."""
+
+    def __init__(self, reason: str, detail: str):
+        assert reason in REASONS, reason
+        super().__init__(f"bundle rejected ({reason}): {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+@dataclass
+class Bundle:
+    """A verified (or freshly built) bundle: its manifest, head arrays and raw files."""
+
+    manifest: dict
+    axes: AxisSet
+    tables: CalibrationTables
+    files: dict[str, bytes] = field(repr=False, default_factory=dict)
+
+    @property
+    def version(self) -> int:
+        return int(self.manifest["version"])
+
+    @property
+    def bundle_id(self) -> str:
+        return str(self.manifest["bundle_id"])
+
+    @property
+    def lineage(self) -> str:
+        return str(self.manifest["lineage"])
+
+    @property
+    def kind(self) -> str:
+        return str(self.manifest["kind"])
+
+    @property
+    def fingerprint(self) -> str:
+        return str(self.manifest["encoder_fingerprint"])
+
+    @property
+    def names(self) -> list[str]:
+        return list(self.axes.names)
+
+    @property
+    def tau_default(self) -> float:
+        return float(self.manifest["tau_default"])
+
+    @property
+    def prompts(self) -> list[AffordancePrompt]:
+        return [AffordancePrompt.from_dict(d) for d in self.manifest["affordances"]]
+
+    @property
+    def model_onnx(self) -> bytes | None:
+        return self.files.get(MODEL_FILE)
+
+    def pack(self) -> bytes:
+        return pack(self.files)
+
+    def summary(self) -> str:
+        return (f"bundle {self.bundle_id} v{self.version} ({self.kind}, lineage {self.lineage}) "
+                f"K={self.axes.k} D={self.axes.dim} encoder {self.fingerprint[:12]}")
+
+
+# ---------------------------------------------------------------- building and signing
+
+def _npy_bytes(a: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(a, dtype=np.float32), allow_pickle=False)
+    return buf.getvalue()
+
+
+def _sha256(b: bytes) -> str:
+    return hashlib.sha256(b).hexdigest()
+
+
+def build(
+    axes: AxisSet,
+    tables: CalibrationTables,
+    *,
+    prompts: list[AffordancePrompt] | None,
+    encoder_fingerprint: str,
+    version: int,
+    key: SigningKey,
+    lineage: str = "base",
+    parent_version: int | None = None,
+    tau_default: float = 0.1,
+    calibration: dict | None = None,
+    model_onnx: bytes | None = None,
+    rollback: bool = False,
+    extra: dict | None = None,
+) -> Bundle:
+    """Make and sign a bundle; checks everything a runtime would check first."""
+    if tables.k != axes.k:
+        raise ValueError(f"{tables.k} calibration tables for {axes.k} axes")
+    if prompts is None:
+        prompts = [AffordancePrompt.default(n) for n in axes.names]
+    if [p.name for p in prompts] != list(axes.names):
+        raise ValueError("prompts must name the axes in order")
+    if not isinstance(version, int) or version < 1:
+        raise ValueError(f"version must be a positive integer, got {version!r}")
+    check_tau(tau_default)
+    files = {
+        "axis_pos.npy": _npy_bytes(axes.axis_pos),
+        "axis_neg.npy": _npy_bytes(axes.axis_neg),
+        "calib_x.npy": _npy_bytes(tables.x),
+        "calib_y.npy": _npy_bytes(tables.y),
+    }
+    if model_onnx is not None:
+        files[MODEL_FILE] = bytes(model_onnx)
+    manifest = {
+        "format": FORMAT,
+        "kind": "model" if model_onnx is not None else "axis",
+        "bundle_id": uuid.uuid4().hex[:16],
+        "lineage": lineage,
+        "version": version,
+        "parent_version": parent_version,
+        "rollback": bool(rollback),
+        "encoder_fingerprint": encoder_fingerprint,
+        "embedding_dim": axes.dim,
+        "affordances": [p.to_dict() for p in prompts],
+        "tau_default": float(tau_default),
+        "calibration": calibration or {"method": "identity"},
+        "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "key_id": key.key_id,
+        "files": {n: {"sha256": _sha256(b), "size": len(b)} for n, b in sorted(files.items())},
+        **(extra or {}),
+    }
+    mbytes = (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode()
+    files[MANIFEST] = mbytes
+    files[SIGNATURE] = key.sign(mbytes)
+    return Bundle(manifest, axes, tables, files)
+
+
+# ---------------------------------------------------------------- containers
+
+def pack(files: dict[str, bytes]) -> bytes:
+    out = [MAGIC, struct.pack("<I", len(files))]
+    for name in sorted(files):
+        nb = name.encode()
+        out += [struct.pack("<H", len(nb)), nb, struct.pack("<Q", len(files[name])), files[name]]
+    return b"".join(out)
+
+
+def unpack(data: bytes, max_size: int = 512 << 20) -> dict[str, bytes]:
+    """Parse the packed form; framing errors are ``truncated`` or ``malformed``."""
+    data = memoryview(bytes(data))
+    if len(data) > max_size:
+        raise BundleRejected("malformed", f"{len(data)} bytes is over the {max_size}-byte limit")
+    if len(data) < len(MAGIC) + 4:
+        raise BundleRejected("truncated", f"only {len(data)} bytes")
+    if bytes(data[:8]) != MAGIC:
+        raise BundleRejected("malformed", "not an a4d bundle (bad magic)")
+    (count,) = struct.unpack_from("<I", data, 8)
+    if count > MAX_FILES:
+        raise BundleRejected("malformed", f"{count} files is over the limit of {MAX_FILES}")
+    pos, files = 12, {}
+    for i in range(count):
+        if pos + 2 > len(data):
+            raise BundleRejected("truncated", f"ends inside the header of file {i}")
+        (nlen,) = struct.unpack_from("<H", data, pos)
+        pos += 2
+        if nlen == 0 or nlen > MAX_NAME:
+            raise BundleRejected("malformed", f"file {i} has a name of {nlen} bytes")
+        if pos + nlen + 8 > len(data):
+            raise BundleRejected("truncated", f"ends inside the header of file {i}")
+        try:
+            name = bytes(data[pos:pos + nlen]).decode()
+        except UnicodeDecodeError:
+            raise BundleRejected("malformed", f"file {i} has a name that is not UTF-8") from None
+        pos += nlen
+        (size,) = struct.unpack_from("<Q", data, pos)
+        pos += 8
+        if pos + size > len(data):
+            raise BundleRejected("truncated", f"{name}: needs {size} bytes, {len(data) - pos} left")
+        if name not in ALLOWED_FILES or name in files:
+            raise BundleRejected("malformed", f"unexpected or repeated file {name!r}")
+        files[name] = bytes(data[pos:pos + size])
+        pos += size
+    if pos != len(data):
+        raise BundleRejected("malformed", f"{len(data) - pos} bytes of trailing data")
+    return files
+
+
+def read(path: str | os.PathLike) -> dict[str, bytes]:
+    """Read a bundle directory or packed file into its named files (not yet verified)."""
+    path = Path(path)
+    if path.is_dir():
+        files = {}
+        for p in sorted(path.iterdir()):
+            if p.name.startswith("."):
+                continue
+            if p.name not in ALLOWED_FILES:
+                raise BundleRejected("malformed", f"unexpected file {p.name!r} in {path}")
+            files[p.name] = p.read_bytes()
+        return files
+    if not path.is_file():
+        raise FileNotFoundError(f"no bundle at {path}")
+    return unpack(path.read_bytes())
+
+
+def write(files: dict[str, bytes] | Bundle, path: str | os.PathLike) -> Path:
+    """Write a packed file (``*.a4db``) or a directory, atomically either way."""
+    if isinstance(files, Bundle):
+        files = files.files
+    path = Path(path)
+    if path.suffix == ".a4db":
+        atomic_write_bytes(path, pack(files))
+        return path
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    for name, data in files.items():
+        with open(tmp / name, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+    old = path.with_name(f".{path.name}.old{os.getpid()}")
+    if path.exists():
+        os.replace(path, old)
+    os.replace(tmp, path)
+    if old.exists():
+        shutil.rmtree(old)
+    return path
+
+
+# ---------------------------------------------------------------- verification
+
+def _load_npy(name: str, data: bytes) -> np.ndarray:
+    try:
+        a = np.load(io.BytesIO(data), allow_pickle=False)
+    except Exception as e:  # numpy raises several kinds for a bad header
+        raise BundleRejected("bad_arrays", f"{name}: not a valid .npy array ({e})") from None
+    if a.dtype != np.float32 or a.ndim != 2:
+        raise BundleRejected("bad_arrays", f"{name}: expected a 2-D float32 array, got {a.dtype} {a.shape}")
+    return a
+
+
+def verify(
+    files: dict[str, bytes] | bytes,
+    trusted: TrustedKeys,
+    *,
+    expect_fingerprint: str | None = None,
+    expect_dim: int | None = None,
+    active_version: int | None = None,
+) -> Bundle:
+    """Accept a bundle only if every check of DESIGN §5 passes (see module doc)."""
+    if isinstance(files, (bytes, bytearray, memoryview)):
+        files = unpack(files)
+    if MANIFEST not in files:
+        raise BundleRejected("malformed", f"no {MANIFEST}")
+    if SIGNATURE not in files:
+        raise BundleRejected("unsigned", f"no {SIGNATURE}")
+    mbytes, sig = files[MANIFEST], files[SIGNATURE]
+    # The key id is read before the signature is checked, but only picks which trusted
+    # key to try: a forged id can do no more than fail the check.
+    try:
+        manifest = json.loads(mbytes)
+        kid = manifest["key_id"]
+        if not isinstance(kid, str):
+            raise TypeError
+    except (ValueError, KeyError, TypeError):
+        manifest, kid = None, None
+    if kid is not None and kid not in trusted:
+        raise BundleRejected("untrusted_key", f"signed by key {kid}, trusted keys are {trusted.ids}")
+    if len(sig) != 64 or kid is None or not trusted.verify(kid, sig, mbytes):
+        raise BundleRejected("bad_signature", "the Ed25519 signature over the manifest does not verify")
+    manifest = _check_manifest(manifest)
+    listed = manifest["files"]
+    present = set(files) - {MANIFEST, SIGNATURE}
+    if set(listed) != present:
+        raise BundleRejected("hash_mismatch", f"manifest lists {sorted(listed)}, bundle has {sorted(present)}")
+    for name, meta in listed.items():
+        data = files[name]
+        if len(data) != meta["size"]:
+            raise BundleRejected("truncated" if len(data) < meta["size"] else "hash_mismatch",
+                                 f"{name}: {len(data)} bytes, manifest says {meta['size']}")
+        if _sha256(data) != meta["sha256"]:
+            raise BundleRejected("hash_mismatch", f"{name}: sha256 differs from the manifest")
+    if manifest["kind"] == "model" and MODEL_FILE not in files:
+        raise BundleRejected("bad_manifest", f"a model bundle needs {MODEL_FILE}")
+    names = [a["name"] for a in manifest["affordances"]]
+    arrays = {n: _load_npy(n, files[n]) for n in ARRAY_FILES}
+    try:
+        axes = AxisSet(tuple(names), arrays["axis_pos.npy"], arrays["axis_neg.npy"])
+        tables = CalibrationTables(arrays["calib_x.npy"], arrays["calib_y.npy"])
+    except ValueError as e:
+        raise BundleRejected("bad_arrays", str(e)) from None
+    if tables.k != axes.k:
+        raise BundleRejected("bad_arrays", f"{tables.k} calibration tables for {axes.k} axes")
+    if axes.dim != manifest["embedding_dim"]:
+        raise BundleRejected("bad_arrays", f"axes are {axes.dim}-D, manifest says {manifest['embedding_dim']}")
+    bundle = Bundle(manifest, axes, tables, dict(files))
+    check_against(bundle, expect_fingerprint=expect_fingerprint, expect_dim=expect_dim,
+                  active_version=active_version)
+    return bundle
+
+
+def check_against(bundle: Bundle, *, expect_fingerprint=None, expect_dim=None, active_version=None) -> None:
+    """The checks that depend on what is running now."""
+    if expect_fingerprint is not None and bundle.kind == "axis" and bundle.fingerprint != expect_fingerprint:
+        raise BundleRejected("fingerprint_mismatch",
+                             f"bundle is for encoder {bundle.fingerprint[:16]}, running {expect_fingerprint[:16]}")
+    if expect_dim is not None and bundle.kind == "axis" and bundle.axes.dim != expect_dim:
+        raise BundleRejected("dim_mismatch", f"bundle axes are {bundle.axes.dim}-D, the encoder gives {expect_dim}-D")
+    if active_version is not None and bundle.version <= active_version and not bundle.manifest.get("rollback"):
+        raise BundleRejected("not_newer", f"version {bundle.version} is not newer than active {active_version}"
+                             " (only a signed rollback may go back)")
+
+
+_MANIFEST_FIELDS = {
+    "format": str, "kind": str, "bundle_id": str, "lineage": str, "version": int, "rollback": bool,
+    "encoder_fingerprint": str, "embedding_dim": int, "affordances": list, "tau_default": float,
+    "calibration": dict, "created_at": str, "key_id": str, "files": dict,
+}
+
+
+def _check_manifest(manifest) -> dict:
+    if not isinstance(manifest, dict):
+        raise BundleRejected("bad_manifest", "manifest is not a JSON object")
+    for key, typ in _MANIFEST_FIELDS.items():
+        v = manifest.get(key)
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) if typ is float else (
+            isinstance(v, typ) and not (typ is int and isinstance(v, bool)))
+        if not ok:
+            raise BundleRejected("bad_manifest", f"field {key!r} missing or not a {typ.__name__}")
+    if manifest["format"] != FORMAT:
+        raise BundleRejected("bad_manifest", f"format {manifest['format']!r}, expected {FORMAT!r}")
+    if manifest["kind"] not in ("axis", "model"):
+        raise BundleRejected("bad_manifest", f"kind {manifest['kind']!r}")
+    if manifest["version"] < 1:
+        raise BundleRejected("bad_manifest", "version must be ≥ 1")
+    try:
+        check_tau(manifest["tau_default"])
+        for a in manifest["affordances"]:
+            AffordancePrompt.from_dict(a)
+    except (ValueError, KeyError, TypeError) as e:
+        raise BundleRejected("bad_manifest", f"affordances/tau: {e}") from None
+    for name, meta in manifest["files"].items():
+        if name not in ALLOWED_FILES or not isinstance(meta, dict) or not isinstance(meta.get("sha256"), str) \
+                or not isinstance(meta.get("size"), int):
+            raise BundleRejected("bad_manifest", f"files entry {name!r} is malformed")
+    return manifest

@@ -1,0 +1,1 @@
+"""Build the fused ONNX graph (encoder + A4D head), quantise it, prove parity."""

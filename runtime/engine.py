@@ -1,0 +1,131 @@
+"""One onnxruntime session of the fused graph, fed a head on every run.
+
+A hot-swap of an axis bundle replaces the :class:`Head` this engine feeds; the session
+itself is only built again when the encoder changes (a model bundle).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+import onnxruntime as ort
+
+from a4d_edge.method import AxisSet, CalibrationTables, check_tau
+from a4d_edge.preprocess import PreprocessCfg
+
+log = logging.getLogger(__name__)
+
+CONTRACT = "a4d.fused/v1"
+HEAD_INPUTS = ("axis_pos", "axis_neg", "calib_x", "calib_y")
+OUTPUTS = ("embedding", "sim_pos", "sim_neg", "lambda", "prob", "label", "uncertain")
+
+
+@dataclass(frozen=True)
+class Head:
+    """The arrays a bundle contributes to every run, plus who they came from."""
+
+    axes: AxisSet
+    tables: CalibrationTables
+    version: int = 0
+    bundle_id: str = ""
+
+    def __post_init__(self):
+        if self.tables.k != self.axes.k:
+            raise ValueError(f"{self.tables.k} calibration tables for {self.axes.k} axes")
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return self.axes.names
+
+    def feeds(self) -> dict[str, np.ndarray]:
+        return {"axis_pos": self.axes.axis_pos, "axis_neg": self.axes.axis_neg,
+                "calib_x": self.tables.x, "calib_y": self.tables.y}
+
+
+@dataclass(frozen=True)
+class GraphInfo:
+    """What the graph's metadata says about itself (DESIGN §4)."""
+
+    fingerprint: str
+    preprocess: PreprocessCfg
+    affordances: tuple[str, ...]
+    bundle_version: int
+    bundle_id: str
+    embedding_dim: int
+    tau_default: float
+    precision: str
+
+    @classmethod
+    def from_metadata(cls, meta: dict[str, str], where: str) -> "GraphInfo":
+        if meta.get("a4d.contract") != CONTRACT:
+            raise ValueError(f"{where}: not an a4d fused graph (contract {meta.get('a4d.contract')!r}, "
+                             f"expected {CONTRACT!r})")
+        try:
+            return cls(
+                fingerprint=meta["a4d.encoder_fingerprint"],
+                preprocess=PreprocessCfg.from_dict(json.loads(meta["a4d.preprocess"])),
+                affordances=tuple(json.loads(meta["a4d.affordances"])),
+                bundle_version=int(meta["a4d.bundle_version"]),
+                bundle_id=meta.get("a4d.bundle_id", ""),
+                embedding_dim=int(meta["a4d.embedding_dim"]),
+                tau_default=float(meta["a4d.tau_default"]),
+                precision=meta.get("a4d.precision", "fp32"),
+            )
+        except (KeyError, ValueError) as e:
+            raise ValueError(f"{where}: graph metadata is incomplete or malformed ({e})") from None
+
+
+def session_options(threads: int = 0) -> ort.SessionOptions:
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.intra_op_num_threads = int(threads)
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.log_severity_level = 3
+    return so
+
+
+class InferenceEngine:
+    """The fused graph on the CPU; ``run`` takes prepared uint8 crops and a head."""
+
+    def __init__(self, model: str | os.PathLike | bytes, threads: int = 0):
+        where = "<bytes>" if isinstance(model, (bytes, bytearray)) else str(model)
+        src = bytes(model) if isinstance(model, (bytes, bytearray)) else os.fspath(model)
+        self.session = ort.InferenceSession(src, sess_options=session_options(threads),
+                                            providers=["CPUExecutionProvider"])
+        self.info = GraphInfo.from_metadata(self.session.get_modelmeta().custom_metadata_map, where)
+        # ORT lists initializers that are also inputs apart from the plain inputs
+        names = {i.name for i in self.session.get_inputs()}
+        names |= {i.name for i in self.session.get_overridable_initializers()}
+        missing = {"image", "tau", *HEAD_INPUTS} - names
+        if missing:
+            raise ValueError(f"{where}: graph lacks inputs {sorted(missing)}")
+        self.threads = threads
+        self._lock = threading.Lock()
+
+    @property
+    def size(self) -> int:
+        return int(self.info.preprocess.size)
+
+    def check_head(self, head: Head) -> None:
+        if head.axes.dim != self.info.embedding_dim:
+            raise ValueError(f"head axes are {head.axes.dim}-D, the graph's encoder gives {self.info.embedding_dim}-D")
+
+    def run(self, images: np.ndarray, head: Head | None = None, tau: float | None = None) -> dict[str, np.ndarray]:
+        """``images`` uint8 [N, S, S, 3] → every graph output, [N, ...]."""
+        s = self.size
+        if images.dtype != np.uint8 or images.ndim != 4 or images.shape[1:] != (s, s, 3):
+            raise ValueError(f"images must be uint8 [N, {s}, {s}, 3], got {images.dtype} {images.shape}")
+        feeds: dict[str, np.ndarray] = {"image": np.ascontiguousarray(images)}
+        if tau is not None:
+            feeds["tau"] = np.asarray(check_tau(tau), np.float32)
+        if head is not None:
+            self.check_head(head)
+            feeds.update(head.feeds())
+        out = self.session.run(list(OUTPUTS), feeds)
+        return dict(zip(OUTPUTS, out))
