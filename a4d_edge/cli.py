@@ -1,4 +1,4 @@
-"""The one console script, ``a4d-edge``, with subcommands.
+"""a4d-edge: A4D affordance reasoning on CPU-only robots.
 
 Each subcommand lives in the module that owns it and registers itself through a
 ``register(subparsers)`` function; those modules import heavy libraries only inside
@@ -15,6 +15,7 @@ import sys
 # (module, register function); order is the order in --help.
 SUBCOMMAND_MODULES = [
     "a4d_edge.commands.keys",
+    "a4d_edge.commands.model",
     "a4d_edge.commands.bundle",
     "a4d_edge.commands.train",
     "a4d_edge.commands.calibrate",
@@ -29,6 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
+    bench = sub.add_parser("bench", help="benchmarks: figures printed on demand, never timed tests")
+    bench_sub = bench.add_subparsers(dest="bench_command", metavar="WHAT")
+    bench_sub.required = True
     for name in SUBCOMMAND_MODULES:
         try:
             mod = importlib.import_module(name)
@@ -38,12 +42,16 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         mod.register(sub)
+        if hasattr(mod, "register_bench"):
+            mod.register_bench(bench_sub)
     return parser
 
 
 def setup_logging(verbosity: int) -> None:
-    level = logging.WARNING - 10 * (verbosity + 1)
-    logging.basicConfig(level=max(level, logging.DEBUG), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    """Our own INFO by default; other libraries' INFO (open_clip, the quantiser) from -vv."""
+    logging.basicConfig(level=logging.DEBUG if verbosity >= 2 else logging.WARNING,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("a4d_edge").setLevel(logging.DEBUG if verbosity >= 1 else logging.INFO)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,137 @@
+"""Per-axis isotonic calibration on a held-out split (sklearn; the ``train`` extra).
+
+The tables are fitted on float32 scores r exactly as the pipeline produces them, so
+the graph reproduces ``IsotonicRegression.predict`` (DESIGN §4). The calibration split
+must share no object and no image with the training split: we refuse otherwise.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .dataset import Dataset
+from .method import AxisSet, CalibrationTables, expected_calibration_error, l2_normalize, project, score
+
+log = logging.getLogger(__name__)
+
+
+def check_disjoint(ds: Dataset, calib_split: str = "calib", train_split: str = "train") -> None:
+    train, calib = ds.split(train_split), ds.split(calib_split)
+    if not calib:
+        raise ValueError(f"{ds.root}: no records in the calibration split {calib_split!r}")
+    shared_images = {r.image for r in train} & {r.image for r in calib}
+    shared_objects = ({r.object_id for r in train} & {r.object_id for r in calib}) - {""}
+    if shared_images or shared_objects:
+        ex = sorted(shared_images or shared_objects)[:3]
+        raise ValueError(f"{ds.root}: calibration split {calib_split!r} is not disjoint from {train_split!r} "
+                         f"({len(shared_images)} shared images, {len(shared_objects)} shared objects, e.g. {ex}); "
+                         "calibrating on training data would make the probabilities overconfident")
+
+
+def fit_tables(r: np.ndarray, y: np.ndarray, mask: np.ndarray, min_samples: int = 4) -> tuple[CalibrationTables, list[str]]:
+    """One isotonic regression per axis; axes with too few samples (or one class) keep identity."""
+    from sklearn.isotonic import IsotonicRegression
+
+    r = np.asarray(r, np.float32)
+    knots, notes = [], []
+    for k in range(r.shape[1]):
+        m = mask[:, k]
+        rk, yk = r[m, k], y[m, k].astype(np.float32)
+        if m.sum() < min_samples or len(np.unique(yk)) < 2:
+            knots.append((np.array([0.0, 1.0], np.float32), np.array([0.0, 1.0], np.float32)))
+            notes.append(f"identity ({int(m.sum())} samples, {len(np.unique(yk))} classes)")
+            continue
+        iso = IsotonicRegression(out_of_bounds="clip", y_min=0.0, y_max=1.0, increasing=True).fit(rk, yk)
+        knots.append((iso.X_thresholds_.astype(np.float32), iso.y_thresholds_.astype(np.float32)))
+        notes.append(f"isotonic on {int(m.sum())} samples, {len(iso.X_thresholds_)} knots")
+    return CalibrationTables.from_knots(knots), notes
+
+
+@dataclass
+class CalibrationResult:
+    tables: CalibrationTables
+    notes: list[str]
+    ece_before: dict = field(default_factory=dict)   # split → ECE of r as a probability
+    ece_after: dict = field(default_factory=dict)    # split → ECE of η
+    n: dict = field(default_factory=dict)
+
+    def provenance(self) -> dict:
+        return {"method": "isotonic", "fit_split": "calib", "notes": self.notes,
+                "ece_before": self.ece_before, "ece_after": self.ece_after, "n": self.n}
+
+
+def split_scores(z_by_image: dict[str, np.ndarray], ds: Dataset, axes: AxisSet, split: str):
+    """r [N, K], labels [N, K] and a mask of which (image, axis) pairs are labelled."""
+    recs = [r for r in ds.split(split) if r.affordance in axes.names]
+    images = sorted({r.image for r in recs})
+    idx = {im: i for i, im in enumerate(images)}
+    y = np.zeros((len(images), axes.k), np.float32)
+    mask = np.zeros((len(images), axes.k), bool)
+    for r in recs:
+        k = axes.names.index(r.affordance)
+        y[idx[r.image], k] = r.label
+        mask[idx[r.image], k] = True
+    if not images:
+        return np.zeros((0, axes.k), np.float32), y, mask
+    z = l2_normalize(np.stack([z_by_image[im] for im in images]))
+    return score(project(z, axes)), y, mask
+
+
+def calibrate(z_by_image: dict[str, np.ndarray], ds: Dataset, axes: AxisSet,
+              report_splits=("calib", "test_A", "test_B")) -> CalibrationResult:
+    check_disjoint(ds)
+    r, y, mask = split_scores(z_by_image, ds, axes, "calib")
+    tables, notes = fit_tables(r, y, mask)
+    res = CalibrationResult(tables, notes)
+    for split in report_splits:
+        rs, ys, ms = split_scores(z_by_image, ds, axes, split)
+        if ms.sum() == 0:
+            continue
+        res.ece_before[split] = expected_calibration_error(rs[ms], ys[ms])
+        res.ece_after[split] = expected_calibration_error(tables.apply(rs)[ms], ys[ms])
+        res.n[split] = int(ms.sum())
+    return res
+
+
+def reliability_diagram(z_by_image, ds: Dataset, axes: AxisSet, tables: CalibrationTables, path,
+                        split: str = "test_A", bins: int = 10, title: str = "") -> Path:
+    """Before/after reliability diagram as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    r, y, mask = split_scores(z_by_image, ds, axes, split)
+    if mask.sum() == 0:
+        r, y, mask = split_scores(z_by_image, ds, axes, "calib")
+        split = "calib"
+    fig, ax = plt.subplots(figsize=(5, 5))
+    edges = np.linspace(0, 1, bins + 1)
+    for name, p in (("raw score r", r[mask]), ("calibrated η", tables.apply(r)[mask])):
+        yy = y[mask]
+        idx = np.clip(np.digitize(p, edges[1:-1], right=True), 0, bins - 1)
+        xs, ys = [], []
+        for b in range(bins):
+            m = idx == b
+            if m.any():
+                xs.append(p[m].mean())
+                ys.append(yy[m].mean())
+        ece = expected_calibration_error(p, yy, bins)
+        ax.plot(xs, ys, "o-", label=f"{name} (ECE {ece:.3f})")
+    ax.plot([0, 1], [0, 1], "k--", lw=1, label="perfect")
+    ax.set_xlabel("predicted probability")
+    ax.set_ylabel("observed frequency")
+    ax.set_title(title or f"reliability on {split} (synthetic data)" if ds.meta.get("synthetic") else f"reliability on {split}")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

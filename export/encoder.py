@@ -1,0 +1,42 @@
+"""The image tower as an ONNX graph (TorchScript exporter, opset 17).
+
+Input ``pixels`` float32 [N, 3, S, S] (already normalised), output ``features`` [N, D]
+(not normalised: the fused graph's head normalises, as the reference does).
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+
+import onnx
+
+log = logging.getLogger(__name__)
+
+
+def export_encoder(model, image_size: int, opset: int = 17) -> onnx.ModelProto:
+    import torch
+
+    class Visual(torch.nn.Module):
+        def __init__(self, clip):
+            super().__init__()
+            self.visual = clip.visual
+
+        def forward(self, pixels):
+            return self.visual(pixels)
+
+    wrapper = Visual(model).eval()
+    dummy = torch.zeros(1, 3, image_size, image_size)
+    # The fused MHA fast path exports as aten::_native_multi_head_attention, which the
+    # TorchScript exporter does not know (DESIGN §8).
+    fast = torch.backends.mha.get_fastpath_enabled()
+    torch.backends.mha.set_fastpath_enabled(False)
+    buf = io.BytesIO()
+    try:
+        with torch.no_grad():
+            torch.onnx.export(wrapper, (dummy,), buf, input_names=["pixels"], output_names=["features"],
+                              dynamic_axes={"pixels": {0: "N"}, "features": {0: "N"}}, opset_version=opset,
+                              do_constant_folding=True, dynamo=False)
+    finally:
+        torch.backends.mha.set_fastpath_enabled(fast)
+    return onnx.load_from_string(buf.getvalue())

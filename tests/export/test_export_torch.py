@@ -1,0 +1,87 @@
+"""The fused graph from real open_clip encoders against torch + the numpy reference."""
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("open_clip")
+
+from a4d_edge.backbone import ModelSpec, load_backbone, save_random_weights  # noqa: E402
+from a4d_edge.export.pipeline import ExportOptions, export_fused  # noqa: E402
+from a4d_edge.method import CalibrationTables  # noqa: E402
+from a4d_edge.preprocess import prepare  # noqa: E402
+from a4d_edge.runtime.engine import InferenceEngine  # noqa: E402
+from a4d_edge.synthetic import shape_images  # noqa: E402
+from a4d_edge.train.trainer import prompts_for  # noqa: E402
+from a4d_edge.vocabulary import BASE_AFFORDANCES  # noqa: E402
+
+
+def images_for(bb, n=24):
+    return np.stack([prepare(im, bb.preprocess) for im in shape_images(n, 64, seed=1)])
+
+
+def steep_tables(k):
+    x = np.array([0.40, 0.48, 0.50, 0.52, 0.60], np.float32)
+    y = np.array([0.0, 0.2, 0.5, 0.8, 1.0], np.float32)
+    return CalibrationTables.from_knots([(x, y)] * k)
+
+
+def _export(bb, tmp_path, int8="off", n=24):
+    axes = bb.axes(prompts_for(BASE_AFFORDANCES, "a photo of an object that is {word}"))
+    rep = export_fused(bb, axes, steep_tables(axes.k), ExportOptions(out=str(tmp_path), int8=int8, timing_repeats=3),
+                       images_for(bb, n), bundle_version=4, bundle_id="b")
+    return rep, axes
+
+
+def test_tiny_model_export_int8_gate_and_report(tmp_path):
+    bb = load_backbone(ModelSpec(arch="a4d-tiny", seed=2))
+    rep, axes = _export(bb, tmp_path, int8="auto")
+    assert rep["parity"]["fp32"]["decision_flips"] == 0
+    assert rep["parity"]["fp32"]["uncertain_flips"] == 0
+    assert rep["parity"]["fp32"]["max_abs_embedding"] < 1e-5
+    assert "int8" in rep["parity"] and rep["chosen"] in ("fp32", "int8")
+    assert "flip rate" in rep["int8_decision"]
+    eng = InferenceEngine(tmp_path / "model.onnx")
+    assert eng.info.fingerprint == bb.encoder_fingerprint()
+    assert eng.info.bundle_version == 4 and eng.info.affordances == axes.names
+    saved = json.loads((tmp_path / "export_report.json").read_text())
+    assert saved["chosen"] == rep["chosen"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("arch,quick_gelu", [("ViT-B-32", True), ("MobileCLIP2-S0", False)])
+def test_real_architectures_have_zero_fp32_flips(tmp_path, arch, quick_gelu):
+    path = save_random_weights(arch, tmp_path / "w.pt", layout="a4d", quick_gelu=quick_gelu)
+    bb = load_backbone(ModelSpec(arch=arch, weights=str(path), quick_gelu=quick_gelu))
+    rep, _ = _export(bb, tmp_path / "out", int8="off", n=16)
+    p = rep["parity"]["fp32"]
+    assert p["decision_flips"] == 0 and p["uncertain_flips"] == 0, p
+    assert p["max_abs_embedding"] < 1e-4 and p["max_abs_lambda"] < 1e-3
+
+
+def test_cli_keys_train_calibrate_export(tmp_path, shapes_dataset, capsys):
+    from a4d_edge.cli import main
+
+    k = tmp_path / "k" / "demo"
+    assert main(["keys", "new", str(k)]) == 0
+    assert main(["train", "--dataset", str(shapes_dataset), "--out", str(tmp_path / "run"),
+                 "--set", "model.arch='a4d-tiny'", "--set", "train.epochs=1", "--variant", "frozen_text"]) == 0
+    rep = str(tmp_path / "run" / "train_report.json")
+    assert main(["calibrate", "--dataset", str(shapes_dataset), "--train-report", rep, "--key", str(k),
+                 "--out", str(tmp_path / "b" / "base.a4db")]) == 0
+    assert (tmp_path / "b" / "base_reliability.png").is_file()
+    capsys.readouterr()
+    assert main(["export", "--train-report", rep, "--bundle", str(tmp_path / "b" / "base.a4db"), "--trusted",
+                 str(k) + ".pub", "--out", str(tmp_path / "exp"), "--int8", "off", "--verify-images", "8"]) == 0
+    out = capsys.readouterr().out
+    assert "decision flips 0/" in out
+    eng = InferenceEngine(tmp_path / "exp" / "model.onnx")
+    assert eng.info.affordances[:2] == ("rollable", "stackable")
+    # a bundle for another encoder is refused by export
+    other = tmp_path / "other.pt"
+    save_random_weights("a4d-tiny", other, seed=77)
+    assert main(["export", "--arch", "a4d-tiny", "--weights", str(other), "--bundle", str(tmp_path / "b" / "base.a4db"),
+                 "--trusted", str(k) + ".pub", "--out", str(tmp_path / "exp2")]) == 2
+    assert not (tmp_path / "exp2" / "model.onnx").exists()
