@@ -1,0 +1,53 @@
+# One command per job; each sets up what it needs on a fresh machine.
+#   make test   full environment (torch, training, export, world) + lean robot environment
+#   make demo   the main job on the shipped default model
+# A second run skips installs when pyproject.toml has not changed.
+
+PYTHON ?= python3
+VENV   := .venv
+LEAN   := .venv-lean
+FULL_STAMP := $(VENV)/.a4d-installed
+LEAN_STAMP := $(LEAN)/.a4d-installed
+# torch and torchvision are pinned as the pair that works from this machine's disk,
+# installed first so that nothing else pulls another build.
+TORCH_PAIR := torch==2.14.1 torchvision==0.29.1
+PYTEST_ARGS ?=
+
+.PHONY: install install-lean test test-full test-lean demo bench clean
+
+install: $(FULL_STAMP)
+install-lean: $(LEAN_STAMP)
+
+$(FULL_STAMP): pyproject.toml
+	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/python -m pip install -q --upgrade pip setuptools wheel
+	$(VENV)/bin/python -m pip install -q $(TORCH_PAIR)
+	$(VENV)/bin/python -m pip install -q -e ".[train,sim,ros,dev]"
+	touch $@
+
+# The robot's install: the base distribution alone (no extras), plus the test runner.
+$(LEAN_STAMP): pyproject.toml $(shell find a4d_edge runtime -name '*.py' 2>/dev/null)
+	test -x $(LEAN)/bin/python || $(PYTHON) -m venv $(LEAN)
+	$(LEAN)/bin/python -m pip install -q --upgrade pip setuptools wheel
+	$(LEAN)/bin/python -m pip install -q --force-reinstall --no-deps . && $(LEAN)/bin/python -m pip install -q . pytest hypothesis
+	touch $@
+
+test: test-full test-lean
+
+test-full: $(FULL_STAMP)
+	$(VENV)/bin/python -m pytest tests -q $(PYTEST_ARGS)
+
+# Runs from a directory outside the source tree, so only the installed package is importable.
+test-lean: $(LEAN_STAMP)
+	cd tests && A4D_LEAN=1 ../$(LEAN)/bin/python -m pytest -q -p no:cacheprovider \
+		runtime core/test_bundle.py core/test_method.py lean $(PYTEST_ARGS)
+
+demo: $(FULL_STAMP)
+	$(VENV)/bin/a4d-edge demo
+
+bench: $(FULL_STAMP)
+	$(VENV)/bin/a4d-edge bench export --arch a4d-small
+	$(VENV)/bin/a4d-edge bench runtime
+
+clean:
+	rm -rf $(VENV) $(LEAN) build *.egg-info
