@@ -24,6 +24,8 @@ def register(sub) -> None:
     p.add_argument("--verify-images", type=int, default=32)
     p.add_argument("--max-flip-rate", type=float, default=0.01)
     p.add_argument("--max-prob-drift", type=float, default=0.05)
+    p.add_argument("--weights-fp16", action="store_true",
+                   help="round encoder weights to fp16 and store them so (half the file; the report counts flips)")
     p.set_defaults(func=_export)
 
 
@@ -96,23 +98,27 @@ def _export(args) -> int:
 
     bb, axes, tables, prompts, head = _backbone_and_head(args)
     opts = ExportOptions(out=args.out, int8=args.int8, tau=args.tau, verify_images=args.verify_images,
-                         threads=args.threads, max_flip_rate=args.max_flip_rate, max_prob_drift=args.max_prob_drift)
-    version, bid = (head.version, head.bundle_id) if head else (1, "")
+                         threads=args.threads, max_flip_rate=args.max_flip_rate, max_prob_drift=args.max_prob_drift,
+                         weights_fp16=args.weights_fp16)
+    base = head
     if head is None and args.key:
         base = B.build(axes, tables, prompts=prompts, encoder_fingerprint=bb.encoder_fingerprint(), version=1,
                        key=SigningKey.load(args.key), tau_default=args.tau,
                        calibration={"method": "identity", "note": "zero-shot axes, not calibrated"})
-        version, bid = base.version, base.bundle_id
-        B.write(base, Path(args.out) / "bundle.a4db")
-    elif head is not None:
-        B.write(head, Path(args.out) / "bundle.a4db")
+    version, bid = (base.version, base.bundle_id) if base else (1, "")
     report = export_fused(bb, axes, tables, opts, _verification_images(args, bb), bundle_version=version, bundle_id=bid)
+    if base is not None:  # only once the graph exists and has passed verification
+        B.write(base, Path(args.out) / "bundle.a4db")
     for k, p in report["parity"].items():
         print(f"parity {k:>4}: max|Δ| embedding {p['max_abs_embedding']:.2e}  λ {p['max_abs_lambda']:.2e}  "
               f"η {p['max_abs_prob']:.2e}  decision flips {p['decision_flips']}/{p['decisions']}  "
               f"uncertain flips {p['uncertain_flips']}")
     for k, t in report["timing_batch1"].items():
         print(f"ORT {k:>4} batch 1: median {t['median_ms']:.2f} ms, p90 {t['p90_ms']:.2f} ms ({args.threads} threads)")
+    if report["fp16_weight_rounding"]:
+        r = report["fp16_weight_rounding"]
+        print(f"fp16 weight rounding vs the unrounded model: {r['decision_flips']}/{r['decisions']} decision flips, "
+              f"max |Δη| {r['max_abs_prob']:.2e}")
     print(f"int8 gate: {report['int8_decision']}")
     print(f"chosen: {report['chosen']} -> {Path(args.out) / 'model.onnx'}")
     return 0

@@ -19,11 +19,9 @@ from onnx import TensorProto, helper, numpy_helper
 
 from a4d_edge.method import AxisSet, CalibrationTables
 from a4d_edge.preprocess import PreprocessCfg
+from a4d_edge.runtime.engine import CONTRACT, HEAD_INPUTS, OUTPUTS  # the contract has one definition
 
-CONTRACT = "a4d.fused/v1"
 IMAGE, TAU = "image", "tau"
-HEAD_INPUTS = ("axis_pos", "axis_neg", "calib_x", "calib_y")
-OUTPUTS = ("embedding", "sim_pos", "sim_neg", "lambda", "prob", "label", "uncertain")
 OPSET = 17
 
 META_KEYS = {

@@ -38,6 +38,7 @@ class ExportOptions:
     max_prob_drift: float = 0.05     # int8 gate: max |Δη|
     min_speedup: float = 1.05        # int8 must be at least this much faster at batch 1
     timing_repeats: int = 15
+    weights_fp16: bool = False       # round encoder weights to fp16 and store them so (half the file)
 
     def __post_init__(self):
         if self.int8 not in ("auto", "off", "force"):
@@ -54,8 +55,26 @@ def export_fused(bb, axes: AxisSet, tables: CalibrationTables, opts: ExportOptio
     torch.set_num_threads(opts.threads)
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
+    rounding = None
+    if opts.weights_fp16:
+        from a4d_edge import method as m
+
+        from .compact import round_weights_to_fp16
+        from .verify import compare
+
+        before = m.predict(image_embeddings(bb, images), axes, tables, opts.tau)
+        round_weights_to_fp16(bb.model.visual)
+        after = m.predict(image_embeddings(bb, images), axes, tables, opts.tau)
+        rounding = compare({"embedding": after.embedding, "lambda": after.lam, "prob": after.prob,
+                            "label": after.label, "uncertain": after.uncertain}, before).to_dict()
+        log.info("fp16 weight rounding: %d decision flips of %d, max |Δη| %.2e", rounding["decision_flips"],
+                 rounding["decisions"], rounding["max_abs_prob"])
     fp = bb.encoder_fingerprint()
     enc = export_encoder(bb.model, bb.preprocess.size)
+    if opts.weights_fp16:
+        from .compact import store_fp16
+
+        enc = store_fp16(enc)
     common = dict(fingerprint=fp, tau_default=opts.tau, bundle_version=bundle_version, bundle_id=bundle_id)
     fused = {"fp32": build_fused(enc, bb.preprocess, axes, tables, precision="fp32", **common)}
     if opts.int8 != "off":
@@ -98,6 +117,7 @@ def export_fused(bb, axes: AxisSet, tables: CalibrationTables, opts: ExportOptio
         "parity": {k: v.to_dict() for k, v in parity.items()}, "timing_batch1": timing,
         "chosen": chosen, "int8_decision": why, "options": asdict(opts),
         "size_bytes": {k: len(b) for k, b in blobs.items()},
+        "fp16_weight_rounding": rounding,
     }
     atomic_write_text(out / "export_report.json", json.dumps(report, indent=2))
     log.info("wrote %s (%s): %s", out / "model.onnx", chosen, why)

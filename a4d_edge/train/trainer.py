@@ -30,7 +30,7 @@ VARIANTS = ("frozen_text", "frozen_vision", "unfrozen")
 class TrainParams:
     variant: str = "frozen_vision"
     epochs: int = 5
-    batch_size: int = 32
+    batch_size: int = 32           # images per step (each with all its labelled axes)
     lr: float = 1e-4
     weight_decay: float = 0.01
     temperature: float = 0.07
@@ -176,10 +176,15 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
         history, start_epoch = state["history"], state["epoch"]
         log.info("resumed from %s (epoch %d)", ck, start_epoch)
     aff_index = {n: i for i, n in enumerate(names)}
+    # Each image goes through the encoder once per step, with all of its labelled axes.
+    by_image: dict[str, list[Record]] = {}
+    for r in train_recs:
+        by_image.setdefault(r.image, []).append(r)
+    images = sorted(by_image)
     zero_shot = evaluate(bb, ds, cache, bb.axes(prompts), "test_A") if start_epoch == 0 else None
     for epoch in range(start_epoch, p.epochs):
         rng = np.random.default_rng([p.seed, epoch])  # order depends on seed and epoch only
-        order = rng.permutation(len(train_recs))
+        order = rng.permutation(len(images))
         steps = range(0, len(order), p.batch_size)
         if p.max_steps_per_epoch:
             steps = list(steps)[: p.max_steps_per_epoch]
@@ -188,14 +193,16 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
         losses = []
         bar = tqdm(steps, desc=f"epoch {epoch + 1}/{p.epochs}", disable=not progress, unit="batch")
         for s in bar:
-            recs = [train_recs[i] for i in order[s:s + p.batch_size]]
-            x = torch.from_numpy(normalize(cache.batch(recs), bb.preprocess))
-            aff = torch.tensor([aff_index[r.affordance] for r in recs])
-            lab = torch.tensor([r.label for r in recs])
+            batch_images = [images[i] for i in order[s:s + p.batch_size]]
+            pairs = [(j, aff_index[r.affordance], r.label) for j, im in enumerate(batch_images) for r in by_image[im]]
+            x = torch.from_numpy(normalize(cache.batch([by_image[im][0] for im in batch_images]), bb.preprocess))
+            img_idx = torch.tensor([q[0] for q in pairs])
+            aff = torch.tensor([q[1] for q in pairs])
+            lab = torch.tensor([q[2] for q in pairs])
             with torch.set_grad_enabled(True):
                 z = torch.nn.functional.normalize(bb.model.encode_image(x), dim=-1)
                 zp, zn = text_axes(bb, prompts)
-                loss = a4d_loss(z, zp, zn, aff, lab, p.temperature)
+                loss = a4d_loss(z[img_idx], zp, zn, aff, lab, p.temperature)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()

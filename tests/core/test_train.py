@@ -29,7 +29,7 @@ def test_loss_matches_the_formula():
 
 def _cfg(ds, out, variant, epochs=3):
     return TrainConfig(dataset=str(ds), out=str(out), model=ModelSpec(arch="a4d-tiny", seed=1),
-                       train=TrainParams(variant=variant, epochs=epochs, lr=1e-3, batch_size=32, seed=5))
+                       train=TrainParams(variant=variant, epochs=epochs, lr=1e-3, batch_size=8, seed=5))
 
 
 def test_frozen_text_loss_falls_and_accuracy_beats_chance(shapes_dataset, tmp_path):

@@ -85,3 +85,18 @@ def test_cli_keys_train_calibrate_export(tmp_path, shapes_dataset, capsys):
     assert main(["export", "--arch", "a4d-tiny", "--weights", str(other), "--bundle", str(tmp_path / "b" / "base.a4db"),
                  "--trusted", str(k) + ".pub", "--out", str(tmp_path / "exp2")]) == 2
     assert not (tmp_path / "exp2" / "model.onnx").exists()
+
+
+def test_fp16_weight_storage_keeps_exact_parity_and_halves_the_file(tmp_path):
+    bb = load_backbone(ModelSpec(arch="a4d-tiny", seed=2))
+    axes = bb.axes(prompts_for(BASE_AFFORDANCES, "a photo of an object that is {word}"))
+    full = export_fused(bb, axes, steep_tables(axes.k), ExportOptions(out=str(tmp_path / "a"), int8="off",
+                        timing_repeats=2), images_for(bb, 16))
+    bb2 = load_backbone(ModelSpec(arch="a4d-tiny", seed=2))
+    half = export_fused(bb2, axes, steep_tables(axes.k), ExportOptions(out=str(tmp_path / "b"), int8="off",
+                        timing_repeats=2, weights_fp16=True), images_for(bb2, 16))
+    assert half["parity"]["fp32"]["decision_flips"] == 0
+    assert half["parity"]["fp32"]["max_abs_embedding"] < 1e-5
+    assert half["fp16_weight_rounding"]["decisions"] == 16 * axes.k
+    assert half["encoder_fingerprint"] != full["encoder_fingerprint"]  # the rounded weights are a new encoder
+    assert half["size_bytes"]["fp32"] < 0.75 * full["size_bytes"]["fp32"]

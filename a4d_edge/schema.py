@@ -1,0 +1,322 @@
+"""Message schemas of the wire protocol (DESIGN §6) and a small validator.
+
+The runtime validates every message it publishes with these, the tests check what they
+receive with the same code, and the discovery peer reads uncertain crops and acks with
+it: one definition of each message. The base install has no ``jsonschema``, so this is
+a deliberately tiny subset of the idea: nested specs built from :class:`Obj`,
+:class:`Arr`, :class:`Num`, :class:`Int`, :class:`Str`, :class:`Bool`, :class:`Any` and
+:class:`OneOf`, plus cross-field checks (every per-affordance list has one entry per
+name) in plain Python. :func:`validate` raises :class:`SchemaError` naming the path of
+the first problem, e.g. ``crops[2].prob[0]: expected a number in [0, 1]``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+AFFORDANCE = "a4d.affordance/v1"
+UNCERTAIN = "a4d.uncertain/v1"
+ACK = "a4d.ack/v1"
+STATUS = "a4d.status/v1"
+IMAGE_META = "a4d.image_meta/v1"  # the JSON attachment of a camera frame (input)
+ROIS = "a4d.rois/v1"  # what a detector publishes (input)
+
+RAW_ENCODINGS = ("rgb8", "bgr8")
+IMAGE_ENCODINGS = ("jpeg", "png", *RAW_ENCODINGS)
+
+
+class SchemaError(ValueError):
+    """A message does not match its schema; ``path`` says where."""
+
+    def __init__(self, path: str, problem: str):
+        super().__init__(f"{path or '<message>'}: {problem}")
+        self.path = path
+        self.problem = problem
+
+
+# ---------------------------------------------------------------- spec building blocks
+
+class Spec:
+    def check(self, v, path: str) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+@dataclass
+class Any(Spec):
+    def check(self, v, path):
+        pass
+
+
+@dataclass
+class Null(Spec):
+    def check(self, v, path):
+        if v is not None:
+            raise SchemaError(path, "expected null")
+
+
+@dataclass
+class Bool(Spec):
+    def check(self, v, path):
+        if not isinstance(v, bool):
+            raise SchemaError(path, f"expected a boolean, got {type(v).__name__}")
+
+
+@dataclass
+class Num(Spec):
+    lo: float | None = None
+    hi: float | None = None
+
+    def check(self, v, path):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise SchemaError(path, f"expected a finite number, got {v!r}")
+        if (self.lo is not None and v < self.lo) or (self.hi is not None and v > self.hi):
+            raise SchemaError(path, f"expected a number in [{self.lo}, {self.hi}], got {v!r}")
+
+
+@dataclass
+class Int(Spec):
+    lo: int | None = None
+    hi: int | None = None
+
+    def check(self, v, path):
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise SchemaError(path, f"expected an integer, got {v!r}")
+        if (self.lo is not None and v < self.lo) or (self.hi is not None and v > self.hi):
+            raise SchemaError(path, f"expected an integer in [{self.lo}, {self.hi}], got {v!r}")
+
+
+@dataclass
+class Str(Spec):
+    enum: tuple[str, ...] | None = None
+    max_len: int = 4096
+    min_len: int = 0
+
+    def check(self, v, path):
+        if not isinstance(v, str):
+            raise SchemaError(path, f"expected a string, got {type(v).__name__}")
+        if not (self.min_len <= len(v) <= self.max_len):
+            raise SchemaError(path, f"string length {len(v)} outside [{self.min_len}, {self.max_len}]")
+        if self.enum is not None and v not in self.enum:
+            raise SchemaError(path, f"expected one of {list(self.enum)}, got {v!r}")
+
+
+@dataclass
+class Arr(Spec):
+    items: Spec
+    min_items: int = 0
+    max_items: int = 1 << 20
+
+    def check(self, v, path):
+        if not isinstance(v, list):
+            raise SchemaError(path, f"expected an array, got {type(v).__name__}")
+        if not (self.min_items <= len(v) <= self.max_items):
+            raise SchemaError(path, f"array of {len(v)} items outside [{self.min_items}, {self.max_items}]")
+        for i, x in enumerate(v):
+            self.items.check(x, f"{path}[{i}]")
+
+
+@dataclass
+class OneOf(Spec):
+    options: tuple[Spec, ...]
+
+    def check(self, v, path):
+        errors = []
+        for opt in self.options:
+            try:
+                opt.check(v, path)
+                return
+            except SchemaError as e:
+                errors.append(e.problem)
+        raise SchemaError(path, " or ".join(errors))
+
+
+@dataclass
+class Obj(Spec):
+    required: dict[str, Spec]
+    optional: dict[str, Spec] = field(default_factory=dict)
+    extra: bool = False  # allow keys not listed (inputs from others: be lenient)
+
+    def check(self, v, path):
+        if not isinstance(v, dict):
+            raise SchemaError(path, f"expected an object, got {type(v).__name__}")
+        for k, spec in self.required.items():
+            if k not in v:
+                raise SchemaError(_join(path, k), "missing")
+            spec.check(v[k], _join(path, k))
+        for k, spec in self.optional.items():
+            if k in v:
+                spec.check(v[k], _join(path, k))
+        if not self.extra:
+            unknown = set(v) - set(self.required) - set(self.optional)
+            if unknown:
+                raise SchemaError(path, f"unexpected keys {sorted(unknown)}")
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def nullable(spec: Spec) -> Spec:
+    return OneOf((Null(), spec))
+
+
+# ---------------------------------------------------------------- the messages
+
+NAME = Str(min_len=1, max_len=64)
+OBJECT_ID = nullable(OneOf((Int(), Str(max_len=256))))
+BOX = Arr(Num(), min_items=4, max_items=4)
+INT_BOX = Arr(Int(lo=0), min_items=4, max_items=4)
+PROB = Num(0.0, 1.0)
+BUNDLE_REF = Obj({"id": Str(max_len=128), "version": Int(lo=0), "kind": Str(enum=("builtin", "axis", "model"))})
+
+CROP = Obj(
+    required={
+        "box": INT_BOX,
+        "object_id": OBJECT_ID,
+        "prob": Arr(PROB),
+        "label": Arr(Bool()),
+        "uncertain": Arr(Bool()),
+    },
+    optional={"detector_label": nullable(Str(max_len=256)), "embedding": Arr(Num())},
+)
+
+AFFORDANCE_SPEC = Obj(
+    required={
+        "schema": Str(enum=(AFFORDANCE,)),
+        "robot": NAME,
+        "camera": NAME,
+        "seq": Int(lo=0),
+        "stamp_ns": Int(lo=0),
+        "source": Str(enum=("zenoh", "ros")),
+        "bundle": BUNDLE_REF,
+        "encoder": Str(max_len=128),
+        "names": Arr(NAME, min_items=1, max_items=4096),
+        "tau": Num(0.0, 0.5),
+        "task": nullable(Str(max_len=4096)),
+        "rois": Str(enum=("detector", "crop", "frame")),
+        "image_size": Arr(Int(lo=1), min_items=2, max_items=2),
+        "crops": Arr(CROP, max_items=4096),
+        "timings_ms": Obj({k: Num(0.0) for k in ("decode", "roi_wait", "preprocess", "inference", "total")}),
+    },
+)
+
+UNCERTAIN_SPEC = Obj(
+    required={
+        "schema": Str(enum=(UNCERTAIN,)),
+        "robot": NAME,
+        "camera": NAME,
+        "seq": Int(lo=0),
+        "stamp_ns": Int(lo=0),
+        "object_id": OBJECT_ID,
+        "box": INT_BOX,
+        "task": nullable(Str(max_len=4096)),
+        "names": Arr(NAME, min_items=1),
+        "probs": Arr(PROB),
+        "uncertain": Arr(Bool()),
+        "embedding": Arr(Num(), min_items=1),
+        "bundle": BUNDLE_REF,
+        "encoder": Str(max_len=128),
+        "encoding": Str(enum=("jpeg",)),
+    },
+    optional={"detector_label": nullable(Str(max_len=256))},
+)
+
+ACK_SPEC = Obj(
+    required={
+        "schema": Str(enum=(ACK,)),
+        "robot": NAME,
+        "accepted": Bool(),
+        "bundle_id": nullable(Str(max_len=128)),
+        "version": nullable(Int()),
+        "kind": nullable(Str(max_len=16)),
+        "reason": nullable(Str(max_len=64)),
+        "detail": Str(max_len=4096),
+        "active": BUNDLE_REF,
+        "stamp_ns": Int(lo=0),
+    },
+)
+
+_RATE = Obj({"in_hz": Num(0.0), "out_hz": Num(0.0), "frames_in": Int(lo=0), "frames_out": Int(lo=0),
+             "stale_skipped": Int(lo=0), "errors": Int(lo=0)})
+STATUS_SPEC = Obj(
+    required={
+        "schema": Str(enum=(STATUS,)),
+        "robot": NAME,
+        "uptime_s": Num(0.0),
+        "active": Obj({"id": Str(max_len=128), "version": Int(lo=0), "kind": Str(), "names": Arr(NAME),
+                       "encoder": Str(max_len=128), "tau": Num(0.0, 0.5)}),
+        "cameras": Obj({}, extra=True),
+        "errors": Obj({}, extra=True),
+        "latency_ms": Obj({"p50": nullable(Num(0.0)), "p99": nullable(Num(0.0)), "n": Int(lo=0)}),
+        "swaps": Obj({"accepted": Int(lo=0), "rejected": Int(lo=0), "rejected_by_reason": Obj({}, extra=True)}),
+        "uncertain": Obj({"sent": Int(lo=0), "dropped": Int(lo=0), "dropped_by_cause": Obj({}, extra=True)}),
+    },
+)
+
+IMAGE_META_SPEC = Obj(
+    required={},
+    optional={"seq": Int(lo=0), "stamp_ns": Int(lo=0), "encoding": Str(enum=IMAGE_ENCODINGS),
+              "width": Int(lo=1, hi=1 << 16), "height": Int(lo=1, hi=1 << 16)},
+    extra=True,
+)
+
+ROIS_SPEC = Obj(
+    required={"seq": Int(lo=0), "boxes": Arr(BOX, max_items=1024)},
+    optional={"stamp_ns": Int(lo=0), "object_ids": Arr(OBJECT_ID), "labels": Arr(nullable(Str(max_len=256))),
+              "task": nullable(Str(max_len=4096))},
+    extra=True,
+)
+
+SPECS: dict[str, Spec] = {
+    AFFORDANCE: AFFORDANCE_SPEC, UNCERTAIN: UNCERTAIN_SPEC, ACK: ACK_SPEC, STATUS: STATUS_SPEC,
+    IMAGE_META: IMAGE_META_SPEC, ROIS: ROIS_SPEC,
+}
+
+
+def _per_name(msg: dict, keys, where: str, k: int) -> None:
+    for key in keys:
+        if len(msg[key]) != k:
+            raise SchemaError(_join(where, key), f"{len(msg[key])} entries for {k} affordance names")
+
+
+def validate(kind: str, msg) -> dict:
+    """Check ``msg`` against schema ``kind`` (one of :data:`SPECS`); returns it unchanged."""
+    try:
+        spec = SPECS[kind]
+    except KeyError:
+        raise SchemaError("", f"unknown schema {kind!r}") from None
+    spec.check(msg, "")
+    if kind == AFFORDANCE:
+        k = len(msg["names"])
+        dim = None
+        for i, crop in enumerate(msg["crops"]):
+            where = f"crops[{i}]"
+            _per_name(crop, ("prob", "label", "uncertain"), where, k)
+            if "embedding" in crop:
+                dim = len(crop["embedding"]) if dim is None else dim
+                if len(crop["embedding"]) != dim:
+                    raise SchemaError(f"{where}.embedding", "embeddings of one message differ in length")
+            _check_box(crop["box"], f"{where}.box")
+    elif kind == UNCERTAIN:
+        _per_name(msg, ("probs", "uncertain"), "", len(msg["names"]))
+        _check_box(msg["box"], "box")
+    elif kind == ROIS:
+        n = len(msg["boxes"])
+        for key in ("object_ids", "labels"):
+            if key in msg and len(msg[key]) != n:
+                raise SchemaError(key, f"{len(msg[key])} entries for {n} boxes")
+    return msg
+
+
+def _check_box(box, path: str) -> None:
+    if not (box[2] > box[0] and box[3] > box[1]):
+        raise SchemaError(path, f"box {box} is empty (need x1 > x0 and y1 > y0)")
+
+
+def is_valid(kind: str, msg) -> bool:
+    try:
+        validate(kind, msg)
+        return True
+    except SchemaError:
+        return False

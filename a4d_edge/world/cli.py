@@ -1,0 +1,114 @@
+"""``a4d-edge world ...`` (generate, camera, label) and ``a4d-edge camera`` (real sources).
+
+Heavy imports (pybullet, zenoh, cv2) happen inside the handlers only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+log = logging.getLogger(__name__)
+
+
+def _csv(text: str) -> tuple[str, ...]:
+    return tuple(s.strip() for s in text.split(",") if s.strip())
+
+
+def _add_zenoh_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", default="robot0", help="robot name in the key expression (default robot0)")
+    p.add_argument("--cam", default="cam0", help="camera name in the key expression (default cam0)")
+    p.add_argument("--rate", type=float, default=10.0, help="frames per second (default 10)")
+    p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0 = until Ctrl-C)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--jpeg-quality", type=int, default=90)
+
+
+def register(subparsers) -> None:
+    world = subparsers.add_parser("world", help="the synthetic affordance world (pybullet): data, labels, camera",
+                                  description="The synthetic affordance world: physics labels and CPU renders.")
+    wsub = world.add_subparsers(dest="world_command", metavar="WORLD_COMMAND")
+    wsub.required = True
+
+    g = wsub.add_parser("generate", help="write a dataset (resumable, multiprocess)")
+    g.add_argument("--out", required=True, help="dataset folder (created; an interrupted run resumes here)")
+    g.add_argument("--objects", type=int, default=60)
+    g.add_argument("--views", type=int, default=2, help="rendered crops per object")
+    g.add_argument("--workers", type=int, default=1)
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--unseen-classes", type=_csv, default=None, metavar="T1,T2",
+                   help="object types held out as unseen classes (default: teddy,bin,ramp,lid_box,capsule)")
+    g.add_argument("--unseen-affordances", type=_csv, default=None, metavar="A1,A2",
+                   help="affordances held out (default: traversable,containable)")
+    g.add_argument("--types", type=_csv, default=None, metavar="T1,T2", help="restrict to these object types")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g.set_defaults(func=_cmd_generate)
+
+    c = wsub.add_parser("camera", help="publish rendered multi-object scenes + ROIs over zenoh")
+    _add_zenoh_args(c)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--scene-seconds", type=float, default=3.0, help="show a new scene this often")
+    c.add_argument("--pool", type=int, default=3, help="scenes pre-rendered before streaming")
+    c.add_argument("--task", default=None, help="optional task string carried in the ROI messages")
+    c.set_defaults(func=_cmd_world_camera)
+
+    lab = wsub.add_parser("label", help="run one physics label test and print label and margin")
+    lab.add_argument("--type", required=True, dest="object_type", help="object type (see --list-types)")
+    lab.add_argument("--seed", type=int, default=0)
+    lab.add_argument("--affordance", default="all", help="affordance name, or 'all'")
+    lab.set_defaults(func=_cmd_label)
+
+    cam = subparsers.add_parser("camera", help="publish frames from a video file, image folder or V4L2 device",
+                                description="Publish frames from a real source on a4d/<robot>/camera/<cam>/image.")
+    cam.add_argument("--source", required=True, help="video file, image folder, or device index (0, 1, ...)")
+    cam.add_argument("--loop", action="store_true", help="restart files/folders at the end")
+    _add_zenoh_args(cam)
+    cam.set_defaults(func=_cmd_source_camera)
+
+
+def _cmd_generate(args) -> int:
+    from .generate import (DEFAULT_UNSEEN_AFFORDANCES, DEFAULT_UNSEEN_CLASSES, GenerateConfig, format_balance_table,
+                           generate)
+
+    config = GenerateConfig(
+        out=args.out, objects=args.objects, views=args.views, workers=args.workers, seed=args.seed,
+        unseen_classes=args.unseen_classes if args.unseen_classes is not None else DEFAULT_UNSEEN_CLASSES,
+        unseen_affordances=(args.unseen_affordances if args.unseen_affordances is not None
+                            else DEFAULT_UNSEEN_AFFORDANCES),
+        types=args.types or (), progress_bar=not args.no_progress)
+    meta = generate(config)
+    print("SYNTHETIC affordance world — positive rate per object type × affordance")
+    print(format_balance_table(meta["label_balance"], meta["affordances"]))
+    print(f"{meta['objects_done']} objects; timing {meta['timing']}; dataset at {config.out}")
+    return 0
+
+
+def _cmd_label(args) -> int:
+    import numpy as np
+
+    from .catalogue import sample_spec
+    from .labels import LABEL_TESTS, label_object
+
+    spec = sample_spec(args.object_type, np.random.default_rng(args.seed))
+    names = sorted(LABEL_TESTS) if args.affordance == "all" else [args.affordance]
+    print(f"object: {spec.object_type} material={spec.material} size={spec.size:.3f} m params={dict(spec.params)}")
+    for name in names:
+        res = label_object(spec, name)
+        print(f"{name:14s} label={res.label} margin={res.margin:+.4f}")
+    return 0
+
+
+def _cmd_world_camera(args) -> int:
+    from .camera import StreamConfig, stream_world_camera
+
+    return stream_world_camera(StreamConfig.from_args(args), seed=args.seed, scene_seconds=args.scene_seconds,
+                               pool=args.pool, task=args.task)
+
+
+def _cmd_source_camera(args) -> int:
+    from .camera import StreamConfig, stream_source_camera
+
+    return stream_source_camera(StreamConfig.from_args(args), source=args.source, loop=args.loop)

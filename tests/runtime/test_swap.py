@@ -1,0 +1,84 @@
+"""Hot-swaps under a 30 Hz stream through real Zenoh: no frame lost, versions in order."""
+
+import json
+import threading
+import time
+
+from a4d_edge import schema
+from a4d_edge.keys import SigningKey
+from rt_helpers import TOY_GRAPH, Collector, free_port, make_bundle, put_frame, running, save_pub, status
+
+N_SWAPS = 10
+
+
+def test_ten_hot_swaps_lose_no_frame(tmp_path):
+    key = SigningKey.generate()
+    pub = save_pub(key, tmp_path / "peer.pub")
+    port = free_port()
+    with running(tmp_path, port, keys=[pub]) as (rt, session):
+        col = Collector(session, "r1")
+        stop = threading.Event()
+        sent = []
+
+        def camera():
+            t0 = time.monotonic()
+            for seq in range(100000):
+                if stop.is_set() or time.monotonic() - t0 > 60:
+                    return
+                put_frame(session, "r1", "cam0", seq, fmt="jpeg", rois=seq % 2 == 0)
+                sent.append(seq)
+                time.sleep(max(0.0, t0 + (seq + 1) / 30 - time.monotonic()))
+
+        cam = threading.Thread(target=camera, daemon=True)
+        cam.start()
+        ks = {}
+        try:
+            assert col.wait(lambda: len(col.of("affordance/cam0")) > 5, timeout=10)
+            bundle_pub = session.declare_publisher("a4d/discovery/peer1/bundle/base")
+            for i in range(N_SWAPS):
+                version = 2 + i
+                k = (8, 5, 12, 3)[i % 4]
+                model = TOY_GRAPH.read_bytes() if i == 4 else None  # one model bundle: new session
+                b = make_bundle(key, version, k=k, seed=i, model_onnx=model)
+                ks[version] = (k, b.kind)
+                bundle_pub.put(b.pack())
+                assert col.wait(lambda: any(a["version"] == version for a in col.json_of("runtime/ack")),
+                                timeout=10), rt.log()
+                time.sleep(0.25)
+        finally:
+            stop.set()
+            cam.join(5)
+        time.sleep(0.5)
+        st = status(session, "r1")
+        items = list(col.items)
+    acks = [json.loads(p) for key_, p, _ in items if key_.endswith("/runtime/ack")]
+    assert [a["accepted"] for a in acks] == [True] * N_SWAPS, acks
+    assert [a["version"] for a in acks] == list(range(2, 2 + N_SWAPS))
+    for a in acks:
+        schema.validate(schema.ACK, a)
+    cs = st["cameras"]["cam0"]
+    assert st["errors"] == {}, st
+    assert cs["frames_in"] == cs["frames_out"], st
+    assert st["swaps"] == {"accepted": N_SWAPS, "rejected": 0, "rejected_by_reason": {}}
+    assert st["active"]["version"] == 1 + N_SWAPS
+    # every frame taken up produced a message, and after each ack only the new version
+    versions = [1] + list(range(2, 2 + N_SWAPS)) + [None]
+    current = 0  # index into versions of the last acked one
+    n_msgs = 0
+    for key_, payload, _ in items:
+        if key_.endswith("/runtime/ack"):
+            current = versions.index(json.loads(payload)["version"])
+            continue
+        if not key_.endswith("/affordance/cam0"):
+            continue
+        msg = json.loads(payload)
+        n_msgs += 1
+        schema.validate(schema.AFFORDANCE, msg)
+        v = msg["bundle"]["version"]
+        assert v in (versions[current], versions[current + 1]), (v, versions[current])
+        if v > 1:
+            k, kind = ks[v]
+            assert len(msg["names"]) == k and msg["bundle"]["kind"] == kind
+            assert all(len(c["prob"]) == k for c in msg["crops"])
+    assert n_msgs == cs["frames_out"] and n_msgs + cs["stale_skipped"] >= len(sent) - 3
+    assert n_msgs >= 60  # the stream really ran through the swaps (≈ 3 s at 30 Hz)

@@ -1,0 +1,47 @@
+"""Uncertain crops leave rate-limited and deduplicated, as JPEG + a schema-checked attachment."""
+
+import json
+import time
+
+import cv2
+import numpy as np
+
+from a4d_edge import schema
+from rt_helpers import Collector, free_port, put_frame, running, scene, status
+
+
+def test_uncertain_forwarding_rate_dedup_and_liveliness(tmp_path):
+    port = free_port()
+    # τ = 0.01: nearly every crop is uncertain; 1 token/s with a burst of 3
+    extra = ("tau = 0.01\n[limits]\nuncertain_rate = 1.0\nuncertain_burst = 3\ndedup_threshold = 0.9999\n"
+             "dedup_window_s = 30.0\n")
+    with running(tmp_path, port, extra=extra) as (rt, s):
+        col = Collector(s, "r1")
+        same = scene(0)
+        t0 = time.monotonic()
+        for seq in range(8):  # the same image again and again: duplicates
+            put_frame(s, "r1", "cam0", seq, fmt="png", rois=False, img=same)
+            time.sleep(0.03)
+        for seq in range(8, 30):  # different images, faster than the rate: rate-limited
+            put_frame(s, "r1", "cam0", seq, fmt="png", rois=False)
+            time.sleep(0.03)
+        assert col.wait(lambda: len(col.of("affordance/cam0")) >= 28, 10)
+        elapsed = time.monotonic() - t0
+        time.sleep(0.5)
+        st = status(s, "r1")
+        unc = col.of("uncertain/cam0")
+        alive = list(s.liveliness().get("a4d/r1/runtime/alive", timeout=1.0))
+        msgs = col.json_of("affordance/cam0")
+    assert alive and str(alive[0].ok.key_expr) == "a4d/r1/runtime/alive"
+    n_unc_crops = sum(any(c["uncertain"]) for m in msgs for c in m["crops"])
+    assert n_unc_crops >= 20
+    u = st["uncertain"]
+    assert u["sent"] == len(unc) and 2 <= u["sent"] <= 3 + elapsed + 1, u
+    assert u["dropped_by_cause"].get("duplicate", 0) >= 6 and u["dropped_by_cause"].get("rate_limited", 0) >= 5, u
+    assert u["sent"] + u["dropped"] == n_unc_crops
+    for _key, jpeg, att in unc:
+        img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+        assert img is not None and img.shape[:2] == (120, 160)
+        meta = schema.validate(schema.UNCERTAIN, json.loads(att))
+        assert meta["robot"] == "r1" and len(meta["embedding"]) == 16 and len(meta["probs"]) == 8
+        assert any(meta["uncertain"]) and meta["bundle"]["kind"] == "builtin"
