@@ -15,9 +15,12 @@ while the next ones render. Both streams stop on Ctrl-C or after ``duration``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import multiprocessing
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -95,6 +98,29 @@ class _Clock:
             time.sleep(min(0.05, self.next - now, self.deadline - now))
 
 
+@contextlib.contextmanager
+def _stop_on_sigterm():
+    """SIGTERM (systemd, docker, kill) stops a stream like Ctrl-C does: through KeyboardInterrupt."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def _raise(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, _raise)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _worker_ignores_signals() -> None:
+    """Helper processes leave Ctrl-C/SIGTERM to the parent, which stops them cleanly."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 # ----------------------------------------------------------------------------- world camera
 
 
@@ -117,10 +143,16 @@ def render_scene_for_stream(seed: int, scene_index: int, frames: int, jpeg_quali
 def stream_world_camera(config: StreamConfig, seed: int = 0, scene_seconds: float = 3.0, pool: int = 3,
                         task: str | None = None, frames_per_scene: int = 3) -> int:
     """Publish rendered scenes (new one every ``scene_seconds``) with ROI messages; returns 0."""
+    with _stop_on_sigterm():
+        return _stream_world_camera(config, seed, scene_seconds, pool, task, frames_per_scene)
+
+
+def _stream_world_camera(config: StreamConfig, seed: int, scene_seconds: float, pool: int, task: str | None,
+                         frames_per_scene: int) -> int:
     pool = max(1, pool)
     methods = multiprocessing.get_all_start_methods()
     ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-    renderer = ctx.Pool(1)  # before zenoh starts its threads
+    renderer = ctx.Pool(1, initializer=_worker_ignores_signals)  # before zenoh starts its threads
     session = None
     try:
         pending = [renderer.apply_async(render_scene_for_stream, (seed, k, frames_per_scene, config.jpeg_quality))
@@ -162,7 +194,7 @@ def stream_world_camera(config: StreamConfig, seed: int = 0, scene_seconds: floa
             seq += 1
         log.info("published %d frame(s)", seq)
     except KeyboardInterrupt:
-        log.info("stopped by Ctrl-C")
+        log.info("stopped by Ctrl-C / SIGTERM")
     finally:
         if session is not None:
             session.close()
@@ -227,6 +259,11 @@ class FrameSource:
 
 def stream_source_camera(config: StreamConfig, source: str, loop: bool = False) -> int:
     """Publish frames of a real source on the image key (no ROIs); returns 0 (1 if no frame was read)."""
+    with _stop_on_sigterm():
+        return _stream_source_camera(config, source, loop)
+
+
+def _stream_source_camera(config: StreamConfig, source: str, loop: bool) -> int:
     from .render import encode_jpeg
 
     frames = FrameSource(source, loop=loop)
@@ -248,7 +285,7 @@ def stream_source_camera(config: StreamConfig, source: str, loop: bool = False) 
             seq += 1
         log.info("published %d frame(s) from %s", seq, source)
     except KeyboardInterrupt:
-        log.info("stopped by Ctrl-C")
+        log.info("stopped by Ctrl-C / SIGTERM")
     finally:
         frames.close()
         if session is not None:

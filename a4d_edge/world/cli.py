@@ -70,6 +70,7 @@ def register(subparsers) -> None:
 
 
 def _cmd_generate(args) -> int:
+    from .camera import _stop_on_sigterm
     from .generate import (DEFAULT_UNSEEN_AFFORDANCES, DEFAULT_UNSEEN_CLASSES, GenerateConfig, format_balance_table,
                            generate)
 
@@ -79,7 +80,8 @@ def _cmd_generate(args) -> int:
         unseen_affordances=(args.unseen_affordances if args.unseen_affordances is not None
                             else DEFAULT_UNSEEN_AFFORDANCES),
         types=args.types or (), progress_bar=not args.no_progress)
-    meta = generate(config)
+    with _stop_on_sigterm():  # SIGTERM behaves like Ctrl-C: finished objects are kept, the rest resumes later
+        meta = generate(config)
     print("SYNTHETIC affordance world — positive rate per object type × affordance")
     print(format_balance_table(meta["label_balance"], meta["affordances"]))
     print(f"{meta['objects_done']} objects; timing {meta['timing']}; dataset at {config.out}")

@@ -134,6 +134,14 @@ def object_spec(seed: int, job: ObjectJob) -> ObjectSpec:
     return sample_spec(job.object_type, object_streams(seed, job.index)[0])
 
 
+def _worker_ignores_signals() -> None:
+    """Workers leave Ctrl-C/SIGTERM to the parent, which terminates the pool (finished objects are kept)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def _process_object(args: tuple[GenerateConfig, ObjectJob]) -> dict:
     """Worker: sample, label (all affordances), render; returns everything the writer needs."""
     config, job = args
@@ -309,7 +317,7 @@ def generate(config: GenerateConfig, stop_after: int | None = None) -> dict:
         if config.workers > 1 and len(jobs) > 1:
             methods = multiprocessing.get_all_start_methods()
             ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-            pool = ctx.Pool(min(config.workers, len(jobs)))
+            pool = ctx.Pool(min(config.workers, len(jobs)), initializer=_worker_ignores_signals)
             results = pool.imap_unordered(_process_object, args, chunksize=1)
         else:
             results = map(_process_object, args)

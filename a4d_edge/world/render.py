@@ -102,7 +102,9 @@ def render_object_views(spec: ObjectSpec, rng: np.random.Generator, views: int,
             target = (np.asarray(lo) + np.asarray(hi)) / 2
             az = rng.uniform(0, 2 * math.pi)
             el = math.radians(rng.uniform(*config.crop_elevation_deg))
-            eye = _orbit_eye(target, config.crop_distance_m, az, el)
+            # Fixed distance, except that the camera never sits inside a big object (tables, cabinets).
+            distance = max(config.crop_distance_m, 0.6 * float(np.linalg.norm(np.asarray(hi) - np.asarray(lo))))
+            eye = _orbit_eye(target, distance, az, el)
             rgb, _ = _snap(pb, config.crop_size, config.crop_size, eye, target, config.crop_fov_deg, config,
                            _random_light(rng, config))
             out.append(rgb)

@@ -174,7 +174,10 @@ class RuntimeProc:
         self._log = open(log_path, "w")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.proc = subprocess.Popen([PY, "-m", "a4d_edge.runtime", "run", "-c", str(config), *args],
-                                     stdout=self._log, stderr=subprocess.STDOUT, env=env, cwd=str(ROOT))
+                                     stdout=self._log, stderr=subprocess.STDOUT, env=env,
+                                     # not the source tree: `python -m` puts cwd first on sys.path,
+                                     # and the lean env must import the installed package
+                                     cwd=str(log_path.parent))
 
     def wait_alive(self, session, robot: str, timeout: float = 20.0) -> None:
         deadline = time.monotonic() + timeout

@@ -66,7 +66,7 @@ def test_every_bad_input_is_skipped_and_counted(tmp_path):
     key, other = SigningKey.generate(), SigningKey.generate()
     pub = save_pub(key, tmp_path / "peer.pub")
     port = free_port()
-    extra = f"[limits]\nmax_payload_bytes = {LIMIT}\nroi_wait_ms = 100\n"
+    extra = f"[limits]\nmax_payload_bytes = {LIMIT}\nroi_wait_ms = 1000\n"  # generous: only spent when ROIs are late
     with running(tmp_path, port, keys=[pub], extra=extra) as (rt, session):
         col = Collector(session, "r1")
         seq = [100]

@@ -122,3 +122,19 @@ def test_source_camera_publishes_an_image_folder(tmp_path):
     payload, encoding, att = images[0]
     assert encoding.startswith("image/jpeg") and (att["width"], att["height"]) == (160, 120)
     assert cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_COLOR).shape == (120, 160, 3)
+
+
+def test_streams_stop_cleanly_on_sigterm(tmp_path):
+    cv2.imwrite(str(tmp_path / "f0.png"), np.zeros((48, 64, 3), np.uint8))
+    proc = subprocess.Popen([sys.executable, "-m", "a4d_edge.world", "camera", "--source", str(tmp_path), "--loop",
+                             "--rate", "20", "--listen", f"tcp/127.0.0.1:{free_port()}"], env=repo_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        time.sleep(2.0)
+        assert proc.poll() is None, "stream ended on its own without --duration"
+        proc.terminate()
+        rc = proc.wait(timeout=15)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert rc == 0, proc.stderr.read().decode()[-2000:]

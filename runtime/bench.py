@@ -1,0 +1,237 @@
+"""``a4d-edge bench runtime``: the runtime end to end next to bare inference, in one run.
+
+Starts ``python -m a4d_edge.runtime run`` as its own process on loopback, then:
+1. latency: publish one JPEG frame (+ ROIs), wait for its affordance message, repeat;
+   blocks of bare measurements (the same decode → prepare → ``engine.run`` in this
+   process, and ``engine.run`` alone) are interleaved so drift on a shared machine hits
+   both alike;
+2. saturation: publish faster than the runtime can serve for a few seconds and count
+   messages per second (newest-only intake drops the rest);
+3. the runtime process's CPU (utime+stime from /proc/PID/stat) and resident memory.
+Figures only, never a pass/fail test.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+# Relative to where the command runs (a checkout), not to the installed package.
+DEFAULT_MODEL = Path("models") / "default" / "model.onnx"
+TOY_MODEL = Path("tests") / "fixtures" / "toy_fused.onnx"
+
+
+def resolve_model(path: str | None) -> Path:
+    if path:
+        return Path(path)
+    for candidate in (DEFAULT_MODEL, TOY_MODEL):
+        if candidate.is_file():
+            return candidate
+    raise FileNotFoundError(f"no --model given and neither {DEFAULT_MODEL} nor {TOY_MODEL} exists here")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _proc_cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _proc_mem_mb(pid: int) -> tuple[float, float]:
+    vals = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        k, _, v = line.partition(":")
+        if k in ("VmRSS", "VmHWM"):
+            vals[k] = int(v.split()[0]) / 1024
+    return vals.get("VmRSS", 0.0), vals.get("VmHWM", 0.0)
+
+
+def _scene(w: int, h: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (h, w, 3), dtype=np.uint8), (0, 0), 3)
+    for _ in range(6):
+        x0, y0 = int(rng.integers(0, w - w // 4)), int(rng.integers(0, h - h // 4))
+        img[y0:y0 + h // 4, x0:x0 + w // 4] = rng.integers(0, 256, 3)
+    return img
+
+
+def _boxes(w: int, h: int, n: int) -> list[list[int]]:
+    return [[(i * w) // (n + 1), h // 6, (i * w) // (n + 1) + w // 3, h // 6 + h // 2] for i in range(n)]
+
+
+def _pct(x, q) -> float:
+    return float(np.percentile(np.asarray(x), q)) if len(x) else float("nan")
+
+
+def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, width: int = 640, height: int = 480,
+              crops: int = 1, threads: int = 0, log=print) -> dict:
+    import zenoh
+
+    from a4d_edge.preprocess import decode_image, prepare
+    from a4d_edge.zenoh_config import ZenohSettings, build_config
+
+    from .engine import InferenceEngine
+
+    port = _free_port()
+    tmp = Path(tempfile.mkdtemp(prefix="a4d-bench-"))
+    cfg_path = tmp / "bench.toml"
+    cfg_path.write_text(
+        f'robot = "bench"\nmodel = "{model.resolve()}"\nstate_dir = "{tmp / "state"}"\nthreads = {threads}\n'
+        f'query_bundles_at_start = false\n[[cameras]]\nname = "cam0"\n'
+        f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\nmulticast_scouting = false\n'
+        f'[limits]\nroi_wait_ms = 100.0\nuncertain_rate = 0.0\nuncertain_burst = 0\n')
+    logf = open(tmp / "runtime.log", "w")
+    t_spawn = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "a4d_edge.runtime", "run", "-c", str(cfg_path)],
+                            stdout=logf, stderr=subprocess.STDOUT, cwd=str(tmp))
+    session = zenoh.open(build_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{port}"])))
+    received: dict[int, float] = {}
+    cond = threading.Condition()
+
+    def on_msg(sample) -> None:
+        t = time.perf_counter()
+        seq = json.loads(sample.payload.to_bytes())["seq"]
+        with cond:
+            received[seq] = t
+            cond.notify_all()
+
+    try:
+        sub = session.declare_subscriber("a4d/bench/affordance/cam0", on_msg)
+        deadline = time.monotonic() + 60
+        while not list(session.liveliness().get("a4d/bench/runtime/alive", timeout=0.5)):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"runtime did not start:\n{(tmp / 'runtime.log').read_text()}")
+            time.sleep(0.05)
+        startup_s = time.perf_counter() - t_spawn
+        img = _scene(width, height)
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
+        jpeg = buf.tobytes()
+        boxes = _boxes(width, height, crops) if crops > 0 else None
+        img_key, roi_key = "a4d/bench/camera/cam0/image", "a4d/bench/camera/cam0/rois"
+        img_pub = session.declare_publisher(img_key)
+        roi_pub = session.declare_publisher(roi_key)
+        sent: dict[int, float] = {}
+
+        def publish(seq: int) -> None:
+            if boxes:
+                roi_pub.put(json.dumps({"seq": seq, "boxes": boxes}).encode())
+            sent[seq] = time.perf_counter()
+            img_pub.put(jpeg, encoding=zenoh.Encoding.IMAGE_JPEG,
+                        attachment=json.dumps({"seq": seq, "stamp_ns": time.time_ns()}).encode())
+
+        def ping(seq: int) -> float | None:
+            publish(seq)
+            with cond:
+                cond.wait_for(lambda: seq in received, timeout=5.0)
+            return (received[seq] - sent[seq]) * 1e3 if seq in received else None
+
+        engine = InferenceEngine(model, threads=threads)
+        pcfg = engine.info.preprocess
+        batch = np.stack([prepare(img, pcfg, b) for b in (boxes or [None])])
+        for s in range(-20, 0):  # warm-up both paths
+            ping(s + 10_000_000)
+            engine.run(batch)
+        e2e, bare_pipe, bare_inf = [], [], []
+        seq = 0
+        block = 25
+        while seq < frames:
+            for _ in range(min(block, frames - seq)):
+                lat = ping(seq)
+                if lat is not None:
+                    e2e.append(lat)
+                seq += 1
+            for _ in range(block):
+                t0 = time.perf_counter()
+                im = decode_image(jpeg)
+                b = np.stack([prepare(im, pcfg, bx) for bx in (boxes or [None])])
+                t1 = time.perf_counter()
+                engine.run(b)
+                t2 = time.perf_counter()
+                bare_pipe.append((t2 - t0) * 1e3)
+                bare_inf.append((t2 - t1) * 1e3)
+        lost = frames - len(e2e)
+        del engine
+        # saturation: publish every ~1 ms; the runtime takes the newest frame each time
+        with cond:
+            received.clear()
+        cpu0, w0 = _proc_cpu_s(proc.pid), time.perf_counter()
+        seq = 20_000_000
+        while time.perf_counter() - w0 < saturation_s:
+            publish(seq)
+            seq += 1
+            time.sleep(0.001)
+        time.sleep(0.2)
+        wall = time.perf_counter() - w0
+        cpu1 = _proc_cpu_s(proc.pid)
+        with cond:
+            served = sum(1 for t in received.values() if t - w0 <= saturation_s + 0.2)
+        rss, hwm = _proc_mem_mb(proc.pid)
+        del sub
+    finally:
+        session.close()
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        logf.close()
+    res = {
+        "model": str(model), "frame": f"{width}x{height} JPEG {len(jpeg) // 1024} KB", "crops": max(crops, 1),
+        "input_px": int(pcfg.size), "startup_s": round(startup_s, 2),
+        "e2e_p50_ms": _pct(e2e, 50), "e2e_p99_ms": _pct(e2e, 99), "lost": lost,
+        "bare_pipeline_p50_ms": _pct(bare_pipe, 50), "bare_pipeline_p99_ms": _pct(bare_pipe, 99),
+        "bare_inference_p50_ms": _pct(bare_inf, 50), "bare_inference_p99_ms": _pct(bare_inf, 99),
+        "published_per_s": round((seq - 20_000_000) / saturation_s, 1),
+        "saturation_fps": round(served / saturation_s, 1),
+        "cpu_percent_of_one_core": round(100 * (cpu1 - cpu0) / wall, 1),
+        "rss_mb": round(rss, 1), "peak_rss_mb": round(hwm, 1),
+    }
+    res["ratio_vs_bare_pipeline"] = res["e2e_p50_ms"] / res["bare_pipeline_p50_ms"]
+    res["ratio_vs_bare_inference"] = res["e2e_p50_ms"] / res["bare_inference_p50_ms"]
+    return res
+
+
+def format_table(r: dict) -> str:
+    rows = [
+        ("model", r["model"]), ("input / frame / crops", f'{r["input_px"]} px / {r["frame"]} / {r["crops"]}'),
+        ("runtime start-up (spawn → alive)", f'{r["startup_s"]:.2f} s'),
+        ("end-to-end publish → message  p50 / p99", f'{r["e2e_p50_ms"]:.2f} / {r["e2e_p99_ms"]:.2f} ms'
+                                                       f' ({r["lost"]} lost)'),
+        ("bare decode+prepare+run       p50 / p99",
+         f'{r["bare_pipeline_p50_ms"]:.2f} / {r["bare_pipeline_p99_ms"]:.2f} ms'),
+        ("bare engine.run               p50 / p99",
+         f'{r["bare_inference_p50_ms"]:.2f} / {r["bare_inference_p99_ms"]:.2f} ms'),
+        ("ratio e2e / bare pipeline", f'{r["ratio_vs_bare_pipeline"]:.2f}x'),
+        ("ratio e2e / bare inference", f'{r["ratio_vs_bare_inference"]:.2f}x'),
+        ("saturation (offered)", f'{r["saturation_fps"]:.1f} fps ({r["published_per_s"]:.0f} frames/s offered)'),
+        ("runtime CPU at saturation", f'{r["cpu_percent_of_one_core"]:.0f} % of one core'),
+        ("runtime resident memory", f'{r["rss_mb"]:.0f} MB (peak {r["peak_rss_mb"]:.0f} MB)'),
+    ]
+    w = max(len(a) for a, _ in rows)
+    return "\n".join(f"{a:<{w}}  {b}" for a, b in rows)
+
+
+def main(args) -> int:
+    model = resolve_model(args.model)
+    if not model.is_file():
+        raise FileNotFoundError(f"no fused graph at {model}")
+    r = run_bench(model, frames=args.frames, saturation_s=args.saturation_s, width=args.width, height=args.height,
+                  crops=args.crops, threads=args.threads)
+    print(format_table(r))
+    if args.json:
+        print(json.dumps(r, indent=2))
+    return 0

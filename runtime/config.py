@@ -1,0 +1,227 @@
+"""Runtime configuration: dataclasses loaded from TOML, every key overridable.
+
+``--set a.b=VALUE`` parses VALUE as a TOML value (``--set zenoh.connect=["tcp/127.0.0.1:7447"]``,
+``--set tau=0.2``) and falls back to a plain string (``--set robot=r2``). Unknown keys are
+errors: a typo in a robot's config should stop it at start, not be ignored silently.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from a4d_edge.zenoh_config import TlsSettings, ZenohSettings
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+
+@dataclass
+class CameraCfg:
+    name: str
+    # Fixed crop [x0, y0, x1, y1] in pixels used when no detector ROIs come with a frame.
+    crop: list[float] | None = None
+
+    def __post_init__(self):
+        if not self.name or "/" in self.name or "*" in self.name:
+            raise ValueError(f"camera name {self.name!r} must be a non-empty key segment")
+        if self.crop is not None and (len(self.crop) != 4 or not (self.crop[2] > self.crop[0]
+                                                                    and self.crop[3] > self.crop[1])):
+            raise ValueError(f"camera {self.name}: crop must be [x0, y0, x1, y1] with x1 > x0, y1 > y0")
+
+
+@dataclass
+class Limits:
+    max_payload_bytes: int = 8 << 20  # images and bundles over this are dropped unread
+    max_bundle_bytes: int = 256 << 20
+    roi_wait_ms: float = 30.0  # how long a frame waits for its ROIs once a detector has been seen
+    max_rois: int = 64
+    uncertain_rate: float = 2.0  # tokens per second
+    uncertain_burst: int = 5
+    dedup_window_s: float = 10.0
+    dedup_threshold: float = 0.97  # cosine; closer than this to a recent crop = duplicate
+    dedup_max: int = 256
+    uncertain_queue: int = 16
+    bundle_queue: int = 4
+    roi_cache: int = 64
+
+
+@dataclass
+class OutputCfg:
+    include_embedding: bool = False  # add each crop's embedding to affordance messages
+
+
+@dataclass
+class RosTopic:
+    topic: str  # e.g. "/camera/image_raw"
+    type: str = "sensor_msgs/msg/Image"  # or sensor_msgs/msg/CompressedImage
+    camera: str = ""  # camera name used in our own topics; default: last topic segment
+
+
+@dataclass
+class RosCfg:
+    enabled: bool = False
+    domain: int = 0
+    topics: list[RosTopic] = field(default_factory=list)
+
+
+@dataclass
+class RuntimeConfig:
+    robot: str = "robot"
+    cameras: list[CameraCfg] = field(default_factory=lambda: [CameraCfg("cam0")])
+    model: str = "models/default/model.onnx"
+    state_dir: str = "state"
+    bundle: str = ""  # optional bundle file to apply at start (if newer than the persisted one)
+    tau: float | None = None  # None: the active bundle's default
+    threads: int = 0  # onnxruntime intra-op threads; 0 = onnxruntime's choice
+    trusted_keys: list[str] = field(default_factory=list)
+    query_bundles_at_start: bool = True
+    query_timeout_s: float = 2.0
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    limits: Limits = field(default_factory=Limits)
+    output: OutputCfg = field(default_factory=OutputCfg)
+    ros: RosCfg = field(default_factory=RosCfg)
+
+    def __post_init__(self):
+        if not self.robot or "/" in self.robot or "*" in self.robot:
+            raise ValueError(f"robot {self.robot!r} must be a non-empty key segment")
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            raise ValueError(f"duplicate camera names {names}")
+        if self.tau is not None and not (0.0 < self.tau < 0.5):
+            raise ValueError(f"tau must lie in (0, 0.5), got {self.tau}")
+
+    def camera(self, name: str) -> CameraCfg | None:
+        return next((c for c in self.cameras if c.name == name), None)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# ---------------------------------------------------------------- loading
+
+def _coerce(tp, value, where: str):
+    """Check/convert a TOML value to a dataclass field type (the subset we use)."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin is typing.Union or origin is types.UnionType:
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _coerce(inner[0], value, where)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ValueError(f"{where}: expected a table, got {value!r}")
+        return from_dict(tp, value, where)
+    if origin is list:
+        if not isinstance(value, list):
+            raise ValueError(f"{where}: expected a list, got {value!r}")
+        return [_coerce(args[0], v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ValueError(f"{where}: expected a table, got {value!r}")
+        return {str(k): _coerce(args[1], v, f"{where}.{k}") for k, v in value.items()}
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{where}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def from_dict(cls, data: dict, where: str = ""):
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"{where or 'config'}: unknown keys {sorted(unknown)} (known: {sorted(names)})")
+    kwargs = {k: _coerce(hints[k], v, f"{where}.{k}" if where else k) for k, v in data.items()}
+    try:
+        return cls(**kwargs)
+    except TypeError as e:
+        raise ValueError(f"{where or 'config'}: {e}") from None
+
+
+def parse_value(text: str):
+    """A --set value: TOML if it parses, else the plain string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_override(data: dict, assignment: str) -> None:
+    key, sep, value = assignment.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ValueError(f"--set expects key=value, got {assignment!r}")
+    parts = key.split(".")
+    node = data
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+        if not isinstance(node, dict):
+            raise ValueError(f"--set {key}: {p} is not a table")
+    node[parts[-1]] = parse_value(value.strip())
+
+
+def load(path: str | Path | None, overrides: list[str] = ()) -> RuntimeConfig:
+    """TOML file (optional) + ``--set`` overrides → a checked :class:`RuntimeConfig`.
+
+    Relative paths in the file (model, state_dir, bundle, trusted_keys) are taken
+    relative to the file's directory, so a config and its keys can move together.
+    """
+    data: dict = {}
+    base = Path.cwd()
+    if path is not None:
+        path = Path(path)
+        with open(path, "rb") as f:
+            try:
+                data = tomllib.load(f)
+            except tomllib.TOMLDecodeError as e:
+                raise ValueError(f"{path}: {e}") from None
+        base = path.resolve().parent
+        data = _resolve_paths(data, base)
+    for assignment in overrides:
+        apply_override(data, assignment)
+    # --set paths are relative to the working directory, like any command-line path
+    return from_dict(RuntimeConfig, data)
+
+
+def _resolve_paths(data: dict, base: Path) -> dict:
+    def fix(p):
+        return p if not p or Path(p).is_absolute() else str(base / p)
+
+    data = dict(data)
+    for key in ("model", "state_dir", "bundle"):
+        if isinstance(data.get(key), str):
+            data[key] = fix(data[key])
+    if isinstance(data.get("trusted_keys"), list):
+        data["trusted_keys"] = [fix(p) if isinstance(p, str) else p for p in data["trusted_keys"]]
+    z = data.get("zenoh")
+    if isinstance(z, dict) and isinstance(z.get("tls"), dict):
+        z = dict(z)
+        z["tls"] = {k: (fix(v) if isinstance(v, str) and k.endswith(("certificate", "key")) else v)
+                    for k, v in z["tls"].items()}
+        data["zenoh"] = z
+    return data
+
+
+__all__ = ["RuntimeConfig", "CameraCfg", "Limits", "OutputCfg", "RosCfg", "RosTopic", "ZenohSettings",
+           "TlsSettings", "load", "from_dict", "apply_override", "parse_value"]

@@ -1,0 +1,124 @@
+"""Build the runtime's outgoing messages; each is checked against ``a4d_edge.schema``.
+
+Key expressions of DESIGN §6 live here too, so tests and peers import them instead of
+spelling them again.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from a4d_edge import schema
+
+
+def image_key(robot: str, cam: str) -> str:
+    return f"a4d/{robot}/camera/{cam}/image"
+
+
+def rois_key(robot: str, cam: str) -> str:
+    return f"a4d/{robot}/camera/{cam}/rois"
+
+
+def affordance_key(robot: str, cam: str) -> str:
+    return f"a4d/{robot}/affordance/{cam}"
+
+
+def uncertain_key(robot: str, cam: str) -> str:
+    return f"a4d/{robot}/uncertain/{cam}"
+
+
+def ack_key(robot: str) -> str:
+    return f"a4d/{robot}/runtime/ack"
+
+
+def status_key(robot: str) -> str:
+    return f"a4d/{robot}/runtime/status"
+
+
+def alive_key(robot: str) -> str:
+    return f"a4d/{robot}/runtime/alive"
+
+
+BUNDLE_KEYS = "a4d/discovery/*/bundle/**"
+
+
+def bundle_key(peer: str, lineage: str) -> str:
+    return f"a4d/discovery/{peer}/bundle/{lineage}"
+
+
+def affordance_message(*, robot, camera, seq, stamp_ns, source, active, task, rois_mode, image_size, crops,
+                       outputs, timings, include_embedding) -> dict:
+    """``crops`` is [(box, object_id, detector_label)], ``outputs`` the engine's dict (or None)."""
+    out_crops = []
+    for i, (box, oid, label) in enumerate(crops):
+        c = {
+            "box": [int(v) for v in box],
+            "object_id": oid,
+            "prob": outputs["prob"][i].tolist(),
+            "label": [bool(v) for v in outputs["label"][i]],
+            "uncertain": [bool(v) for v in outputs["uncertain"][i]],
+        }
+        if label is not None:
+            c["detector_label"] = label
+        if include_embedding:
+            c["embedding"] = outputs["embedding"][i].tolist()
+        out_crops.append(c)
+    msg = {
+        "schema": schema.AFFORDANCE,
+        "robot": robot,
+        "camera": camera,
+        "seq": int(seq),
+        "stamp_ns": int(stamp_ns),
+        "source": source,
+        "bundle": active.ref(),
+        "encoder": active.fingerprint,
+        "names": list(active.names),
+        "tau": float(active.tau),
+        "task": task,
+        "rois": rois_mode,
+        "image_size": [int(image_size[0]), int(image_size[1])],
+        "crops": out_crops,
+        "timings_ms": {k: round(float(v), 4) for k, v in timings.items()},
+    }
+    return schema.validate(schema.AFFORDANCE, msg)
+
+
+def uncertain_meta(*, robot, camera, seq, stamp_ns, box, object_id, detector_label, task, active, prob, unc,
+                   embedding) -> dict:
+    return {
+        "schema": schema.UNCERTAIN,
+        "robot": robot,
+        "camera": camera,
+        "seq": int(seq),
+        "stamp_ns": int(stamp_ns),
+        "object_id": object_id,
+        "detector_label": detector_label,
+        "box": [int(v) for v in box],
+        "task": task,
+        "names": list(active.names),
+        "probs": np.asarray(prob).tolist(),
+        "uncertain": [bool(v) for v in unc],
+        "embedding": np.asarray(embedding).tolist(),
+        "bundle": active.ref(),
+        "encoder": active.fingerprint,
+        "encoding": "jpeg",
+    }
+
+
+def ack_message(*, robot, accepted, bundle_id, version, kind, reason, detail, active) -> dict:
+    return schema.validate(schema.ACK, {
+        "schema": schema.ACK, "robot": robot, "accepted": bool(accepted), "bundle_id": bundle_id,
+        "version": version, "kind": kind, "reason": reason, "detail": str(detail)[:4000],
+        "active": active.ref(), "stamp_ns": time.time_ns(),
+    })
+
+
+def status_message(*, robot, active, snapshot: dict) -> dict:
+    return schema.validate(schema.STATUS, {
+        "schema": schema.STATUS, "robot": robot,
+        "active": {**active.ref(), "names": list(active.names), "encoder": active.fingerprint,
+                   "tau": float(active.tau)},
+        **snapshot,
+    })

@@ -1,0 +1,329 @@
+"""Hot-swap of signed bundles between two frames, never dropping one.
+
+What a camera worker uses for a frame is one immutable :class:`Active` (engine, head,
+τ, which bundle). A swap builds the next ``Active`` on this module's thread — verify,
+for a model bundle a new session, a smoke inference — and then replaces the reference
+in :class:`ActiveSlot`. Workers read the reference once per frame, so a frame is served
+wholly by the old or wholly by the new bundle; the ack is published only after every
+frame that started on the old one has been published, so each message after an ack
+carries the new version. Any failure leaves the old ``Active`` in place.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import hashlib
+import logging
+import queue
+import threading
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from a4d_edge import bundle as bundle_mod
+from a4d_edge.bundle import Bundle, BundleRejected
+from a4d_edge.keys import TrustedKeys
+from a4d_edge.method import predict
+from a4d_edge.preprocess import prepare
+
+from .engine import Head, InferenceEngine
+
+log = logging.getLogger("a4d_edge.runtime.swap")
+
+ACTIVE_FILE = "active.a4db"
+SMOKE_FAILED = "smoke_failed"
+
+
+@dataclass(frozen=True)
+class Active:
+    engine: InferenceEngine
+    head: Head | None  # None: the graph's built-in head
+    names: tuple[str, ...]
+    tau: float
+    bundle_id: str
+    version: int
+    kind: str  # "builtin" | "axis" | "model"
+    fingerprint: str
+
+    def ref(self) -> dict:
+        return {"id": self.bundle_id, "version": int(self.version), "kind": self.kind}
+
+    def describe(self) -> str:
+        return (f"bundle {self.bundle_id or '<builtin>'} v{self.version} ({self.kind}), "
+                f"K={len(self.names)} affordances {list(self.names)}, tau {self.tau}, "
+                f"encoder {self.fingerprint[:16]}, input {self.engine.size}px")
+
+
+def builtin_active(engine: InferenceEngine, tau: float | None) -> Active:
+    info = engine.info
+    return Active(engine=engine, head=None, names=tuple(info.affordances),
+                  tau=float(tau if tau is not None else info.tau_default), bundle_id=info.bundle_id or "builtin",
+                  version=int(info.bundle_version), kind="builtin", fingerprint=info.fingerprint)
+
+
+def active_from_bundle(engine: InferenceEngine, b: Bundle, tau: float | None) -> Active:
+    head = Head(b.axes, b.tables, version=b.version, bundle_id=b.bundle_id)
+    return Active(engine=engine, head=head, names=tuple(b.names), tau=float(tau if tau is not None else b.tau_default),
+                  bundle_id=b.bundle_id, version=b.version, kind=b.kind, fingerprint=engine.info.fingerprint)
+
+
+class ActiveSlot:
+    """The one reference workers read; ``install`` swaps it and waits for in-flight frames."""
+
+    def __init__(self, active: Active):
+        self._active = active
+        self._cond = threading.Condition()
+        self._busy: dict[str, Active] = {}
+
+    @property
+    def active(self) -> Active:
+        return self._active
+
+    @contextlib.contextmanager
+    def use(self, worker: str):
+        with self._cond:
+            a = self._active
+            self._busy[worker] = a
+        try:
+            yield a
+        finally:
+            with self._cond:
+                self._busy.pop(worker, None)
+                self._cond.notify_all()
+
+    def install(self, new: Active, timeout_s: float = 5.0) -> bool:
+        """Swap; True once no frame is still being served by an older Active."""
+        with self._cond:
+            self._active = new
+            return self._cond.wait_for(lambda: all(b is new for b in self._busy.values()), timeout_s)
+
+
+def smoke_images(engine: InferenceEngine, extra: np.ndarray | None = None) -> np.ndarray:
+    """A fixed synthetic scene (gradients and blocks) plus the last real crops if any."""
+    h, w = 96, 128
+    yy, xx = np.mgrid[0:h, 0:w]
+    img = np.stack([xx * 255 // w, yy * 255 // h, (xx + yy) * 255 // (w + h)], axis=-1).astype(np.uint8)
+    img[20:60, 30:70] = (200, 40, 40)
+    img[50:90, 80:120] = (30, 160, 220)
+    batch = [prepare(img, engine.info.preprocess), prepare(img, engine.info.preprocess, (30, 20, 70, 60))]
+    out = np.stack(batch)
+    if extra is not None and extra.ndim == 4 and extra.shape[1:] == out.shape[1:]:
+        out = np.concatenate([out, extra[:4]])
+    return out
+
+
+def smoke_test(active: Active, extra: np.ndarray | None = None) -> None:
+    """Raise ValueError unless the candidate gives finite, consistent outputs."""
+    images = smoke_images(active.engine, extra)
+    out = active.engine.run(images, active.head, active.tau)
+    k = len(active.names)
+    n = images.shape[0]
+    for name in ("sim_pos", "sim_neg", "lambda", "prob", "label", "uncertain"):
+        if out[name].shape != (n, k):
+            raise ValueError(f"output {name} has shape {out[name].shape}, expected {(n, k)}")
+    if out["embedding"].shape[0] != n:
+        raise ValueError(f"embedding has shape {out['embedding'].shape}")
+    for name in ("embedding", "sim_pos", "sim_neg", "lambda", "prob"):
+        if not np.isfinite(out[name]).all():
+            raise ValueError(f"output {name} is not finite")
+    if out["prob"].min() < 0 or out["prob"].max() > 1:
+        raise ValueError("prob outside [0, 1]")
+    if active.head is not None:
+        # the graph must really be using the fed head: compare with the numpy reference
+        ref = predict(out["embedding"], active.head.axes, active.head.tables, active.tau)
+        if not np.isfinite(ref.prob).all() or np.max(np.abs(ref.prob - out["prob"])) > 2e-3:
+            raise ValueError("graph outputs disagree with the numpy reference for this head")
+
+
+class BundleManager:
+    """Receives bundle bytes (from callbacks), decides on its own thread, installs, acks."""
+
+    def __init__(self, slot: ActiveSlot, trusted: TrustedKeys, stats, *, state_dir: str | Path, tau: float | None,
+                 threads: int, ack, max_bytes: int, queue_size: int = 4, last_crops=lambda: None):
+        self.slot = slot
+        self.trusted = trusted
+        self.stats = stats
+        self.state_dir = Path(state_dir)
+        self.tau = tau
+        self.threads = threads
+        self._ack = ack  # (accepted, bundle_id, version, kind, reason, detail) -> None
+        self.max_bytes = max_bytes
+        self._q: queue.Queue = queue.Queue(maxsize=max(1, queue_size))
+        self._seen: collections.OrderedDict[str, None] = collections.OrderedDict()
+        self._last_crops = last_crops
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._startup_tasks: list = []
+
+    # ------------------------------------------------------------ start and persistence
+
+    @property
+    def active_path(self) -> Path:
+        return self.state_dir / ACTIVE_FILE
+
+    def resume(self) -> Active:
+        """The persisted bundle, verified again, or the graph's built-in head."""
+        base = self.slot.active
+        path = self.active_path
+        if not path.exists():
+            log.info("no persisted bundle at %s; serving the graph's built-in head", path)
+            return base
+        try:
+            data = path.read_bytes()
+            b = self._verify(data, active_version=None)
+            cand = self._candidate(b)
+            smoke_test(cand)
+        except (BundleRejected, ValueError, OSError) as e:
+            self.stats.error("persisted_bundle_rejected", f"{path}: {e}; serving the graph's built-in head")
+            return base
+        self._remember(data)
+        self.slot.install(cand)
+        log.info("resumed persisted %s", cand.describe())
+        return cand
+
+    def persist(self, b: Bundle) -> None:
+        try:
+            bundle_mod.write(b, self.active_path)
+        except OSError as e:
+            self.stats.error("persist_failed", f"could not persist the active bundle to {self.active_path}: {e}")
+
+    # ------------------------------------------------------------ intake (any thread)
+
+    def offer(self, data: bytes, source: str = "") -> None:
+        """Queue bundle bytes for a decision; cheap, never blocks the caller."""
+        try:
+            self._q.put_nowait((data, source))
+        except queue.Full:
+            self.stats.error("bundle_queue_full", f"dropped a bundle from {source}: swap queue full")
+
+    def start(self, startup_tasks=()) -> None:
+        self._startup_tasks = list(startup_tasks)
+        self._thread = threading.Thread(target=self._loop, name="a4d-swap", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        try:
+            self._q.put_nowait(None)
+        except queue.Full:
+            pass
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+
+    def _loop(self) -> None:
+        for task in self._startup_tasks:
+            if self._stop.is_set():
+                return
+            try:
+                task()
+            except Exception as e:  # noqa: BLE001 - a start-up query must not kill the swap thread
+                self.stats.error("bundle_query_failed", f"start-up bundle task failed: {e}")
+        while not self._stop.is_set():
+            item = self._q.get()
+            if item is None:
+                return
+            try:
+                self.consider(*item)
+            except Exception as e:  # noqa: BLE001 - keep serving the old bundle whatever happens
+                log.exception("unexpected error while considering a bundle")
+                self.stats.error("swap_internal", f"{type(e).__name__}: {e}")
+
+    # ------------------------------------------------------------ decision (swap thread)
+
+    def _remember(self, data: bytes) -> bool:
+        """False if these exact bytes were decided on recently (cache + queryable repeat them)."""
+        h = hashlib.sha256(data).hexdigest()
+        if h in self._seen:
+            return False
+        self._seen[h] = None
+        while len(self._seen) > 64:
+            self._seen.popitem(last=False)
+        return True
+
+    def _verify(self, data: bytes, active_version: int | None) -> Bundle:
+        info = self.slot.active.engine.info
+        return bundle_mod.verify(data, self.trusted, expect_fingerprint=info.fingerprint,
+                                 expect_dim=info.embedding_dim, active_version=active_version)
+
+    def _candidate(self, b: Bundle) -> Active:
+        engine = self.slot.active.engine
+        if b.kind == "model":
+            # a new encoder: a new session, built here, off the camera workers' path
+            try:
+                engine = InferenceEngine(b.model_onnx, threads=self.threads)
+            except Exception as e:  # noqa: BLE001 - onnxruntime raises several kinds
+                raise ValueError(f"model.onnx does not load: {e}") from None
+            if engine.info.fingerprint != b.fingerprint:
+                raise BundleRejected("fingerprint_mismatch", f"model.onnx is encoder {engine.info.fingerprint[:16]}, "
+                                     f"manifest says {b.fingerprint[:16]}")
+            if engine.info.embedding_dim != b.axes.dim:
+                raise BundleRejected("dim_mismatch", f"model.onnx gives {engine.info.embedding_dim}-D, "
+                                     f"bundle axes are {b.axes.dim}-D")
+        return active_from_bundle(engine, b, self.tau)
+
+    def consider(self, data: bytes, source: str = "") -> bool:
+        """Verify, smoke-test, install, persist, ack. True if the bundle became active."""
+        if len(data) > self.max_bytes:
+            return self._reject(None, "malformed", f"{len(data)} bytes from {source} is over the bundle size limit")
+        if not self._remember(data):
+            log.debug("bundle from %s already decided on; ignored", source)
+            return False
+        current = self.slot.active
+        try:
+            b = self._verify(data, active_version=current.version)
+        except BundleRejected as e:
+            if e.reason == "not_newer":
+                try:  # the same bundle as the active one, repeated: not news
+                    b2 = self._verify(data, active_version=None)
+                    if b2.bundle_id == current.bundle_id:
+                        return False
+                except BundleRejected:
+                    pass
+            return self._reject(None, e.reason, e.detail, source, claimed=_claimed(data))
+        try:
+            cand = self._candidate(b)
+        except BundleRejected as e:
+            return self._reject(b, e.reason, e.detail, source)
+        except ValueError as e:
+            return self._reject(b, SMOKE_FAILED, str(e), source)
+        try:
+            smoke_test(cand, self._last_crops())
+        except Exception as e:  # noqa: BLE001 - any failure of the candidate is a smoke failure
+            return self._reject(b, SMOKE_FAILED, f"{type(e).__name__}: {e}", source)
+        if not self.slot.install(cand):
+            log.warning("a frame was still in flight on the old bundle after 5 s")
+        self.persist(b)
+        self.stats.swap(True)
+        log.info("swapped to %s%s (from %s)", cand.describe(), " [rollback]" if b.manifest.get("rollback") else "",
+                 source or "?")
+        self._ack(True, b.bundle_id, b.version, b.kind, None, f"active: {cand.describe()}")
+        return True
+
+    def _reject(self, b: Bundle | None, reason: str, detail: str, source: str = "",
+                claimed: tuple = (None, None, None)) -> bool:
+        """Count, log once per reason, ack; ``claimed`` is what an unverified manifest says."""
+        self.stats.swap(False, reason)
+        self.stats.log_once(f"bundle_{reason}", "rejected a bundle from %s (%s): %s; still serving %s",
+                            source or "?", reason, detail, self.slot.active.describe())
+        ident = (b.bundle_id, b.version, b.kind) if b else claimed
+        self._ack(False, *ident, reason, detail)
+        return False
+
+
+def _claimed(data: bytes) -> tuple:
+    """(bundle_id, version, kind) as an unverified manifest claims them, for the ack only."""
+    try:
+        m = json.loads(bundle_mod.unpack(data)[bundle_mod.MANIFEST])
+        bid, ver, kind = m.get("bundle_id"), m.get("version"), m.get("kind")
+        return (bid[:128] if isinstance(bid, str) else None,
+                ver if isinstance(ver, int) and not isinstance(ver, bool) else None,
+                kind[:16] if isinstance(kind, str) else None)
+    except Exception:  # noqa: BLE001 - garbage says nothing
+        return (None, None, None)
+
+
+__all__ = ["Active", "ActiveSlot", "BundleManager", "builtin_active", "active_from_bundle", "smoke_test",
+           "SMOKE_FAILED", "ACTIVE_FILE"]
