@@ -20,6 +20,8 @@ SUBCOMMAND_MODULES = [
     "a4d_edge.commands.train",
     "a4d_edge.commands.calibrate",
     "a4d_edge.commands.evaluate",
+    "a4d_edge.commands.demo",
+    "a4d_edge.recipe",
     "a4d_edge.export.cli",
     "a4d_edge.world.cli",
     "a4d_edge.runtime.cli",

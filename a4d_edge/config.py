@@ -1,13 +1,16 @@
-"""Config as data: nested dataclasses loaded from TOML, overridable with ``key=value``.
+"""Config as data: nested dataclasses loaded from TOML, every key overridable.
 
-``--set train.epochs=3 --set model.arch="ViT-B-32"``: values are parsed as TOML
-(so lists, numbers, booleans and quoted strings work); a bare word is a string.
+``--set train.epochs=3 --set 'zenoh.connect=["tcp/127.0.0.1:7447"]'``: a value is parsed
+as TOML (lists, numbers, booleans, quoted strings) and falls back to a plain string.
+Values are checked against the dataclass field types, and unknown keys are errors: a
+typo in a robot's config should stop it at start, not be ignored silently.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import sys
+import types
 import typing
 from pathlib import Path
 
@@ -18,57 +21,101 @@ else:  # pragma: no cover
 
 
 def parse_value(text: str):
+    """A --set value: TOML if it parses, else the plain string."""
     try:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
         return text
 
 
-def apply_overrides(data: dict, overrides: list[str]) -> dict:
-    for item in overrides or []:
-        if "=" not in item:
-            raise ValueError(f"override {item!r} must look like key=value")
-        key, value = item.split("=", 1)
-        node = data
-        parts = key.strip().split(".")
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-            if not isinstance(node, dict):
-                raise ValueError(f"override {key!r}: {p!r} is not a table")
-        node[parts[-1]] = parse_value(value.strip())
+def apply_override(data: dict, assignment: str) -> None:
+    key, sep, value = assignment.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ValueError(f"--set expects key=value, got {assignment!r}")
+    parts = key.split(".")
+    node = data
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+        if not isinstance(node, dict):
+            raise ValueError(f"--set {key}: {p} is not a table")
+    node[parts[-1]] = parse_value(value.strip())
+
+
+def apply_overrides(data: dict, overrides) -> dict:
+    for assignment in overrides or []:
+        apply_override(data, assignment)
     return data
 
 
-def from_dict(cls, data: dict, where: str = "config"):
+def coerce(tp, value, where: str):
+    """Check/convert a TOML value to a dataclass field type (the subset configs use)."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin is typing.Union or origin is types.UnionType:
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return coerce(inner[0], value, where)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ValueError(f"{where}: expected a table, got {value!r}")
+        return from_dict(tp, value, where)
+    if origin in (list, tuple):
+        if not isinstance(value, list):
+            raise ValueError(f"{where}: expected a list, got {value!r}")
+        items = [coerce(args[0] if args else typing.Any, v, f"{where}[{i}]") for i, v in enumerate(value)]
+        return items if origin is list else tuple(items)
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ValueError(f"{where}: expected a table, got {value!r}")
+        return {str(k): coerce(args[1], v, f"{where}.{k}") for k, v in value.items()}
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{where}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def from_dict(cls, data: dict, where: str = ""):
     """Build dataclass ``cls`` from ``data``, refusing unknown keys by name."""
     if not isinstance(data, dict):
-        raise ValueError(f"{where}: expected a table, got {type(data).__name__}")
+        raise ValueError(f"{where or 'config'}: expected a table, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = set(data) - set(fields)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
     if unknown:
-        raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; known: {sorted(fields)}")
-    kwargs = {}
-    for name, value in data.items():
-        typ = hints[name]
-        if dataclasses.is_dataclass(typ):
-            kwargs[name] = from_dict(typ, value, f"{where}.{name}")
-        else:
-            kwargs[name] = value
+        raise ValueError(f"{where or 'config'}: unknown keys {sorted(unknown)} (known: {sorted(names)})")
+    kwargs = {k: coerce(hints[k], v, f"{where}.{k}" if where else k) for k, v in data.items()}
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as e:
-        raise ValueError(f"{where}: {e}") from None
+        raise ValueError(f"{where or 'config'}: {e}") from None
 
 
-def load_config(cls, path: str | Path | None = None, overrides: list[str] | None = None):
-    data: dict = {}
-    if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"config file {path} does not exist")
-        try:
-            data = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as e:
-            raise ValueError(f"{path}: {e}") from None
-    return from_dict(cls, apply_overrides(data, overrides or []), str(path or "config"))
+def read_toml(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"config file {path} does not exist")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{path}: {e}") from None
+
+
+def load_config(cls, path: str | Path | None = None, overrides=None):
+    """TOML file (optional) + ``--set`` overrides → a checked ``cls``."""
+    data = read_toml(path) if path is not None else {}
+    return from_dict(cls, apply_overrides(data, overrides), "")

@@ -8,7 +8,7 @@ through this same function, so the runtime sees exactly the pixels the model lea
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import cv2
 import numpy as np

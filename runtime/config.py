@@ -8,18 +8,12 @@ errors: a typo in a robot's config should stop it at start, not be ignored silen
 from __future__ import annotations
 
 import dataclasses
-import sys
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from a4d_edge.config import apply_override, apply_overrides, from_dict, parse_value, read_toml
 from a4d_edge.zenoh_config import TlsSettings, ZenohSettings
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 
 @dataclass
@@ -106,81 +100,6 @@ class RuntimeConfig:
 
 # ---------------------------------------------------------------- loading
 
-def _coerce(tp, value, where: str):
-    """Check/convert a TOML value to a dataclass field type (the subset we use)."""
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin is typing.Union or origin is types.UnionType:
-        if value is None and type(None) in args:
-            return None
-        inner = [a for a in args if a is not type(None)]
-        return _coerce(inner[0], value, where)
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise ValueError(f"{where}: expected a table, got {value!r}")
-        return from_dict(tp, value, where)
-    if origin is list:
-        if not isinstance(value, list):
-            raise ValueError(f"{where}: expected a list, got {value!r}")
-        return [_coerce(args[0], v, f"{where}[{i}]") for i, v in enumerate(value)]
-    if origin is dict:
-        if not isinstance(value, dict):
-            raise ValueError(f"{where}: expected a table, got {value!r}")
-        return {str(k): _coerce(args[1], v, f"{where}.{k}") for k, v in value.items()}
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ValueError(f"{where}: expected true/false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ValueError(f"{where}: expected a string, got {value!r}")
-        return value
-    return value
-
-
-def from_dict(cls, data: dict, where: str = ""):
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(data) - names
-    if unknown:
-        raise ValueError(f"{where or 'config'}: unknown keys {sorted(unknown)} (known: {sorted(names)})")
-    kwargs = {k: _coerce(hints[k], v, f"{where}.{k}" if where else k) for k, v in data.items()}
-    try:
-        return cls(**kwargs)
-    except TypeError as e:
-        raise ValueError(f"{where or 'config'}: {e}") from None
-
-
-def parse_value(text: str):
-    """A --set value: TOML if it parses, else the plain string."""
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text
-
-
-def apply_override(data: dict, assignment: str) -> None:
-    key, sep, value = assignment.partition("=")
-    key = key.strip()
-    if not sep or not key:
-        raise ValueError(f"--set expects key=value, got {assignment!r}")
-    parts = key.split(".")
-    node = data
-    for p in parts[:-1]:
-        node = node.setdefault(p, {})
-        if not isinstance(node, dict):
-            raise ValueError(f"--set {key}: {p} is not a table")
-    node[parts[-1]] = parse_value(value.strip())
-
-
 def load(path: str | Path | None, overrides: list[str] = ()) -> RuntimeConfig:
     """TOML file (optional) + ``--set`` overrides → a checked :class:`RuntimeConfig`.
 
@@ -188,18 +107,9 @@ def load(path: str | Path | None, overrides: list[str] = ()) -> RuntimeConfig:
     relative to the file's directory, so a config and its keys can move together.
     """
     data: dict = {}
-    base = Path.cwd()
     if path is not None:
-        path = Path(path)
-        with open(path, "rb") as f:
-            try:
-                data = tomllib.load(f)
-            except tomllib.TOMLDecodeError as e:
-                raise ValueError(f"{path}: {e}") from None
-        base = path.resolve().parent
-        data = _resolve_paths(data, base)
-    for assignment in overrides:
-        apply_override(data, assignment)
+        data = _resolve_paths(read_toml(path), Path(path).resolve().parent)
+    apply_overrides(data, overrides)
     # --set paths are relative to the working directory, like any command-line path
     return from_dict(RuntimeConfig, data)
 
