@@ -67,10 +67,15 @@ def annotate(image: np.ndarray, msg: dict, top: int = 3) -> np.ndarray:
         for k in order[:top]:
             mark = "?" if crop["uncertain"][k] else ""
             lines.append(f"{names[k]} {crop['prob'][k]:.2f}{mark}")
+        font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.4
+        line_h = 13
+        width = max(cv2.getTextSize(t, font, scale, 1)[0][0] for t in lines) + 6
+        panel_y = y0 - line_h * len(lines) - 4 if y0 - line_h * len(lines) - 4 >= 0 else y0 + 2
+        panel = img[panel_y:panel_y + line_h * len(lines) + 4, x0:x0 + width]
+        panel[:] = (panel * 0.35).astype(np.uint8)  # darken behind the text so it stays readable
         for i, text in enumerate(lines):
-            y = max(12, y0 - 4) + 13 * i if y0 > 50 else y0 + 14 + 13 * i
-            cv2.putText(img, text, (x0 + 3, y), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 3, cv2.LINE_AA)
-            cv2.putText(img, text, (x0 + 3, y), cv2.FONT_HERSHEY_SIMPLEX, 0.42, colour, 1, cv2.LINE_AA)
+            cv2.putText(img, text, (x0 + 3, panel_y + line_h * (i + 1)), font, scale,
+                        (255, 255, 255) if i == 0 else colour, 1, cv2.LINE_AA)
     v = msg["bundle"]["version"]
     cv2.putText(img, f"bundle v{v}  seq {msg['seq']}  synthetic pybullet scene", (8, img.shape[0] - 10),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
@@ -89,7 +94,7 @@ def format_message(msg: dict) -> str:
     return "\n".join(rows)
 
 
-def _runtime_config(tmp: Path, opts: DemoOptions, port: int) -> Path:
+def _runtime_config(tmp: Path, opts: DemoOptions, cam_port: int, rt_port: int) -> Path:
     cfg = tmp / "runtime.toml"
     model = (opts.model_dir / "model.onnx").resolve()
     cfg.write_text(
@@ -97,7 +102,8 @@ def _runtime_config(tmp: Path, opts: DemoOptions, port: int) -> Path:
         f'bundle = "{(opts.model_dir / "bundle.a4db").resolve()}"\n'
         f'trusted_keys = ["{(opts.model_dir / "demo_key.pub").resolve()}"]\nthreads = 2\n'
         f'query_bundles_at_start = false\n[[cameras]]\nname = "{opts.camera}"\n'
-        f'[zenoh]\nlisten = []\nconnect = ["tcp/127.0.0.1:{port}"]\nmulticast_scouting = false\n'
+        f'[zenoh]\nlisten = ["tcp/127.0.0.1:{rt_port}"]\nconnect = ["tcp/127.0.0.1:{cam_port}"]\n'
+        f'multicast_scouting = false\n'
         f'[limits]\nroi_wait_ms = 200.0\n')
     return cfg
 
@@ -114,7 +120,7 @@ def run_demo(opts: DemoOptions) -> dict:
     for old in opts.out.glob("frame_*.png"):
         old.unlink()
     tmp = Path(tempfile.mkdtemp(prefix="a4d-demo-"))
-    port = _free_port()
+    cam_port, rt_port = _free_port(), _free_port()
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     camera_log, runtime_log = open(tmp / "camera.log", "w"), open(tmp / "runtime.log", "w")
     procs = []
@@ -125,16 +131,18 @@ def run_demo(opts: DemoOptions) -> dict:
     saved: list[Path] = []
     lock = threading.Lock()
     try:
+        # Explicit loopback mesh: camera and runtime listen, the runtime connects to the camera,
+        # this process connects to both (peers do not route for each other).
+        session = zenoh.open(build_config(ZenohSettings(
+            mode="peer", connect=[f"tcp/127.0.0.1:{cam_port}", f"tcp/127.0.0.1:{rt_port}"], multicast_scouting=False)))
         procs.append(subprocess.Popen(
-            [sys.executable, "-m", "a4d_edge.world", "camera", "--robot", opts.robot, "--cam", opts.camera,
-             "--rate", str(opts.rate), "--duration", str(opts.duration + 30), "--listen", f"tcp/127.0.0.1:{port}",
+            [sys.executable, "-m", "a4d_edge.world", "world", "camera", "--robot", opts.robot, "--cam", opts.camera,
+             "--rate", str(opts.rate), "--duration", str(opts.duration + 90), "--listen", f"tcp/127.0.0.1:{cam_port}",
              "--seed", str(opts.seed), "--scene-seconds", "4", "--pool", "3"],
             stdout=camera_log, stderr=subprocess.STDOUT, env=env, cwd=tmp))
         procs.append(subprocess.Popen(
-            [sys.executable, "-m", "a4d_edge.runtime", "run", "-c", str(_runtime_config(tmp, opts, port))],
+            [sys.executable, "-m", "a4d_edge.runtime", "run", "-c", str(_runtime_config(tmp, opts, cam_port, rt_port))],
             stdout=runtime_log, stderr=subprocess.STDOUT, env=env, cwd=tmp))
-        session = zenoh.open(build_config(ZenohSettings(mode="peer", connect=[f"tcp/127.0.0.1:{port}"],
-                                                        multicast_scouting=False)))
         base = f"a4d/{opts.robot}"
 
         def on_image(sample):
@@ -159,7 +167,8 @@ def run_demo(opts: DemoOptions) -> dict:
         subs = [session.declare_subscriber(f"{base}/camera/{opts.camera}/image", on_image),
                 session.declare_subscriber(f"{base}/affordance/{opts.camera}", on_affordance),
                 session.declare_subscriber(f"{base}/runtime/ack", on_ack)]
-        print(f"a4d-edge demo: world camera + runtime on tcp/127.0.0.1:{port}, {opts.duration:.0f} s "
+        print(f"a4d-edge demo: world camera (tcp/127.0.0.1:{cam_port}) → runtime (tcp/127.0.0.1:{rt_port}), "
+              f"{opts.duration:.0f} s "
               "(synthetic pybullet scenes; the default model was trained on the same synthetic world)")
         t0 = time.monotonic()
         deadline_first = t0 + 90.0
@@ -171,16 +180,18 @@ def run_demo(opts: DemoOptions) -> dict:
         if not messages:
             raise RuntimeError(f"no affordance message within 90 s; logs in {tmp}")
         t_start = time.monotonic()
-        printed, swapped, last_save = 0, False, 0.0
+        printed, swapped, last_save, last_print = 0, False, 0.0, 0.0
         while time.monotonic() - t_start < opts.duration:
             time.sleep(0.2)
             with lock:
                 new = messages[printed:]
                 printed = len(messages)
             if new:
-                print(format_message(new[-1]), flush=True)
                 msg = new[-1]
                 now = time.monotonic()
+                if now - last_print >= 1.0:
+                    print(format_message(msg), flush=True)
+                    last_print = now
                 with lock:
                     jpeg = frames.get(msg["seq"])
                 if jpeg is not None and len(saved) < opts.frames_to_save and now - last_save > opts.duration / max(1, opts.frames_to_save):

@@ -38,6 +38,7 @@ class TrainParams:
     threads: int = 2
     prompt_template: str = "a photo of an object that is {word}"
     max_steps_per_epoch: int = 0   # 0: the whole split
+    hflip: bool = True             # mirror images at random: a mirrored object affords the same
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -195,7 +196,11 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
         for s in bar:
             batch_images = [images[i] for i in order[s:s + p.batch_size]]
             pairs = [(j, aff_index[r.affordance], r.label) for j, im in enumerate(batch_images) for r in by_image[im]]
-            x = torch.from_numpy(normalize(cache.batch([by_image[im][0] for im in batch_images]), bb.preprocess))
+            crops = cache.batch([by_image[im][0] for im in batch_images])
+            if p.hflip:
+                flip = rng.random(len(crops)) < 0.5
+                crops[flip] = crops[flip][:, :, ::-1]
+            x = torch.from_numpy(normalize(crops, bb.preprocess))
             img_idx = torch.tensor([q[0] for q in pairs])
             aff = torch.tensor([q[1] for q in pairs])
             lab = torch.tensor([q[2] for q in pairs])

@@ -61,15 +61,11 @@ class StreamConfig:
 
 
 def zenoh_config(connect: list[str], listen: list[str]):
-    """Peer-mode config with explicit endpoints and multicast scouting off (one place to swap later)."""
-    import zenoh
+    """Peer mode, explicit endpoints, multicast scouting off: the project's one Zenoh config."""
+    from ..zenoh_config import ZenohSettings, build_config
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
+    return build_config(ZenohSettings(mode="peer", connect=list(connect), listen=list(listen),
+                                      multicast_scouting=False))
 
 
 def _image_attachment(seq: int, stamp_ns: int, width: int, height: int) -> bytes:
