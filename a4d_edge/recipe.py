@@ -26,14 +26,14 @@ DEMO_COMMENT = "DEMO KEY - publicly known, shipped in the repo; never trust it o
 class RecipeOptions:
     out: str = "models/default"
     work: str = "build/default"
-    objects: int = 600
+    objects: int = 1000
     views: int = 3
     workers: int = 2
     seed: int = 0
-    arch: str = "a4d-small"
-    variant: str = "unfrozen"
-    epochs: int = 12
-    lr: float = 3e-4
+    arch: str = "a4d-small-cnn"   # a ViT from scratch on ~2k crops learnt less (test_A 0.80 vs 0.85 at 600 objects)
+    variant: str = "frozen_text"
+    epochs: int = 20
+    lr: float = 1e-3
     batch_size: int = 32
     tau: float = 0.1
 
@@ -139,7 +139,8 @@ def build_default(opts: RecipeOptions) -> dict:
     result = {"options": asdict(opts), "timings": timings, "trained": {k: vars(v) for k, v in trained.items()},
               "zero_shot_untrained": baseline, "constant_baseline": constant_baseline(ds), "train_history": report["history"],
               "calibration": b.manifest["calibration"], "export": {k: export_report[k] for k in
-              ("chosen", "int8_decision", "parity", "timing_batch1", "size_bytes")},
+              ("chosen", "int8_decision", "parity", "timing_batch1", "size_bytes", "weights_stored_fp16")
+              if k in export_report},
               "dataset": {k: ds.meta[k] for k in ("objects", "views", "seen_classes", "unseen_classes",
                                                   "seen_affordances", "unseen_affordances", "label_balance")
                           if k in ds.meta},
@@ -175,8 +176,10 @@ def model_card(r: dict, settings: dict) -> str:
         f"- Architecture `{o['arch']}` (open_clip-style CLIP, config `a4d_edge/model_configs/{o['arch']}.json`),",
         f"  trained from random initialisation with the A4D loss, variant `{o['variant']}`, {o['epochs']} epochs,",
         f"  lr {o['lr']}, batch {o['batch_size']} images, seed {o['seed']}.",
-        "- Encoder weights rounded to fp16 before calibration and stored as fp16 in the graph",
-        "  (arithmetic stays float32); the calibrated bundle and the graph share that encoder's fingerprint.",
+        "- Encoder weights rounded to fp16 before calibration (the bundle and the graph share that",
+        f"  encoder's fingerprint); {100 * ex.get('weights_stored_fp16', 0):.0f} % of the graph's weights are stored as fp16 "
+        "(arithmetic stays float32;",
+        "  convolutions with BatchNorm folded in by the exporter are no longer fp16-exact and stay float32).",
         f"- Graph precision shipped: **{ex['chosen']}** — {ex['int8_decision']}.",
         f"- Base axis bundle: {r['bundle']}, signed by the **demo key** `{DEMO_KEY}` "
         "(publicly known: never trust it on a real robot; make your own with `a4d-edge keys new`).",

@@ -19,7 +19,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 from a4d_edge.method import AxisSet, CalibrationTables
 from a4d_edge.preprocess import PreprocessCfg
-from a4d_edge.runtime.engine import CONTRACT, HEAD_INPUTS, OUTPUTS  # the contract has one definition
+from a4d_edge.runtime.engine import CONTRACT, HEAD_INPUTS, OUTPUTS  # noqa: F401 (re-exported: one definition)
 
 IMAGE, TAU = "image", "tau"
 OPSET = 17

@@ -118,10 +118,25 @@ def export_fused(bb, axes: AxisSet, tables: CalibrationTables, opts: ExportOptio
         "chosen": chosen, "int8_decision": why, "options": asdict(opts),
         "size_bytes": {k: len(b) for k, b in blobs.items()},
         "fp16_weight_rounding": rounding,
+        "weights_stored_fp16": stored_fp16_fraction(fused[chosen]),
     }
     atomic_write_text(out / "export_report.json", json.dumps(report, indent=2))
     log.info("wrote %s (%s): %s", out / "model.onnx", chosen, why)
     return report
+
+
+def stored_fp16_fraction(model: onnx.ModelProto) -> float:
+    """Share of the graph's float weights stored as fp16 (BatchNorm folded into a Conv by the
+    exporter is no longer fp16-exact, so it stays float32)."""
+    from onnx import TensorProto
+
+    n16 = n_all = 0
+    for t in model.graph.initializer:
+        if t.data_type in (TensorProto.FLOAT, TensorProto.FLOAT16):
+            n = int(np.prod(t.dims)) if t.dims else 1
+            n_all += n
+            n16 += n if t.data_type == TensorProto.FLOAT16 else 0
+    return n16 / max(1, n_all)
 
 
 def load_graph(path) -> onnx.ModelProto:
