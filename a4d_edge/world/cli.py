@@ -37,6 +37,8 @@ def register(subparsers) -> None:
     g.add_argument("--out", required=True, help="dataset folder (created; an interrupted run resumes here)")
     g.add_argument("--objects", type=int, default=60)
     g.add_argument("--views", type=int, default=2, help="rendered crops per object")
+    g.add_argument("--scene-views", type=int, default=0,
+                   help="extra crops per object cut from scene frames, as the runtime's detector boxes cut them")
     g.add_argument("--workers", type=int, default=1)
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--unseen-classes", type=_csv, default=None, metavar="T1,T2",
@@ -75,7 +77,7 @@ def _cmd_generate(args) -> int:
                            generate)
 
     config = GenerateConfig(
-        out=args.out, objects=args.objects, views=args.views, workers=args.workers, seed=args.seed,
+        out=args.out, objects=args.objects, views=args.views, scene_views=args.scene_views, workers=args.workers, seed=args.seed,
         unseen_classes=args.unseen_classes if args.unseen_classes is not None else DEFAULT_UNSEEN_CLASSES,
         unseen_affordances=(args.unseen_affordances if args.unseen_affordances is not None
                             else DEFAULT_UNSEEN_AFFORDANCES),

@@ -30,7 +30,7 @@ from ..fsutil import atomic_write_bytes, atomic_write_text
 from ..vocabulary import BASE_AFFORDANCES
 from .catalogue import MESHES, ObjectSpec, sample_spec, type_names, vhacd_file, _first_good_blob
 from .labels import RobotLimits, label_object
-from .render import CameraConfig, encode_png, render_object_views
+from .render import CameraConfig, encode_png, render_object_scene_crops, render_object_views
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +47,7 @@ class GenerateConfig:
     out: Path
     objects: int
     views: int = 2
+    scene_views: int = 0  # extra crops per object cut from scene frames as a detector box would
     workers: int = 1
     seed: int = 0
     affordances: tuple[str, ...] = DEFAULT_AFFORDANCES
@@ -89,7 +90,7 @@ class GenerateConfig:
 
     def identity(self) -> dict:
         """What must match for a resume to be valid (objects may grow, workers may change)."""
-        return {"seed": self.seed, "views": self.views, "affordances": list(self.affordances),
+        return {"seed": self.seed, "views": self.views, "scene_views": self.scene_views, "affordances": list(self.affordances),
                 "unseen_affordances": list(self.unseen_affordances), "unseen_classes": list(self.unseen_classes),
                 "types": list(self.types), "limits": asdict(self.limits), "camera": asdict(self.camera)}
 
@@ -152,6 +153,10 @@ def _process_object(args: tuple[GenerateConfig, ObjectJob]) -> dict:
     t_label = time.perf_counter() - t0
     images = render_object_views(spec, render_rng, config.views, config.camera)
     pngs = [(f"images/{job.object_id}_v{v}.png", encode_png(rgb)) for v, rgb in enumerate(images)]
+    if config.scene_views:
+        # drawn after the fixed-distance views, so adding scene views never changes those
+        crops = render_object_scene_crops(spec, render_rng, config.scene_views, config.camera)
+        pngs += [(f"images/{job.object_id}_s{v}.png", encode_png(rgb)) for v, rgb in enumerate(crops)]
     return {"job": job, "spec": spec, "labels": labels, "images": pngs,
             "label_s": t_label, "render_s": time.perf_counter() - t0 - t_label}
 
@@ -279,6 +284,7 @@ def _meta(config: GenerateConfig, done: dict[str, dict], complete: bool, timing:
         "objects_done": len(done),
         "complete": complete,
         "views": config.views,
+        "scene_views": config.scene_views,
         "generator": config.identity(),
         "label_balance": label_balance(done, config.affordances),
         "timing": timing,
@@ -340,7 +346,7 @@ def generate(config: GenerateConfig, stop_after: int | None = None) -> dict:
                 _append_line(out / PROGRESS_FILE, json.dumps(marker, sort_keys=True))
                 done[job.object_id] = marker
                 label_s.append(res["label_s"])
-                render_s.append(res["render_s"] / config.views)
+                render_s.append(res["render_s"] / (config.views + config.scene_views))
                 n_new += 1
                 if bar is not None:
                     bar.update(1)

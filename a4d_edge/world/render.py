@@ -111,6 +111,39 @@ def render_object_views(spec: ObjectSpec, rng: np.random.Generator, views: int,
     return out
 
 
+def render_object_scene_crops(spec: ObjectSpec, rng: np.random.Generator, views: int,
+                              config: CameraConfig | None = None) -> list[np.ndarray]:
+    """``views`` crops of one object as a robot's detector box would cut it from a scene frame.
+
+    Why: the runtime crops detector boxes out of scene frames (tight boxes, scene camera,
+    scene distance), which look unlike fixed-distance object crops; training on both kinds
+    keeps the deployed path in distribution. Crops keep their own size (resized later).
+    """
+    config = config or CameraConfig()
+    out = []
+    ex, ey = config.scene_extent_m
+    with _render_client() as (pb, ground):
+        body = create_body(pb, spec, physics=False).body
+        for _ in range(views):
+            place_on_ground(pb, body, yaw=float(rng.uniform(0, 2 * math.pi)))
+            pos, orn = pb.getBasePositionAndOrientation(body)
+            pb.resetBasePositionAndOrientation(
+                body, [rng.uniform(-ex / 2, ex / 2), rng.uniform(-ey / 2, ey / 2), pos[2]], orn)
+            _background(pb, ground, rng)
+            az = -math.pi / 2 + rng.uniform(-0.4, 0.4)
+            el = math.radians(rng.uniform(*config.scene_elevation_deg))
+            eye = _orbit_eye([0, 0, 0.05], config.scene_distance_m, az, el)
+            rgb, seg = _snap(pb, config.scene_width, config.scene_height, eye, [0, 0, 0.05], config.scene_fov_deg,
+                             config, _random_light(rng, config))
+            ys, xs = np.nonzero(((seg & ((1 << 24) - 1)) == body) & (seg >= 0))
+            if len(xs) < 20:  # off-frame: fall back to the middle of the frame
+                h, w = rgb.shape[:2]
+                out.append(np.ascontiguousarray(rgb[h // 4:3 * h // 4, w // 4:3 * w // 4]))
+                continue
+            out.append(np.ascontiguousarray(rgb[ys.min():ys.max() + 1, xs.min():xs.max() + 1]))
+    return out
+
+
 def _place_scene(pb, bodies: list[int], rng: np.random.Generator, config: CameraConfig) -> None:
     """Non-overlapping placement (bounded rejection sampling; falls back to a row)."""
     placed: list[tuple[float, float, float]] = []
