@@ -26,16 +26,18 @@ DEMO_COMMENT = "DEMO KEY - publicly known, shipped in the repo; never trust it o
 class RecipeOptions:
     out: str = "models/default"
     work: str = "build/default"
-    objects: int = 1000
-    views: int = 3
+    objects: int = 800
+    views: int = 2
+    scene_views: int = 3          # crops cut from scene frames, as the runtime's detector boxes cut them
     workers: int = 2
     seed: int = 0
     arch: str = "a4d-small-cnn"   # a ViT from scratch on ~2k crops learnt less (test_A 0.80 vs 0.85 at 600 objects)
     variant: str = "frozen_text"
-    epochs: int = 20
+    epochs: int = 15
     lr: float = 1e-3
     batch_size: int = 32
     tau: float = 0.1
+    eval_scenes: int = 30         # world scenes (seed 1000, not the demo's) for the deployed-path accuracy
 
 
 def _cli(*argv: str) -> None:
@@ -107,7 +109,7 @@ def build_default(opts: RecipeOptions) -> dict:
         shutil.move(str(key) + ".pub", out / DEMO_PUB)
     data = work / "data"
     _cli("world", "generate", "--out", str(data), "--objects", str(opts.objects), "--views", str(opts.views),
-         "--workers", str(opts.workers), "--seed", str(opts.seed), "--no-progress")
+         "--scene-views", str(opts.scene_views), "--workers", str(opts.workers), "--seed", str(opts.seed), "--no-progress")
     timings["world_generate_s"] = time.monotonic() - t0
     run = work / "train"
     _cli("train", "--dataset", str(data), "--out", str(run), "--variant", opts.variant,
@@ -134,14 +136,18 @@ def build_default(opts: RecipeOptions) -> dict:
     ds = load_dataset(data)
     trained = evaluate_graph(eng, Head(b.axes, b.tables, b.version, b.bundle_id), ds)
     baseline = zero_shot_baseline(opts, data)
+    from .world.scene_eval import evaluate_scenes
+
+    scenes = evaluate_scenes(eng, Head(b.axes, b.tables, b.version, b.bundle_id), scenes=opts.eval_scenes)
     timings["total_s"] = time.monotonic() - t0
     export_report = json.loads((out / "export_report.json").read_text())
     result = {"options": asdict(opts), "timings": timings, "trained": {k: vars(v) for k, v in trained.items()},
-              "zero_shot_untrained": baseline, "constant_baseline": constant_baseline(ds), "train_history": report["history"],
+              "zero_shot_untrained": baseline, "constant_baseline": constant_baseline(ds),
+              "scene_crops": scenes, "train_history": report["history"],
               "calibration": b.manifest["calibration"], "export": {k: export_report[k] for k in
               ("chosen", "int8_decision", "parity", "timing_batch1", "size_bytes", "weights_stored_fp16")
               if k in export_report},
-              "dataset": {k: ds.meta[k] for k in ("objects", "views", "seen_classes", "unseen_classes",
+              "dataset": {k: ds.meta[k] for k in ("objects", "views", "scene_views", "seen_classes", "unseen_classes",
                                                   "seen_affordances", "unseen_affordances", "label_balance")
                           if k in ds.meta},
               "bundle": b.summary()}
@@ -165,7 +171,7 @@ def model_card(r: dict, settings: dict) -> str:
         "",
         "```sh",
         f"a4d-edge recipe default --out {o['out']} --objects {o['objects']} --views {o['views']} "
-        f"--epochs {o['epochs']} --seed {o['seed']}",
+        f"--scene-views {o['scene_views']} --epochs {o['epochs']} --seed {o['seed']}",
         "```",
         f"Measured on this machine (2 vCPUs, shared): world {t['world_generate_s'] / 60:.1f} min, "
         f"training {t['train_s'] / 60:.1f} min, calibrate + export {t['calibrate_export_s'] / 60:.1f} min, "
@@ -189,7 +195,8 @@ def model_card(r: dict, settings: dict) -> str:
     ]
     d = r["dataset"]
     lines += [
-        f"- {d.get('objects')} objects × {d.get('views')} views from `a4d-edge world generate --seed {o['seed']}`.",
+        f"- {d.get('objects')} objects × ({d.get('views')} fixed-distance crops + {d.get('scene_views', 0)} crops cut "
+        f"from scene frames) from `a4d-edge world generate --seed {o['seed']}`.",
         f"- Seen classes: {', '.join(d.get('seen_classes', []))}.",
         f"- Unseen classes (settings B, D): {', '.join(d.get('unseen_classes', []))}.",
         f"- Seen affordances: {', '.join(d.get('seen_affordances', []))}; unseen (settings C, D): "
@@ -212,6 +219,14 @@ def model_card(r: dict, settings: dict) -> str:
                      f"{cb.get('accuracy', float('nan')):.3f} | {tr['ece']:.3f} | {tr['uncertain_rate']:.3f} |")
     lines += ["", "The constant guess is the better of always-0 / always-1 per affordance, chosen on the test split",
               "itself: labels are imbalanced, so accuracy has to be read against it."]
+    sc = r.get("scene_crops")
+    if sc and sc.get("accuracy") is not None:
+        lines += ["", "## Accuracy on detector boxes cut from world scenes (what the demo runtime sees)", "",
+                  f"{sc['scenes']} scenes (seed {sc['seed']}, not the demo's), {sc['n']} (object, affordance) pairs,",
+                  f"physics labels from the simulator oracle: accuracy **{sc['accuracy']:.3f}** vs "
+                  f"{sc['constant_guess_accuracy']:.3f} for the best constant guess; uncertain rate "
+                  f"{sc['uncertain_rate']:.3f}. Per affordance: "
+                  + ", ".join(f"{k} {v:.2f}" for k, v in sc["per_affordance"].items()) + "."]
     cal = r["calibration"]
     lines += [
         "",

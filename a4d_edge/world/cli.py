@@ -33,6 +33,14 @@ def register(subparsers) -> None:
     wsub = world.add_subparsers(dest="world_command", metavar="WORLD_COMMAND")
     wsub.required = True
 
+    ev = wsub.add_parser("eval-scenes", help="accuracy on detector boxes cut from world scenes (physics labels)")
+    ev.add_argument("--model", required=True, help="fused graph (.onnx)")
+    ev.add_argument("--bundle", required=True, help="axis bundle whose head is fed")
+    ev.add_argument("--trusted", nargs="+", required=True, help="keys the bundle must verify against")
+    ev.add_argument("--scenes", type=int, default=30)
+    ev.add_argument("--seed", type=int, default=1000, help="scene seed (the demo streams seed 0)")
+    ev.set_defaults(func=_eval_scenes)
+
     g = wsub.add_parser("generate", help="write a dataset (resumable, multiprocess)")
     g.add_argument("--out", required=True, help="dataset folder (created; an interrupted run resumes here)")
     g.add_argument("--objects", type=int, default=60)
@@ -116,3 +124,18 @@ def _cmd_source_camera(args) -> int:
     from .camera import StreamConfig, stream_source_camera
 
     return stream_source_camera(StreamConfig.from_args(args), source=args.source, loop=args.loop)
+
+
+def _eval_scenes(args) -> int:
+    import json
+
+    from .. import bundle as B
+    from ..keys import TrustedKeys
+    from ..runtime.engine import Head, InferenceEngine
+    from .scene_eval import evaluate_scenes
+
+    eng = InferenceEngine(args.model, threads=2)
+    b = B.verify(B.read(args.bundle), TrustedKeys.load(args.trusted), expect_fingerprint=eng.info.fingerprint)
+    res = evaluate_scenes(eng, Head(b.axes, b.tables, b.version, b.bundle_id), scenes=args.scenes, seed=args.seed)
+    print(json.dumps(res, indent=2))
+    return 0

@@ -16,7 +16,7 @@ def test_demo_streams_infers_swaps_and_writes_frames(tmp_path):
 
     res = run_demo(DemoOptions(model_dir=DEFAULT, out=tmp_path / "demo", duration=8.0, rate=5.0, frames_to_save=3))
     assert res["messages"] >= 10
-    v = res["status"]["active_bundle"]["version"] if res["status"] else None
+    v = res["status"]["active"]["version"] if res["status"] else None
     assert res["versions"][-1] == res["versions"][0] + 1, "the mid-run bundle swap must show in the messages"
     assert v == res["versions"][-1]
     pngs = list((tmp_path / "demo").glob("frame_*.png"))

@@ -15,6 +15,7 @@ def test_recipe_builds_a_verified_model_with_a_card(tmp_path):
 
     out = tmp_path / "model"
     res = build_default(RecipeOptions(out=str(out), work=str(tmp_path / "work"), objects=24, views=1, epochs=1,
+                                      scene_views=1, eval_scenes=2,
                                       arch="a4d-tiny", batch_size=8))
     for f in ("model.onnx", "bundle.a4db", "demo_key.pub", "demo_key.DEMO-ONLY.pem", "MODEL_CARD.md",
               "reliability.png", "export_report.json", "recipe_report.json"):
