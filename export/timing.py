@@ -1,4 +1,10 @@
-"""Interleaved latency measurement: figures from one run, side by side (the box is noisy)."""
+"""Latency side by side in one run (the box is noisy), in alternating blocks.
+
+Backends alternate in blocks of calls rather than call by call, with a pause between
+blocks: a thread pool that spins after its work (torch's OpenMP, onnxruntime's intra-op
+pool) would otherwise steal the cores from the next backend and penalise whichever runs
+second. Measured here: interleaving call by call made ORT's ViT-B-32 int8 look 2× slower.
+"""
 
 from __future__ import annotations
 
@@ -7,19 +13,21 @@ import time
 import numpy as np
 
 
-def interleaved(fns: dict, warmup: int = 3, repeats: int = 20, max_seconds: float = 120.0) -> dict[str, dict]:
-    """Call each fn in turn, ``repeats`` rounds; median and p90 ms per fn."""
+def interleaved(fns: dict, warmup: int = 3, repeats: int = 20, block: int = 5, settle_s: float = 0.5,
+                max_seconds: float = 240.0) -> dict[str, dict]:
+    """``repeats`` timed calls per fn, in alternating blocks of ``block``; median and p90 ms."""
     for fn in fns.values():
         for _ in range(warmup):
             fn()
     times = {k: [] for k in fns}
     t_end = time.monotonic() + max_seconds
-    for _ in range(repeats):
+    while min(len(v) for v in times.values()) < repeats and time.monotonic() < t_end:
         for k, fn in fns.items():
-            t0 = time.perf_counter()
+            time.sleep(settle_s)  # let the previous backend's spinning threads go to sleep
             fn()
-            times[k].append((time.perf_counter() - t0) * 1e3)
-        if time.monotonic() > t_end:
-            break
+            for _ in range(min(block, repeats - len(times[k]))):
+                t0 = time.perf_counter()
+                fn()
+                times[k].append((time.perf_counter() - t0) * 1e3)
     return {k: {"median_ms": float(np.median(v)), "p90_ms": float(np.percentile(v, 90)), "n": len(v)}
-            for k, v in times.items()}
+            for k, v in times.items() if v}
