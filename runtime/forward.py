@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from a4d_edge import schema
+from .workers import stop_worker
 
 log = logging.getLogger("a4d_edge.runtime.forward")
 
@@ -91,12 +92,7 @@ class UncertainForwarder:
         self._thread.start()
 
     def stop(self) -> None:
-        self._stop.set()
-        try:
-            self._q.put_nowait(None)
-        except queue.Full:
-            pass
-        self._thread.join(timeout=2.0)
+        stop_worker(self._stop, self._q, self._thread, 2.0)
 
     def offer(self, crop_rgb: np.ndarray, embedding: np.ndarray, meta: dict) -> bool:
         """Called from a camera worker: cheap, never blocks; True if queued."""

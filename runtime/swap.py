@@ -30,6 +30,7 @@ from a4d_edge.method import predict
 from a4d_edge.preprocess import prepare
 
 from .engine import Head, InferenceEngine
+from .workers import stop_worker
 
 log = logging.getLogger("a4d_edge.runtime.swap")
 
@@ -205,13 +206,7 @@ class BundleManager:
         self._thread.start()
 
     def stop(self) -> None:
-        self._stop.set()
-        try:
-            self._q.put_nowait(None)
-        except queue.Full:
-            pass
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
+        stop_worker(self._stop, self._q, self._thread, 5.0)
 
     def _loop(self) -> None:
         for task in self._startup_tasks:
