@@ -90,20 +90,27 @@ class SigningKey:
 class TrustedKeys:
     """The public keys a runtime accepts bundles from, by key id."""
 
-    def __init__(self, keys: list[Ed25519PublicKey] | None = None):
+    def __init__(self, keys: list[Ed25519PublicKey] | None = None, comments: dict[str, str] | None = None):
         self._keys = {key_id(k): k for k in keys or []}
+        self.comments = dict(comments or {})  # key id → the comment on its .pub line
 
     @classmethod
     def load(cls, paths) -> "TrustedKeys":
         """Load ``.pub`` files, or files with one key per line; directories load every ``*.pub``."""
-        keys = []
+        keys, comments = [], {}
         for p in [Path(p) for p in paths]:
             files = sorted(p.glob("*.pub")) if p.is_dir() else [p]
             for f in files:
                 for i, line in enumerate(f.read_text().splitlines(), 1):
                     if line.strip() and not line.lstrip().startswith("#"):
-                        keys.append(parse_public_line(line, f"{f}:{i}"))
-        return cls(keys)
+                        key = parse_public_line(line, f"{f}:{i}")
+                        keys.append(key)
+                        comments[key_id(key)] = " ".join(line.split()[2:])
+        return cls(keys, comments)
+
+    def demo_key_ids(self) -> list[str]:
+        """Trusted keys marked as demo keys: public, so anyone can sign for them."""
+        return sorted(k for k, c in self.comments.items() if "DEMO KEY" in c.upper())
 
     def __contains__(self, kid: str) -> bool:
         return kid in self._keys

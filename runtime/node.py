@@ -52,6 +52,10 @@ class RuntimeNode:
         self._last_crops: np.ndarray | None = None
         self._local_seq: dict[str, int] = {}
         self.trusted = TrustedKeys.load(cfg.trusted_keys) if cfg.trusted_keys else TrustedKeys()
+        for kid in self.trusted.demo_key_ids():
+            log.warning("trusting DEMO key %s (%s): its private half is public, anyone can sign bundles "
+                        "this robot accepts; use your own key (a4d-edge keys new) outside demos",
+                        kid, self.trusted.comments[kid])
         t0 = time.perf_counter()
         model = Path(cfg.model)
         if not model.is_file():

@@ -130,3 +130,14 @@ def test_keys_save_load_and_trust_file(tmp_path):
     (tmp_path / "bad.pub").write_text("ed25519 nothex\n")
     with pytest.raises(ValueError, match="bad.pub:1"):
         TrustedKeys.load([tmp_path / "bad.pub"])
+
+
+def test_demo_keys_are_recognised_by_their_comment(tmp_path):
+    from a4d_edge.recipe import DEMO_COMMENT
+
+    demo, real = SigningKey.generate(DEMO_COMMENT), SigningKey.generate("ops key")
+    demo.save(tmp_path / "demo")
+    real.save(tmp_path / "ops")
+    trusted = TrustedKeys.load([tmp_path])
+    assert trusted.demo_key_ids() == [demo.key_id]
+    assert len(trusted) == 2
