@@ -12,7 +12,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from rt_helpers import client_session, put_frame  # noqa: E402
+from rt_helpers import client_session, put_frame, wait_for_subscribers  # noqa: E402
 
 
 def main() -> int:
@@ -20,7 +20,7 @@ def main() -> int:
     formats = (sys.argv[6] if len(sys.argv) > 6 else "png").split(",")
     session = client_session(port)
     try:
-        time.sleep(0.5)  # let the route to the runtime settle
+        wait_for_subscribers(session, [f"a4d/{robot}/camera/{cam}/image", f"a4d/{robot}/camera/{cam}/rois"])
         t0 = time.monotonic()
         for seq in range(n):
             fmt = formats[seq % len(formats)]

@@ -250,6 +250,19 @@ class Collector:
             return True
 
 
+def wait_for_subscribers(session, keys, timeout_s: float = 10.0) -> None:
+    """Start only once the runtime subscribes to every key: a frame whose ROIs were not yet
+    routed would be served as a whole frame (a start-up race, not a runtime fault)."""
+    pubs = [session.declare_publisher(k) for k in keys]
+    deadline = time.monotonic() + timeout_s
+    while not all(p.matching_status.matching for p in pubs):
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"no subscriber on {keys} after {timeout_s} s")
+        time.sleep(0.02)
+    for p in pubs:
+        p.undeclare()
+
+
 @contextlib.contextmanager
 def running(tmp: Path, port: int, robot: str = "r1", name: str = "rt", **cfg_kw):
     """A runtime process plus a connected session; both torn down in finally."""
@@ -259,6 +272,7 @@ def running(tmp: Path, port: int, robot: str = "r1", name: str = "rt", **cfg_kw)
     try:
         session = client_session(port)
         rt.wait_alive(session, robot)
+        wait_for_subscribers(session, [f"a4d/{robot}/camera/cam0/image", f"a4d/{robot}/camera/cam0/rois"])
         yield rt, session
     finally:
         if session is not None:
