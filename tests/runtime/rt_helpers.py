@@ -89,6 +89,14 @@ def meta(seq: int, fmt: str, img: np.ndarray | None = None) -> bytes:
     return json.dumps(m).encode()
 
 
+def BLOCK():
+    """Test publishers block rather than drop under congestion: a test must not lose an ROI
+    message right after a burst of large payloads (Zenoh's default for put is to drop)."""
+    import zenoh
+
+    return zenoh.CongestionControl.BLOCK
+
+
 def put_frame(session, robot: str, cam: str, seq: int, fmt: str = "png", rois: bool = True, img=None):
     import zenoh
 
@@ -96,9 +104,10 @@ def put_frame(session, robot: str, cam: str, seq: int, fmt: str = "png", rois: b
     if rois:
         session.put(f"a4d/{robot}/camera/{cam}/rois",
                     json.dumps({"seq": seq, "boxes": boxes_for(seq), "object_ids": list(range(len(boxes_for(seq)))),
-                                "task": "tidy the table"}).encode())
+                                "task": "tidy the table"}).encode(), congestion_control=BLOCK())
     enc = {"png": zenoh.Encoding.IMAGE_PNG, "jpeg": zenoh.Encoding.IMAGE_JPEG}.get(fmt, zenoh.Encoding("image/x-raw"))
-    session.put(f"a4d/{robot}/camera/{cam}/image", encode(img, fmt), encoding=enc, attachment=meta(seq, fmt, img))
+    session.put(f"a4d/{robot}/camera/{cam}/image", encode(img, fmt), encoding=enc, attachment=meta(seq, fmt, img),
+                congestion_control=BLOCK())
 
 
 # ---------------------------------------------------------------- bundles

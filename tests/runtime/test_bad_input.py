@@ -12,7 +12,7 @@ import zenoh
 from a4d_edge import schema
 from a4d_edge.bundle import pack
 from a4d_edge.keys import SigningKey
-from rt_helpers import (PY, Collector, encode, free_port, make_bundle, npy, put_frame, resign, running, save_pub,
+from rt_helpers import (BLOCK, PY, Collector, encode, free_port, make_bundle, npy, put_frame, resign, running, save_pub,
                         scene, status)
 
 HERE = Path(__file__).resolve().parent
@@ -66,7 +66,7 @@ def test_every_bad_input_is_skipped_and_counted(tmp_path):
     key, other = SigningKey.generate(), SigningKey.generate()
     pub = save_pub(key, tmp_path / "peer.pub")
     port = free_port()
-    extra = f"[limits]\nmax_payload_bytes = {LIMIT}\nroi_wait_ms = 1000\n"  # generous: only spent when ROIs are late
+    extra = f"[limits]\nmax_payload_bytes = {LIMIT}\nroi_wait_ms = 100\n"
     with running(tmp_path, port, keys=[pub], extra=extra) as (rt, session):
         col = Collector(session, "r1")
         seq = [100]
@@ -86,19 +86,24 @@ def test_every_bad_input_is_skipped_and_counted(tmp_path):
             for kind, payload, enc, att in _frame_cases():
                 a = att if isinstance(att, str) or att is None else json.dumps(att)
                 before = status(session, "r1")["errors"].get(kind, 0)
-                session.put("a4d/r1/camera/cam0/image", payload, encoding=zenoh.Encoding(enc),
+                session.put("a4d/r1/camera/cam0/image", payload, encoding=zenoh.Encoding(enc), congestion_control=BLOCK(),
                             attachment=None if a is None else a.encode())
                 # newest-only: wait until the worker took the bad frame up before the next one
                 assert _poll(lambda: status(session, "r1")["errors"].get(kind, 0) > before), (kind, rt.log())
                 served_after()
             # malformed and out-of-bounds ROIs
+            bad_before = status(session, "r1")["errors"].get("bad_rois", 0)
             for rois in (b"{not json", json.dumps({"seq": 1, "boxes": "all"}).encode(),
                          json.dumps({"seq": 1, "boxes": [[0, 0, 1, 1]] * 100}).encode()):
-                session.put("a4d/r1/camera/cam0/rois", rois)
+                session.put("a4d/r1/camera/cam0/rois", rois, congestion_control=BLOCK())
+            # ROI callbacks run on Zenoh's callback thread: once these are counted, the runtime
+            # has heard the detector, so the next frame waits for its ROIs
+            assert _poll(lambda: status(session, "r1")["errors"].get("bad_rois", 0) >= bad_before + 3), rt.log()
             seq[0] += 1
             s = seq[0]
             session.put("a4d/r1/camera/cam0/rois", json.dumps(
-                {"seq": s, "boxes": [[1000, 1000, 1100, 1100], [10, 10, 50, 50], [5, 5, 5, 80]]}).encode())
+                {"seq": s, "boxes": [[1000, 1000, 1100, 1100], [10, 10, 50, 50], [5, 5, 5, 80]]}).encode(),
+                congestion_control=BLOCK())
             put_frame(session, "r1", "cam0", s, fmt="png", rois=False)
             assert col.wait(lambda: any(m["seq"] == s for m in col.json_of("affordance/cam0")), 5), rt.log()
             m = next(m for m in col.json_of("affordance/cam0") if m["seq"] == s)

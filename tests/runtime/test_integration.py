@@ -69,8 +69,15 @@ def test_stream_matches_reference(tmp_path):
     assert cam["frames_in"] + cam["stale_skipped"] == N_FRAMES, st
     assert st["errors"] == {}, st
     assert len(msgs) >= N_FRAMES * 0.9  # a few may be replaced unseen (newest-only), never queued
+    # A frame waits for ROIs only once the detector has been heard on its camera (ROI
+    # callbacks run on Zenoh's callback thread, frames on the worker), so the very first
+    # frames may be served whole; after the first detector-matched frame, every one is.
+    modes = [m["rois"] for m in msgs]
+    assert "detector" in modes, modes
+    first = modes.index("detector")
+    assert first <= 2 and all(mode == "detector" for mode in modes[first:]), modes
     n_crops = 0
-    for msg in msgs:
+    for msg in msgs[first:]:
         schema.validate(schema.AFFORDANCE, msg)
         seq = msg["seq"]
         assert msg["bundle"]["kind"] == "builtin" and msg["names"] == list(axes.names)
