@@ -13,7 +13,6 @@ import json
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -46,11 +45,6 @@ class DemoOptions:
     seed: int = 0
     swap: bool = True
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def annotate(image: np.ndarray, msg: dict, top: int = 3) -> np.ndarray:
@@ -111,7 +105,7 @@ def _runtime_config(tmp: Path, opts: DemoOptions, cam_port: int, rt_port: int) -
 def run_demo(opts: DemoOptions) -> dict:
     import zenoh
 
-    from .zenoh_config import ZenohSettings, build_config
+    from .zenoh_config import ZenohSettings, build_config, free_loopback_port
 
     for f in ("model.onnx", "bundle.a4db", "demo_key.pub"):
         if not (opts.model_dir / f).is_file():
@@ -120,7 +114,7 @@ def run_demo(opts: DemoOptions) -> dict:
     for old in opts.out.glob("frame_*.png"):
         old.unlink()
     tmp = Path(tempfile.mkdtemp(prefix="a4d-demo-"))
-    cam_port, rt_port = _free_port(), _free_port()
+    cam_port, rt_port = free_loopback_port(), free_loopback_port()
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     camera_log, runtime_log = open(tmp / "camera.log", "w"), open(tmp / "runtime.log", "w")
     procs = []

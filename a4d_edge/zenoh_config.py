@@ -92,3 +92,12 @@ def loopback(port: int, *, listen: bool = True, mode: str = "peer", connect_port
                                                                                        [f"tcp/127.0.0.1:{port}"]),
         multicast_scouting=False,
     )
+
+
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now (for loopback endpoints)."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]

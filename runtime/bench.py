@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -25,6 +24,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from a4d_edge.zenoh_config import free_loopback_port
 
 # Relative to where the command runs (a checkout), not to the installed package.
 DEFAULT_MODEL = Path("models") / "default" / "model.onnx"
@@ -39,11 +40,6 @@ def resolve_model(path: str | None) -> Path:
             return candidate
     raise FileNotFoundError(f"no --model given and neither {DEFAULT_MODEL} nor {TOY_MODEL} exists here")
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _proc_cpu_s(pid: int) -> float:
@@ -86,7 +82,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
 
     from .engine import InferenceEngine
 
-    port = _free_port()
+    port = free_loopback_port()
     tmp = Path(tempfile.mkdtemp(prefix="a4d-bench-"))
     cfg_path = tmp / "bench.toml"
     cfg_path.write_text(

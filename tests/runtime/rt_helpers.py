@@ -10,7 +10,6 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -23,17 +22,13 @@ import numpy as np
 from a4d_edge import bundle as B
 from a4d_edge.keys import SigningKey, public_line
 from a4d_edge.zenoh_config import ZenohSettings, build_config
+from a4d_edge.zenoh_config import free_loopback_port as free_port  # noqa: F401 - the tests import it from here
 
 ROOT = Path(__file__).resolve().parents[2]
 TOY_GRAPH = ROOT / "tests" / "fixtures" / "toy_fused.onnx"
 TOY_DIM = 16
 PY = sys.executable
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def client_session(port: int):

@@ -1,7 +1,6 @@
 """Zenoh camera streams on 127.0.0.1 (real subscriber) and the simulator oracle on ROI ids."""
 
 import json
-import socket
 import subprocess
 import sys
 import threading
@@ -20,14 +19,10 @@ from a4d_edge.world.camera import zenoh_config  # noqa: E402
 from a4d_edge.world.labels import LABEL_TESTS, LabelResult, register_label_test  # noqa: E402
 from a4d_edge.world.oracle import SimulatorOracle  # noqa: E402
 from a4d_edge.world.scenes import spec_for_object_id  # noqa: E402
+from a4d_edge.zenoh_config import free_loopback_port as free_port  # noqa: E402
 
 KEY = "a4d/testbot/camera/front"
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def collect(cmd: list[str], port: int, wait_s: float) -> tuple[list, list, int]:
