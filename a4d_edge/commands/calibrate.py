@@ -37,8 +37,7 @@ def backbone_and_prompts(args, names):
         spec = ModelSpec(**rep["model"])
         spec.weights = args.weights or rep["weights"]
         trained = {d["name"]: AffordancePrompt.from_dict(d) for d in rep["prompts"]}
-        template = PROMPT_TEMPLATE
-        prompts = [trained.get(n) or prompts_for([n], template)[0] for n in names]
+        prompts = [trained.get(n) or prompts_for([n], PROMPT_TEMPLATE)[0] for n in names]
     bb = load_backbone(spec)
     if prompts is None:
         prompts = prompts_for(names, PROMPT_TEMPLATE)

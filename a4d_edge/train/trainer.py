@@ -124,9 +124,12 @@ def evaluate(bb: Backbone, ds: Dataset, cache: ImageCache, axes: AxisSet, split:
     recs = [r for r in ds.split(split) if r.affordance in axes.names]
     if not recs:
         return {"n": 0}
-    images = sorted({r.image for r in recs})
+    first = {}
+    for r in recs:
+        first.setdefault(r.image, r)
+    images = sorted(first)
     idx = {name: i for i, name in enumerate(images)}
-    z = image_embeddings(bb, np.stack([cache.get(next(r for r in recs if r.image == im)) for im in images]))
+    z = image_embeddings(bb, cache.batch([first[im] for im in images]))
     from ..method import l2_normalize
 
     lam = project(l2_normalize(z), axes)
