@@ -4,9 +4,9 @@ Useful where the full ``a4d-edge`` CLI is not installed; tests use it to run str
 """
 
 import argparse
-import logging
 import sys
 
+from ..cli import setup_logging
 from .cli import register
 
 
@@ -17,8 +17,7 @@ def main(argv=None) -> int:
     sub.required = True
     register(sub)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=max(logging.DEBUG, logging.WARNING - 10 * (args.verbose + 1)),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    setup_logging(args.verbose)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
