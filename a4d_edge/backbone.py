@@ -21,6 +21,7 @@ import numpy as np
 from .method import AxisSet
 from .preprocess import PreprocessCfg
 from .vocabulary import AffordancePrompt
+from .errors import UserInputError
 
 log = logging.getLogger(__name__)
 
@@ -98,13 +99,13 @@ def _read_state_dict(path: Path) -> dict:
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise ValueError(f"{path}: not a torch checkpoint readable with weights_only=True ({e})") from None
+        raise UserInputError(f"{path}: not a torch checkpoint readable with weights_only=True ({e})") from None
     for key in ("state_dict", "model", "model_state_dict"):
         if isinstance(obj, dict) and key in obj and isinstance(obj[key], dict):
             obj = obj[key]
             break
     if not isinstance(obj, dict) or not obj:
-        raise ValueError(f"{path}: does not contain a state dict")
+        raise UserInputError(f"{path}: does not contain a state dict")
     if all(k.startswith("module.") for k in obj):
         obj = {k[len("module."):]: v for k, v in obj.items()}
     return obj
@@ -116,7 +117,7 @@ def load_backbone(spec: ModelSpec) -> Backbone:
 
     register_configs(spec.config_file)
     if spec.arch not in open_clip.list_models():
-        raise ValueError(f"unknown architecture {spec.arch!r}; known: {', '.join(open_clip.list_models()[:12])}, ...")
+        raise UserInputError(f"unknown architecture {spec.arch!r}; known: {', '.join(open_clip.list_models()[:12])}, ...")
     quick_gelu = spec.quick_gelu
     if quick_gelu is None:
         quick_gelu = spec.arch.endswith("-quickgelu")
@@ -135,7 +136,7 @@ def load_backbone(spec: ModelSpec) -> Backbone:
         try:
             model = open_clip.create_model(spec.arch, pretrained=weights, **kwargs)
         except Exception as e:
-            raise ValueError(f"weights {weights!r} is a hub name that is not in the local cache and "
+            raise UserInputError(f"weights {weights!r} is a hub name that is not in the local cache and "
                              f"nothing is downloaded here; pass a local file instead ({type(e).__name__})") from None
     else:
         model = open_clip.create_model(spec.arch, pretrained=None, **kwargs)
@@ -145,12 +146,12 @@ def load_backbone(spec: ModelSpec) -> Backbone:
                 missing, unexpected = model.load_state_dict(sd, strict=False)
             except RuntimeError as e:  # shape mismatches
                 first = str(e).split("\n\t")[1] if "\n\t" in str(e) else str(e)[:200]
-                raise ValueError(f"{weights}: does not fit {spec.arch} ({first.strip()}); "
+                raise UserInputError(f"{weights}: does not fit {spec.arch} ({first.strip()}); "
                                  "is it the right architecture?") from None
             # open_clip models register a few non-persistent buffers; real misses are errors
             real_missing = [k for k in missing if not k.endswith(("attn_mask", "position_ids"))]
             if real_missing or unexpected:
-                raise ValueError(f"{weights}: does not fit {spec.arch} (missing {real_missing[:5]}, "
+                raise UserInputError(f"{weights}: does not fit {spec.arch} (missing {real_missing[:5]}, "
                                  f"unexpected {unexpected[:5]}); is it the right architecture?")
     model.eval()
     tokenizer = open_clip.get_tokenizer(spec.arch)

@@ -1,4 +1,4 @@
-"""Signed axis bundles (DESIGN §5): the unit a discovery peer pushes to robots.
+"""Signed axis bundles (docs/design.md §5): the unit a discovery peer pushes to robots.
 
 A bundle is a set of named files: ``manifest.json``, ``manifest.sig`` (Ed25519 over the
 manifest's exact bytes) and the arrays ``axis_pos.npy``, ``axis_neg.npy``, ``calib_x.npy``,
@@ -31,35 +31,28 @@ from pathlib import Path
 
 import numpy as np
 
+from . import contract, schema
+from .errors import BundleRejected, RejectReason
 from .fsutil import atomic_write_bytes
 from .keys import SigningKey, TrustedKeys
 from .method import AxisSet, CalibrationTables, check_tau
 from .vocabulary import AffordancePrompt
 
-FORMAT = "a4d.bundle/v1"
+FORMAT = contract.BUNDLE_FORMAT
 MAGIC = b"A4DBNDL1"
-MANIFEST = "manifest.json"
-SIGNATURE = "manifest.sig"
-ARRAY_FILES = ("axis_pos.npy", "axis_neg.npy", "calib_x.npy", "calib_y.npy")
-MODEL_FILE = "model.onnx"
+MANIFEST = contract.BUNDLE_MANIFEST
+SIGNATURE = contract.BUNDLE_SIGNATURE
+ARRAY_FILES = contract.BUNDLE_ARRAYS
+MODEL_FILE = contract.BUNDLE_MODEL
 MAX_FILES = 16
 MAX_NAME = 64
 ALLOWED_FILES = {MANIFEST, SIGNATURE, *ARRAY_FILES, MODEL_FILE}
 
-REASONS = (
-    "truncated", "malformed", "unsigned", "untrusted_key", "bad_signature", "bad_manifest",
-    "hash_mismatch", "bad_arrays", "fingerprint_mismatch", "dim_mismatch", "not_newer",
-)
-
-
-class BundleRejected(ValueError):
-    """A bundle failed a check; ``reason`` is one of :data:`REASONS`, ``detail`` says what."""
-
-    def __init__(self, reason: str, detail: str):
-        assert reason in REASONS, reason
-        super().__init__(f"bundle rejected ({reason}): {detail}")
-        self.reason = reason
-        self.detail = detail
+# The reasons verify() can give (the runtime adds smoke_failed, queue_full, superseded).
+REASONS = tuple(r.value for r in RejectReason if r not in (
+    RejectReason.SMOKE_FAILED, RejectReason.QUEUE_FULL, RejectReason.SUPERSEDED))
+__all__ = ["BundleRejected", "RejectReason", "REASONS", "Bundle", "build", "pack", "unpack", "read", "write",
+           "verify", "check_against"]
 
 
 @dataclass
@@ -199,39 +192,39 @@ def unpack(data: bytes, max_size: int = 512 << 20) -> dict[str, bytes]:
     """Parse the packed form; framing errors are ``truncated`` or ``malformed``."""
     data = memoryview(bytes(data))
     if len(data) > max_size:
-        raise BundleRejected("malformed", f"{len(data)} bytes is over the {max_size}-byte limit")
+        raise BundleRejected(RejectReason.MALFORMED, f"{len(data)} bytes is over the {max_size}-byte limit")
     if len(data) < len(MAGIC) + 4:
-        raise BundleRejected("truncated", f"only {len(data)} bytes")
+        raise BundleRejected(RejectReason.TRUNCATED, f"only {len(data)} bytes")
     if bytes(data[:8]) != MAGIC:
-        raise BundleRejected("malformed", "not an a4d bundle (bad magic)")
+        raise BundleRejected(RejectReason.MALFORMED, "not an a4d bundle (bad magic)")
     (count,) = struct.unpack_from("<I", data, 8)
     if count > MAX_FILES:
-        raise BundleRejected("malformed", f"{count} files is over the limit of {MAX_FILES}")
+        raise BundleRejected(RejectReason.MALFORMED, f"{count} files is over the limit of {MAX_FILES}")
     pos, files = 12, {}
     for i in range(count):
         if pos + 2 > len(data):
-            raise BundleRejected("truncated", f"ends inside the header of file {i}")
+            raise BundleRejected(RejectReason.TRUNCATED, f"ends inside the header of file {i}")
         (nlen,) = struct.unpack_from("<H", data, pos)
         pos += 2
         if nlen == 0 or nlen > MAX_NAME:
-            raise BundleRejected("malformed", f"file {i} has a name of {nlen} bytes")
+            raise BundleRejected(RejectReason.MALFORMED, f"file {i} has a name of {nlen} bytes")
         if pos + nlen + 8 > len(data):
-            raise BundleRejected("truncated", f"ends inside the header of file {i}")
+            raise BundleRejected(RejectReason.TRUNCATED, f"ends inside the header of file {i}")
         try:
             name = bytes(data[pos:pos + nlen]).decode()
         except UnicodeDecodeError:
-            raise BundleRejected("malformed", f"file {i} has a name that is not UTF-8") from None
+            raise BundleRejected(RejectReason.MALFORMED, f"file {i} has a name that is not UTF-8") from None
         pos += nlen
         (size,) = struct.unpack_from("<Q", data, pos)
         pos += 8
         if pos + size > len(data):
-            raise BundleRejected("truncated", f"{name}: needs {size} bytes, {len(data) - pos} left")
+            raise BundleRejected(RejectReason.TRUNCATED, f"{name}: needs {size} bytes, {len(data) - pos} left")
         if name not in ALLOWED_FILES or name in files:
-            raise BundleRejected("malformed", f"unexpected or repeated file {name!r}")
+            raise BundleRejected(RejectReason.MALFORMED, f"unexpected or repeated file {name!r}")
         files[name] = bytes(data[pos:pos + size])
         pos += size
     if pos != len(data):
-        raise BundleRejected("malformed", f"{len(data) - pos} bytes of trailing data")
+        raise BundleRejected(RejectReason.MALFORMED, f"{len(data) - pos} bytes of trailing data")
     return files
 
 
@@ -244,7 +237,7 @@ def read(path: str | os.PathLike) -> dict[str, bytes]:
             if p.name.startswith("."):
                 continue
             if p.name not in ALLOWED_FILES:
-                raise BundleRejected("malformed", f"unexpected file {p.name!r} in {path}")
+                raise BundleRejected(RejectReason.MALFORMED, f"unexpected file {p.name!r} in {path}")
             files[p.name] = p.read_bytes()
         return files
     if not path.is_file():
@@ -284,9 +277,9 @@ def _load_npy(name: str, data: bytes) -> np.ndarray:
     try:
         a = np.load(io.BytesIO(data), allow_pickle=False)
     except Exception as e:  # numpy raises several kinds for a bad header
-        raise BundleRejected("bad_arrays", f"{name}: not a valid .npy array ({e})") from None
+        raise BundleRejected(RejectReason.BAD_ARRAYS, f"{name}: not a valid .npy array ({e})") from None
     if a.dtype != np.float32 or a.ndim != 2:
-        raise BundleRejected("bad_arrays", f"{name}: expected a 2-D float32 array, got {a.dtype} {a.shape}")
+        raise BundleRejected(RejectReason.BAD_ARRAYS, f"{name}: expected a 2-D float32 array, got {a.dtype} {a.shape}")
     return a
 
 
@@ -298,13 +291,13 @@ def verify(
     expect_dim: int | None = None,
     active_version: int | None = None,
 ) -> Bundle:
-    """Accept a bundle only if every check of DESIGN §5 passes (see module doc)."""
+    """Accept a bundle only if every check of docs/design.md §5 passes (see module doc)."""
     if isinstance(files, (bytes, bytearray, memoryview)):
         files = unpack(files)
     if MANIFEST not in files:
-        raise BundleRejected("malformed", f"no {MANIFEST}")
+        raise BundleRejected(RejectReason.MALFORMED, f"no {MANIFEST}")
     if SIGNATURE not in files:
-        raise BundleRejected("unsigned", f"no {SIGNATURE}")
+        raise BundleRejected(RejectReason.UNSIGNED, f"no {SIGNATURE}")
     mbytes, sig = files[MANIFEST], files[SIGNATURE]
     # The key id is read before the signature is checked, but only picks which trusted
     # key to try: a forged id can do no more than fail the check.
@@ -316,34 +309,34 @@ def verify(
     except (ValueError, KeyError, TypeError):
         manifest, kid = None, None
     if kid is not None and kid not in trusted:
-        raise BundleRejected("untrusted_key", f"signed by key {kid}, trusted keys are {trusted.ids}")
+        raise BundleRejected(RejectReason.UNTRUSTED_KEY, f"signed by key {kid}, trusted keys are {trusted.ids}")
     if len(sig) != 64 or kid is None or not trusted.verify(kid, sig, mbytes):
-        raise BundleRejected("bad_signature", "the Ed25519 signature over the manifest does not verify")
+        raise BundleRejected(RejectReason.BAD_SIGNATURE, "the Ed25519 signature over the manifest does not verify")
     manifest = _check_manifest(manifest)
     listed = manifest["files"]
     present = set(files) - {MANIFEST, SIGNATURE}
     if set(listed) != present:
-        raise BundleRejected("hash_mismatch", f"manifest lists {sorted(listed)}, bundle has {sorted(present)}")
+        raise BundleRejected(RejectReason.HASH_MISMATCH, f"manifest lists {sorted(listed)}, bundle has {sorted(present)}")
     for name, meta in listed.items():
         data = files[name]
         if len(data) != meta["size"]:
-            raise BundleRejected("truncated" if len(data) < meta["size"] else "hash_mismatch",
+            raise BundleRejected(RejectReason.TRUNCATED if len(data) < meta["size"] else RejectReason.HASH_MISMATCH,
                                  f"{name}: {len(data)} bytes, manifest says {meta['size']}")
         if _sha256(data) != meta["sha256"]:
-            raise BundleRejected("hash_mismatch", f"{name}: sha256 differs from the manifest")
+            raise BundleRejected(RejectReason.HASH_MISMATCH, f"{name}: sha256 differs from the manifest")
     if manifest["kind"] == "model" and MODEL_FILE not in files:
-        raise BundleRejected("bad_manifest", f"a model bundle needs {MODEL_FILE}")
+        raise BundleRejected(RejectReason.BAD_MANIFEST, f"a model bundle needs {MODEL_FILE}")
     names = [a["name"] for a in manifest["affordances"]]
     arrays = {n: _load_npy(n, files[n]) for n in ARRAY_FILES}
     try:
         axes = AxisSet(tuple(names), arrays["axis_pos.npy"], arrays["axis_neg.npy"])
         tables = CalibrationTables(arrays["calib_x.npy"], arrays["calib_y.npy"])
     except ValueError as e:
-        raise BundleRejected("bad_arrays", str(e)) from None
+        raise BundleRejected(RejectReason.BAD_ARRAYS, str(e)) from None
     if tables.k != axes.k:
-        raise BundleRejected("bad_arrays", f"{tables.k} calibration tables for {axes.k} axes")
+        raise BundleRejected(RejectReason.BAD_ARRAYS, f"{tables.k} calibration tables for {axes.k} axes")
     if axes.dim != manifest["embedding_dim"]:
-        raise BundleRejected("bad_arrays", f"axes are {axes.dim}-D, manifest says {manifest['embedding_dim']}")
+        raise BundleRejected(RejectReason.BAD_ARRAYS, f"axes are {axes.dim}-D, manifest says {manifest['embedding_dim']}")
     bundle = Bundle(manifest, axes, tables, dict(files))
     check_against(bundle, expect_fingerprint=expect_fingerprint, expect_dim=expect_dim,
                   active_version=active_version)
@@ -353,45 +346,21 @@ def verify(
 def check_against(bundle: Bundle, *, expect_fingerprint=None, expect_dim=None, active_version=None) -> None:
     """The checks that depend on what is running now."""
     if expect_fingerprint is not None and bundle.kind == "axis" and bundle.fingerprint != expect_fingerprint:
-        raise BundleRejected("fingerprint_mismatch",
+        raise BundleRejected(RejectReason.FINGERPRINT_MISMATCH,
                              f"bundle is for encoder {bundle.fingerprint[:16]}, running {expect_fingerprint[:16]}")
     if expect_dim is not None and bundle.kind == "axis" and bundle.axes.dim != expect_dim:
-        raise BundleRejected("dim_mismatch", f"bundle axes are {bundle.axes.dim}-D, the encoder gives {expect_dim}-D")
+        raise BundleRejected(RejectReason.DIM_MISMATCH, f"bundle axes are {bundle.axes.dim}-D, the encoder gives {expect_dim}-D")
     if active_version is not None and bundle.version <= active_version and not bundle.manifest.get("rollback"):
-        raise BundleRejected("not_newer", f"version {bundle.version} is not newer than active {active_version}"
+        raise BundleRejected(RejectReason.NOT_NEWER, f"version {bundle.version} is not newer than active {active_version}"
                              " (only a signed rollback may go back)")
 
 
-_MANIFEST_FIELDS = {
-    "format": str, "kind": str, "bundle_id": str, "lineage": str, "version": int, "rollback": bool,
-    "encoder_fingerprint": str, "embedding_dim": int, "affordances": list, "tau_default": float,
-    "calibration": dict, "created_at": str, "key_id": str, "files": dict,
-}
-
-
 def _check_manifest(manifest) -> dict:
-    if not isinstance(manifest, dict):
-        raise BundleRejected("bad_manifest", "manifest is not a JSON object")
-    for key, typ in _MANIFEST_FIELDS.items():
-        v = manifest.get(key)
-        ok = isinstance(v, (int, float)) and not isinstance(v, bool) if typ is float else (
-            isinstance(v, typ) and not (typ is int and isinstance(v, bool)))
-        if not ok:
-            raise BundleRejected("bad_manifest", f"field {key!r} missing or not a {typ.__name__}")
-    if manifest["format"] != FORMAT:
-        raise BundleRejected("bad_manifest", f"format {manifest['format']!r}, expected {FORMAT!r}")
-    if manifest["kind"] not in ("axis", "model"):
-        raise BundleRejected("bad_manifest", f"kind {manifest['kind']!r}")
-    if manifest["version"] < 1:
-        raise BundleRejected("bad_manifest", "version must be ≥ 1")
+    """The manifest's shape is the schema module's (one definition); names must be valid keys too."""
     try:
-        check_tau(manifest["tau_default"])
+        schema.validate(schema.MANIFEST, manifest)
         for a in manifest["affordances"]:
             AffordancePrompt.from_dict(a)
-    except (ValueError, KeyError, TypeError) as e:
-        raise BundleRejected("bad_manifest", f"affordances/tau: {e}") from None
-    for name, meta in manifest["files"].items():
-        if name not in ALLOWED_FILES or not isinstance(meta, dict) or not isinstance(meta.get("sha256"), str) \
-                or not isinstance(meta.get("size"), int):
-            raise BundleRejected("bad_manifest", f"files entry {name!r} is malformed")
+    except ValueError as e:
+        raise BundleRejected(RejectReason.BAD_MANIFEST, str(e)) from None
     return manifest

@@ -1,7 +1,7 @@
 """Per-axis isotonic calibration on a held-out split (sklearn; the ``train`` extra).
 
 The tables are fitted on float32 scores r exactly as the pipeline produces them, so
-the graph reproduces ``IsotonicRegression.predict`` (DESIGN §4). The calibration split
+the graph reproduces ``IsotonicRegression.predict`` (docs/design.md §4). The calibration split
 must share no object and no image with the training split: we refuse otherwise.
 """
 
@@ -15,6 +15,7 @@ import numpy as np
 
 from .dataset import Dataset
 from .method import AxisSet, CalibrationTables, expected_calibration_error, l2_normalize, project, score
+from .errors import UserInputError
 
 log = logging.getLogger(__name__)
 
@@ -22,12 +23,12 @@ log = logging.getLogger(__name__)
 def check_disjoint(ds: Dataset, calib_split: str = "calib", train_split: str = "train") -> None:
     train, calib = ds.split(train_split), ds.split(calib_split)
     if not calib:
-        raise ValueError(f"{ds.root}: no records in the calibration split {calib_split!r}")
+        raise UserInputError(f"{ds.root}: no records in the calibration split {calib_split!r}")
     shared_images = {r.image for r in train} & {r.image for r in calib}
     shared_objects = ({r.object_id for r in train} & {r.object_id for r in calib}) - {""}
     if shared_images or shared_objects:
         ex = sorted(shared_images or shared_objects)[:3]
-        raise ValueError(f"{ds.root}: calibration split {calib_split!r} is not disjoint from {train_split!r} "
+        raise UserInputError(f"{ds.root}: calibration split {calib_split!r} is not disjoint from {train_split!r} "
                          f"({len(shared_images)} shared images, {len(shared_objects)} shared objects, e.g. {ex}); "
                          "calibrating on training data would make the probabilities overconfident")
 

@@ -11,6 +11,9 @@ import argparse
 import importlib
 import logging
 import sys
+import traceback
+
+from .errors import UserInputError
 
 # (module, register function); order is the order in --help.
 SUBCOMMAND_MODULES = [
@@ -18,6 +21,7 @@ SUBCOMMAND_MODULES = [
     "a4d_edge.commands.model",
     "a4d_edge.commands.bundle",
     "a4d_edge.commands.train",
+    "a4d_edge.commands.pretrain",
     "a4d_edge.commands.calibrate",
     "a4d_edge.commands.evaluate",
     "a4d_edge.commands.demo",
@@ -25,6 +29,7 @@ SUBCOMMAND_MODULES = [
     "a4d_edge.export.cli",
     "a4d_edge.world.cli",
     "a4d_edge.runtime.cli",
+    "a4d_edge.commands.label",
 ]
 
 
@@ -61,17 +66,34 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging(args.verbose)
+    log = logging.getLogger("a4d_edge")
     try:
         rc = args.func(args)
     except KeyboardInterrupt:
-        logging.getLogger("a4d_edge").warning("interrupted")
+        log.warning("interrupted")
         return 130
-    except (ValueError, FileNotFoundError, PermissionError) as e:
-        # User errors: a clear message, no traceback.
-        logging.getLogger("a4d_edge").debug("error", exc_info=True)
-        print(f"a4d-edge: error: {e}", file=sys.stderr)
+    except USER_ERRORS as e:
+        # The user's input was wrong: one clear line, no traceback (it is under -v).
+        log.debug("user error", exc_info=True)
+        print(f"a4d-edge: error: {_one_line(e)}", file=sys.stderr)
         return 2
+    except Exception as e:  # noqa: BLE001 - the last line of defence: a bug, said to be one
+        if args.verbose:
+            traceback.print_exc(file=sys.stderr)
+        print(f"a4d-edge: internal error (a bug, please report it): {type(e).__name__}: {_one_line(e)}"
+              + ("" if args.verbose else " [run with -v for the traceback]"), file=sys.stderr)
+        return 1
     return int(rc or 0)
+
+
+# Errors that mean "your input was wrong". OSErrors about paths the user named count too;
+# anything else escaping a command is a bug in a4d-edge.
+USER_ERRORS = (UserInputError, FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError,
+               PermissionError)
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split()) or type(e).__name__
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ import sys
 import types
 import typing
 from pathlib import Path
+from .errors import ConfigError
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -32,13 +33,13 @@ def apply_override(data: dict, assignment: str) -> None:
     key, sep, value = assignment.partition("=")
     key = key.strip()
     if not sep or not key:
-        raise ValueError(f"--set expects key=value, got {assignment!r}")
+        raise ConfigError(f"--set expects key=value, got {assignment!r}")
     parts = key.split(".")
     node = data
     for p in parts[:-1]:
         node = node.setdefault(p, {})
         if not isinstance(node, dict):
-            raise ValueError(f"--set {key}: {p} is not a table")
+            raise ConfigError(f"--set {key}: {p} is not a table")
     node[parts[-1]] = parse_value(value.strip())
 
 
@@ -59,32 +60,32 @@ def coerce(tp, value, where: str):
         return coerce(inner[0], value, where)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
-            raise ValueError(f"{where}: expected a table, got {value!r}")
+            raise ConfigError(f"{where}: expected a table, got {value!r}")
         return from_dict(tp, value, where)
     if origin in (list, tuple):
         if not isinstance(value, list):
-            raise ValueError(f"{where}: expected a list, got {value!r}")
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
         items = [coerce(args[0] if args else typing.Any, v, f"{where}[{i}]") for i, v in enumerate(value)]
         return items if origin is list else tuple(items)
     if origin is dict:
         if not isinstance(value, dict):
-            raise ValueError(f"{where}: expected a table, got {value!r}")
+            raise ConfigError(f"{where}: expected a table, got {value!r}")
         return {str(k): coerce(args[1], v, f"{where}.{k}") for k, v in value.items()}
     if tp is bool:
         if not isinstance(value, bool):
-            raise ValueError(f"{where}: expected true/false, got {value!r}")
+            raise ConfigError(f"{where}: expected true/false, got {value!r}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{where}: expected an integer, got {value!r}")
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{where}: expected a number, got {value!r}")
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
-            raise ValueError(f"{where}: expected a string, got {value!r}")
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
         return value
     return value
 
@@ -92,17 +93,17 @@ def coerce(tp, value, where: str):
 def from_dict(cls, data: dict, where: str = ""):
     """Build dataclass ``cls`` from ``data``, refusing unknown keys by name."""
     if not isinstance(data, dict):
-        raise ValueError(f"{where or 'config'}: expected a table, got {type(data).__name__}")
+        raise ConfigError(f"{where or 'config'}: expected a table, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - names
     if unknown:
-        raise ValueError(f"{where or 'config'}: unknown keys {sorted(unknown)} (known: {sorted(names)})")
+        raise ConfigError(f"{where or 'config'}: unknown keys {sorted(unknown)} (known: {sorted(names)})")
     kwargs = {k: coerce(hints[k], v, f"{where}.{k}" if where else k) for k, v in data.items()}
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as e:
-        raise ValueError(f"{where or 'config'}: {e}") from None
+        raise ConfigError(f"{where or 'config'}: {e}") from None
 
 
 def read_toml(path: str | Path) -> dict:
@@ -112,7 +113,7 @@ def read_toml(path: str | Path) -> dict:
     try:
         return tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{path}: {e}") from None
+        raise ConfigError(f"{path}: {e}") from None
 
 
 def load_config(cls, path: str | Path | None = None, overrides=None):

@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Iterable
 
+from .errors import UserInputError
 from .fsutil import atomic_write_text
 from .vocabulary import check_name
 
@@ -33,7 +34,7 @@ LABELS_FILE = "labels.jsonl"
 META_FILE = "dataset.json"
 
 
-class DatasetError(ValueError):
+class DatasetError(UserInputError):
     """A dataset file is malformed; the message names the file, the line and the field."""
 
 

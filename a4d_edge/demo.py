@@ -24,6 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from . import contract
 from . import bundle as B
 from .keys import SigningKey, TrustedKeys
 from .preprocess import decode_image
@@ -137,7 +138,6 @@ def run_demo(opts: DemoOptions) -> dict:
         procs.append(subprocess.Popen(
             [sys.executable, "-m", "a4d_edge.runtime", "run", "-c", str(_runtime_config(tmp, opts, cam_port, rt_port))],
             stdout=runtime_log, stderr=subprocess.STDOUT, env=env, cwd=tmp))
-        base = f"a4d/{opts.robot}"
 
         def on_image(sample):
             att = sample.attachment
@@ -158,9 +158,9 @@ def run_demo(opts: DemoOptions) -> dict:
             with lock:
                 acks.append(json.loads(sample.payload.to_bytes()))
 
-        subs = [session.declare_subscriber(f"{base}/camera/{opts.camera}/image", on_image),
-                session.declare_subscriber(f"{base}/affordance/{opts.camera}", on_affordance),
-                session.declare_subscriber(f"{base}/runtime/ack", on_ack)]
+        subs = [session.declare_subscriber(contract.image_key(opts.robot, opts.camera), on_image),
+                session.declare_subscriber(contract.affordance_key(opts.robot, opts.camera), on_affordance),
+                session.declare_subscriber(contract.ack_key(opts.robot), on_ack)]
         print(f"a4d-edge demo: world camera (tcp/127.0.0.1:{cam_port}) → runtime (tcp/127.0.0.1:{rt_port}), "
               f"{opts.duration:.0f} s "
               "(synthetic pybullet scenes; the default model was trained on the same synthetic world)")
@@ -196,7 +196,7 @@ def run_demo(opts: DemoOptions) -> dict:
             if opts.swap and not swapped and time.monotonic() - t_start > opts.duration / 2:
                 swapped = True
                 update = _bundle_update(opts.model_dir)
-                session.put("a4d/discovery/demo/bundle/base", update.pack())
+                session.put(contract.bundle_key("demo", "base"), update.pack())
                 print(f"-- pushed signed bundle v{update.version} (demo key) to the runtime --", flush=True)
             with lock:
                 for a in acks:
@@ -204,7 +204,7 @@ def run_demo(opts: DemoOptions) -> dict:
                           f"v{a.get('version')} ({a.get('reason') or 'ok'}) --", flush=True)
                 acks.clear()
         status = None
-        for reply in session.get(f"{base}/runtime/status", timeout=3.0):
+        for reply in session.get(contract.status_key(opts.robot), timeout=3.0):
             if reply.ok is not None:
                 status = json.loads(reply.ok.payload.to_bytes())
         del subs

@@ -17,6 +17,7 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from .fsutil import atomic_write_bytes, atomic_write_text
+from .errors import UserInputError
 
 
 def key_id(public: Ed25519PublicKey) -> str:
@@ -32,12 +33,12 @@ def public_line(public: Ed25519PublicKey, comment: str = "") -> str:
 def parse_public_line(line: str, where: str = "public key") -> Ed25519PublicKey:
     parts = line.split()
     if len(parts) < 2 or parts[0] != "ed25519":
-        raise ValueError(f"{where}: expected 'ed25519 <hex> [comment]'")
+        raise UserInputError(f"{where}: expected 'ed25519 <hex> [comment]'")
     try:
         raw = bytes.fromhex(parts[1])
         return Ed25519PublicKey.from_public_bytes(raw)
     except ValueError:
-        raise ValueError(f"{where}: not a 32-byte hex Ed25519 public key") from None
+        raise UserInputError(f"{where}: not a 32-byte hex Ed25519 public key") from None
 
 
 @dataclass(frozen=True)
@@ -81,9 +82,9 @@ class SigningKey:
         try:
             key = serialization.load_pem_private_key(path.read_bytes(), password=None)
         except ValueError:
-            raise ValueError(f"{path}: not a PEM private key") from None
+            raise UserInputError(f"{path}: not a PEM private key") from None
         if not isinstance(key, Ed25519PrivateKey):
-            raise ValueError(f"{path}: not an Ed25519 private key")
+            raise UserInputError(f"{path}: not an Ed25519 private key")
         return cls(key)
 
 

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import contract
+
 F32 = np.float32
 
 
@@ -110,10 +112,7 @@ def uncertain(prob: np.ndarray, tau: float) -> np.ndarray:
     return (prob > t) & (prob < F32(1.0) - t)
 
 
-def check_tau(tau: float) -> float:
-    if not (isinstance(tau, (int, float, np.floating)) and 0.0 < float(tau) < 0.5):
-        raise ValueError(f"tau must lie in (0, 0.5), got {tau!r}")
-    return float(tau)
+check_tau = contract.check_tau  # one definition of the τ range, shared with the wire schema
 
 
 @dataclass(frozen=True)

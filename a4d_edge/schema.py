@@ -1,10 +1,10 @@
-"""Message schemas of the wire protocol (DESIGN §6) and a small validator.
+"""Message schemas of the wire protocol (docs/design.md §6) and a small validator.
 
 The runtime validates every message it publishes with these, the tests check what they
 receive with the same code, and the discovery peer reads uncertain crops and acks with
 it: one definition of each message. The base install has no ``jsonschema``, so this is
 a deliberately tiny subset of the idea: nested specs built from :class:`Obj`,
-:class:`Arr`, :class:`Num`, :class:`Int`, :class:`Str`, :class:`Bool`, :class:`Any` and
+:class:`Arr`, :class:`Num`, :class:`Int`, :class:`Str`, :class:`Bool`, :class:`Anything`, :class:`Tau` and
 :class:`OneOf`, plus cross-field checks (every per-affordance list has one entry per
 name) in plain Python. :func:`validate` raises :class:`SchemaError` naming the path of
 the first problem, e.g. ``crops[2].prob[0]: expected a number in [0, 1]``.
@@ -15,18 +15,25 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-AFFORDANCE = "a4d.affordance/v1"
-UNCERTAIN = "a4d.uncertain/v1"
-ACK = "a4d.ack/v1"
-STATUS = "a4d.status/v1"
-IMAGE_META = "a4d.image_meta/v1"  # the JSON attachment of a camera frame (input)
-ROIS = "a4d.rois/v1"  # what a detector publishes (input)
+from .errors import UserInputError
+
+from . import contract
+
+AFFORDANCE = contract.SCHEMA_AFFORDANCE
+UNCERTAIN = contract.SCHEMA_UNCERTAIN
+ACK = contract.SCHEMA_ACK
+STATUS = contract.SCHEMA_STATUS
+IMAGE_META = contract.SCHEMA_IMAGE_META  # the JSON attachment of a camera frame (input)
+ROIS = contract.SCHEMA_ROIS  # what a detector publishes (input)
+RESOLUTION = contract.SCHEMA_RESOLUTION
+DISCOVERY_REQUEST = contract.SCHEMA_DISCOVERY_REQUEST
+PEER_STATUS = contract.SCHEMA_PEER_STATUS
 
 RAW_ENCODINGS = ("rgb8", "bgr8")
 IMAGE_ENCODINGS = ("jpeg", "png", *RAW_ENCODINGS)
 
 
-class SchemaError(ValueError):
+class SchemaError(UserInputError):
     """A message does not match its schema; ``path`` says where."""
 
     def __init__(self, path: str, problem: str):
@@ -43,9 +50,22 @@ class Spec:
 
 
 @dataclass
-class Any(Spec):
+class Anything(Spec):
     def check(self, v, path):
         pass
+
+
+@dataclass
+class Tau(Spec):
+    """τ in the open interval of :func:`a4d_edge.contract.check_tau`."""
+
+    def check(self, v, path):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise SchemaError(path, f"expected a number, got {v!r}")
+        try:
+            contract.check_tau(v)
+        except ValueError as e:
+            raise SchemaError(path, str(e)) from None
 
 
 @dataclass
@@ -153,6 +173,24 @@ class Obj(Spec):
                 raise SchemaError(path, f"unexpected keys {sorted(unknown)}")
 
 
+@dataclass
+class Map(Spec):
+    """An object whose keys are data (e.g. file names), each value checked by ``values``."""
+
+    keys: Str
+    values: Spec
+    max_items: int = 1 << 16
+
+    def check(self, v, path):
+        if not isinstance(v, dict):
+            raise SchemaError(path, f"expected an object, got {type(v).__name__}")
+        if len(v) > self.max_items:
+            raise SchemaError(path, f"{len(v)} entries is over the limit of {self.max_items}")
+        for k, x in v.items():
+            self.keys.check(k, _join(path, str(k)))
+            self.values.check(x, _join(path, str(k)))
+
+
 def _join(path: str, key: str) -> str:
     return f"{path}.{key}" if path else key
 
@@ -192,7 +230,7 @@ AFFORDANCE_SPEC = Obj(
         "bundle": BUNDLE_REF,
         "encoder": Str(max_len=128),
         "names": Arr(NAME, min_items=1, max_items=4096),
-        "tau": Num(0.0, 0.5),
+        "tau": Tau(),
         "task": nullable(Str(max_len=4096)),
         "rois": Str(enum=("detector", "crop", "frame")),
         "image_size": Arr(Int(lo=1), min_items=2, max_items=2),
@@ -245,7 +283,7 @@ STATUS_SPEC = Obj(
         "robot": NAME,
         "uptime_s": Num(0.0),
         "active": Obj({"id": Str(max_len=128), "version": Int(lo=0), "kind": Str(), "names": Arr(NAME),
-                       "encoder": Str(max_len=128), "tau": Num(0.0, 0.5)}),
+                       "encoder": Str(max_len=128), "tau": Tau()}),
         "cameras": Obj({}, extra=True),
         "errors": Obj({}, extra=True),
         "latency_ms": Obj({"p50": nullable(Num(0.0)), "p99": nullable(Num(0.0)), "n": Int(lo=0)}),
@@ -268,7 +306,33 @@ ROIS_SPEC = Obj(
     extra=True,
 )
 
+# Bundle manifests (docs/design.md §5); the file names allowed are the bundle module's business.
+BUNDLE_FILE_NAMES = (*contract.BUNDLE_ARRAYS, contract.BUNDLE_MODEL)
+MANIFEST_SPEC = Obj(
+    required={
+        "format": Str(enum=(contract.BUNDLE_FORMAT,)),
+        "kind": Str(enum=("axis", "model")),
+        "bundle_id": Str(min_len=1, max_len=128),
+        "lineage": Str(min_len=1, max_len=64),
+        "version": Int(lo=1),
+        "rollback": Bool(),
+        "encoder_fingerprint": Str(min_len=1, max_len=128),
+        "embedding_dim": Int(lo=1, hi=1 << 16),
+        "affordances": Arr(Obj({"name": NAME, "positive": Str(min_len=1), "negative": Str(min_len=1)}),
+                           min_items=1, max_items=4096),
+        "tau_default": Tau(),
+        "calibration": Obj({}, extra=True),
+        "created_at": Str(max_len=64),
+        "key_id": Str(min_len=1, max_len=128),
+        "files": Map(Str(enum=BUNDLE_FILE_NAMES), Obj({"sha256": Str(min_len=64, max_len=64), "size": Int(lo=0)})),
+    },
+    optional={"parent_version": nullable(Int(lo=0))},
+    extra=True,  # build(extra=...) may add provenance fields; the signature covers them all
+)
+MANIFEST = "a4d.bundle_manifest/v1"
+
 SPECS: dict[str, Spec] = {
+    MANIFEST: MANIFEST_SPEC,
     AFFORDANCE: AFFORDANCE_SPEC, UNCERTAIN: UNCERTAIN_SPEC, ACK: ACK_SPEC, STATUS: STATUS_SPEC,
     IMAGE_META: IMAGE_META_SPEC, ROIS: ROIS_SPEC,
 }

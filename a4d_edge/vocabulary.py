@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
+from .errors import UserInputError
 
 # Base vocabulary with the antonyms of the public A4D code.
 BASE_ANTONYMS: dict[str, str] = {
@@ -31,7 +32,7 @@ _NAME_RE = re.compile(r"^[a-z][a-z0-9_]{1,40}$")
 def check_name(name: str) -> str:
     """Affordance keys are snake_case words; refuse anything else early."""
     if not isinstance(name, str) or not _NAME_RE.match(name):
-        raise ValueError(f"affordance name {name!r} is not a snake_case word (a-z, 0-9, _)")
+        raise UserInputError(f"affordance name {name!r} is not a snake_case word (a-z, 0-9, _)")
     return name
 
 
@@ -76,7 +77,7 @@ class Vocabulary:
     def from_names(cls, names, template: str = PROMPT_TEMPLATE) -> "Vocabulary":
         names = list(names)
         if len(set(names)) != len(names):
-            raise ValueError(f"duplicate affordance names in {names}")
+            raise UserInputError(f"duplicate affordance names in {names}")
         return cls([AffordancePrompt.default(n, template) for n in names])
 
     @property

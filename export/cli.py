@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from a4d_edge.commands.common import add_model_args
+from a4d_edge.errors import UserInputError
 
 log = logging.getLogger(__name__)
 
@@ -61,11 +62,11 @@ def _backbone_and_head(args):
 
     if args.bundle:
         if not args.trusted:
-            raise ValueError("--bundle needs --trusted keys to verify it against")
+            raise UserInputError("--bundle needs --trusted keys to verify it against")
         head = B.verify(B.read(args.bundle), TrustedKeys.load(args.trusted))
         bb, _ = backbone_and_prompts(args, head.names)
         if head.fingerprint != bb.encoder_fingerprint():
-            raise ValueError(f"{args.bundle} was made for encoder {head.fingerprint[:12]}, this model is "
+            raise UserInputError(f"{args.bundle} was made for encoder {head.fingerprint[:12]}, this model is "
                              f"{bb.encoder_fingerprint()[:12]}")
         return bb, head.axes, head.tables, head.prompts, head
     names = args.affordances or list(BASE_AFFORDANCES)

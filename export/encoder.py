@@ -28,7 +28,7 @@ def export_encoder(model, image_size: int, opset: int = 17) -> onnx.ModelProto:
     wrapper = Visual(model).eval()
     dummy = torch.zeros(1, 3, image_size, image_size)
     # The fused MHA fast path exports as aten::_native_multi_head_attention, which the
-    # TorchScript exporter does not know (DESIGN §8).
+    # TorchScript exporter does not know (docs/design.md §8).
     fast = torch.backends.mha.get_fastpath_enabled()
     torch.backends.mha.set_fastpath_enabled(False)
     buf = io.BytesIO()

@@ -1,4 +1,4 @@
-"""The fused graph: uint8 image in, affordances out (DESIGN §4).
+"""The fused graph: uint8 image in, affordances out (docs/design.md §4).
 
 The encoder comes from torch as an ONNX graph with a float NCHW input and an [N, D]
 feature output; this module wraps it with preprocessing in front and the A4D head
@@ -19,22 +19,13 @@ from onnx import TensorProto, helper, numpy_helper
 
 from a4d_edge.method import AxisSet, CalibrationTables
 from a4d_edge.preprocess import PreprocessCfg
-from a4d_edge.runtime.engine import CONTRACT, HEAD_INPUTS, OUTPUTS  # noqa: F401 (re-exported: one definition)
+from a4d_edge import contract as C
+from a4d_edge.contract import HEAD_INPUTS, OUTPUTS
 
-IMAGE, TAU = "image", "tau"
+__all__ = ["HEAD_INPUTS", "OUTPUTS", "IMAGE", "TAU", "OPSET", "build_fused", "metadata", "onnx_fingerprint"]
+
+IMAGE, TAU = C.INPUT_IMAGE, C.INPUT_TAU
 OPSET = 17
-
-META_KEYS = {
-    "contract": "a4d.contract",
-    "fingerprint": "a4d.encoder_fingerprint",
-    "preprocess": "a4d.preprocess",
-    "affordances": "a4d.affordances",
-    "bundle_version": "a4d.bundle_version",
-    "bundle_id": "a4d.bundle_id",
-    "embedding_dim": "a4d.embedding_dim",
-    "tau_default": "a4d.tau_default",
-    "precision": "a4d.precision",
-}
 
 
 def onnx_fingerprint(model: onnx.ModelProto) -> str:
@@ -212,15 +203,15 @@ def build_fused(
     g.value_info.extend(keep_vi)
     g.name = "a4d_fused"
     meta = {
-        META_KEYS["contract"]: CONTRACT,
-        META_KEYS["fingerprint"]: fingerprint,
-        META_KEYS["preprocess"]: json.dumps(preprocess.to_dict(), sort_keys=True),
-        META_KEYS["affordances"]: json.dumps(list(axes.names)),
-        META_KEYS["bundle_version"]: str(int(bundle_version)),
-        META_KEYS["bundle_id"]: bundle_id,
-        META_KEYS["embedding_dim"]: str(d),
-        META_KEYS["tau_default"]: repr(float(tau_default)),
-        META_KEYS["precision"]: precision,
+        C.META_CONTRACT: C.GRAPH_CONTRACT,
+        C.META_FINGERPRINT: fingerprint,
+        C.META_PREPROCESS: json.dumps(preprocess.to_dict(), sort_keys=True),
+        C.META_AFFORDANCES: json.dumps(list(axes.names)),
+        C.META_BUNDLE_VERSION: str(int(bundle_version)),
+        C.META_BUNDLE_ID: bundle_id,
+        C.META_EMBEDDING_DIM: str(d),
+        C.META_TAU_DEFAULT: repr(float(tau_default)),
+        C.META_PRECISION: precision,
     }
     set_metadata(enc, meta)
     opset = max([o.version for o in enc.opset_import if o.domain in ("", "ai.onnx")] + [OPSET])

@@ -23,6 +23,7 @@ from .encoder import export_encoder
 from .graph import build_fused
 from .timing import interleaved
 from .verify import ParityReport, verify_graph
+from a4d_edge.errors import UserInputError
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +43,7 @@ class ExportOptions:
 
     def __post_init__(self):
         if self.int8 not in ("auto", "off", "force"):
-            raise ValueError(f"int8 must be auto, off or force, got {self.int8!r}")
+            raise UserInputError(f"int8 must be auto, off or force, got {self.int8!r}")
 
 
 def export_fused(bb, axes: AxisSet, tables: CalibrationTables, opts: ExportOptions, images: np.ndarray,

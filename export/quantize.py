@@ -23,7 +23,7 @@ def quantize_encoder_dynamic(encoder: onnx.ModelProto) -> onnx.ModelProto:
         src, pre, dst = Path(tmp, "enc.onnx"), Path(tmp, "enc.pre.onnx"), Path(tmp, "enc.int8.onnx")
         onnx.save(encoder, src)
         try:
-            # symbolic shape inference fails on the TorchScript ViT graph (DESIGN §8)
+            # symbolic shape inference fails on the TorchScript ViT graph (docs/design.md §8)
             quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
         except Exception as e:  # pre-processing is an optimisation, not a requirement
             log.warning("quantisation pre-processing failed (%s); quantising the raw graph", e)

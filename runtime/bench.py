@@ -25,6 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from a4d_edge import contract
 from a4d_edge.zenoh_config import free_loopback_port
 
 # Relative to where the command runs (a checkout), not to the installed package.
@@ -106,9 +107,9 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
             cond.notify_all()
 
     try:
-        sub = session.declare_subscriber("a4d/bench/affordance/cam0", on_msg)
+        sub = session.declare_subscriber(contract.affordance_key("bench", "cam0"), on_msg)
         deadline = time.monotonic() + 60
-        while not list(session.liveliness().get("a4d/bench/runtime/alive", timeout=0.5)):
+        while not list(session.liveliness().get(contract.alive_key("bench"), timeout=0.5)):
             if proc.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"runtime did not start:\n{(tmp / 'runtime.log').read_text()}")
             time.sleep(0.05)
@@ -117,7 +118,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
         ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
         jpeg = buf.tobytes()
         boxes = _boxes(width, height, crops) if crops > 0 else None
-        img_key, roi_key = "a4d/bench/camera/cam0/image", "a4d/bench/camera/cam0/rois"
+        img_key, roi_key = contract.image_key("bench", "cam0"), contract.rois_key("bench", "cam0")
         img_pub = session.declare_publisher(img_key)
         roi_pub = session.declare_publisher(roi_key)
         sent: dict[int, float] = {}

@@ -11,8 +11,11 @@ import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from a4d_edge.contract import check_tau
 from a4d_edge.config import apply_override, apply_overrides, from_dict, parse_value, read_toml
 from a4d_edge.zenoh_config import TlsSettings, ZenohSettings
+from a4d_edge.zenoh_config import resolve_paths as resolve_zenoh_paths
+from a4d_edge.errors import ConfigError
 
 
 
@@ -24,10 +27,10 @@ class CameraCfg:
 
     def __post_init__(self):
         if not self.name or "/" in self.name or "*" in self.name:
-            raise ValueError(f"camera name {self.name!r} must be a non-empty key segment")
+            raise ConfigError(f"camera name {self.name!r} must be a non-empty key segment")
         if self.crop is not None and (len(self.crop) != 4 or not (self.crop[2] > self.crop[0]
                                                                     and self.crop[3] > self.crop[1])):
-            raise ValueError(f"camera {self.name}: crop must be [x0, y0, x1, y1] with x1 > x0, y1 > y0")
+            raise ConfigError(f"camera {self.name}: crop must be [x0, y0, x1, y1] with x1 > x0, y1 > y0")
 
 
 @dataclass
@@ -84,12 +87,12 @@ class RuntimeConfig:
 
     def __post_init__(self):
         if not self.robot or "/" in self.robot or "*" in self.robot:
-            raise ValueError(f"robot {self.robot!r} must be a non-empty key segment")
+            raise ConfigError(f"robot {self.robot!r} must be a non-empty key segment")
         names = [c.name for c in self.cameras]
         if len(set(names)) != len(names):
-            raise ValueError(f"duplicate camera names {names}")
-        if self.tau is not None and not (0.0 < self.tau < 0.5):
-            raise ValueError(f"tau must lie in (0, 0.5), got {self.tau}")
+            raise ConfigError(f"duplicate camera names {names}")
+        if self.tau is not None:
+            check_tau(self.tau)
 
     def camera(self, name: str) -> CameraCfg | None:
         return next((c for c in self.cameras if c.name == name), None)
@@ -124,12 +127,8 @@ def _resolve_paths(data: dict, base: Path) -> dict:
             data[key] = fix(data[key])
     if isinstance(data.get("trusted_keys"), list):
         data["trusted_keys"] = [fix(p) if isinstance(p, str) else p for p in data["trusted_keys"]]
-    z = data.get("zenoh")
-    if isinstance(z, dict) and isinstance(z.get("tls"), dict):
-        z = dict(z)
-        z["tls"] = {k: (fix(v) if isinstance(v, str) and k.endswith(("certificate", "key")) else v)
-                    for k, v in z["tls"].items()}
-        data["zenoh"] = z
+    if isinstance(data.get("zenoh"), dict):  # zenoh.config_file and zenoh.tls.* paths
+        data["zenoh"] = resolve_zenoh_paths(data["zenoh"], base)
     return data
 
 

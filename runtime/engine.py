@@ -15,14 +15,15 @@ from dataclasses import dataclass
 import numpy as np
 import onnxruntime as ort
 
+from a4d_edge import contract as C
+from a4d_edge.errors import UserInputError
+from a4d_edge.contract import HEAD_INPUTS, OUTPUTS
 from a4d_edge.method import AxisSet, CalibrationTables, check_tau
 from a4d_edge.preprocess import PreprocessCfg
 
 log = logging.getLogger(__name__)
 
-CONTRACT = "a4d.fused/v1"
-HEAD_INPUTS = ("axis_pos", "axis_neg", "calib_x", "calib_y")
-OUTPUTS = ("embedding", "sim_pos", "sim_neg", "lambda", "prob", "label", "uncertain")
+CONTRACT = C.GRAPH_CONTRACT
 
 
 @dataclass(frozen=True)
@@ -36,7 +37,7 @@ class Head:
 
     def __post_init__(self):
         if self.tables.k != self.axes.k:
-            raise ValueError(f"{self.tables.k} calibration tables for {self.axes.k} axes")
+            raise UserInputError(f"{self.tables.k} calibration tables for {self.axes.k} axes")
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -49,7 +50,7 @@ class Head:
 
 @dataclass(frozen=True)
 class GraphInfo:
-    """What the graph's metadata says about itself (DESIGN §4)."""
+    """What the graph's metadata says about itself (docs/design.md §4)."""
 
     fingerprint: str
     preprocess: PreprocessCfg
@@ -62,22 +63,22 @@ class GraphInfo:
 
     @classmethod
     def from_metadata(cls, meta: dict[str, str], where: str) -> "GraphInfo":
-        if meta.get("a4d.contract") != CONTRACT:
-            raise ValueError(f"{where}: not an a4d fused graph (contract {meta.get('a4d.contract')!r}, "
+        if meta.get(C.META_CONTRACT) != CONTRACT:
+            raise UserInputError(f"{where}: not an a4d fused graph (contract {meta.get(C.META_CONTRACT)!r}, "
                              f"expected {CONTRACT!r})")
         try:
             return cls(
-                fingerprint=meta["a4d.encoder_fingerprint"],
-                preprocess=PreprocessCfg.from_dict(json.loads(meta["a4d.preprocess"])),
-                affordances=tuple(json.loads(meta["a4d.affordances"])),
-                bundle_version=int(meta["a4d.bundle_version"]),
-                bundle_id=meta.get("a4d.bundle_id", ""),
-                embedding_dim=int(meta["a4d.embedding_dim"]),
-                tau_default=float(meta["a4d.tau_default"]),
-                precision=meta.get("a4d.precision", "fp32"),
+                fingerprint=meta[C.META_FINGERPRINT],
+                preprocess=PreprocessCfg.from_dict(json.loads(meta[C.META_PREPROCESS])),
+                affordances=tuple(json.loads(meta[C.META_AFFORDANCES])),
+                bundle_version=int(meta[C.META_BUNDLE_VERSION]),
+                bundle_id=meta.get(C.META_BUNDLE_ID, ""),
+                embedding_dim=int(meta[C.META_EMBEDDING_DIM]),
+                tau_default=float(meta[C.META_TAU_DEFAULT]),
+                precision=meta.get(C.META_PRECISION, "fp32"),
             )
         except (KeyError, ValueError) as e:
-            raise ValueError(f"{where}: graph metadata is incomplete or malformed ({e})") from None
+            raise UserInputError(f"{where}: graph metadata is incomplete or malformed ({e})") from None
 
 
 def session_options(threads: int = 0) -> ort.SessionOptions:
@@ -102,9 +103,9 @@ class InferenceEngine:
         # ORT lists initializers that are also inputs apart from the plain inputs
         names = {i.name for i in self.session.get_inputs()}
         names |= {i.name for i in self.session.get_overridable_initializers()}
-        missing = {"image", "tau", *HEAD_INPUTS} - names
+        missing = {C.INPUT_IMAGE, C.INPUT_TAU, *HEAD_INPUTS} - names
         if missing:
-            raise ValueError(f"{where}: graph lacks inputs {sorted(missing)}")
+            raise UserInputError(f"{where}: graph lacks inputs {sorted(missing)}")
         self.threads = threads
         self._lock = threading.Lock()
 
@@ -114,13 +115,13 @@ class InferenceEngine:
 
     def check_head(self, head: Head) -> None:
         if head.axes.dim != self.info.embedding_dim:
-            raise ValueError(f"head axes are {head.axes.dim}-D, the graph's encoder gives {self.info.embedding_dim}-D")
+            raise UserInputError(f"head axes are {head.axes.dim}-D, the graph's encoder gives {self.info.embedding_dim}-D")
 
     def run(self, images: np.ndarray, head: Head | None = None, tau: float | None = None) -> dict[str, np.ndarray]:
         """``images`` uint8 [N, S, S, 3] → every graph output, [N, ...]."""
         s = self.size
         if images.dtype != np.uint8 or images.ndim != 4 or images.shape[1:] != (s, s, 3):
-            raise ValueError(f"images must be uint8 [N, {s}, {s}, 3], got {images.dtype} {images.shape}")
+            raise UserInputError(f"images must be uint8 [N, {s}, {s}, 3], got {images.dtype} {images.shape}")
         feeds: dict[str, np.ndarray] = {"image": np.ascontiguousarray(images)}
         if tau is not None:
             feeds["tau"] = np.asarray(check_tau(tau), np.float32)

@@ -15,16 +15,8 @@ import cv2
 import numpy as np
 
 from a4d_edge import schema
+from a4d_edge.errors import InputRejected
 from a4d_edge.preprocess import decode_image
-
-
-class InputError(ValueError):
-    """A frame or ROI message we skip; ``kind`` is the status counter it goes to."""
-
-    def __init__(self, kind: str, detail: str):
-        super().__init__(f"{kind}: {detail}")
-        self.kind = kind
-        self.detail = detail
 
 
 @dataclass
@@ -56,11 +48,11 @@ def parse_attachment(raw: bytes | None) -> dict:
     try:
         meta = json.loads(raw)
     except (ValueError, UnicodeDecodeError):
-        raise InputError("bad_attachment", f"attachment of {len(raw)} bytes is not JSON") from None
+        raise InputRejected("bad_attachment", f"attachment of {len(raw)} bytes is not JSON") from None
     try:
         return schema.validate(schema.IMAGE_META, meta)
     except schema.SchemaError as e:
-        raise InputError("bad_attachment", str(e)) from None
+        raise InputRejected("bad_attachment", str(e)) from None
 
 
 def detect_encoding(zenoh_encoding: str, meta: dict, data: bytes) -> str:
@@ -76,7 +68,7 @@ def detect_encoding(zenoh_encoding: str, meta: dict, data: bytes) -> str:
         return "jpeg"
     if data[:8] == b"\x89PNG\r\n\x1a\n":
         return "png"
-    raise InputError("unknown_encoding", f"encoding {zenoh_encoding!r} and no known magic bytes")
+    raise InputRejected("unknown_encoding", f"encoding {zenoh_encoding!r} and no known magic bytes")
 
 
 def decode_payload(data: bytes, encoding: str, meta: dict) -> np.ndarray:
@@ -84,23 +76,20 @@ def decode_payload(data: bytes, encoding: str, meta: dict) -> np.ndarray:
     if encoding in schema.RAW_ENCODINGS:
         w, h = meta.get("width"), meta.get("height")
         if not w or not h:
-            raise InputError("bad_raw_size", f"raw {encoding} frame without width/height in its attachment")
+            raise InputRejected("bad_raw_size", f"raw {encoding} frame without width/height in its attachment")
         if len(data) != w * h * 3:
-            raise InputError("bad_raw_size", f"raw {encoding} {w}x{h} needs {w * h * 3} bytes, got {len(data)}")
+            raise InputRejected("bad_raw_size", f"raw {encoding} {w}x{h} needs {w * h * 3} bytes, got {len(data)}")
         img = np.frombuffer(data, np.uint8).reshape(h, w, 3)
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if encoding == "bgr8" else img.copy()
     if encoding == "jpeg" and b"\xff\xd9" not in data[-64:]:
         # libjpeg "decodes" a truncated file, filling the rest with grey: refuse it.
-        raise InputError("bad_image", f"truncated JPEG ({len(data)} bytes, no end-of-image marker)")
+        raise InputRejected("bad_image", f"truncated JPEG ({len(data)} bytes, no end-of-image marker)")
     if encoding == "png" and b"IEND" not in data[-16:]:
-        raise InputError("bad_image", f"truncated PNG ({len(data)} bytes, no IEND chunk)")
+        raise InputRejected("bad_image", f"truncated PNG ({len(data)} bytes, no IEND chunk)")
     try:
-        return decode_image(data)
-    except ValueError as e:
-        kind = "bad_depth" if "8-bit" in str(e) else "bad_image"
-        raise InputError(kind, str(e)) from None
+        return decode_image(data)  # raises InputRejected with its own kind (bad_image, bad_depth)
     except cv2.error as e:  # pragma: no cover - OpenCV raising instead of returning None
-        raise InputError("bad_image", f"OpenCV: {e}") from None
+        raise InputRejected("bad_image", f"OpenCV: {e}") from None
 
 
 def frame_from_sample(camera: str, payload: bytes, zenoh_encoding: str, attachment: bytes | None,
@@ -108,7 +97,7 @@ def frame_from_sample(camera: str, payload: bytes, zenoh_encoding: str, attachme
     received_ns = time.time_ns() if received_ns is None else received_ns
     t0 = time.perf_counter()
     if len(payload) > max_payload:
-        raise InputError("payload_too_large", f"{len(payload)} bytes is over the {max_payload}-byte limit")
+        raise InputRejected("payload_too_large", f"{len(payload)} bytes is over the {max_payload}-byte limit")
     meta = parse_attachment(attachment)
     encoding = detect_encoding(zenoh_encoding, meta, payload)
     image = decode_payload(payload, encoding, meta)

@@ -1,4 +1,4 @@
-"""The runtime process: Zenoh in, onnxruntime, Zenoh out (DESIGN §1, §6).
+"""The runtime process: Zenoh in, onnxruntime, Zenoh out (docs/design.md §1, §6).
 
 One worker thread per camera takes the newest frame, waits briefly for its ROIs, runs
 every crop of the frame in one batched engine call and publishes one affordance
@@ -27,7 +27,9 @@ from . import publish as P
 from .config import CameraCfg, RuntimeConfig
 from .engine import InferenceEngine
 from .forward import UncertainForwarder
-from .intake import Frame, InputError, frame_from_sample
+from a4d_edge.errors import InputRejected
+
+from .intake import Frame, frame_from_sample
 from .rois import RoiBoard, crop_boxes, parse_rois
 from .status import Stats
 from .swap import ActiveSlot, BundleManager, builtin_active
@@ -163,7 +165,7 @@ class RuntimeNode:
             board.heard()
             try:
                 board.put(parse_rois(sample.payload.to_bytes(), lim.max_payload_bytes, lim.max_rois))
-            except InputError as e:
+            except InputRejected as e:
                 self.stats.error(e.kind, e.detail, cam)
             except Exception as e:  # noqa: BLE001 - never let a callback raise
                 self.stats.error("bad_rois", f"{type(e).__name__}: {e}", cam)
@@ -235,7 +237,7 @@ class RuntimeNode:
         def decode(sample) -> Frame:
             received = time.time_ns()
             if len(sample.payload) > limit:  # before copying it out of Zenoh
-                raise InputError("payload_too_large", f"{len(sample.payload)} bytes is over the {limit}-byte limit")
+                raise InputRejected("payload_too_large", f"{len(sample.payload)} bytes is over the {limit}-byte limit")
             return frame_from_sample(cam, sample.payload.to_bytes(), str(sample.encoding),
                                      _zbytes(sample.attachment), limit, received)
         return decode
@@ -252,7 +254,7 @@ class RuntimeNode:
             t_start = time.perf_counter()
             try:
                 frame = decode(sample)
-            except InputError as e:
+            except InputRejected as e:
                 self.stats.error(e.kind, e.detail, cam.name)
                 continue
             except Exception as e:  # noqa: BLE001

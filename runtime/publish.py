@@ -1,7 +1,7 @@
 """Build the runtime's outgoing messages; each is checked against ``a4d_edge.schema``.
 
-Key expressions of DESIGN §6 live here too, so tests and peers import them instead of
-spelling them again.
+Key expressions live in :mod:`a4d_edge.contract` (re-exported here for the runtime's
+own modules).
 """
 
 from __future__ import annotations
@@ -11,41 +11,12 @@ import time
 import numpy as np
 
 from a4d_edge import schema
+from a4d_edge.contract import (BUNDLE_KEYS, ack_key, affordance_key, alive_key, bundle_key, image_key,
+                               resolution_key, rois_key, status_key, uncertain_key)
 
-
-def image_key(robot: str, cam: str) -> str:
-    return f"a4d/{robot}/camera/{cam}/image"
-
-
-def rois_key(robot: str, cam: str) -> str:
-    return f"a4d/{robot}/camera/{cam}/rois"
-
-
-def affordance_key(robot: str, cam: str) -> str:
-    return f"a4d/{robot}/affordance/{cam}"
-
-
-def uncertain_key(robot: str, cam: str) -> str:
-    return f"a4d/{robot}/uncertain/{cam}"
-
-
-def ack_key(robot: str) -> str:
-    return f"a4d/{robot}/runtime/ack"
-
-
-def status_key(robot: str) -> str:
-    return f"a4d/{robot}/runtime/status"
-
-
-def alive_key(robot: str) -> str:
-    return f"a4d/{robot}/runtime/alive"
-
-
-BUNDLE_KEYS = "a4d/discovery/*/bundle/**"
-
-
-def bundle_key(peer: str, lineage: str) -> str:
-    return f"a4d/discovery/{peer}/bundle/{lineage}"
+__all__ = ["BUNDLE_KEYS", "ack_key", "affordance_key", "alive_key", "bundle_key", "image_key", "resolution_key",
+           "rois_key", "status_key", "uncertain_key", "affordance_message", "uncertain_meta", "ack_message",
+           "status_message"]
 
 
 def affordance_message(*, robot, camera, seq, stamp_ns, source, active, task, rois_mode, image_size, crops,

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from a4d_edge import schema
 from a4d_edge.preprocess import clamp_box
 
-from .intake import InputError
+from a4d_edge.errors import InputRejected
 
 
 @dataclass(frozen=True)
@@ -31,18 +31,18 @@ class RoiSet:
 
 def parse_rois(data: bytes, max_bytes: int, max_rois: int) -> RoiSet:
     if len(data) > max_bytes:
-        raise InputError("payload_too_large", f"ROI message of {len(data)} bytes is over the limit")
+        raise InputRejected("payload_too_large", f"ROI message of {len(data)} bytes is over the limit")
     try:
         msg = json.loads(data)
     except (ValueError, UnicodeDecodeError):
-        raise InputError("bad_rois", f"ROI message of {len(data)} bytes is not JSON") from None
+        raise InputRejected("bad_rois", f"ROI message of {len(data)} bytes is not JSON") from None
     try:
         schema.validate(schema.ROIS, msg)
     except schema.SchemaError as e:
-        raise InputError("bad_rois", str(e)) from None
+        raise InputRejected("bad_rois", str(e)) from None
     boxes = msg["boxes"]
     if len(boxes) > max_rois:
-        raise InputError("bad_rois", f"{len(boxes)} boxes is over the limit of {max_rois}")
+        raise InputRejected("bad_rois", f"{len(boxes)} boxes is over the limit of {max_rois}")
     n = len(boxes)
     ids = msg.get("object_ids") or [None] * n
     labels = msg.get("labels") or [None] * n

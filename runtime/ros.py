@@ -16,7 +16,9 @@ import time
 import cv2
 import numpy as np
 
-from .intake import Frame, InputError, decode_payload
+from a4d_edge.errors import InputRejected
+
+from .intake import Frame, decode_payload
 
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED = "sensor_msgs/msg/CompressedImage"
@@ -72,10 +74,10 @@ def image_from_msg(msg) -> np.ndarray:
     channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3}.get(enc)
     if channels is None:
         kind = "bad_depth" if enc.endswith("16") or "16u" in enc or "32f" in enc else "unknown_encoding"
-        raise InputError(kind, f"sensor_msgs/Image encoding {msg.encoding!r} is not supported (8-bit only)")
+        raise InputRejected(kind, f"sensor_msgs/Image encoding {msg.encoding!r} is not supported (8-bit only)")
     data = np.asarray(msg.data, np.uint8)
     if h < 1 or w < 1 or step < w * channels or data.size != step * h:
-        raise InputError("bad_raw_size", f"Image {w}x{h} {enc} step {step} needs {step * h} bytes, got {data.size}")
+        raise InputRejected("bad_raw_size", f"Image {w}x{h} {enc} step {step} needs {step * h} bytes, got {data.size}")
     rows = data.reshape(h, step)[:, : w * channels].reshape(h, w, channels)
     if channels == 1:
         return cv2.cvtColor(rows, cv2.COLOR_GRAY2RGB)
@@ -105,12 +107,12 @@ def make_decoder(camera: str, ros_type: str, max_payload: int):
         received = time.time_ns()
         t0 = time.perf_counter()
         if len(sample.payload) > max_payload:
-            raise InputError("payload_too_large", f"{len(sample.payload)} bytes is over the {max_payload}-byte limit")
+            raise InputRejected("payload_too_large", f"{len(sample.payload)} bytes is over the {max_payload}-byte limit")
         raw = sample.payload.to_bytes()
         try:
             msg = ts.deserialize_cdr(raw, ros_type)
         except Exception as e:  # noqa: BLE001 - rosbags raises several kinds for bad CDR
-            raise InputError("bad_cdr", f"{ros_type}: {type(e).__name__}: {e}") from None
+            raise InputRejected("bad_cdr", f"{ros_type}: {type(e).__name__}: {e}") from None
         image = image_from_msg(msg) if ros_type == IMAGE else image_from_compressed(msg)
         seq, src_stamp = parse_attachment(None if sample.attachment is None else sample.attachment.to_bytes())
         st = msg.header.stamp

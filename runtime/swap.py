@@ -25,6 +25,7 @@ import numpy as np
 
 from a4d_edge import bundle as bundle_mod
 from a4d_edge.bundle import Bundle, BundleRejected
+from a4d_edge.errors import RejectReason
 from a4d_edge.keys import TrustedKeys
 from a4d_edge.method import predict
 from a4d_edge.preprocess import prepare
@@ -35,7 +36,7 @@ from .workers import stop_worker
 log = logging.getLogger("a4d_edge.runtime.swap")
 
 ACTIVE_FILE = "active.a4db"
-SMOKE_FAILED = "smoke_failed"
+SMOKE_FAILED = RejectReason.SMOKE_FAILED
 
 
 @dataclass(frozen=True)
@@ -252,10 +253,10 @@ class BundleManager:
             except Exception as e:  # noqa: BLE001 - onnxruntime raises several kinds
                 raise ValueError(f"model.onnx does not load: {e}") from None
             if engine.info.fingerprint != b.fingerprint:
-                raise BundleRejected("fingerprint_mismatch", f"model.onnx is encoder {engine.info.fingerprint[:16]}, "
+                raise BundleRejected(RejectReason.FINGERPRINT_MISMATCH, f"model.onnx is encoder {engine.info.fingerprint[:16]}, "
                                      f"manifest says {b.fingerprint[:16]}")
             if engine.info.embedding_dim != b.axes.dim:
-                raise BundleRejected("dim_mismatch", f"model.onnx gives {engine.info.embedding_dim}-D, "
+                raise BundleRejected(RejectReason.DIM_MISMATCH, f"model.onnx gives {engine.info.embedding_dim}-D, "
                                      f"bundle axes are {b.axes.dim}-D")
         return active_from_bundle(engine, b, self.tau)
 
@@ -270,7 +271,7 @@ class BundleManager:
         try:
             b = self._verify(data, active_version=current.version)
         except BundleRejected as e:
-            if e.reason == "not_newer":
+            if e.reason is RejectReason.NOT_NEWER:
                 try:  # the same bundle as the active one, repeated: not news
                     b2 = self._verify(data, active_version=None)
                     if b2.bundle_id == current.bundle_id:
@@ -300,6 +301,7 @@ class BundleManager:
     def _reject(self, b: Bundle | None, reason: str, detail: str, source: str = "",
                 claimed: tuple = (None, None, None)) -> bool:
         """Count, log once per reason, ack; ``claimed`` is what an unverified manifest says."""
+        reason = RejectReason(reason).value  # a plain string from here on: counters and the wire
         self.stats.swap(False, reason)
         self.stats.log_once(f"bundle_{reason}", "rejected a bundle from %s (%s): %s; still serving %s",
                             source or "?", reason, detail, self.slot.active.describe())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from ..errors import UserInputError
 
 
 def register(sub) -> None:
@@ -27,12 +28,12 @@ def _eval(args) -> int:
     eng = InferenceEngine(args.model, threads=args.threads)
     if args.bundle:
         if not args.trusted:
-            raise ValueError("--bundle needs --trusted keys")
+            raise UserInputError("--bundle needs --trusted keys")
         b = B.verify(B.read(args.bundle), TrustedKeys.load(args.trusted), expect_fingerprint=eng.info.fingerprint,
                      expect_dim=eng.info.embedding_dim)
         head = Head(b.axes, b.tables, b.version, b.bundle_id)
     else:
-        raise ValueError("pass --bundle (with --trusted): the built-in head's arrays are not readable without onnx")
+        raise UserInputError("pass --bundle (with --trusted): the built-in head's arrays are not readable without onnx")
     ds = load_dataset(args.dataset)
     res = evaluate_graph(eng, head, ds, tau=args.tau)
     synthetic = " (synthetic data)" if ds.meta.get("synthetic") else ""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+from ..errors import UserInputError
 
 log = logging.getLogger(__name__)
 
@@ -30,7 +31,7 @@ def _train(args) -> int:
             overrides.append(f"{key}={json.dumps(val)}")
     cfg = load_config(TrainConfig, args.config, overrides)
     if not cfg.dataset:
-        raise ValueError("no dataset: pass --dataset DIR or set dataset in the config")
+        raise UserInputError("no dataset: pass --dataset DIR or set dataset in the config")
     report = train(cfg, resume=not args.no_resume)
     last = report["history"][-1] if report["history"] else {}
     print(json.dumps({"weights": report["weights"], "last_epoch": last,

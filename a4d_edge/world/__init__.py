@@ -1,7 +1,7 @@
 """The affordance world: an offline, synthetic benchmark of objects with physics labels.
 
 pybullet (the ``sim`` extra) renders objects on the CPU and runs one physics
-experiment per affordance, with the robot's limits as thresholds (see DESIGN §7).
+experiment per affordance, with the robot's limits as thresholds (see docs/design.md §7).
 Everything here is synthetic and says so (``"synthetic": true`` in dataset.json).
 
 Modules: ``catalogue`` (object types, materials, body construction), ``labels``

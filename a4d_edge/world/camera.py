@@ -1,6 +1,6 @@
 """Camera streams over Eclipse Zenoh: rendered world scenes (+ ROIs) or a real source.
 
-Keys (DESIGN §6): ``a4d/<robot>/camera/<cam>/image`` — JPEG bytes, encoding image/jpeg,
+Keys (docs/design.md §6): ``a4d/<robot>/camera/<cam>/image`` — JPEG bytes, encoding image/jpeg,
 attachment JSON ``{"seq", "stamp_ns", "encoding": "jpeg", "width", "height"}``; and, for
 the world camera only, ``a4d/<robot>/camera/<cam>/rois`` — JSON ``{"seq", "stamp_ns",
 "boxes": [[x0, y0, x1, y1], ...], "object_ids", "labels", "task"}``. Object ids are
@@ -25,6 +25,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from a4d_edge import contract
+from ..errors import UserInputError
+
 log = logging.getLogger(__name__)
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp")
@@ -47,17 +50,17 @@ class StreamConfig:
 
     def __post_init__(self) -> None:
         if self.rate <= 0:
-            raise ValueError("--rate must be > 0")
+            raise UserInputError("--rate must be > 0")
         if not self.connect and not self.listen:
-            raise ValueError("give --connect ENDPOINT or --listen ENDPOINT (e.g. tcp/127.0.0.1:7447)")
+            raise UserInputError("give --connect ENDPOINT or --listen ENDPOINT (e.g. tcp/127.0.0.1:7447)")
 
     @property
     def image_key(self) -> str:
-        return f"a4d/{self.robot}/camera/{self.cam}/image"
+        return contract.image_key(self.robot, self.cam)
 
     @property
     def rois_key(self) -> str:
-        return f"a4d/{self.robot}/camera/{self.cam}/rois"
+        return contract.rois_key(self.robot, self.cam)
 
 
 def zenoh_config(connect: list[str], listen: list[str]):
@@ -217,7 +220,7 @@ class FrameSource:
         if path.is_dir():
             self.files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
             if not self.files:
-                raise ValueError(f"{source}: no images ({', '.join(IMAGE_EXTENSIONS)})")
+                raise UserInputError(f"{source}: no images ({', '.join(IMAGE_EXTENSIONS)})")
         elif source.isdigit():
             self.cap = cv2.VideoCapture(int(source))
         elif path.is_file():
@@ -225,7 +228,7 @@ class FrameSource:
         else:
             raise FileNotFoundError(f"camera source {source!r} is neither a file, a folder nor a device index")
         if self.cap is not None and not self.cap.isOpened():
-            raise ValueError(f"OpenCV could not open camera source {source!r}")
+            raise UserInputError(f"OpenCV could not open camera source {source!r}")
         self.source = source
 
     def read(self):

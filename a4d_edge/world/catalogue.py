@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from ..errors import UserInputError
 
 log = logging.getLogger(__name__)
 
@@ -648,7 +649,7 @@ def type_names() -> list[str]:
 def sample_spec(type_name: str, rng: np.random.Generator) -> ObjectSpec:
     """Sample material, size, colour and shape parameters of one object of a type."""
     if type_name not in OBJECT_TYPES:
-        raise ValueError(f"unknown object type {type_name!r}; known: {', '.join(OBJECT_TYPES)}")
+        raise UserInputError(f"unknown object type {type_name!r}; known: {', '.join(OBJECT_TYPES)}")
     t = OBJECT_TYPES[type_name]
     material = MATERIALS[t.materials[int(rng.integers(len(t.materials)))]]
     size = round(float(rng.uniform(*t.size_range)), 5)
@@ -700,7 +701,7 @@ def _shape_args(parts: list[Part], pb, collision: bool) -> int:
                 "capsule": pb.GEOM_CAPSULE, "mesh": pb.GEOM_MESH}
     for p in parts:
         if p.geom == "hull":
-            raise ValueError("hull parts must be alone in their link")
+            raise UserInputError("hull parts must be alone in their link")
         types.append(geom_ids[p.geom])
         half.append(list(p.dims) if p.geom == "box" else [0, 0, 0])
         radii.append(p.dims[0] if p.geom in ("sphere", "cylinder", "capsule") else 0.0)

@@ -31,6 +31,7 @@ from ..vocabulary import BASE_AFFORDANCES
 from .catalogue import MESHES, ObjectSpec, sample_spec, type_names, vhacd_file, _first_good_blob
 from .labels import RobotLimits, label_object
 from .render import CameraConfig, encode_png, render_object_scene_crops, render_object_views
+from ..errors import UserInputError
 
 log = logging.getLogger(__name__)
 
@@ -63,22 +64,22 @@ class GenerateConfig:
         self.types = tuple(self.types) or tuple(type_names())
         unknown = [t for t in (*self.types, *self.unseen_classes) if t not in type_names()]
         if unknown:
-            raise ValueError(f"unknown object type(s) {unknown}; known: {', '.join(type_names())}")
+            raise UserInputError(f"unknown object type(s) {unknown}; known: {', '.join(type_names())}")
         missing = [c for c in self.unseen_classes if c not in self.types]
         if missing:
-            raise ValueError(f"unseen classes {missing} are not among the generated types")
+            raise UserInputError(f"unseen classes {missing} are not among the generated types")
         bad = [a for a in self.unseen_affordances if a not in self.affordances]
         if bad:
-            raise ValueError(f"unseen affordances {bad} are not among the affordances {list(self.affordances)}")
+            raise UserInputError(f"unseen affordances {bad} are not among the affordances {list(self.affordances)}")
         from .labels import LABEL_TESTS
 
         untested = [a for a in self.affordances if a not in LABEL_TESTS]
         if untested:
-            raise ValueError(f"no physics label test for {untested}; known: {', '.join(sorted(LABEL_TESTS))}")
+            raise UserInputError(f"no physics label test for {untested}; known: {', '.join(sorted(LABEL_TESTS))}")
         if self.objects < 1 or self.views < 1 or self.workers < 1:
-            raise ValueError("--objects, --views and --workers must be ≥ 1")
+            raise UserInputError("--objects, --views and --workers must be ≥ 1")
         if len(self.seen_classes) == 0:
-            raise ValueError("every type is unseen: nothing left to train on")
+            raise UserInputError("every type is unseen: nothing left to train on")
 
     @property
     def seen_classes(self) -> list[str]:
@@ -303,7 +304,7 @@ def generate(config: GenerateConfig, stop_after: int | None = None) -> dict:
     if meta_path.is_file():
         old = json.loads(meta_path.read_text()).get("generator")
         if old is not None and old != json.loads(json.dumps(config.identity())):
-            raise ValueError(f"{out} holds a run with different settings (seed/types/splits/limits/camera); "
+            raise UserInputError(f"{out} holds a run with different settings (seed/types/splits/limits/camera); "
                              "use a new --out or the same settings")
     done = _read_progress(out)
     _reconcile_labels(out, done)

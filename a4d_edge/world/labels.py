@@ -1,7 +1,7 @@
 """Physics-grounded affordance labels: one experiment per affordance, robot limits as thresholds.
 
 Why: no affordance dataset can be downloaded here, so the ground truth is what a robot
-with known limits can physically do to the object (DESIGN §7). Every test builds the
+with known limits can physically do to the object (docs/design.md §7). Every test builds the
 object in a *fresh* pybullet DIRECT client (no state leaks between tests, so results
 are reproducible and order-independent), places it at rest with yaw 0, runs a bounded
 experiment and returns a :class:`LabelResult` ``(label, margin)``. The margin is

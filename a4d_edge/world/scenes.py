@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .catalogue import ObjectSpec, sample_spec, type_names
+from ..errors import UserInputError
 
 _ID_RE = re.compile(r"^sim-(\d+)-(\d+)-(\d+)$")
 
@@ -47,7 +48,7 @@ def object_id(seed: int, scene_index: int, slot: int) -> str:
 def parse_object_id(oid: str) -> tuple[int, int, int]:
     m = _ID_RE.match(oid)
     if not m:
-        raise ValueError(f"object id {oid!r} is not a simulator id (expected sim-<seed>-<scene>-<slot>)")
+        raise UserInputError(f"object id {oid!r} is not a simulator id (expected sim-<seed>-<scene>-<slot>)")
     return int(m.group(1)), int(m.group(2)), int(m.group(3))
 
 
@@ -55,5 +56,5 @@ def spec_for_object_id(oid: str, config: SceneConfig | None = None) -> ObjectSpe
     seed, scene, slot = parse_object_id(oid)
     specs = scene_specs(seed, scene, config)
     if slot >= len(specs):
-        raise ValueError(f"object id {oid!r}: scene {scene} has only {len(specs)} objects")
+        raise UserInputError(f"object id {oid!r}: scene {scene} has only {len(specs)} objects")
     return specs[slot]

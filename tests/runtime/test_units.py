@@ -11,7 +11,8 @@ from a4d_edge.keys import SigningKey, TrustedKeys
 from a4d_edge.runtime import config as C
 from a4d_edge.runtime.engine import InferenceEngine
 from a4d_edge.runtime.forward import Dedup, TokenBucket
-from a4d_edge.runtime.intake import InputError, frame_from_sample
+from a4d_edge.errors import InputRejected
+from a4d_edge.runtime.intake import frame_from_sample
 from a4d_edge.runtime.rois import RoiBoard, crop_boxes, parse_rois
 from a4d_edge.runtime.status import Stats
 from a4d_edge.runtime.swap import ActiveSlot, BundleManager, builtin_active, smoke_test
@@ -120,19 +121,19 @@ def test_decode_every_encoding():
     (lambda: b"\x00" * (LIMIT + 1), "payload_too_large"),
 ])
 def test_bad_frames_are_named(make, kind):
-    with pytest.raises(InputError) as e:
+    with pytest.raises(InputRejected) as e:
         _frame(make())
     assert e.value.kind == kind
 
 
 def test_bad_raw_and_attachment():
-    with pytest.raises(InputError) as e:
+    with pytest.raises(InputRejected) as e:
         _frame(b"\x00" * 100, "", {"encoding": "rgb8", "width": 10, "height": 10})
     assert e.value.kind == "bad_raw_size"
-    with pytest.raises(InputError) as e:
+    with pytest.raises(InputRejected) as e:
         frame_from_sample("c", encode(scene(1), "png"), "", b"{not json", LIMIT)
     assert e.value.kind == "bad_attachment"
-    with pytest.raises(InputError) as e:
+    with pytest.raises(InputRejected) as e:
         _frame(encode(scene(1), "png"), "", {"seq": -3})
     assert e.value.kind == "bad_attachment"
 
@@ -153,7 +154,7 @@ def test_rois_parse_match_and_clamp():
     assert crop_boxes(None, None, 100, 50, bad.append) == ("frame", [([0, 0, 100, 50], None, None)])
     for payload in (b"nope", b'{"seq": 1}', b'{"seq": 1, "boxes": [[1, 2, "x", 4]]}',
                     b'{"seq": 1, "boxes": [[0,0,1,1]], "object_ids": [1, 2]}'):
-        with pytest.raises(InputError) as e:
+        with pytest.raises(InputRejected) as e:
             parse_rois(payload, LIMIT, 8)
         assert e.value.kind == "bad_rois"
 
