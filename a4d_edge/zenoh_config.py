@@ -1,86 +1,183 @@
 """One place that turns our Zenoh settings into a ``zenoh.Config``.
 
-Zenoh's default is not loopback-only (it listens on ``tcp/[::]:0`` and scouts by
-multicast), which is wrong for tests and surprising on a robot: every setting that
-matters is explicit here, and TLS file paths go straight to Zenoh's own keys
-(``transport/link/tls/*``) so nothing about certificates is reinvented.
+Two ways in, combinable: a full Zenoh JSON5 config file (``config_file``, what Zenoh
+users already have; read with ``zenoh.Config.from_file``) and the explicit keys of the
+``[zenoh]`` table (mode, endpoints, scouting, TLS paths, raw ``extra`` entries). The
+explicit keys the user actually set are written on top of the file; a key left unset
+(``None``) leaves the file's value alone. Without a file, unset keys take the project's
+defaults (:data:`DEFAULTS`): Zenoh's own default is not loopback-only (it listens on
+``tcp/[::]:0`` and scouts by multicast), which is wrong for tests and surprising on a
+robot. TLS file paths go straight to Zenoh's keys (``transport/link/tls/*``), so nothing
+about certificates is reinvented. See ``docs/runtime.md`` (the ``[zenoh]`` keys).
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import os
+import re
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError
+
+log = logging.getLogger("a4d_edge.zenoh_config")
 
 MODES = ("peer", "client", "router")
+TLS_PATHS = ("root_ca_certificate", "listen_certificate", "listen_private_key",
+             "connect_certificate", "connect_private_key")
+# What an unset key means when no config file is given (listen nowhere, no multicast).
+DEFAULTS: dict[str, Any] = {
+    "mode": "peer",
+    "listen/endpoints": [],
+    "scouting/multicast/enabled": False,
+    "scouting/gossip/enabled": True,
+}
 
 
 @dataclass
 class TlsSettings:
-    """Paths passed through to ``transport/link/tls/<key>``; empty = not set."""
+    """Passed through to ``transport/link/tls/<key>``; empty path / ``None`` = not set."""
 
     root_ca_certificate: str = ""
     listen_certificate: str = ""
     listen_private_key: str = ""
     connect_certificate: str = ""
     connect_private_key: str = ""
-    enable_mtls: bool = False
-    verify_name_on_connect: bool = True
+    enable_mtls: bool | None = None
+    verify_name_on_connect: bool | None = None
 
 
 @dataclass
 class ZenohSettings:
-    mode: str = "peer"
-    listen: list[str] = field(default_factory=list)
-    connect: list[str] = field(default_factory=list)
-    multicast_scouting: bool = False
-    gossip: bool = True
+    """The ``[zenoh]`` table. ``None`` means "not set": the file's value, else :data:`DEFAULTS`."""
+
+    mode: str | None = None
+    listen: list[str] | None = None
+    connect: list[str] | None = None
+    multicast_scouting: bool | None = None
+    gossip: bool | None = None
+    # A Zenoh JSON5/JSON/YAML config file; relative to the TOML file when a loader knows it
+    # (resolve_paths), else to the working directory.
+    config_file: str = ""
     # Extra raw config entries, key path → JSON5 value text, for anything not covered above.
     extra: dict[str, str] = field(default_factory=dict)
     tls: TlsSettings = field(default_factory=TlsSettings)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if isinstance(self.tls, dict):
             self.tls = TlsSettings(**self.tls)
-        if self.mode not in MODES:
-            raise ValueError(f"zenoh.mode {self.mode!r}; expected one of {MODES}")
+        if self.mode is not None and self.mode not in MODES:
+            raise ConfigError(f"zenoh.mode {self.mode!r}; expected one of {MODES}")
         for name in ("listen", "connect"):
             eps = getattr(self, name)
-            if not isinstance(eps, list) or not all(isinstance(e, str) and "/" in e for e in eps):
-                raise ValueError(f"zenoh.{name} must be a list of endpoints like 'tcp/127.0.0.1:7447', got {eps!r}")
+            if eps is not None and not (isinstance(eps, list) and all(isinstance(e, str) and "/" in e for e in eps)):
+                raise ConfigError(f"zenoh.{name} must be a list of endpoints like 'tcp/127.0.0.1:7447', got {eps!r}")
+        if not isinstance(self.config_file, str):
+            raise ConfigError(f"zenoh.config_file must be a path string, got {self.config_file!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def explicit(self) -> dict[str, Any]:
+        """Zenoh key → value for every key the user set, in the order they are applied."""
+        out: dict[str, Any] = {}
+        if self.mode is not None:
+            out["mode"] = self.mode
+        if self.listen is not None:
+            out["listen/endpoints"] = list(self.listen)
+        if self.connect is not None:
+            out["connect/endpoints"] = list(self.connect)
+        if self.multicast_scouting is not None:
+            out["scouting/multicast/enabled"] = bool(self.multicast_scouting)
+        if self.gossip is not None:
+            out["scouting/gossip/enabled"] = bool(self.gossip)
+        tls = self.tls
+        for key in TLS_PATHS:
+            path = getattr(tls, key)
+            if path:
+                out[f"transport/link/tls/{key}"] = path
+        for key in ("enable_mtls", "verify_name_on_connect"):
+            value = getattr(tls, key)
+            if value is not None:
+                out[f"transport/link/tls/{key}"] = bool(value)
+        return out
 
-def build_config(s: ZenohSettings):
-    """``ZenohSettings`` → ``zenoh.Config`` (imports zenoh here: callers may not need it)."""
+
+def resolve_paths(table: dict, base: str | os.PathLike) -> dict:
+    """A raw ``[zenoh]`` TOML table with relative file paths made relative to ``base``.
+
+    For loaders that know where the TOML file is (``runtime/config.py``); ``--set``
+    values should not go through this: they are relative to the working directory.
+    """
+    base = Path(base)
+
+    def fix(p: Any) -> Any:
+        return p if not isinstance(p, str) or not p or Path(p).is_absolute() else str(base / p)
+
+    table = dict(table)
+    if "config_file" in table:
+        table["config_file"] = fix(table["config_file"])
+    if isinstance(table.get("tls"), dict):
+        table["tls"] = {k: (fix(v) if k in TLS_PATHS else v) for k, v in table["tls"].items()}
+    return table
+
+
+_RUST_LOCATION = re.compile(r"\s+at \S+\.rs:\d+\.?\s*$")
+
+
+def _zenoh_message(e: Exception) -> str:
+    """Zenoh's error text without the Rust source location it appends."""
+    return _RUST_LOCATION.sub("", str(e)).strip()
+
+
+def _load_file(path_text: str):
     import zenoh
 
-    conf = zenoh.Config()
+    path = Path(path_text)
+    if not path.is_file():
+        raise ConfigError(f"zenoh.config_file {path}: no such file (working directory {Path.cwd()})")
+    try:
+        return zenoh.Config.from_file(str(path))
+    except zenoh.ZError as e:
+        raise ConfigError(f"zenoh.config_file {path}: not a valid Zenoh config: {_zenoh_message(e)}") from None
 
-    def put(key: str, value) -> None:
-        conf.insert_json5(key, json.dumps(value))
 
-    put("mode", s.mode)
-    # Always explicit: an empty list listens nowhere (Zenoh's own default is tcp/[::]:0).
-    put("listen/endpoints", list(s.listen))
-    if s.connect:
-        put("connect/endpoints", s.connect)
-    put("scouting/multicast/enabled", bool(s.multicast_scouting))
-    put("scouting/gossip/enabled", bool(s.gossip))
-    tls = s.tls
-    for key in ("root_ca_certificate", "listen_certificate", "listen_private_key",
-                "connect_certificate", "connect_private_key"):
-        path = getattr(tls, key)
-        if path:
-            put(f"transport/link/tls/{key}", path)
-    if tls.enable_mtls:
-        put("transport/link/tls/enable_mtls", True)
-    if not tls.verify_name_on_connect:
-        put("transport/link/tls/verify_name_on_connect", False)
+def build_config(s: ZenohSettings):
+    """``ZenohSettings`` → ``zenoh.Config`` (imports zenoh here: callers may not need it).
+
+    File first (if any), then the project defaults for unset keys (only without a file),
+    then the explicit keys, then ``extra``: later entries win.
+    """
+    import zenoh
+
+    conf = _load_file(s.config_file) if s.config_file else zenoh.Config()
+    entries = {} if s.config_file else dict(DEFAULTS)
+    entries.update(s.explicit())
+    for key, value in entries.items():
+        try:
+            conf.insert_json5(key, json.dumps(value))
+        except zenoh.ZError as e:
+            raise ConfigError(f"zenoh: cannot set {key} = {json.dumps(value)}: {_zenoh_message(e)}") from None
     for key, raw in s.extra.items():
-        conf.insert_json5(key, raw)
+        try:
+            conf.insert_json5(key, raw)
+        except zenoh.ZError as e:
+            raise ConfigError(f"zenoh.extra[{key!r}] = {raw!r}: {_zenoh_message(e)}") from None
+    if s.config_file:
+        log.info("zenoh config from %s with %d explicit key(s) on top: %s", s.config_file,
+                 len(entries) + len(s.extra), describe(conf))
     return conf
+
+
+def describe(conf) -> str:
+    """The settings that decide who can reach whom, as Zenoh will use them."""
+    parts = []
+    for key in ("mode", "listen/endpoints", "connect/endpoints", "scouting/multicast/enabled"):
+        parts.append(f"{key}={conf.get_json(key)}")
+    return " ".join(parts)
 
 
 def loopback(port: int, *, listen: bool = True, mode: str = "peer", connect_ports=()) -> ZenohSettings:
