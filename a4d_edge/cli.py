@@ -30,6 +30,7 @@ SUBCOMMAND_MODULES = [
     "a4d_edge.world.cli",
     "a4d_edge.runtime.cli",
     "a4d_edge.commands.label",
+    "a4d_edge.commands.discover",
 ]
 
 
@@ -66,6 +67,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging(args.verbose)
+    return run_handler(args)
+
+
+def run_handler(args: argparse.Namespace) -> int:
+    """Run ``args.func``: bad input is one line and exit 2; a bug says so (traceback under -v), exit 1."""
     log = logging.getLogger("a4d_edge")
     try:
         rc = args.func(args)

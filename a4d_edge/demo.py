@@ -1,239 +1,463 @@
-"""``a4d-edge demo``: the main job on the shipped default model, end to end over Zenoh.
+"""``a4d-edge demo``: the whole A4D loop on the shipped default model, over Zenoh on loopback.
 
-Three processes on loopback, as on a robot: the world camera (pybullet scenes as JPEG
-frames + detector ROIs), the lean runtime (``python -m a4d_edge.runtime run``), and this
-process, which prints each object's affordances live, pushes a signed bundle update
-half-way through to show a hot-swap, and writes annotated frames as PNG files.
-The scenes are synthetic (the project's pybullet world) and the output says so.
+The story (docs/discovery.md): the robot's base bundle lacks the affordance a task needs
+(``traversable`` for "drive onto the low platform"). Five processes, as on a robot and a
+workstation:
+
+- the **world camera** streams pybullet scenes rich in platforms, ramps and steps, with
+  detector ROIs and the task;
+- the **runtime** (lean, onnxruntime) publishes affordances and forwards uncertain crops;
+- the **planner** (``examples/planner.py``) finds nothing that affords the task and asks
+  the runtime to forward whole frames to discovery;
+- the **discovery peer** (simulator oracle, demo key) proposes the missing affordance,
+  labels crops (answering the planner at once on the resolution topic), learns the new
+  axis from a few labels, gates it and pushes signed bundle v+1;
+- the runtime swaps it in; the planner picks the object the robot now sees as traversable.
+
+This module only arranges the processes (:class:`LoopDemo`) and tells the story from
+their messages; every part is the real command a user would run. The scenes are
+synthetic and the output says so.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import os
-import signal
-import subprocess
-import sys
+import shutil
 import tempfile
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
-from . import contract
 from . import bundle as B
+from . import contract
+from .errors import UserInputError
 from .keys import SigningKey, TrustedKeys
 from .preprocess import decode_image
+from .procs import ManagedProcess, a4d_argv, wait_alive
 
 log = logging.getLogger(__name__)
 
 DEFAULT_DIR = Path("models") / "default"
+DEMO_KEY = "demo_key.DEMO-ONLY.pem"
+DEMO_PUB = "demo_key.pub"
+# Scenes rich in what the story needs: things a wheeled robot can and cannot drive onto.
+STORY_TYPES = ("slab", "tray", "stairs", "ramp", "box", "table", "ball", "mug", "cube", "bin", "log", "domino")
 
 
 @dataclass
 class DemoOptions:
     model_dir: Path = DEFAULT_DIR
     out: Path = Path("out") / "demo"
-    duration: float = 20.0
+    duration: float = 150.0  # the story ends earlier when the planner picks; this is the bound
     rate: float = 5.0
     frames_to_save: int = 8
     robot: str = "demo"
     camera: str = "front"
     seed: int = 0
-    swap: bool = True
+    task: str = "drive onto the low platform"
+    affordance: str = "traversable"
+    types: tuple[str, ...] = STORY_TYPES
+    scene_seconds: float = 3.0
+    learner: str = "prototype"
+    min_labels: int = 16
+    work: Path | None = None  # where configs, stores and logs go (default: a temp folder)
+    quiet: bool = False
+
+    def __post_init__(self) -> None:
+        self.model_dir, self.out = Path(self.model_dir), Path(self.out)
+        if self.duration <= 0 or self.rate <= 0:
+            raise UserInputError("duration and rate must be positive")
 
 
+@dataclass
+class StoryLog:
+    """What the demo saw, in order; also the summary's source."""
 
-def annotate(image: np.ndarray, msg: dict, top: int = 3) -> np.ndarray:
-    """Each crop's box, its likely affordances, and its uncertain ones marked with '?'."""
+    lines: list[str] = field(default_factory=list)
+    acks: list[dict] = field(default_factory=list)
+    resolutions: int = 0
+    uncertain_seen: int = 0
+    versions: list[int] = field(default_factory=list)
+    messages: int = 0
+
+
+def annotate(image: np.ndarray, msg: dict, top: int = 3, highlight: str | None = None) -> np.ndarray:
+    """Each crop's box and its likely affordances; uncertain ones marked '?', ``highlight`` first."""
     img = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
     names = msg["names"]
     for crop in msg["crops"]:
         x0, y0, x1, y1 = (int(v) for v in crop["box"])
-        any_unc = any(crop["uncertain"])
-        colour = (0, 165, 255) if any_unc else (60, 200, 60)
+        colour = (0, 165, 255) if any(crop["uncertain"]) else (60, 200, 60)
         cv2.rectangle(img, (x0, y0), (x1, y1), colour, 2)
-        order = np.argsort(-np.asarray(crop["prob"]))
-        lines = [str(crop.get("detector_label") or crop.get("object_id") or "object")]
-        for k in order[:top]:
-            mark = "?" if crop["uncertain"][k] else ""
-            lines.append(f"{names[k]} {crop['prob'][k]:.2f}{mark}")
-        font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.4
-        line_h = 13
-        width = max(cv2.getTextSize(t, font, scale, 1)[0][0] for t in lines) + 6
-        panel_y = y0 - line_h * len(lines) - 4 if y0 - line_h * len(lines) - 4 >= 0 else y0 + 2
-        panel = img[panel_y:panel_y + line_h * len(lines) + 4, x0:x0 + width]
-        panel[:] = (panel * 0.35).astype(np.uint8)  # darken behind the text so it stays readable
-        for i, text in enumerate(lines):
-            cv2.putText(img, text, (x0 + 3, panel_y + line_h * (i + 1)), font, scale,
-                        (255, 255, 255) if i == 0 else colour, 1, cv2.LINE_AA)
-    v = msg["bundle"]["version"]
-    cv2.putText(img, f"bundle v{v}  seq {msg['seq']}  synthetic pybullet scene", (8, img.shape[0] - 10),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+        order = list(np.argsort(-np.asarray(crop["prob"])))
+        if highlight in names:
+            k = names.index(highlight)
+            order = [k] + [i for i in order if i != k]
+        lines = []
+        for i in order[:top]:
+            mark = "?" if crop["uncertain"][i] else ""
+            lines.append(f"{names[i]} {crop['prob'][i]:.2f}{mark}")
+        for j, text in enumerate(lines):
+            y = max(12, y0 - 4 - 13 * (len(lines) - 1 - j))
+            cv2.putText(img, text, (x0 + 2, y), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 3, cv2.LINE_AA)
+            cv2.putText(img, text, (x0 + 2, y), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(img, f"bundle v{msg['bundle']['version']}  (synthetic world)", (8, img.shape[0] - 8),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
     return img
 
 
-def format_message(msg: dict) -> str:
-    names = msg["names"]
-    rows = [f"frame {msg['seq']:>4}  bundle v{msg['bundle']['version']}  "
-            f"{msg['timings_ms']['total']:.1f} ms"]
-    for crop in msg["crops"]:
-        likely = [f"{n} {p:.2f}" + ("?" if u else "") for n, p, lab, u in
-                  zip(names, crop["prob"], crop["label"], crop["uncertain"]) if lab or u]
-        rows.append(f"   {str(crop.get('detector_label') or crop.get('object_id')):<16} "
-                    + (", ".join(likely) if likely else "(nothing likely)"))
-    return "\n".join(rows)
+def base_bundle_without(model_dir: Path, affordance: str, out: Path) -> tuple[Path, B.Bundle]:
+    """The shipped base bundle, minus ``affordance`` if it has it (re-signed with the demo key)."""
+    trusted = TrustedKeys.load([model_dir / DEMO_PUB])
+    base = B.verify(B.read(model_dir / "bundle.a4db"), trusted)
+    if affordance not in base.names:
+        shutil.copyfile(model_dir / "bundle.a4db", out)
+        return out, base
+    keep = [n for n in base.names if n != affordance]
+    idx = [base.names.index(n) for n in keep]
+    from .method import CalibrationTables
+
+    tables = CalibrationTables(base.tables.x[idx], base.tables.y[idx])
+    prompts = [p for p in base.prompts if p.name in keep]
+    b = B.build(base.axes.select(keep), tables, prompts=prompts, encoder_fingerprint=base.fingerprint,
+                version=base.version + 1, key=SigningKey.load(model_dir / DEMO_KEY), lineage=base.lineage,
+                parent_version=base.version, tau_default=base.tau_default,
+                calibration=base.manifest.get("calibration"), extra={"derived": f"shipped bundle without {affordance}"})
+    B.write(b, out)
+    return out, b
 
 
-def _runtime_config(tmp: Path, opts: DemoOptions, cam_port: int, rt_port: int) -> Path:
-    cfg = tmp / "runtime.toml"
-    model = (opts.model_dir / "model.onnx").resolve()
-    cfg.write_text(
-        f'robot = "{opts.robot}"\nmodel = "{model}"\nstate_dir = "{tmp / "state"}"\n'
-        f'bundle = "{(opts.model_dir / "bundle.a4db").resolve()}"\n'
-        f'trusted_keys = ["{(opts.model_dir / "demo_key.pub").resolve()}"]\nthreads = 2\n'
-        f'query_bundles_at_start = false\n[[cameras]]\nname = "{opts.camera}"\n'
-        f'[zenoh]\nlisten = ["tcp/127.0.0.1:{rt_port}"]\nconnect = ["tcp/127.0.0.1:{cam_port}"]\n'
-        f'multicast_scouting = false\n'
-        f'[limits]\nroi_wait_ms = 200.0\n')
-    return cfg
+class LoopDemo:
+    """Arrange the five processes, tell the story, summarise; ``run()`` returns the summary dict."""
+
+    def __init__(self, opts: DemoOptions):
+        self.opts = opts
+        for f in ("model.onnx", "bundle.a4db", DEMO_PUB, DEMO_KEY):
+            if not (opts.model_dir / f).is_file():
+                raise UserInputError(f"{opts.model_dir / f} is missing: the demo runs on the shipped default model "
+                                     "(models/default) or a folder laid out like it")
+        self.planner_script = Path(__file__).resolve().parents[1] / "examples" / "planner.py"
+        if not self.planner_script.is_file():
+            raise UserInputError(f"{self.planner_script} is missing: the demo runs from a source checkout")
+        self._tmp = None
+        if opts.work is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="a4d-demo-")
+            self.work = Path(self._tmp.name)
+        else:
+            self.work = Path(opts.work)
+            self.work.mkdir(parents=True, exist_ok=True)
+        self.story = StoryLog()
+        self._lock = threading.Lock()
+        self.t0 = time.monotonic()
+        self.procs: list[ManagedProcess] = []
+        self._seen_candidates: set[tuple] = set()
+
+    def say(self, text: str) -> None:
+        line = f"[{time.monotonic() - self.t0:6.1f}s] {text}"
+        with self._lock:
+            self.story.lines.append(line)
+        if not self.opts.quiet:
+            print(line, flush=True)
+
+    # ------------------------------------------------------------ set-up
+
+    def _prepare(self) -> dict:
+        from .zenoh_config import free_loopback_port
+
+        o, w = self.opts, self.work
+        base_path, base = base_bundle_without(o.model_dir, o.affordance, w / "base.a4db")
+        ports = {k: free_loopback_port() for k in ("camera", "runtime", "peer", "planner")}
+        ep = {k: f"tcp/127.0.0.1:{p}" for k, p in ports.items()}
+        types = json.dumps(list(o.types))
+        pub = str((o.model_dir / DEMO_PUB).resolve())
+        camera = a4d_argv("world", "camera", "--robot", o.robot, "--cam", o.camera, "--listen", ep["camera"],
+                          "--rate", str(o.rate), "--duration", str(o.duration + 30), "--seed", str(o.seed),
+                          "--scene-seconds", str(o.scene_seconds), "--pool", "3", "--task", o.task,
+                          "--types", ",".join(o.types), "--min-objects", "4", "--max-objects", "6")
+        runtime = a4d_argv(
+            "run", "--set", f"robot={json.dumps(o.robot)}", "--set", f'cameras=[{{name = "{o.camera}"}}]',
+            "--set", f"model={json.dumps(str((o.model_dir / 'model.onnx').resolve()))}",
+            "--set", f"bundle={json.dumps(str(base_path))}", "--set", f"trusted_keys={json.dumps([pub])}",
+            "--set", f"state_dir={json.dumps(str(w / 'runtime-state'))}", "--set", "threads=1",
+            "--set", f"zenoh.listen={json.dumps([ep['runtime']])}",
+            "--set", f"zenoh.connect={json.dumps([ep['camera']])}", "--set", "zenoh.multicast_scouting=false",
+            "--set", "query_timeout_s=0.5", "--set", "limits.uncertain_rate=4.0", "--set", "limits.uncertain_burst=8",
+            "--set", "limits.request_min_interval_s=2.0")
+        peer = a4d_argv(
+            "discover", "--set", 'peer="demo"', "--set", f"store={json.dumps(str(w / 'discovery.sqlite'))}",
+            "--set", f"key={json.dumps(str((o.model_dir / DEMO_KEY).resolve()))}",
+            "--set", f"base_bundle={json.dumps(str(base_path))}", "--set", f"trusted_keys={json.dumps([pub])}",
+            "--set", f"reference_bundle={json.dumps(str((o.model_dir / 'bundle.a4db').resolve()))}",
+            "--set", f"robots={json.dumps([o.robot])}", "--set", f"simulator.scene_types={types}",
+            "--set", "simulator.min_objects=4", "--set", "simulator.max_objects=6",
+            "--set", f"learn.learner={json.dumps(o.learner)}", "--set", f"learn.min_labels={o.min_labels}",
+            "--set", f"learn.gate.min_labels={o.min_labels}", "--set", "learn_interval_s=1.0",
+            "--set", f"zenoh.listen={json.dumps([ep['peer']])}", "--set", f"zenoh.connect={json.dumps([ep['runtime']])}",
+            "--set", "zenoh.multicast_scouting=false")
+        import sys
+
+        planner = [sys.executable, str(self.planner_script), "--robot", o.robot, "--camera", o.camera,
+                   "--task", o.task, "--affordance", o.affordance, "--listen", ep["planner"],
+                   "--connect", ep["runtime"], "--connect", ep["peer"], "--duration", str(o.duration),
+                   "--request-interval", "4", "--result", str(w / "planner.json")]
+        return {"base": base, "ep": ep, "argv": {"camera": camera, "runtime": runtime, "peer": peer,
+                                                  "planner": planner}}
+
+    # ------------------------------------------------------------ the story
+
+    def run(self) -> dict:
+        from .zenoh_config import ZenohSettings, build_config, open_session
+
+        o = self.opts
+        plan = self._prepare()
+        base: B.Bundle = plan["base"]
+        self.say(f"synthetic pybullet world; task '{o.task}' needs '{o.affordance}'; the robot's base bundle "
+                 f"v{base.version} has {list(base.names)}")
+        o.out.mkdir(parents=True, exist_ok=True)
+        session = None
+        saved: list[str] = []
+        frames: dict[int, bytes] = {}
+        status = peer_status = None
+        try:
+            for name in ("camera", "runtime", "peer"):
+                self.procs.append(ManagedProcess(name, plan["argv"][name], self.work / f"{name}.log",
+                                                 cwd=str(self.work)))
+            session = open_session(build_config(ZenohSettings(connect=[plan["ep"]["runtime"], plan["ep"]["peer"]],
+                                                              multicast_scouting=False)))
+            wait_alive(session, contract.alive_key(o.robot), 90, self.procs)
+            wait_alive(session, contract.peer_alive_key("demo"), 90, self.procs)
+            self.say("runtime and discovery peer are up; starting the planner")
+            subs = self._subscribe(session, frames, saved)
+            planner = ManagedProcess("planner", plan["argv"]["planner"], self.work / "planner.log",
+                                     cwd=str(self.work), stdout_pipe=True)
+            self.procs.append(planner)
+            reader = threading.Thread(target=self._relay, args=(planner,), daemon=True)
+            reader.start()
+            deadline = time.monotonic() + o.duration
+            last_progress = ""
+            while time.monotonic() < deadline and planner.running:
+                for p in self.procs[:3]:
+                    if not p.running:
+                        raise RuntimeError(f"{p.name} died (exit {p.proc.returncode}):\n{p.tail()}")
+                peer_status = _query(session, contract.peer_status_key("demo")) or peer_status
+                last_progress = self._progress(peer_status, last_progress)
+                time.sleep(1.0)
+            planner.proc.wait(timeout=10)
+            reader.join(timeout=5)
+            status = _query(session, contract.status_key(o.robot))
+            peer_status = _query(session, contract.peer_status_key("demo")) or peer_status
+            del subs
+        finally:
+            for p in reversed(self.procs):
+                p.stop()
+            if session is not None:
+                session.close()
+        summary = self._summary(base, status, peer_status, saved)
+        (self.work / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        return summary
+
+    def _subscribe(self, session: Any, frames: dict[int, bytes], saved: list[str]) -> list:
+        o = self.opts
+        last_save = [0.0]
+        learned_frames = [0]
+
+        def on_image(sample: Any) -> None:
+            try:
+                meta = json.loads(sample.attachment.to_bytes()) if sample.attachment is not None else {}
+                frames[int(meta.get("seq", -1))] = sample.payload.to_bytes()
+                for k in sorted(frames)[:-30]:
+                    frames.pop(k, None)
+            except Exception:  # noqa: BLE001 - a frame we cannot index is simply not saved
+                pass
+
+        def on_affordance(sample: Any) -> None:
+            try:
+                msg = json.loads(sample.payload.to_bytes())
+            except ValueError:
+                return
+            with self._lock:
+                self.story.messages += 1
+                v = int(msg["bundle"]["version"])
+                if v not in self.story.versions:
+                    self.story.versions.append(v)
+            jpeg = frames.get(msg["seq"])
+            learned = o.affordance in msg["names"]
+            if learned:
+                learned_frames[0] += 1
+            now = time.monotonic()
+            want = len(saved) < o.frames_to_save and msg["crops"] and (
+                now - last_save[0] > o.duration / max(1, o.frames_to_save) or (learned and learned_frames[0] == 3))
+            if jpeg is not None and want:
+                path = o.out / f"frame_{msg['seq']:05d}_v{msg['bundle']['version']}.png"
+                cv2.imwrite(str(path), annotate(decode_image(jpeg), msg, highlight=o.affordance))
+                saved.append(str(path))
+                last_save[0] = now
+
+        def on_ack(sample: Any) -> None:
+            try:
+                ack = json.loads(sample.payload.to_bytes())
+            except ValueError:
+                return
+            with self._lock:
+                self.story.acks.append(ack)
+            verdict = "ACCEPTED" if ack["accepted"] else f"refused ({ack['reason']}: {ack['detail'][:120]})"
+            self.say(f"runtime: bundle v{ack['version']} {verdict}; now serving v{ack['active']['version']}")
+
+        def on_uncertain(sample: Any) -> None:
+            with self._lock:
+                self.story.uncertain_seen += 1
+
+        def on_resolution(sample: Any) -> None:
+            with self._lock:
+                self.story.resolutions += 1
+
+        return [session.declare_subscriber(contract.image_key(o.robot, o.camera), on_image),
+                session.declare_subscriber(contract.affordance_key(o.robot, o.camera), on_affordance),
+                session.declare_subscriber(contract.ack_key(o.robot), on_ack),
+                session.declare_subscriber(contract.uncertain_key(o.robot, o.camera), on_uncertain),
+                session.declare_subscriber(contract.resolution_key(o.robot, o.camera), on_resolution)]
+
+    def _relay(self, planner: ManagedProcess) -> None:
+        assert planner.proc.stdout is not None  # noqa: S101 - started with stdout_pipe
+        for line in planner.proc.stdout:
+            line = line.rstrip()
+            if line:
+                with self._lock:
+                    self.story.lines.append(line)
+                if not self.opts.quiet:
+                    print(line, flush=True)
+
+    def _progress(self, st: dict | None, last: str) -> str:
+        """One line when the peer's label counts or candidates change."""
+        if not st:
+            return last
+        a = self.opts.affordance
+        t = st["learning"]["targets"].get(a)
+        recent = st["bundles"]["recent"]
+        text = (f"discovery: {st['store']['crops']} crops stored, "
+                + (f"{t['labels']}/{t['needed']} labels for '{a}' ({t['positive']} positive)" if t else
+                   f"'{a}' in bundle v{st['bundles']['current']['version']}"))
+        if t is None and last.startswith(text.split(",")[0]):
+            return last  # after learning, only new candidates are news
+        if text != last:
+            self.say(text)
+        for c in recent:
+            ident = (c["version"], c["affordance"], json.dumps(c.get("labels"), sort_keys=True))
+            if ident in self._seen_candidates:
+                continue
+            self._seen_candidates.add(ident)
+            g = (c.get("gate") or {}).get("per_affordance", {}).get(c["affordance"])
+            verdict = "accepted" if c["accepted"] else "rejected: " + "; ".join(c["reasons"])[:160]
+            if g:
+                self.say(f"  candidate v{c['version']} ({c['learner']}) for '{c['affordance']}', gate on {g['n']} "
+                         f"held-out crops: balanced accuracy {g['before']['balanced_accuracy']:.2f} "
+                         f"({g['before_source'].split(':')[0]}) → {g['after']['balanced_accuracy']:.2f}: {verdict}")
+            else:
+                self.say(f"  candidate v{c['version']} for '{c['affordance']}': {verdict}")
+        return text
+
+    # ------------------------------------------------------------ the summary
+
+    def _summary(self, base: B.Bundle, status: dict | None, peer: dict | None, saved: list[str]) -> dict:
+        o = self.opts
+        planner = {}
+        pj = self.work / "planner.json"
+        if pj.is_file():
+            planner = json.loads(pj.read_text())
+        gate = None
+        accepted = None
+        if peer:
+            accepted = peer["bundles"].get("accepted", {}).get(o.affordance)
+            gate = accepted.get("gate") if accepted else None
+        pick = planner.get("pick")
+        pick_truth = None
+        if pick and isinstance(pick.get("object_id"), str):
+            pick_truth = _physics_label(pick["object_id"], o)
+        summary = {
+            "synthetic": True,
+            "task": o.task, "affordance": o.affordance,
+            "base_bundle": {"version": base.version, "names": list(base.names)},
+            "crops_sent": (status or {}).get("uncertain", {}).get("sent"),
+            "requests": (status or {}).get("requests"),
+            "uncertain_seen": self.story.uncertain_seen,
+            "resolutions": self.story.resolutions,
+            "labels_by_oracle": (peer or {}).get("store", {}).get("labels_by_oracle"),
+            "crops_stored": (peer or {}).get("store", {}).get("crops"),
+            "acks": [{"version": a["version"], "accepted": a["accepted"], "reason": a["reason"]}
+                     for a in self.story.acks],
+            "versions_published": self.story.versions,
+            "candidate": accepted,
+            "gate": gate,
+            "candidates": (peer or {}).get("bundles", {}).get("recent"),
+            "planner": planner,
+            "pick_is_physically_right": pick_truth,
+            "frames": saved,
+            "logs": str(self.work),
+        }
+        self._print_summary(summary)
+        return summary
+
+    def _print_summary(self, s: dict) -> None:
+        if self.opts.quiet:
+            return
+        a = s["affordance"]
+        print("\n== summary (synthetic pybullet world) ==")
+        print(f"crops sent by the runtime: {s['crops_sent']}  (stored by the peer: {s['crops_stored']}); "
+              f"discovery requests: {s['requests']}")
+        print(f"labels by oracle: {json.dumps(s['labels_by_oracle'])}; fallback answers sent: {s['resolutions']}")
+        print("bundles: " + ", ".join(f"v{x['version']} {'accepted' if x['accepted'] else 'refused: ' + str(x['reason'])}"
+                                      for x in s["acks"]) + f"; versions in affordance messages: {s['versions_published']}")
+        g = s["gate"]
+        if g:
+            print(f"accuracy on held-out world objects (decision λ > ½ vs physics; {g['metric']}):")
+            for name, f in g["per_affordance"].items():
+                zs = f.get("zero_shot")
+                zs_text = f", zero-shot axis {zs['accuracy']:.2f}/{zs['balanced_accuracy']:.2f}" if zs else ""
+                tag = "NEW " if name == a else "    "
+                print(f"  {tag}{name:12s} n={f['n']:3d}  before {f['before']['accuracy']:.2f}/"
+                      f"{f['before']['balanced_accuracy']:.2f} ({f['before_source'].split(':')[0]}) → after "
+                      f"{f['after']['accuracy']:.2f}/{f['after']['balanced_accuracy']:.2f}{zs_text}  (accuracy/balanced)")
+        else:
+            print(f"no bundle with '{a}' was accepted within the demo's time")
+        p = s["planner"].get("pick") if s["planner"] else None
+        if p:
+            truth = {True: "physically right", False: "physically WRONG", None: "not checked"}[s["pick_is_physically_right"]]
+            print(f"planner picked {p['object_id']} ({p['detector_label']}) with η = {p['prob']} on bundle "
+                  f"v{p['bundle_version']} at {p['t_s']} s ({truth})")
+        print(f"annotated frames: {', '.join(s['frames']) or 'none'}")
+        print(f"logs: {s['logs']}")
+
+
+def _query(session: Any, key: str, timeout: float = 2.0) -> dict | None:
+    try:
+        for r in session.get(key, timeout=timeout):
+            if r.ok is not None:
+                return json.loads(r.ok.payload.to_bytes())
+    except Exception:  # noqa: BLE001 - a missed status is retried
+        return None
+    return None
+
+
+def _physics_label(object_id: str, o: DemoOptions) -> bool | None:
+    try:
+        from .world.oracle import SimulatorOracle
+        from .world.scenes import SceneConfig
+
+        oracle = SimulatorOracle(scene_config=SceneConfig(min_objects=4, max_objects=6, types=tuple(o.types)))
+        return bool(oracle.label(object_id, o.affordance).label)
+    except Exception:  # noqa: BLE001 - the check is informative
+        log.debug("physics check of the pick failed", exc_info=True)
+        return None
 
 
 def run_demo(opts: DemoOptions) -> dict:
-    import zenoh
-
-    from .zenoh_config import ZenohSettings, build_config, free_loopback_port
-
-    for f in ("model.onnx", "bundle.a4db", "demo_key.pub"):
-        if not (opts.model_dir / f).is_file():
-            raise FileNotFoundError(f"{opts.model_dir / f} is missing: the demo runs on the shipped default model")
-    opts.out.mkdir(parents=True, exist_ok=True)
-    for old in opts.out.glob("frame_*.png"):
-        old.unlink()
-    tmp = Path(tempfile.mkdtemp(prefix="a4d-demo-"))
-    cam_port, rt_port = free_loopback_port(), free_loopback_port()
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    camera_log, runtime_log = open(tmp / "camera.log", "w"), open(tmp / "runtime.log", "w")
-    procs = []
-    session = None
-    frames: dict[int, np.ndarray] = {}
-    messages: list[dict] = []
-    acks: list[dict] = []
-    saved: list[Path] = []
-    lock = threading.Lock()
-    try:
-        # Explicit loopback mesh: camera and runtime listen, the runtime connects to the camera,
-        # this process connects to both (peers do not route for each other).
-        session = zenoh.open(build_config(ZenohSettings(
-            mode="peer", connect=[f"tcp/127.0.0.1:{cam_port}", f"tcp/127.0.0.1:{rt_port}"], multicast_scouting=False)))
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "a4d_edge.world", "world", "camera", "--robot", opts.robot, "--cam", opts.camera,
-             "--rate", str(opts.rate), "--duration", str(opts.duration + 90), "--listen", f"tcp/127.0.0.1:{cam_port}",
-             "--seed", str(opts.seed), "--scene-seconds", "4", "--pool", "3"],
-            stdout=camera_log, stderr=subprocess.STDOUT, env=env, cwd=tmp))
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "a4d_edge.runtime", "run", "-c", str(_runtime_config(tmp, opts, cam_port, rt_port))],
-            stdout=runtime_log, stderr=subprocess.STDOUT, env=env, cwd=tmp))
-
-        def on_image(sample):
-            att = sample.attachment
-            try:
-                seq = int(json.loads(att.to_bytes())["seq"]) if att is not None else -1
-            except (ValueError, KeyError):
-                return
-            with lock:
-                frames[seq] = sample.payload.to_bytes()  # decoded only if annotated
-                for s in sorted(frames)[:-30]:
-                    del frames[s]
-
-        def on_affordance(sample):
-            with lock:
-                messages.append(json.loads(sample.payload.to_bytes()))
-
-        def on_ack(sample):
-            with lock:
-                acks.append(json.loads(sample.payload.to_bytes()))
-
-        subs = [session.declare_subscriber(contract.image_key(opts.robot, opts.camera), on_image),
-                session.declare_subscriber(contract.affordance_key(opts.robot, opts.camera), on_affordance),
-                session.declare_subscriber(contract.ack_key(opts.robot), on_ack)]
-        print(f"a4d-edge demo: world camera (tcp/127.0.0.1:{cam_port}) → runtime (tcp/127.0.0.1:{rt_port}), "
-              f"{opts.duration:.0f} s "
-              "(synthetic pybullet scenes; the default model was trained on the same synthetic world)")
-        t0 = time.monotonic()
-        deadline_first = t0 + 90.0
-        while not messages and time.monotonic() < deadline_first:
-            for p in procs:
-                if p.poll() is not None:
-                    raise RuntimeError(f"a demo process exited early; logs in {tmp}")
-            time.sleep(0.1)
-        if not messages:
-            raise RuntimeError(f"no affordance message within 90 s; logs in {tmp}")
-        t_start = time.monotonic()
-        printed, swapped, last_save, last_print = 0, False, 0.0, 0.0
-        while time.monotonic() - t_start < opts.duration:
-            time.sleep(0.2)
-            with lock:
-                new = messages[printed:]
-                printed = len(messages)
-            if new:
-                msg = new[-1]
-                now = time.monotonic()
-                if now - last_print >= 1.0:
-                    print(format_message(msg), flush=True)
-                    last_print = now
-                with lock:
-                    jpeg = frames.get(msg["seq"])
-                if jpeg is not None and len(saved) < opts.frames_to_save and now - last_save > opts.duration / max(1, opts.frames_to_save):
-                    path = opts.out / f"frame_{msg['seq']:05d}.png"
-                    cv2.imwrite(str(path), annotate(decode_image(jpeg), msg))
-                    saved.append(path)
-                    last_save = now
-            if opts.swap and not swapped and time.monotonic() - t_start > opts.duration / 2:
-                swapped = True
-                update = _bundle_update(opts.model_dir)
-                session.put(contract.bundle_key("demo", "base"), update.pack())
-                print(f"-- pushed signed bundle v{update.version} (demo key) to the runtime --", flush=True)
-            with lock:
-                for a in acks:
-                    print(f"-- runtime ack: {'accepted' if a.get('accepted') else 'rejected'} bundle "
-                          f"v{a.get('version')} ({a.get('reason') or 'ok'}) --", flush=True)
-                acks.clear()
-        status = None
-        for reply in session.get(contract.status_key(opts.robot), timeout=3.0):
-            if reply.ok is not None:
-                status = json.loads(reply.ok.payload.to_bytes())
-        del subs
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in procs:
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        if session is not None:
-            session.close()
-        camera_log.close()
-        runtime_log.close()
-    versions = sorted({m["bundle"]["version"] for m in messages})
-    print(f"\n{len(messages)} affordance messages, bundle versions seen {versions}; "
-          f"annotated frames: {', '.join(str(p) for p in saved) or 'none'}")
-    print(f"logs: {tmp}")
-    return {"messages": len(messages), "versions": versions, "saved": [str(p) for p in saved], "status": status,
-            "logs": str(tmp)}
+    return LoopDemo(opts).run()
 
 
-def _bundle_update(model_dir: Path) -> B.Bundle:
-    """The shipped base bundle re-issued as the next version, signed with the demo key."""
-    trusted = TrustedKeys.load([model_dir / "demo_key.pub"])
-    base = B.verify(B.read(model_dir / "bundle.a4db"), trusted)
-    key = SigningKey.load(model_dir / "demo_key.DEMO-ONLY.pem")
-    return B.build(base.axes, base.tables, prompts=base.prompts, encoder_fingerprint=base.fingerprint,
-                   version=base.version + 1, key=key, lineage=base.lineage, parent_version=base.version,
-                   tau_default=base.tau_default, calibration=base.manifest.get("calibration"))
+__all__ = ["DemoOptions", "LoopDemo", "annotate", "base_bundle_without", "run_demo"]

@@ -16,8 +16,8 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
-from .fsutil import atomic_write_bytes, atomic_write_text
 from .errors import UserInputError
+from .fsutil import atomic_write_bytes, atomic_write_text
 
 
 def key_id(public: Ed25519PublicKey) -> str:
@@ -47,7 +47,7 @@ class SigningKey:
     comment: str = ""
 
     @classmethod
-    def generate(cls, comment: str = "") -> "SigningKey":
+    def generate(cls, comment: str = "") -> SigningKey:
         return cls(Ed25519PrivateKey.generate(), comment)
 
     @property
@@ -77,7 +77,7 @@ class SigningKey:
         return path, pub_path
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "SigningKey":
+    def load(cls, path: str | os.PathLike) -> SigningKey:
         path = Path(path)
         try:
             key = serialization.load_pem_private_key(path.read_bytes(), password=None)
@@ -96,7 +96,7 @@ class TrustedKeys:
         self.comments = dict(comments or {})  # key id → the comment on its .pub line
 
     @classmethod
-    def load(cls, paths) -> "TrustedKeys":
+    def load(cls, paths) -> TrustedKeys:
         """Load ``.pub`` files, or files with one key per line; directories load every ``*.pub``."""
         keys, comments = [], {}
         for p in [Path(p) for p in paths]:
@@ -122,6 +122,11 @@ class TrustedKeys:
     @property
     def ids(self) -> list[str]:
         return sorted(self._keys)
+
+    def with_key(self, key: Ed25519PublicKey, comment: str = "") -> TrustedKeys:
+        """A copy that also trusts ``key`` (e.g. a peer trusting its own signatures)."""
+        kid = key_id(key)
+        return TrustedKeys([*self._keys.values(), key], {**self.comments, kid: comment})
 
     def verify(self, kid: str, signature: bytes, data: bytes) -> bool:
         key = self._keys.get(kid)

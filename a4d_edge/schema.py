@@ -257,7 +257,8 @@ UNCERTAIN_SPEC = Obj(
         "encoder": Str(max_len=128),
         "encoding": Str(enum=("jpeg",)),
     },
-    optional={"detector_label": nullable(Str(max_len=256))},
+    # reason: "uncertain" (the runtime was unsure) or "requested" (a planner asked for every crop of a frame)
+    optional={"detector_label": nullable(Str(max_len=256)), "reason": Str(enum=("uncertain", "requested"))},
 )
 
 ACK_SPEC = Obj(
@@ -290,6 +291,8 @@ STATUS_SPEC = Obj(
         "swaps": Obj({"accepted": Int(lo=0), "rejected": Int(lo=0), "rejected_by_reason": Obj({}, extra=True)}),
         "uncertain": Obj({"sent": Int(lo=0), "dropped": Int(lo=0), "dropped_by_cause": Obj({}, extra=True)}),
     },
+    optional={"requests": Obj({"received": Int(lo=0), "served_frames": Int(lo=0), "refused": Obj({}, extra=True)}),
+              "cameras_configured": Arr(NAME)},
 )
 
 IMAGE_META_SPEC = Obj(
@@ -303,6 +306,47 @@ ROIS_SPEC = Obj(
     required={"seq": Int(lo=0), "boxes": Arr(BOX, max_items=1024)},
     optional={"stamp_ns": Int(lo=0), "object_ids": Arr(OBJECT_ID), "labels": Arr(nullable(Str(max_len=256))),
               "task": nullable(Str(max_len=4096))},
+    extra=True,
+)
+
+RESOLUTION_SPEC = Obj(
+    required={
+        "schema": Str(enum=(RESOLUTION,)),
+        "robot": NAME,
+        "camera": NAME,
+        "seq": Int(lo=0),
+        "object_id": OBJECT_ID,
+        "affordance": NAME,
+        "label": Bool(),
+        "confidence": Str(enum=("high", "medium", "low")),
+        "source": Str(min_len=1, max_len=128),  # the oracle: simulator, vlm:<model>, human:<who>
+        "stamp_ns": Int(lo=0),
+    },
+    optional={"crop_id": Int(lo=0), "evidence": Str(max_len=4096), "peer": NAME, "box": INT_BOX,
+              "task": nullable(Str(max_len=4096))},
+)
+
+DISCOVERY_REQUEST_SPEC = Obj(
+    required={
+        "schema": Str(enum=(DISCOVERY_REQUEST,)),
+        "frames": Int(lo=1, hi=10),  # forward every crop of this many next frames
+    },
+    optional={"task": nullable(Str(max_len=4096)), "affordance": nullable(NAME), "requester": Str(max_len=128),
+              "stamp_ns": Int(lo=0)},
+)
+
+PEER_STATUS_SPEC = Obj(
+    required={
+        "schema": Str(enum=(PEER_STATUS,)),
+        "peer": NAME,
+        "uptime_s": Num(0.0),
+        "store": Obj({}, extra=True),
+        "vocabulary": Obj({}, extra=True),
+        "bundles": Obj({}, extra=True),
+        "fleet": Obj({}, extra=True),
+        "intake": Obj({}, extra=True),
+    },
+    optional={"oracles": Obj({}, extra=True), "learning": Obj({}, extra=True)},
     extra=True,
 )
 
@@ -333,6 +377,7 @@ MANIFEST = "a4d.bundle_manifest/v1"
 
 SPECS: dict[str, Spec] = {
     MANIFEST: MANIFEST_SPEC,
+    RESOLUTION: RESOLUTION_SPEC, DISCOVERY_REQUEST: DISCOVERY_REQUEST_SPEC, PEER_STATUS: PEER_STATUS_SPEC,
     AFFORDANCE: AFFORDANCE_SPEC, UNCERTAIN: UNCERTAIN_SPEC, ACK: ACK_SPEC, STATUS: STATUS_SPEC,
     IMAGE_META: IMAGE_META_SPEC, ROIS: ROIS_SPEC,
 }

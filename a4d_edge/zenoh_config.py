@@ -172,6 +172,16 @@ def build_config(s: ZenohSettings):
     return conf
 
 
+def open_session(conf):
+    """``zenoh.open`` with its start-up failures (port in use, bad endpoint) as one clear :class:`ConfigError`."""
+    import zenoh
+
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as e:
+        raise ConfigError(f"zenoh could not start ({describe(conf)}): {_zenoh_message(e)}") from None
+
+
 def describe(conf) -> str:
     """The settings that decide who can reach whom, as Zenoh will use them."""
     parts = []

@@ -13,6 +13,7 @@ Figures only, never a pass/fail test.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -20,7 +21,9 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -40,7 +43,6 @@ def resolve_model(path: str | None) -> Path:
         if candidate.is_file():
             return candidate
     raise FileNotFoundError(f"no --model given and neither {DEFAULT_MODEL} nor {TOY_MODEL} exists here")
-
 
 
 def _proc_cpu_s(pid: int) -> float:
@@ -70,12 +72,12 @@ def _boxes(w: int, h: int, n: int) -> list[list[int]]:
     return [[(i * w) // (n + 1), h // 6, (i * w) // (n + 1) + w // 3, h // 6 + h // 2] for i in range(n)]
 
 
-def _pct(x, q) -> float:
+def _pct(x: Sequence[float], q: float) -> float:
     return float(np.percentile(np.asarray(x), q)) if len(x) else float("nan")
 
 
 def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, width: int = 640, height: int = 480,
-              crops: int = 1, threads: int = 0, log=print) -> dict:
+              crops: int = 1, threads: int = 0, log: Callable[..., object] = print) -> dict[str, Any]:
     import zenoh
 
     from a4d_edge.preprocess import decode_image, prepare
@@ -91,15 +93,15 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
         f'query_bundles_at_start = false\n[[cameras]]\nname = "cam0"\n'
         f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\nmulticast_scouting = false\n'
         f'[limits]\nroi_wait_ms = 100.0\nuncertain_rate = 0.0\nuncertain_burst = 0\n')
-    logf = open(tmp / "runtime.log", "w")
     t_spawn = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "a4d_edge.runtime", "run", "-c", str(cfg_path)],
-                            stdout=logf, stderr=subprocess.STDOUT, cwd=str(tmp))
+    with open(tmp / "runtime.log", "w") as logf:  # the child keeps its own copy of the descriptor
+        proc = subprocess.Popen([sys.executable, "-m", "a4d_edge.runtime", "run", "-c", str(cfg_path)],
+                                stdout=logf, stderr=subprocess.STDOUT, cwd=str(tmp))
     session = zenoh.open(build_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{port}"])))
     received: dict[int, float] = {}
     cond = threading.Condition()
 
-    def on_msg(sample) -> None:
+    def on_msg(sample: Any) -> None:  # a zenoh.Sample
         t = time.perf_counter()
         seq = json.loads(sample.payload.to_bytes())["seq"]
         with cond:
@@ -118,6 +120,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
         ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
         jpeg = buf.tobytes()
         boxes = _boxes(width, height, crops) if crops > 0 else None
+        crop_boxes: list[list[int] | None] = list(boxes) if boxes else [None]  # None: the whole frame
         img_key, roi_key = contract.image_key("bench", "cam0"), contract.rois_key("bench", "cam0")
         img_pub = session.declare_publisher(img_key)
         roi_pub = session.declare_publisher(roi_key)
@@ -138,7 +141,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
 
         engine = InferenceEngine(model, threads=threads)
         pcfg = engine.info.preprocess
-        batch = np.stack([prepare(img, pcfg, b) for b in (boxes or [None])])
+        batch = np.stack([prepare(img, pcfg, b) for b in crop_boxes])
         for s in range(-20, 0):  # warm-up both paths
             ping(s + 10_000_000)
             engine.run(batch)
@@ -154,7 +157,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
             for _ in range(block):
                 t0 = time.perf_counter()
                 im = decode_image(jpeg)
-                b = np.stack([prepare(im, pcfg, bx) for bx in (boxes or [None])])
+                b = np.stack([prepare(im, pcfg, bx) for bx in crop_boxes])
                 t1 = time.perf_counter()
                 engine.run(b)
                 t2 = time.perf_counter()
@@ -185,8 +188,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
             proc.wait(10)
         except subprocess.TimeoutExpired:
             proc.kill()
-        logf.close()
-    res = {
+    res: dict[str, Any] = {
         "model": str(model), "frame": f"{width}x{height} JPEG {len(jpeg) // 1024} KB", "crops": max(crops, 1),
         "input_px": int(pcfg.size), "startup_s": round(startup_s, 2),
         "e2e_p50_ms": _pct(e2e, 50), "e2e_p99_ms": _pct(e2e, 99), "lost": lost,
@@ -202,7 +204,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
     return res
 
 
-def format_table(r: dict) -> str:
+def format_table(r: dict[str, Any]) -> str:
     rows = [
         ("model", r["model"]), ("input / frame / crops", f'{r["input_px"]} px / {r["frame"]} / {r["crops"]}'),
         ("runtime start-up (spawn → alive)", f'{r["startup_s"]:.2f} s'),
@@ -222,7 +224,7 @@ def format_table(r: dict) -> str:
     return "\n".join(f"{a:<{w}}  {b}" for a, b in rows)
 
 
-def main(args) -> int:
+def main(args: argparse.Namespace) -> int:
     model = resolve_model(args.model)
     if not model.is_file():
         raise FileNotFoundError(f"no fused graph at {model}")

@@ -13,11 +13,15 @@ import logging
 import signal
 import sys
 import threading
+from types import FrameType
 
 log = logging.getLogger("a4d_edge.runtime")
 
 
-def _run(args) -> int:
+Subparsers = argparse._SubParsersAction  # what add_subparsers() returns (argparse has no public name)
+
+
+def _run(args: argparse.Namespace) -> int:
     from .config import load
     from .node import RuntimeNode
 
@@ -37,7 +41,7 @@ def _run(args) -> int:
         return 0
     stop = threading.Event()
 
-    def on_signal(signum, _frame):
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
         log.info("signal %d: stopping", signum)
         stop.set()
 
@@ -54,13 +58,13 @@ def _run(args) -> int:
     return 0
 
 
-def _bench(args) -> int:
+def _bench(args: argparse.Namespace) -> int:
     from .bench import main as bench_main
 
     return bench_main(args)
 
 
-def _add_run(sub) -> None:
+def _add_run(sub: Subparsers[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("run", help="run the edge runtime (onnxruntime on Eclipse Zenoh)",
                        description="Serve affordances for camera frames on Zenoh; see docs/runtime.md.")
     p.add_argument("--config", "-c", metavar="FILE.toml", help="runtime config (configs/runtime.example.toml)")
@@ -78,7 +82,7 @@ def _add_run(sub) -> None:
     p.set_defaults(func=_run)
 
 
-def _bench_args(p) -> None:
+def _bench_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", help="fused .onnx (default: models/default/model.onnx, else the toy test graph)")
     p.add_argument("--frames", type=int, default=300, help="frames for the latency phase")
     p.add_argument("--saturation-s", type=float, default=5.0, help="seconds of the saturation phase")
@@ -90,13 +94,13 @@ def _bench_args(p) -> None:
     p.set_defaults(func=_bench)
 
 
-def register_bench(bench_sub) -> None:
+def register_bench(bench_sub: Subparsers[argparse.ArgumentParser]) -> None:
     """Add ``runtime`` to another module's ``bench`` group."""
     p = bench_sub.add_parser("runtime", help="end-to-end runtime latency vs bare inference, fps, CPU, memory")
     _bench_args(p)
 
 
-def register(subparsers) -> None:
+def register(subparsers: Subparsers[argparse.ArgumentParser]) -> None:
     """``run`` and ``bench-runtime``; ``a4d_edge.cli`` calls :func:`register_bench` for ``bench runtime``."""
     _add_run(subparsers)
     p = subparsers.add_parser("bench-runtime", help="benchmark the runtime end to end (= bench runtime)")
@@ -105,7 +109,7 @@ def register(subparsers) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m a4d_edge.runtime``: only the runtime's commands (no other module imported)."""
-    from a4d_edge.cli import setup_logging
+    from a4d_edge.cli import run_handler, setup_logging
 
     parser = argparse.ArgumentParser(prog="a4d-edge-runtime", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="count", default=0)
@@ -118,13 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     register_bench(bench_sub)
     args = parser.parse_args(argv)
     setup_logging(args.verbose)
-    try:
-        return int(args.func(args) or 0)
-    except KeyboardInterrupt:
-        return 130
-    except (ValueError, FileNotFoundError, PermissionError) as e:
-        print(f"a4d-edge: error: {e}", file=sys.stderr)
-        return 2
+    return run_handler(args)
 
 
 if __name__ == "__main__":

@@ -47,6 +47,10 @@ class Limits:
     uncertain_queue: int = 16
     bundle_queue: int = 4
     roi_cache: int = 64
+    # Discovery on request (a planner asks for every crop of the next frames, docs/runtime.md)
+    request_max_frames: int = 3  # a request for more frames is cut to this
+    request_min_interval_s: float = 1.0  # per camera; requests closer together are refused
+    request_max_crops: int = 32  # crops forwarded per requested frame
 
 
 @dataclass

@@ -16,8 +16,8 @@ import numpy as np
 import onnxruntime as ort
 
 from a4d_edge import contract as C
-from a4d_edge.errors import UserInputError
 from a4d_edge.contract import HEAD_INPUTS, OUTPUTS
+from a4d_edge.errors import UserInputError
 from a4d_edge.method import AxisSet, CalibrationTables, check_tau
 from a4d_edge.preprocess import PreprocessCfg
 
@@ -35,7 +35,7 @@ class Head:
     version: int = 0
     bundle_id: str = ""
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.tables.k != self.axes.k:
             raise UserInputError(f"{self.tables.k} calibration tables for {self.axes.k} axes")
 
@@ -62,7 +62,7 @@ class GraphInfo:
     precision: str
 
     @classmethod
-    def from_metadata(cls, meta: dict[str, str], where: str) -> "GraphInfo":
+    def from_metadata(cls, meta: dict[str, str], where: str) -> GraphInfo:
         if meta.get(C.META_CONTRACT) != CONTRACT:
             raise UserInputError(f"{where}: not an a4d fused graph (contract {meta.get(C.META_CONTRACT)!r}, "
                              f"expected {CONTRACT!r})")
@@ -94,7 +94,7 @@ def session_options(threads: int = 0) -> ort.SessionOptions:
 class InferenceEngine:
     """The fused graph on the CPU; ``run`` takes prepared uint8 crops and a head."""
 
-    def __init__(self, model: str | os.PathLike | bytes, threads: int = 0):
+    def __init__(self, model: str | os.PathLike[str] | bytes, threads: int = 0):
         where = "<bytes>" if isinstance(model, (bytes, bytearray)) else str(model)
         src = bytes(model) if isinstance(model, (bytes, bytearray)) else os.fspath(model)
         self.session = ort.InferenceSession(src, sess_options=session_options(threads),
@@ -115,7 +115,8 @@ class InferenceEngine:
 
     def check_head(self, head: Head) -> None:
         if head.axes.dim != self.info.embedding_dim:
-            raise UserInputError(f"head axes are {head.axes.dim}-D, the graph's encoder gives {self.info.embedding_dim}-D")
+            raise UserInputError(f"head axes are {head.axes.dim}-D, "
+                                 f"the graph's encoder gives {self.info.embedding_dim}-D")
 
     def run(self, images: np.ndarray, head: Head | None = None, tau: float | None = None) -> dict[str, np.ndarray]:
         """``images`` uint8 [N, S, S, 3] → every graph output, [N, ...]."""
@@ -129,4 +130,4 @@ class InferenceEngine:
             self.check_head(head)
             feeds.update(head.feeds())
         out = self.session.run(list(OUTPUTS), feeds)
-        return dict(zip(OUTPUTS, out))
+        return dict(zip(OUTPUTS, out, strict=True))

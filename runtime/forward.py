@@ -94,13 +94,17 @@ class UncertainForwarder:
     def stop(self) -> None:
         stop_worker(self._stop, self._q, self._thread, 2.0)
 
-    def offer(self, crop_rgb: np.ndarray, embedding: np.ndarray, meta: dict) -> bool:
-        """Called from a camera worker: cheap, never blocks; True if queued."""
+    def offer(self, crop_rgb: np.ndarray, embedding: np.ndarray, meta: dict, requested: bool = False) -> bool:
+        """Called from a camera worker: cheap, never blocks; True if queued.
+
+        ``requested`` crops (a planner asked for the whole frame) skip dedup and the token
+        bucket: the request itself is rate-limited and bounded in crops by the node.
+        """
         with self._lock:
-            if self.dedup.seen(embedding):
+            if not requested and self.dedup.seen(embedding):
                 self.stats.uncertain(False, "duplicate")
                 return False
-            if not self.bucket.take():
+            if not requested and not self.bucket.take():
                 self.stats.uncertain(False, "rate_limited")
                 return False
         try:

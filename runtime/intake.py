@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -42,7 +43,7 @@ class Frame:
 _MIME = {"image/jpeg": "jpeg", "image/png": "png"}
 
 
-def parse_attachment(raw: bytes | None) -> dict:
+def parse_attachment(raw: bytes | None) -> dict[str, Any]:
     if not raw:
         return {}
     try:
@@ -55,10 +56,10 @@ def parse_attachment(raw: bytes | None) -> dict:
         raise InputRejected("bad_attachment", str(e)) from None
 
 
-def detect_encoding(zenoh_encoding: str, meta: dict, data: bytes) -> str:
+def detect_encoding(zenoh_encoding: str, meta: dict[str, Any], data: bytes) -> str:
     """Attachment first, then the sample's encoding, then the file's magic bytes."""
     if "encoding" in meta:
-        return meta["encoding"]
+        return str(meta["encoding"])
     mime, _, sch = (zenoh_encoding or "").partition(";")
     if mime in _MIME:
         return _MIME[mime]
@@ -71,7 +72,7 @@ def detect_encoding(zenoh_encoding: str, meta: dict, data: bytes) -> str:
     raise InputRejected("unknown_encoding", f"encoding {zenoh_encoding!r} and no known magic bytes")
 
 
-def decode_payload(data: bytes, encoding: str, meta: dict) -> np.ndarray:
+def decode_payload(data: bytes, encoding: str, meta: dict[str, Any]) -> np.ndarray:
     """Bytes → RGB uint8, refusing truncated files instead of half-decoding them."""
     if encoding in schema.RAW_ENCODINGS:
         w, h = meta.get("width"), meta.get("height")

@@ -20,8 +20,9 @@ import zenoh
 
 from a4d_edge.keys import TrustedKeys
 from a4d_edge.preprocess import prepare
+from a4d_edge import schema
 from a4d_edge.schema import SchemaError
-from a4d_edge.zenoh_config import build_config
+from a4d_edge.zenoh_config import build_config, open_session
 
 from . import publish as P
 from .config import CameraCfg, RuntimeConfig
@@ -52,6 +53,9 @@ class RuntimeNode:
         self._pubs: dict[str, object] = {}
         self._decl: list = []  # keep declarations alive
         self._last_crops: np.ndarray | None = None
+        # camera → (frames still to forward whole, task, monotonic time of the last accepted request)
+        self._requests: dict[str, tuple[int, str | None, float]] = {}
+        self._requests_lock = threading.Lock()
         self._local_seq: dict[str, int] = {}
         self.trusted = TrustedKeys.load(cfg.trusted_keys) if cfg.trusted_keys else TrustedKeys()
         for kid in self.trusted.demo_key_ids():
@@ -86,7 +90,7 @@ class RuntimeNode:
     def start(self) -> None:
         cfg = self.cfg
         robot = cfg.robot
-        self.session = zenoh.open(build_config(cfg.zenoh))
+        self.session = open_session(build_config(cfg.zenoh))
         s = self.session
         self._ack_pub = s.declare_publisher(P.ack_key(robot))
         for cam in cfg.cameras:
@@ -110,6 +114,7 @@ class RuntimeNode:
                             ros.make_decoder(cam_name, topic.type, cfg.limits.max_payload_bytes))
         self._decl.append(s.declare_subscriber(P.BUNDLE_KEYS, self._on_bundle_sample))
         self._decl.append(s.declare_queryable(P.status_key(robot), self._on_status_query))
+        self._decl.append(s.declare_subscriber(P.discovery_request_key(robot, "*"), self._on_discovery_request))
         self.forwarder.start()
         tasks = []
         if cfg.bundle:
@@ -179,6 +184,47 @@ class RuntimeNode:
             self.bundles.offer(sample.payload.to_bytes(), str(sample.key_expr))
         except Exception as e:  # noqa: BLE001
             self.stats.error("bundle_intake", f"{type(e).__name__}: {e}")
+
+    def _on_discovery_request(self, sample) -> None:
+        """A planner asks: forward every crop of the next frame(s) to discovery, with its task."""
+        try:
+            self.stats.request("received")
+            cam = str(sample.key_expr).rsplit("/", 1)[-1]
+            if cam not in self._boards:
+                self.stats.request("unknown_camera")
+                self.stats.log_once("request_unknown_camera", "discovery request for unknown camera %r", cam)
+                return
+            data = sample.payload.to_bytes()
+            if len(data) > 64 << 10:
+                raise InputRejected("bad_request", f"request of {len(data)} bytes is over the 64 KiB limit")
+            try:
+                req = schema.validate(schema.DISCOVERY_REQUEST, json.loads(data))
+            except (ValueError, UnicodeDecodeError) as e:
+                raise InputRejected("bad_request", f"discovery request: {e}") from None
+            lim = self.cfg.limits
+            now = time.monotonic()
+            with self._requests_lock:
+                _, _, last = self._requests.get(cam, (0, None, -1e9))
+                if now - last < lim.request_min_interval_s:
+                    self.stats.request("rate_limited")
+                    return
+                self._requests[cam] = (min(int(req["frames"]), lim.request_max_frames), req.get("task"), now)
+            log.info("discovery request on camera %s: next %d frame(s), task %r", cam,
+                     min(int(req["frames"]), lim.request_max_frames), req.get("task"))
+        except InputRejected as e:
+            self.stats.request(e.kind)
+            self.stats.log_once(e.kind, "%s", e.detail)
+        except Exception as e:  # noqa: BLE001 - never let a callback raise
+            self.stats.request("request_failed")
+            self.stats.log_once("request_failed", "discovery request: %s: %s", type(e).__name__, e)
+
+    def _take_request(self, cam: str) -> tuple[bool, str | None]:
+        with self._requests_lock:
+            left, task, last = self._requests.get(cam, (0, None, -1e9))
+            if left <= 0:
+                return False, None
+            self._requests[cam] = (left - 1, task, last)
+        return True, task
 
     def _on_status_query(self, query) -> None:
         try:
@@ -316,10 +362,18 @@ class RuntimeNode:
 
     def _forward_uncertain(self, cam, frame, seq, boxes, out, active, rois) -> None:
         unc = out["uncertain"]
-        for i in np.flatnonzero(unc.any(axis=1)):
+        requested, req_task = self._take_request(cam)
+        if requested:
+            chosen = np.arange(min(len(boxes), self.cfg.limits.request_max_crops))
+            self.stats.request("served")
+        else:
+            chosen = np.flatnonzero(unc.any(axis=1))
+        task = req_task if req_task is not None else (rois.task if rois else None)
+        for i in chosen:
             box, oid, label = boxes[int(i)]
             x0, y0, x1, y1 = box
             meta = P.uncertain_meta(robot=self.cfg.robot, camera=cam, seq=seq, stamp_ns=frame.stamp_ns, box=box,
-                                    object_id=oid, detector_label=label, task=rois.task if rois else None,
-                                    active=active, prob=out["prob"][i], unc=unc[i], embedding=out["embedding"][i])
-            self.forwarder.offer(frame.image[y0:y1, x0:x1], out["embedding"][i], meta)
+                                    object_id=oid, detector_label=label, task=task, active=active,
+                                    prob=out["prob"][i], unc=unc[i], embedding=out["embedding"][i],
+                                    reason="requested" if requested else "uncertain")
+            self.forwarder.offer(frame.image[y0:y1, x0:x1], out["embedding"][i], meta, requested=requested)

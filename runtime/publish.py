@@ -7,24 +7,45 @@ own modules).
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from a4d_edge import schema
-from a4d_edge.contract import (BUNDLE_KEYS, ack_key, affordance_key, alive_key, bundle_key, image_key,
-                               resolution_key, rois_key, status_key, uncertain_key)
+from a4d_edge.contract import (
+    BUNDLE_KEYS,
+    ack_key,
+    affordance_key,
+    alive_key,
+    bundle_key,
+    discovery_request_key,
+    image_key,
+    resolution_key,
+    rois_key,
+    status_key,
+    uncertain_key,
+)
 
-__all__ = ["BUNDLE_KEYS", "ack_key", "affordance_key", "alive_key", "bundle_key", "image_key", "resolution_key",
-           "rois_key", "status_key", "uncertain_key", "affordance_message", "uncertain_meta", "ack_message",
-           "status_message"]
+from .rois import Crop
+from .swap import Active
+
+__all__ = ["BUNDLE_KEYS", "ack_key", "affordance_key", "alive_key", "bundle_key", "discovery_request_key", "image_key",
+           "resolution_key", "rois_key", "status_key", "uncertain_key", "affordance_message", "uncertain_meta",
+           "ack_message", "status_message"]
 
 
-def affordance_message(*, robot, camera, seq, stamp_ns, source, active, task, rois_mode, image_size, crops,
-                       outputs, timings, include_embedding) -> dict:
-    """``crops`` is [(box, object_id, detector_label)], ``outputs`` the engine's dict (or None)."""
+def affordance_message(*, robot: str, camera: str, seq: int, stamp_ns: int, source: str, active: Active,
+                       task: str | None, rois_mode: str, image_size: Sequence[int], crops: Sequence[Crop],
+                       outputs: Mapping[str, np.ndarray] | None, timings: Mapping[str, float],
+                       include_embedding: bool) -> dict[str, Any]:
+    """``crops`` is [(box, object_id, detector_label)], ``outputs`` the engine's dict (None without crops)."""
     out_crops = []
     for i, (box, oid, label) in enumerate(crops):
-        c = {
+        if outputs is None:
+            raise ValueError("crops without engine outputs")
+        c: dict[str, Any] = {
             "box": [int(v) for v in box],
             "object_id": oid,
             "prob": outputs["prob"][i].tolist(),
@@ -56,9 +77,12 @@ def affordance_message(*, robot, camera, seq, stamp_ns, source, active, task, ro
     return schema.validate(schema.AFFORDANCE, msg)
 
 
-def uncertain_meta(*, robot, camera, seq, stamp_ns, box, object_id, detector_label, task, active, prob, unc,
-                   embedding) -> dict:
+def uncertain_meta(*, robot: str, camera: str, seq: int, stamp_ns: int, box: Sequence[float], object_id: Any,
+                   detector_label: str | None, task: str | None, active: Active, prob: npt.ArrayLike,
+                   unc: Sequence[bool] | np.ndarray, embedding: npt.ArrayLike,
+                   reason: str = "uncertain") -> dict[str, Any]:
     return {
+        "reason": reason,
         "schema": schema.UNCERTAIN,
         "robot": robot,
         "camera": camera,
@@ -78,7 +102,8 @@ def uncertain_meta(*, robot, camera, seq, stamp_ns, box, object_id, detector_lab
     }
 
 
-def ack_message(*, robot, accepted, bundle_id, version, kind, reason, detail, active) -> dict:
+def ack_message(*, robot: str, accepted: bool, bundle_id: str | None, version: int | None, kind: str | None,
+                reason: str | None, detail: str, active: Active) -> dict[str, Any]:
     return schema.validate(schema.ACK, {
         "schema": schema.ACK, "robot": robot, "accepted": bool(accepted), "bundle_id": bundle_id,
         "version": version, "kind": kind, "reason": reason, "detail": str(detail)[:4000],
@@ -86,7 +111,7 @@ def ack_message(*, robot, accepted, bundle_id, version, kind, reason, detail, ac
     })
 
 
-def status_message(*, robot, active, snapshot: dict) -> dict:
+def status_message(*, robot: str, active: Active, snapshot: dict[str, Any]) -> dict[str, Any]:
     return schema.validate(schema.STATUS, {
         "schema": schema.STATUS, "robot": robot,
         "active": {**active.ref(), "names": list(active.names), "encoder": active.fingerprint,

@@ -12,20 +12,21 @@ import collections
 import json
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from a4d_edge import schema
-from a4d_edge.preprocess import clamp_box
-
 from a4d_edge.errors import InputRejected
+from a4d_edge.preprocess import clamp_box
 
 
 @dataclass(frozen=True)
 class RoiSet:
     seq: int
     boxes: list[list[float]]
-    object_ids: list
-    labels: list
+    object_ids: list[Any]
+    labels: list[str | None]
     task: str | None
 
 
@@ -87,15 +88,20 @@ class RoiBoard:
                 self._cond.wait(left)
 
 
-def crop_boxes(rois: RoiSet | None, fixed_crop, width: int, height: int, on_bad_box):
+# (box clamped to the image, object_id, detector_label)
+Crop = tuple[list[int], Any, str | None]
+
+
+def crop_boxes(rois: RoiSet | None, fixed_crop: Sequence[float] | None, width: int, height: int,
+               on_bad_box: Callable[[str], None]) -> tuple[str, list[Crop]]:
     """→ (mode, [(box, object_id, detector_label)]) with boxes clamped to the image.
 
     A box that is malformed or outside the image is reported through ``on_bad_box`` and
     skipped; the other boxes of the frame are still served.
     """
     if rois is not None:
-        out = []
-        for box, oid, label in zip(rois.boxes, rois.object_ids, rois.labels):
+        out: list[Crop] = []
+        for box, oid, label in zip(rois.boxes, rois.object_ids, rois.labels, strict=True):  # parse_rois checks lengths
             try:
                 out.append((list(clamp_box(box, width, height)), oid, label))
             except (ValueError, TypeError) as e:

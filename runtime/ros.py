@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import struct
 import time
+from collections.abc import Callable
+from typing import Any
 
 import cv2
 import numpy as np
@@ -26,10 +28,10 @@ TYPES = (IMAGE, COMPRESSED)
 ATTACHMENT = struct.Struct("<qqB16s")  # 33 bytes
 STORE = "ROS2_JAZZY"
 
-_typestore = None
+_typestore: Any = None  # a rosbags Typestore (rosbags is optional: untyped here)
 
 
-def typestore():
+def typestore() -> Any:
     global _typestore
     if _typestore is None:
         try:
@@ -53,7 +55,7 @@ def topic_key(domain: int, topic: str, ros_type: str, type_hash: str = "*") -> s
 
 
 def type_hash(ros_type: str) -> str:
-    return typestore().hash_rihs01(ros_type)
+    return str(typestore().hash_rihs01(ros_type))
 
 
 def pack_attachment(seq: int, stamp_ns: int, gid: bytes = b"\x00" * 16) -> bytes:
@@ -67,7 +69,7 @@ def parse_attachment(raw: bytes | None) -> tuple[int | None, int | None]:
     return (seq if seq >= 0 else None), (stamp if stamp >= 0 else None)
 
 
-def image_from_msg(msg) -> np.ndarray:
+def image_from_msg(msg: Any) -> np.ndarray:
     """sensor_msgs/Image → RGB uint8 (rgb8, bgr8, rgba8, bgra8, mono8)."""
     enc = str(msg.encoding).lower()
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
@@ -90,7 +92,7 @@ def image_from_msg(msg) -> np.ndarray:
     return np.ascontiguousarray(rows)
 
 
-def image_from_compressed(msg) -> np.ndarray:
+def image_from_compressed(msg: Any) -> np.ndarray:
     fmt = str(msg.format).lower()
     data = np.asarray(msg.data, np.uint8).tobytes()
     kind = "png" if "png" in fmt else "jpeg" if ("jpeg" in fmt or "jpg" in fmt) else None
@@ -99,15 +101,16 @@ def image_from_compressed(msg) -> np.ndarray:
     return decode_payload(data, kind, {})
 
 
-def make_decoder(camera: str, ros_type: str, max_payload: int):
+def make_decoder(camera: str, ros_type: str, max_payload: int) -> Callable[[Any], Frame]:
     """A function Zenoh sample → :class:`Frame` for the camera worker."""
     ts = typestore()
 
-    def decode(sample) -> Frame:
+    def decode(sample: Any) -> Frame:  # a zenoh.Sample
         received = time.time_ns()
         t0 = time.perf_counter()
         if len(sample.payload) > max_payload:
-            raise InputRejected("payload_too_large", f"{len(sample.payload)} bytes is over the {max_payload}-byte limit")
+            raise InputRejected("payload_too_large",
+                                f"{len(sample.payload)} bytes is over the {max_payload}-byte limit")
         raw = sample.payload.to_bytes()
         try:
             msg = ts.deserialize_cdr(raw, ros_type)
@@ -124,7 +127,8 @@ def make_decoder(camera: str, ros_type: str, max_payload: int):
     return decode
 
 
-def serialize_image(rgb: np.ndarray, *, stamp_ns: int, frame_id: str = "camera", compressed: str | None = None) -> bytes:
+def serialize_image(rgb: np.ndarray, *, stamp_ns: int, frame_id: str = "camera",
+                    compressed: str | None = None) -> bytes:
     """CDR bytes of a sensor_msgs/Image (rgb8) or CompressedImage (``compressed`` = "jpeg"/"png")."""
     ts = typestore()
     T = ts.types

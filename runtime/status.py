@@ -10,6 +10,7 @@ import collections
 import logging
 import threading
 import time
+from typing import Any
 
 import numpy as np
 
@@ -24,7 +25,7 @@ class OnceLogger:
         self._lock = threading.Lock()
         self._log = logger
 
-    def __call__(self, kind: str, msg: str, *args) -> None:
+    def __call__(self, kind: str, msg: str, *args: object) -> None:
         with self._lock:
             first = kind not in self._seen
             self._seen.add(kind)
@@ -55,7 +56,7 @@ class RateMeter:
 
 
 class CameraStats:
-    def __init__(self):
+    def __init__(self) -> None:
         self.frames_in = 0
         self.frames_out = 0
         self.stale_skipped = 0
@@ -64,7 +65,7 @@ class CameraStats:
         self.rate_in = RateMeter()
         self.rate_out = RateMeter()
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"in_hz": round(self.rate_in.rate(), 3), "out_hz": round(self.rate_out.rate(), 3),
                 "frames_in": self.frames_in, "frames_out": self.frames_out,
                 "stale_skipped": self.stale_skipped, "errors": self.errors}
@@ -83,6 +84,9 @@ class Stats:
         self.swaps_rejected: collections.Counter[str] = collections.Counter()
         self.uncertain_sent = 0
         self.uncertain_dropped: collections.Counter[str] = collections.Counter()
+        self.requests_received = 0
+        self.requests_served = 0
+        self.requests_refused: collections.Counter[str] = collections.Counter()
         self.log_once = OnceLogger()
 
     def error(self, kind: str, detail: str, camera: str | None = None) -> None:
@@ -124,7 +128,7 @@ class Stats:
             else:
                 self.uncertain_dropped[cause or "unknown"] += 1
 
-    def latency(self) -> dict:
+    def latency(self) -> dict[str, Any]:
         with self._lock:
             lat = np.asarray(self.latency_ms, dtype=np.float64)
         if lat.size == 0:
@@ -132,7 +136,7 @@ class Stats:
         return {"p50": round(float(np.percentile(lat, 50)), 3), "p99": round(float(np.percentile(lat, 99)), 3),
                 "n": int(lat.size)}
 
-    def snapshot(self) -> dict:
+    def snapshot(self) -> dict[str, Any]:
         lat = self.latency()
         with self._lock:
             return {
@@ -144,4 +148,16 @@ class Stats:
                           "rejected_by_reason": dict(self.swaps_rejected)},
                 "uncertain": {"sent": self.uncertain_sent, "dropped": sum(self.uncertain_dropped.values()),
                               "dropped_by_cause": dict(self.uncertain_dropped)},
+                "requests": {"received": self.requests_received, "served_frames": self.requests_served,
+                             "refused": dict(self.requests_refused)},
             }
+
+    def request(self, outcome: str) -> None:
+        """A discovery request: ``received``, ``served`` (one frame forwarded whole) or a refusal cause."""
+        with self._lock:
+            if outcome == "received":
+                self.requests_received += 1
+            elif outcome == "served":
+                self.requests_served += 1
+            else:
+                self.requests_refused[outcome] += 1

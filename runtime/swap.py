@@ -14,12 +14,14 @@ from __future__ import annotations
 import collections
 import contextlib
 import hashlib
+import json
 import logging
 import queue
 import threading
-import json
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -31,12 +33,18 @@ from a4d_edge.method import predict
 from a4d_edge.preprocess import prepare
 
 from .engine import Head, InferenceEngine
+from .status import Stats
 from .workers import stop_worker
 
 log = logging.getLogger("a4d_edge.runtime.swap")
 
 ACTIVE_FILE = "active.a4db"
 SMOKE_FAILED = RejectReason.SMOKE_FAILED
+
+# (bundle_id, version, kind) of a bundle, as far as it is known
+Ident = tuple[str | None, int | None, str | None]
+# ack(accepted, bundle_id, version, kind, reason, detail): publishes the ack message
+AckFn = Callable[[bool, str | None, int | None, str | None, str | None, str], None]
 
 
 @dataclass(frozen=True)
@@ -50,7 +58,7 @@ class Active:
     kind: str  # "builtin" | "axis" | "model"
     fingerprint: str
 
-    def ref(self) -> dict:
+    def ref(self) -> dict[str, Any]:
         return {"id": self.bundle_id, "version": int(self.version), "kind": self.kind}
 
     def describe(self) -> str:
@@ -85,7 +93,7 @@ class ActiveSlot:
         return self._active
 
     @contextlib.contextmanager
-    def use(self, worker: str):
+    def use(self, worker: str) -> Iterator[Active]:
         with self._cond:
             a = self._active
             self._busy[worker] = a
@@ -143,8 +151,9 @@ def smoke_test(active: Active, extra: np.ndarray | None = None) -> None:
 class BundleManager:
     """Receives bundle bytes (from callbacks), decides on its own thread, installs, acks."""
 
-    def __init__(self, slot: ActiveSlot, trusted: TrustedKeys, stats, *, state_dir: str | Path, tau: float | None,
-                 threads: int, ack, max_bytes: int, queue_size: int = 4, last_crops=lambda: None):
+    def __init__(self, slot: ActiveSlot, trusted: TrustedKeys, stats: Stats, *, state_dir: str | Path,
+                 tau: float | None, threads: int, ack: AckFn, max_bytes: int, queue_size: int = 4,
+                 last_crops: Callable[[], np.ndarray | None] = lambda: None):
         self.slot = slot
         self.trusted = trusted
         self.stats = stats
@@ -153,12 +162,12 @@ class BundleManager:
         self.threads = threads
         self._ack = ack  # (accepted, bundle_id, version, kind, reason, detail) -> None
         self.max_bytes = max_bytes
-        self._q: queue.Queue = queue.Queue(maxsize=max(1, queue_size))
+        self._q: queue.Queue[tuple[bytes, str] | None] = queue.Queue(maxsize=max(1, queue_size))
         self._seen: collections.OrderedDict[str, None] = collections.OrderedDict()
         self._last_crops = last_crops
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-        self._startup_tasks: list = []
+        self._startup_tasks: list[Callable[[], object]] = []
 
     # ------------------------------------------------------------ start and persistence
 
@@ -201,7 +210,7 @@ class BundleManager:
         except queue.Full:
             self.stats.error("bundle_queue_full", f"dropped a bundle from {source}: swap queue full")
 
-    def start(self, startup_tasks=()) -> None:
+    def start(self, startup_tasks: Iterable[Callable[[], object]] = ()) -> None:
         self._startup_tasks = list(startup_tasks)
         self._thread = threading.Thread(target=self._loop, name="a4d-swap", daemon=True)
         self._thread.start()
@@ -248,12 +257,16 @@ class BundleManager:
         engine = self.slot.active.engine
         if b.kind == "model":
             # a new encoder: a new session, built here, off the camera workers' path
+            model = b.model_onnx
             try:
-                engine = InferenceEngine(b.model_onnx, threads=self.threads)
+                if model is None:
+                    raise ValueError("the bundle has no model.onnx")
+                engine = InferenceEngine(model, threads=self.threads)
             except Exception as e:  # noqa: BLE001 - onnxruntime raises several kinds
                 raise ValueError(f"model.onnx does not load: {e}") from None
             if engine.info.fingerprint != b.fingerprint:
-                raise BundleRejected(RejectReason.FINGERPRINT_MISMATCH, f"model.onnx is encoder {engine.info.fingerprint[:16]}, "
+                raise BundleRejected(RejectReason.FINGERPRINT_MISMATCH,
+                                     f"model.onnx is encoder {engine.info.fingerprint[:16]}, "
                                      f"manifest says {b.fingerprint[:16]}")
             if engine.info.embedding_dim != b.axes.dim:
                 raise BundleRejected(RejectReason.DIM_MISMATCH, f"model.onnx gives {engine.info.embedding_dim}-D, "
@@ -298,19 +311,19 @@ class BundleManager:
         self._ack(True, b.bundle_id, b.version, b.kind, None, f"active: {cand.describe()}")
         return True
 
-    def _reject(self, b: Bundle | None, reason: str, detail: str, source: str = "",
-                claimed: tuple = (None, None, None)) -> bool:
+    def _reject(self, b: Bundle | None, reason: RejectReason | str, detail: str, source: str = "",
+                claimed: Ident = (None, None, None)) -> bool:
         """Count, log once per reason, ack; ``claimed`` is what an unverified manifest says."""
-        reason = RejectReason(reason).value  # a plain string from here on: counters and the wire
-        self.stats.swap(False, reason)
-        self.stats.log_once(f"bundle_{reason}", "rejected a bundle from %s (%s): %s; still serving %s",
-                            source or "?", reason, detail, self.slot.active.describe())
-        ident = (b.bundle_id, b.version, b.kind) if b else claimed
-        self._ack(False, *ident, reason, detail)
+        wire = RejectReason(reason).value  # a plain string from here on: counters and the wire
+        self.stats.swap(False, wire)
+        self.stats.log_once(f"bundle_{wire}", "rejected a bundle from %s (%s): %s; still serving %s",
+                            source or "?", wire, detail, self.slot.active.describe())
+        ident: Ident = (b.bundle_id, b.version, b.kind) if b else claimed
+        self._ack(False, *ident, wire, detail)
         return False
 
 
-def _claimed(data: bytes) -> tuple:
+def _claimed(data: bytes) -> Ident:
     """(bundle_id, version, kind) as an unverified manifest claims them, for the ack only."""
     try:
         m = json.loads(bundle_mod.unpack(data)[bundle_mod.MANIFEST])

@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
+from typing import Any
 
 
-def stop_worker(stop: threading.Event, q: queue.Queue, thread: threading.Thread | None, timeout_s: float) -> None:
+def stop_worker(stop: threading.Event, q: queue.Queue[Any], thread: threading.Thread | None, timeout_s: float) -> None:
     """Set ``stop``, wake the worker with a ``None`` sentinel (if the queue has room), join it."""
     stop.set()
-    try:
+    with contextlib.suppress(queue.Full):  # a full queue means the worker is awake anyway and will see ``stop``
         q.put_nowait(None)
-    except queue.Full:
-        pass  # a full queue means the worker is awake anyway and will see ``stop``
     if thread is not None:
         thread.join(timeout=timeout_s)

@@ -1,24 +1,35 @@
-"""``a4d-edge demo``: world camera → runtime → live affordances and annotated frames."""
+"""``a4d-edge demo``: the whole A4D loop — unknown affordance, discovery, new bundle, the planner's pick."""
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 
 def register(sub) -> None:
-    p = sub.add_parser("demo", help="run the main job on the shipped default model (world camera + runtime)")
-    p.add_argument("--model-dir", default="models/default")
+    p = sub.add_parser("demo", help="run the main job: the discovery loop on the shipped default model",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--model-dir", default=None,
+                   help="a folder laid out like models/default (default: the checkout's models/default)")
     p.add_argument("--out", default="out/demo", help="where annotated PNG frames go")
-    p.add_argument("--duration", type=float, default=20.0, help="seconds of streaming")
+    p.add_argument("--duration", type=float, default=150.0, help="upper bound in seconds (the story ends earlier)")
     p.add_argument("--rate", type=float, default=5.0, help="camera frames per second")
     p.add_argument("--frames", type=int, default=8, help="annotated frames to save")
-    p.add_argument("--no-swap", action="store_true", help="do not push a bundle update half-way")
+    p.add_argument("--task", default="drive onto the low platform", help="the planner's task")
+    p.add_argument("--affordance", default="traversable", help="the affordance the task needs")
+    p.add_argument("--learner", choices=("prototype", "text"), default="prototype", help="discovery learner")
+    p.add_argument("--min-labels", type=int, default=16, help="labels before a new axis is learned")
+    p.add_argument("--seed", type=int, default=0, help="world camera seed")
+    p.add_argument("--work", default=None, help="keep configs, stores and logs here (default: a temp folder)")
     p.set_defaults(func=_demo)
 
 
 def _demo(args) -> int:
     from ..demo import DemoOptions, run_demo
 
-    res = run_demo(DemoOptions(model_dir=Path(args.model_dir), out=Path(args.out), duration=args.duration,
-                               rate=args.rate, frames_to_save=args.frames, swap=not args.no_swap))
-    return 0 if res["messages"] > 0 else 1
+    model_dir = Path(args.model_dir) if args.model_dir else Path(__file__).resolve().parents[2] / "models" / "default"
+    res = run_demo(DemoOptions(model_dir=model_dir, out=Path(args.out), duration=args.duration, rate=args.rate,
+                               frames_to_save=args.frames, task=args.task, affordance=args.affordance,
+                               learner=args.learner, min_labels=args.min_labels, seed=args.seed,
+                               work=Path(args.work) if args.work else None))
+    return 0 if (res["planner"] or {}).get("pick") else 1

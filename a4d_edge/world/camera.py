@@ -26,6 +26,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from a4d_edge import contract
+
+from .scenes import SceneConfig
+
 from ..errors import UserInputError
 
 log = logging.getLogger(__name__)
@@ -44,7 +47,7 @@ class StreamConfig:
     jpeg_quality: int = 90
 
     @classmethod
-    def from_args(cls, args) -> "StreamConfig":
+    def from_args(cls, args) -> StreamConfig:
         return cls(robot=args.robot, cam=args.cam, rate=args.rate, duration=args.duration,
                    connect=list(args.connect), listen=list(args.listen), jpeg_quality=args.jpeg_quality)
 
@@ -123,12 +126,13 @@ def _worker_ignores_signals() -> None:
 # ----------------------------------------------------------------------------- world camera
 
 
-def render_scene_for_stream(seed: int, scene_index: int, frames: int, jpeg_quality: int) -> dict:
+def render_scene_for_stream(seed: int, scene_index: int, frames: int, jpeg_quality: int,
+                            scene_config: SceneConfig | None = None) -> dict:
     """Worker: render one scene as a few jittered JPEG frames with boxes, ids and type labels."""
     from .render import encode_jpeg, render_scene
     from .scenes import object_id, scene_specs, scene_streams
 
-    specs = scene_specs(seed, scene_index)
+    specs = scene_specs(seed, scene_index, scene_config)
     _, render_rng = scene_streams(seed, scene_index)
     out = []
     for img in render_scene(specs, render_rng, jitter_frames=frames):
@@ -140,26 +144,32 @@ def render_scene_for_stream(seed: int, scene_index: int, frames: int, jpeg_quali
 
 
 def stream_world_camera(config: StreamConfig, seed: int = 0, scene_seconds: float = 3.0, pool: int = 3,
-                        task: str | None = None, frames_per_scene: int = 3) -> int:
-    """Publish rendered scenes (new one every ``scene_seconds``) with ROI messages; returns 0."""
+                        task: str | None = None, frames_per_scene: int = 3,
+                        scene_config: SceneConfig | None = None) -> int:
+    """Publish rendered scenes (new one every ``scene_seconds``) with ROI messages; returns 0.
+
+    ``scene_config`` restricts the object types (the simulator oracle resolving these ids
+    must be given the same one).
+    """
     with _stop_on_sigterm():
-        return _stream_world_camera(config, seed, scene_seconds, pool, task, frames_per_scene)
+        return _stream_world_camera(config, seed, scene_seconds, pool, task, frames_per_scene, scene_config)
 
 
 def _stream_world_camera(config: StreamConfig, seed: int, scene_seconds: float, pool: int, task: str | None,
-                         frames_per_scene: int) -> int:
+                         frames_per_scene: int, scene_config: SceneConfig | None = None) -> int:
     pool = max(1, pool)
     methods = multiprocessing.get_all_start_methods()
     ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
     renderer = ctx.Pool(1, initializer=_worker_ignores_signals)  # before zenoh starts its threads
     session = None
     try:
-        pending = [renderer.apply_async(render_scene_for_stream, (seed, k, frames_per_scene, config.jpeg_quality))
+        pending = [renderer.apply_async(render_scene_for_stream, (seed, k, frames_per_scene, config.jpeg_quality,
+                                                                  scene_config))
                    for k in range(pool)]
         next_scene = pool
         ready = [p.get(timeout=120) for p in pending[:pool]]  # the pre-rendered pool
         pending = [renderer.apply_async(render_scene_for_stream, (seed, next_scene, frames_per_scene,
-                                                                  config.jpeg_quality))]
+                                                                  config.jpeg_quality, scene_config))]
         next_scene += 1
         log.info("pre-rendered %d scene(s); streaming on %s at %.1f Hz", len(ready), config.image_key, config.rate)
 
@@ -180,7 +190,7 @@ def _stream_world_camera(config: StreamConfig, seed: int, scene_seconds: float, 
                     log.debug("scene %d", scene["scene"])
                 while len(pending) + len(ready) < pool:
                     pending.append(renderer.apply_async(render_scene_for_stream, (
-                        seed, next_scene, frames_per_scene, config.jpeg_quality)))
+                        seed, next_scene, frames_per_scene, config.jpeg_quality, scene_config)))
                     next_scene += 1
             frame = scene["frames"][seq % len(scene["frames"])]
             stamp = time.time_ns()

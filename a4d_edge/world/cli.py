@@ -63,6 +63,10 @@ def register(subparsers) -> None:
     c.add_argument("--scene-seconds", type=float, default=3.0, help="show a new scene this often")
     c.add_argument("--pool", type=int, default=3, help="scenes pre-rendered before streaming")
     c.add_argument("--task", default=None, help="optional task string carried in the ROI messages")
+    c.add_argument("--types", type=_csv, default=None, metavar="T1,T2",
+                   help="only these object types in the scenes (the simulator oracle must be told the same)")
+    c.add_argument("--min-objects", type=int, default=3, help="objects per scene, at least")
+    c.add_argument("--max-objects", type=int, default=6, help="objects per scene, at most")
     c.set_defaults(func=_cmd_world_camera)
 
     lab = wsub.add_parser("label", help="run one physics label test and print label and margin")
@@ -81,11 +85,17 @@ def register(subparsers) -> None:
 
 def _cmd_generate(args) -> int:
     from .camera import _stop_on_sigterm
-    from .generate import (DEFAULT_UNSEEN_AFFORDANCES, DEFAULT_UNSEEN_CLASSES, GenerateConfig, format_balance_table,
-                           generate)
+    from .generate import (
+        DEFAULT_UNSEEN_AFFORDANCES,
+        DEFAULT_UNSEEN_CLASSES,
+        GenerateConfig,
+        format_balance_table,
+        generate,
+    )
 
     config = GenerateConfig(
-        out=args.out, objects=args.objects, views=args.views, scene_views=args.scene_views, workers=args.workers, seed=args.seed,
+        out=args.out, objects=args.objects, views=args.views, scene_views=args.scene_views, workers=args.workers,
+        seed=args.seed,
         unseen_classes=args.unseen_classes if args.unseen_classes is not None else DEFAULT_UNSEEN_CLASSES,
         unseen_affordances=(args.unseen_affordances if args.unseen_affordances is not None
                             else DEFAULT_UNSEEN_AFFORDANCES),
@@ -115,9 +125,11 @@ def _cmd_label(args) -> int:
 
 def _cmd_world_camera(args) -> int:
     from .camera import StreamConfig, stream_world_camera
+    from .scenes import SceneConfig
 
+    scene = SceneConfig(min_objects=args.min_objects, max_objects=args.max_objects, types=tuple(args.types or ()))
     return stream_world_camera(StreamConfig.from_args(args), seed=args.seed, scene_seconds=args.scene_seconds,
-                               pool=args.pool, task=args.task)
+                               pool=args.pool, task=args.task, scene_config=scene)
 
 
 def _cmd_source_camera(args) -> int:

@@ -1,0 +1,77 @@
+"""``a4d-edge discover``: run the discovery peer; ``discover export``: its labels as a dataset."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub) -> None:
+    p = sub.add_parser("discover", help="run the discovery peer (uncertain crops in, signed bundles out)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("-c", "--config", default=None, help="discovery TOML (see docs/discovery.md)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key, e.g. --set learn.learner='\"text\"' (repeatable)")
+    p.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
+    p.set_defaults(func=_discover)
+    ps = p.add_subparsers(dest="discover_command", metavar="ACTION")
+    e = ps.add_parser("export", help="write the store's labelled crops as an a4d.dataset/v1 folder",
+                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    e.add_argument("--store", required=True, help="the peer's SQLite store")
+    e.add_argument("--out", required=True, help="new dataset folder")
+    e.add_argument("--affordance", action="append", default=None, metavar="NAME",
+                   help="export only these affordances (repeatable); default: every labelled one")
+    e.add_argument("--calib-fraction", type=float, default=0.25, help="objects held out as the calib split")
+    e.add_argument("--seed", type=int, default=0, help="seed of the train/calib split")
+    e.set_defaults(func=_export)
+    s = ps.add_parser("status", help="print a running peer's status (a Zenoh query)",
+                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("-c", "--config", default=None, help="the peer's TOML (for its name and Zenoh endpoints)")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    s.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the reply")
+    s.set_defaults(func=_status)
+
+
+def _discover(args) -> int:
+    import dataclasses
+    import json
+
+    from ..discovery.config import load_discovery_config
+    from ..discovery.peer import run_peer
+
+    cfg = load_discovery_config(args.config, args.set)
+    if args.print_config:
+        print(json.dumps(dataclasses.asdict(cfg), indent=2, default=str))
+        return 0
+    return run_peer(cfg)
+
+
+def _export(args) -> int:
+    from pathlib import Path
+
+    from ..discovery.store import DiscoveryStore
+    from ..errors import UserInputError
+
+    if not Path(args.store).is_file():
+        raise UserInputError(f"no discovery store at {args.store}")
+    with DiscoveryStore(args.store, create=False) as store:
+        out = store.export_dataset(args.out, affordances=args.affordance, calib_fraction=args.calib_fraction,
+                                   seed=args.seed)
+    print(f"wrote {out}")
+    return 0
+
+
+def _status(args) -> int:
+    import json
+
+    from .. import contract
+    from ..discovery.config import load_discovery_config
+    from ..errors import UserInputError
+    from ..zenoh_config import build_config, open_session
+
+    cfg = load_discovery_config(args.config, args.set)
+    with open_session(build_config(cfg.zenoh)) as session:
+        for reply in session.get(contract.peer_status_key(cfg.peer), timeout=args.timeout):
+            if reply.ok is not None:
+                print(json.dumps(json.loads(reply.ok.payload.to_bytes()), indent=2))
+                return 0
+    raise UserInputError(f"no discovery peer {cfg.peer!r} answered within {args.timeout} s")

@@ -1,0 +1,129 @@
+"""``discovery.toml``: the peer's configuration as data (every key overridable with ``--set``).
+
+Relative paths are resolved against the TOML file's folder, so a config next to its keys
+and bundles works from any working directory. See ``docs/discovery.md`` for every key.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from a4d_edge.config import apply_overrides, from_dict, read_toml
+from a4d_edge.contract import check_tau
+from a4d_edge.errors import ConfigError
+from a4d_edge.zenoh_config import ZenohSettings
+from a4d_edge.zenoh_config import resolve_paths as resolve_zenoh_paths
+
+from .learn import LearnConfig
+from .oracles.vlm import VLMConfig
+from .vocab import VocabConfig
+
+ORACLE_KINDS = ("simulator", "vlm")
+
+
+@dataclass
+class SimulatorCfg:
+    """The world's physics oracle; ``scene_types`` must match the camera's (ids name scenes, not types)."""
+
+    scene_types: list[str] = field(default_factory=list)
+    min_objects: int = 3
+    max_objects: int = 6
+    dataset: str = ""  # a generated world folder whose object ids the oracle should know too
+
+
+@dataclass
+class ModelCfg:
+    """The workstation's copy of the robots' model, for the ``text`` learner and synonym merging."""
+
+    arch: str = ""  # empty: no text tower (the prototype learner still works)
+    weights: str = ""
+    model_config: str = ""
+
+
+@dataclass
+class IntakeCfg:
+    queue: int = 256  # uncertain messages waiting for the intake worker; more are dropped and counted
+    max_payload_bytes: int = 4 << 20
+    max_attachment_bytes: int = 1 << 20
+    min_side_px: int = 4  # crops smaller than this are refused (nothing to learn from)
+
+
+@dataclass
+class LabelingCfg:
+    propose: bool = True  # ask the oracle for affordance proposals on every new crop
+    label_uncertain: bool = True  # also label the bundle's affordances the robot was unsure of
+    max_labels_per_crop: int = 12
+    queue: int = 1024
+    resolution: bool = True  # publish each oracle answer back to the robot (the fallback)
+
+
+@dataclass
+class DiscoveryConfig:
+    peer: str = "discovery"
+    store: str = "discovery.sqlite"
+    max_crops: int = 20000  # retention: the oldest unlabelled crops go first
+    robots: list[str] = field(default_factory=lambda: ["*"])  # robot names to listen to
+    key: str = ""  # the peer's private signing key (a4d-edge keys new)
+    base_bundle: str = ""  # the bundle the robots start from (e.g. models/default/bundle.a4db)
+    trusted_keys: list[str] = field(default_factory=list)  # keys the base bundle must verify against
+    # A bundle whose axes are the zero-shot reference in the gate's figures (e.g. the text
+    # tower's untrained axis for a name), when no text tower is configured.
+    reference_bundle: str = ""
+    encoder: str = ""  # expected encoder fingerprint; empty: the base bundle's
+    oracles: list[str] = field(default_factory=lambda: ["simulator"])  # in order; the first that can answer does
+    tau: float | None = None  # τ of pushed bundles; None: the base bundle's
+    batch_size: int = 16  # crops per discovery batch (the vocabulary memory's unit)
+    # An affordance the bundle already has is refitted (and recalibrated) from the oracles'
+    # labels once it has this many new labels since its last attempt; 0 = never.
+    refit_every: int = 48
+    learn_interval_s: float = 2.0
+    status_interval_s: float = 0.5
+    model: ModelCfg = field(default_factory=ModelCfg)
+    simulator: SimulatorCfg = field(default_factory=SimulatorCfg)
+    vlm: VLMConfig = field(default_factory=VLMConfig)
+    vocab: VocabConfig = field(default_factory=VocabConfig)
+    learn: LearnConfig = field(default_factory=LearnConfig)
+    intake: IntakeCfg = field(default_factory=IntakeCfg)
+    labeling: LabelingCfg = field(default_factory=LabelingCfg)
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+
+    def __post_init__(self) -> None:
+        if not self.peer or "/" in self.peer or "*" in self.peer:
+            raise ConfigError(f"peer {self.peer!r} must be a non-empty key segment")
+        unknown = [o for o in self.oracles if o not in ORACLE_KINDS]
+        if unknown or not self.oracles:
+            raise ConfigError(f"oracles {self.oracles}: each must be one of {ORACLE_KINDS} (people label with "
+                              "a4d-edge label or the console, into the same store)")
+        if self.tau is not None:
+            check_tau(self.tau)
+        if self.batch_size < 1 or self.learn_interval_s <= 0 or self.max_crops < 1:
+            raise ConfigError("batch_size, max_crops ≥ 1 and learn_interval_s > 0")
+        for r in self.robots:
+            if not r or "/" in r:
+                raise ConfigError(f"robot {r!r} must be a key segment or *")
+
+
+def load_discovery_config(path: str | Path | None, overrides: list[str] | None = None) -> DiscoveryConfig:
+    """TOML paths are relative to the file's folder; ``--set`` paths to the working directory."""
+    data = _resolve_paths(read_toml(path), Path(path).resolve().parent) if path else {}
+    apply_overrides(data, overrides)
+    return from_dict(DiscoveryConfig, data)
+
+
+def _resolve_paths(data: dict, base: Path) -> dict:
+    def fix(p):
+        return p if not isinstance(p, str) or not p or Path(p).is_absolute() else str(base / p)
+
+    data = dict(data)
+    for key in ("store", "key", "base_bundle", "reference_bundle"):
+        if key in data:
+            data[key] = fix(data[key])
+    if isinstance(data.get("trusted_keys"), list):
+        data["trusted_keys"] = [fix(p) for p in data["trusted_keys"]]
+    for table, keys in (("model", ("weights", "model_config")), ("simulator", ("dataset",))):
+        if isinstance(data.get(table), dict):
+            data[table] = {k: (fix(v) if k in keys else v) for k, v in data[table].items()}
+    if isinstance(data.get("zenoh"), dict):
+        data["zenoh"] = resolve_zenoh_paths(data["zenoh"], base)
+    return data

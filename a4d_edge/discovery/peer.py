@@ -1,0 +1,609 @@
+"""The discovery peer process: uncertain crops in, oracle answers and signed bundles out.
+
+Threads, each with one job, so that nothing slow runs in a Zenoh callback:
+
+- **callbacks** only copy the sample into a bounded queue (full → counted, dropped);
+- **intake** validates each uncertain message (attachment, encoder, embedding size,
+  a JPEG that really decodes) and commits it to the store, or counts why not;
+- **labeler** asks the oracles for proposals (the vocabulary grows from them) and for
+  labels of the affordances being learned, and sends each answer straight back to the
+  robot on ``a4d/<robot>/resolution/<cam>`` (the fallback, within seconds);
+- **learner** builds a candidate bundle once an affordance has enough labels, gates it
+  on held-out labelled crops, and signs and pushes the accepted ones;
+- **status** refreshes the snapshot the status queryable answers with.
+
+State lives in the SQLite store (``store.py``): a restart resumes from it, and the
+accepted bundle it serves is the newest accepted one of its lineage. See
+``docs/discovery.md``.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import queue
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from a4d_edge import bundle as bundle_mod
+from a4d_edge import contract, schema
+from a4d_edge.bundle import Bundle
+from a4d_edge.errors import ConfigError, InputRejected, UserInputError
+from a4d_edge.keys import SigningKey, TrustedKeys
+from a4d_edge.vocabulary import BASE_AFFORDANCES, AffordancePrompt
+
+from .config import DiscoveryConfig
+from .learn import Candidate, LabelledSet, learn_affordance
+from .oracles import Crop, Label, Oracle, OracleCannotAnswer, OracleChain, OracleUnavailable
+from .store import DiscoveryStore
+from .vocab import VocabularyMemory
+
+log = logging.getLogger("a4d_edge.discovery.peer")
+
+_STOP = object()
+
+
+@dataclass
+class _Sample:
+    kind: str  # "uncertain" | "ack"
+    key: str
+    payload: bytes
+    attachment: bytes | None
+    received_ns: int
+
+
+class DiscoveryPeer:
+    def __init__(self, cfg: DiscoveryConfig, oracle: Oracle | None = None):
+        self.cfg = cfg
+        self.started = time.monotonic()
+        if not cfg.key:
+            raise ConfigError("key: the peer needs its private signing key (a4d-edge keys new) to sign bundles")
+        self.key = SigningKey.load(cfg.key)
+        self.trusted = TrustedKeys.load(cfg.trusted_keys) if cfg.trusted_keys else TrustedKeys()
+        self.store = DiscoveryStore(cfg.store, max_crops=cfg.max_crops)
+        self.current = self._resume_bundle()
+        self._reference = (bundle_mod.verify(bundle_mod.read(cfg.reference_bundle),
+                                             self.trusted.with_key(self.key.public, "this peer"))
+                           if cfg.reference_bundle else None)
+        self.lineage = self.current.lineage
+        self.encoder = cfg.encoder or self.current.fingerprint
+        self.dim = self.current.axes.dim
+        self.tau = cfg.tau if cfg.tau is not None else self.current.tau_default
+        self.counters: collections.Counter[str] = collections.Counter()
+        self._counter_lock = threading.Lock()
+        self._oracle = oracle
+        self._backbone: Any = None
+        self.vocab = self._resume_vocab()
+        self._batch_seen = 0
+        self._attempts: dict[str, int] = {}  # affordance → labels it had at the last learning attempt
+        self._recent: collections.deque[dict] = collections.deque(maxlen=20)  # the last candidates, for status
+        self._accepted: dict[str, dict] = {}  # affordance → its last accepted candidate (this run)
+        self._stop = threading.Event()
+        self._intake_q: queue.Queue[Any] = queue.Queue(maxsize=cfg.intake.queue)
+        self._label_q: queue.Queue[Any] = queue.Queue(maxsize=cfg.labeling.queue)
+        self._threads: list[threading.Thread] = []
+        self._decl: list[Any] = []
+        self._status: dict = {}
+        self._status_lock = threading.Lock()
+        self._bundle_lock = threading.Lock()
+        self.session: Any = None
+        log.info("peer %s: store %s, serving %s; oracles %s; learner %s (min %d labels)", cfg.peer, cfg.store,
+                 self.current.summary(), cfg.oracles, cfg.learn.learner, cfg.learn.min_labels)
+
+    # ------------------------------------------------------------ state at start
+
+    def _resume_bundle(self) -> Bundle:
+        """The newest accepted bundle in the store, else the configured base bundle."""
+        own = TrustedKeys([self.key.public], {self.key.key_id: "this peer"})
+        base = None
+        if self.cfg.base_bundle:
+            path = Path(self.cfg.base_bundle)
+            if not path.exists():
+                raise ConfigError(f"base_bundle {path} does not exist")
+            base = bundle_mod.verify(bundle_mod.read(path), self.trusted.with_key(self.key.public, "this peer"))
+        lineage = base.lineage if base is not None else "base"
+        stored = self.store.latest_accepted(lineage)
+        if stored is not None and stored.packed and (base is None or stored.version > base.version):
+            b = bundle_mod.verify(stored.packed, own)
+            log.info("resuming from the store: %s", b.summary())
+            return b
+        if base is None:
+            raise ConfigError("base_bundle: the peer needs the bundle the robots start from "
+                              "(e.g. models/default/bundle.a4db) when its store has none")
+        if self.store.bundle(base.bundle_id) is None:
+            self.store.add_bundle(base.bundle_id, base.lineage, base.version, base.names,
+                                  parent_version=base.manifest.get("parent_version"), status="accepted",
+                                  learner="base", figures={"source": str(self.cfg.base_bundle)}, packed=base.pack())
+        return base
+
+    def _resume_vocab(self) -> VocabularyMemory:
+        names = list(dict.fromkeys([*BASE_AFFORDANCES, *self.current.names]))
+        mem = VocabularyMemory(base=names, config=self.cfg.vocab, text_embed=self._text_embed_fn())
+        for entry in self.store.vocab():
+            rec = entry.provenance.get("memory")
+            if entry.name in mem.records or not isinstance(rec, dict):
+                continue
+            try:  # a name learned in an earlier run rejoins the memory as it was
+                mem.records[entry.name] = type(mem.records[names[0]])(**rec)
+                mem._order.append(entry.name)
+                if rec.get("status") == "base":
+                    mem._known.append(entry.name)
+            except (TypeError, KeyError):
+                log.warning("vocabulary entry %s has unreadable provenance; skipped", entry.name)
+        for n in names:
+            if self.store.vocab_entry(n) is None:
+                self.store.vocab_upsert(n, mem.antonym(n)[0], "base", {"source": "bundle" if n in self.current.names
+                                                                       else "base vocabulary"})
+        return mem
+
+    def _text_embed_fn(self):
+        if not self.cfg.model.arch:
+            return None
+
+        def embed(texts: list[str]) -> np.ndarray:
+            return self.backbone().text_embeddings(list(texts))
+        return embed
+
+    def backbone(self) -> Any:
+        """The workstation's copy of the model (text tower), loaded on first use."""
+        if self._backbone is None:
+            if not self.cfg.model.arch:
+                raise ConfigError("model.arch: the text learner and synonym merging need the model's text tower")
+            from a4d_edge.backbone import ModelSpec, load_backbone
+
+            self._backbone = load_backbone(ModelSpec(arch=self.cfg.model.arch, weights=self.cfg.model.weights or None,
+                                                     config_file=self.cfg.model.model_config or None))
+            fp = self._backbone.encoder_fingerprint
+            if fp != self.encoder:
+                raise ConfigError(f"model {self.cfg.model.arch} has encoder {fp[:16]}, the robots run "
+                                  f"{self.encoder[:16]}: give the weights the robots' graph was exported from")
+        return self._backbone
+
+    @property
+    def oracle(self) -> Oracle:
+        if self._oracle is None:
+            oracles: list[Oracle] = []
+            for kind in self.cfg.oracles:
+                if kind == "simulator":
+                    from a4d_edge.world.oracle import SimulatorOracle as WorldOracle
+                    from a4d_edge.world.scenes import SceneConfig
+
+                    from .oracles.simulator import SimulatorOracle
+
+                    sc = self.cfg.simulator
+                    scene = SceneConfig(min_objects=sc.min_objects, max_objects=sc.max_objects,
+                                        types=tuple(sc.scene_types))
+                    world = (WorldOracle.from_dataset(sc.dataset, scene_config=scene) if sc.dataset
+                             else WorldOracle(scene_config=scene))
+                    oracles.append(SimulatorOracle(world))
+                elif kind == "vlm":
+                    from .oracles.vlm import VLMOracle
+
+                    oracles.append(VLMOracle(self.cfg.vlm, known_extras=self.vocab.known_names()))
+            self._oracle = oracles[0] if len(oracles) == 1 else OracleChain(oracles)
+        return self._oracle
+
+    # ------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        import zenoh
+        import zenoh.ext
+
+        from a4d_edge.zenoh_config import build_config, open_session
+
+        _ = self.oracle  # fail at start, not on the first crop
+        zconf = build_config(self.cfg.zenoh)
+        zconf.insert_json5("timestamping/enabled", "true")  # the advanced publisher's cache needs it
+        self.session = open_session(zconf)
+        s = self.session
+        for robot in self.cfg.robots:
+            self._decl.append(s.declare_subscriber(contract.uncertain_key(robot, "*"), self._on_uncertain))
+            self._decl.append(s.declare_subscriber(contract.ack_key(robot), self._on_ack))
+        key = contract.bundle_key(self.cfg.peer, self.lineage)
+        self._bundle_pub = zenoh.ext.declare_advanced_publisher(
+            s, key, cache=zenoh.ext.CacheConfig(max_samples=1), encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
+        self._decl.append(s.declare_queryable(key, self._on_bundle_query))
+        self._decl.append(s.declare_queryable(contract.peer_status_key(self.cfg.peer), self._on_status_query))
+        self._res_pubs: dict[str, Any] = {}
+        self._refresh_status()
+        for name, fn in (("intake", self._intake_loop), ("labeler", self._label_loop),
+                         ("learner", self._learn_loop), ("status", self._status_loop)):
+            t = threading.Thread(target=fn, name=f"a4d-discovery-{name}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        for cid in self.store.crops_to_propose():  # crops stored but not yet asked about (a restart)
+            self._enqueue_label(cid)
+        self._token = s.liveliness().declare_token(contract.peer_alive_key(self.cfg.peer))
+        if self.current.version > 1 or self.store.bundles(status="accepted"):
+            self._bundle_pub.put(self.current.pack())
+        log.info("peer %s listening for robots %s; bundles on %s", self.cfg.peer, self.cfg.robots, key)
+
+    def close(self) -> None:
+        self._stop.set()
+        for q in (self._intake_q, self._label_q):
+            try:
+                q.put_nowait(_STOP)
+            except queue.Full:
+                pass
+        for t in self._threads:
+            t.join(timeout=10.0)
+        if self.session is not None:
+            try:
+                self.session.close()
+            except Exception:  # noqa: BLE001 - closing anyway
+                log.debug("session close", exc_info=True)
+        self.store.close()
+
+    def run(self, stop: threading.Event) -> None:
+        try:
+            self.start()
+            stop.wait()
+        finally:
+            self.close()
+
+    def count(self, kind: str, n: int = 1) -> None:
+        with self._counter_lock:
+            self.counters[kind] += n
+
+    # ------------------------------------------------------------ callbacks (copy and queue only)
+
+    def _queue_sample(self, kind: str, sample: Any) -> None:
+        try:
+            att = sample.attachment
+            item = _Sample(kind, str(sample.key_expr), sample.payload.to_bytes(),
+                           None if att is None else att.to_bytes(), time.time_ns())
+            self._intake_q.put_nowait(item)
+            self.count(f"{kind}_received")
+        except queue.Full:
+            self.count("intake_queue_full")
+        except Exception:  # noqa: BLE001 - never let a callback raise
+            self.count("callback_failed")
+
+    def _on_uncertain(self, sample: Any) -> None:
+        self._queue_sample("uncertain", sample)
+
+    def _on_ack(self, sample: Any) -> None:
+        self._queue_sample("ack", sample)
+
+    def _on_bundle_query(self, query: Any) -> None:
+        try:
+            with self._bundle_lock:
+                data = self.current.pack()
+            query.reply(contract.bundle_key(self.cfg.peer, self.lineage), data)
+        except Exception:  # noqa: BLE001
+            self.count("bundle_query_failed")
+
+    def _on_status_query(self, query: Any) -> None:
+        try:
+            with self._status_lock:
+                msg = self._status
+            query.reply(contract.peer_status_key(self.cfg.peer), json.dumps(msg).encode())
+        except Exception:  # noqa: BLE001
+            self.count("status_query_failed")
+
+    # ------------------------------------------------------------ intake
+
+    def _intake_loop(self) -> None:
+        while not self._stop.is_set():
+            item = self._intake_q.get()
+            if item is _STOP:
+                break
+            try:
+                if item.kind == "uncertain":
+                    crop_id, new = self.ingest(item.key, item.payload, item.attachment, item.received_ns)
+                    if new:
+                        self._enqueue_label(crop_id)
+                else:
+                    self._ingest_ack(item.payload)
+            except InputRejected as e:
+                self.count(f"rejected_{e.kind}")
+                log.debug("skipped a %s message: %s", item.kind, e)
+            except Exception:  # noqa: BLE001 - one message never stops the peer
+                self.count("intake_failed")
+                log.exception("intake of a %s message failed", item.kind)
+
+    def ingest(self, key: str, payload: bytes, attachment: bytes | None, received_ns: int) -> tuple[int, bool]:
+        """Validate one uncertain crop and commit it; :class:`InputRejected` names what was wrong."""
+        lim = self.cfg.intake
+        try:
+            robot, camera = contract.parse_robot_camera(key, "uncertain")
+        except ValueError as e:
+            raise InputRejected("bad_key", str(e)) from None
+        if attachment is None:
+            raise InputRejected("no_attachment", f"uncertain crop on {key} has no attachment")
+        if len(payload) > lim.max_payload_bytes or len(attachment) > lim.max_attachment_bytes:
+            raise InputRejected("too_large", f"{len(payload)}-byte crop / {len(attachment)}-byte attachment")
+        try:
+            meta = schema.validate(schema.UNCERTAIN, json.loads(attachment))
+        except (ValueError, UnicodeDecodeError, RecursionError) as e:
+            raise InputRejected("bad_attachment", f"{key}: {e}") from None
+        if meta["robot"] != robot or meta["camera"] != camera:
+            raise InputRejected("key_mismatch", f"attachment says {meta['robot']}/{meta['camera']}, key {key}")
+        if meta["encoder"] != self.encoder:
+            raise InputRejected("wrong_encoder", f"crop embedded by encoder {meta['encoder'][:16]}, this peer "
+                                f"learns for {self.encoder[:16]}")
+        emb = np.asarray(meta["embedding"], dtype=np.float32)
+        if emb.shape != (self.dim,) or not np.isfinite(emb).all():
+            raise InputRejected("wrong_dim", f"embedding of {emb.size} values, the encoder gives {self.dim}")
+        if payload[:3] != b"\xff\xd8\xff":
+            raise InputRejected("bad_jpeg", f"{len(payload)} bytes that are not a JPEG")
+        import cv2
+
+        img = cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_COLOR)
+        if img is None or b"\xff\xd9" not in payload[-64:]:
+            raise InputRejected("bad_jpeg", f"{len(payload)} bytes do not decode as a whole JPEG")
+        if min(img.shape[:2]) < lim.min_side_px:
+            raise InputRejected("too_small", f"crop of {img.shape[1]}x{img.shape[0]} px")
+        crop_id, new = self.store.add_crop(payload, meta, emb, received_ns)
+        self.count("stored" if new else "duplicate")
+        if new:
+            log.debug("stored crop %d from %s/%s seq %s (%s)", crop_id, robot, camera, meta["seq"],
+                      meta.get("reason", "uncertain"))
+        return crop_id, new
+
+    def _ingest_ack(self, payload: bytes) -> None:
+        try:
+            ack = json.loads(payload)
+        except (ValueError, UnicodeDecodeError):
+            raise InputRejected("bad_ack", f"ack of {len(payload)} bytes is not JSON") from None
+        self.store.add_ack(ack)
+        self.count("acks")
+        log.info("robot %s %s bundle v%s%s", ack.get("robot"), "accepted" if ack.get("accepted") else "refused",
+                 ack.get("version"), "" if ack.get("accepted") else f" ({ack.get('reason')}: {ack.get('detail')})")
+
+    # ------------------------------------------------------------ labelling
+
+    def _enqueue_label(self, crop_id: int) -> None:
+        try:
+            self._label_q.put_nowait(crop_id)
+        except queue.Full:
+            self.count("label_queue_full")  # the crop is stored; a restart or a later sweep picks it up
+
+    def learning_targets(self) -> list[str]:
+        """Names the peer is collecting labels for: known or pending names the bundle does not have yet."""
+        have = set(self.current.names)
+        names = [*self.vocab.known_names(), *self.vocab.pending_names()]
+        return [n for n in dict.fromkeys(names) if n not in have]
+
+    def _label_loop(self) -> None:
+        while not self._stop.is_set():
+            item = self._label_q.get()
+            if item is _STOP:
+                break
+            try:
+                self.discover(int(item))
+            except OracleUnavailable as e:
+                self.count("oracle_unavailable")
+                log.warning("oracle unavailable (%s); crop %s waits for the next sweep", e, item)
+                self._stop.wait(1.0)
+            except Exception:  # noqa: BLE001 - one crop never stops the peer
+                self.count("label_failed")
+                log.exception("discovery for crop %s failed", item)
+
+    def discover(self, crop_id: int) -> list[Label]:
+        """One crop through the oracles: proposal → vocabulary → labels → resolutions."""
+        stored = self.store.crop(crop_id)
+        crop = stored.to_oracle_crop()
+        cfg = self.cfg.labeling
+        if cfg.propose:
+            try:
+                proposal = self.oracle.propose(crop, stored.task, self.vocab.known_names())
+                self.store.add_proposal(crop_id, proposal)
+                self._observe(proposal.affordances, proposal.oracle, crop_id)
+            except OracleCannotAnswer as e:
+                self.count("proposal_unanswered")
+                log.debug("no proposal for crop %d: %s", crop_id, e)
+        targets = self.learning_targets()
+        if cfg.label_uncertain:
+            targets += [n for n, u in zip(stored.names, stored.uncertain) if u and n in self.current.names]
+        done = {lab.affordance for lab in self.store.labels(crop_id=crop_id)}
+        labels = []
+        for name in [t for t in dict.fromkeys(targets) if t not in done][: cfg.max_labels_per_crop]:
+            try:
+                lab = self.oracle.label(crop, name)
+            except OracleCannotAnswer as e:
+                self.count("label_unanswered")
+                log.debug("no label for crop %d / %s: %s", crop_id, name, e)
+                continue
+            self.store.add_label(crop_id, lab)
+            self.count("labels")
+            labels.append(lab)
+            if cfg.resolution:
+                self._publish_resolution(stored, lab)
+        return labels
+
+    def _observe(self, affordances: dict[str, int], oracle: str, crop_id: int) -> None:
+        self.vocab.observe(affordances, oracle, crop_id)
+        self._batch_seen += 1
+        if self._batch_seen >= self.cfg.batch_size:
+            self._batch_seen = 0
+            self.vocab.end_batch()  # the batch's proposals become the base memory for the next one
+        for name, rec in self.vocab.provenance().items():
+            status = {"base": "accepted" if name not in BASE_AFFORDANCES else "base", "pending": "proposed",
+                      "alias": "rejected"}.get(rec["status"], "proposed")
+            if name in BASE_AFFORDANCES:
+                status = "base"
+            self.store.vocab_upsert(name, self.vocab.antonym(name)[0], status, {"memory": rec})
+
+    def _publish_resolution(self, stored: Any, lab: Label) -> None:
+        msg = {"schema": schema.RESOLUTION, "robot": stored.robot, "camera": stored.camera, "seq": int(stored.seq),
+               "object_id": stored.object_id, "affordance": lab.affordance, "label": bool(lab.value),
+               "confidence": lab.confidence, "source": lab.oracle, "stamp_ns": time.time_ns(),
+               "crop_id": int(stored.id), "evidence": lab.evidence[:4000], "peer": self.cfg.peer,
+               "box": [int(v) for v in stored.box], "task": stored.task}
+        try:
+            schema.validate(schema.RESOLUTION, msg)
+            key = contract.resolution_key(stored.robot, stored.camera)
+            pub = self._res_pubs.get(key)
+            if pub is None:
+                pub = self._res_pubs[key] = self.session.declare_publisher(key)
+            pub.put(json.dumps(msg).encode())
+            self.count("resolutions")
+        except Exception as e:  # noqa: BLE001 - the answer is stored; only the fallback message is lost
+            self.count("resolution_failed")
+            log.warning("could not publish a resolution: %s", e)
+
+    # ------------------------------------------------------------ learning
+
+    def _learn_loop(self) -> None:
+        while not self._stop.wait(self.cfg.learn_interval_s):
+            try:
+                self.learn_once()
+            except Exception:  # noqa: BLE001 - a failed attempt is retried with more labels
+                self.count("learn_failed")
+                log.exception("learning attempt failed")
+
+    def examples(self, names: list[str]) -> dict[str, LabelledSet]:
+        out = {}
+        for n in names:
+            _, z, y, oids = self.store.labelled_examples(n, encoder=self.encoder)
+            if len(y):
+                out[n] = LabelledSet(z, y, oids)
+        return out
+
+    def learn_once(self) -> list[Candidate]:
+        """Try every affordance whose labels grew enough since its last attempt; push what passes the gate."""
+        lc = self.cfg.learn
+        names = list(dict.fromkeys([*self.current.names, *self.learning_targets()]))
+        examples = self.examples(names)
+        out = []
+        # new affordances first: they are what the robots are waiting for
+        order = sorted(examples, key=lambda n: n in self.current.names)
+        for name in order:
+            data = examples[name]
+            last = self._attempts.get(name)
+            if name not in self.current.names:
+                step = max(4, lc.min_labels // 4)  # a rejected new axis is retried on a few more labels
+                if data.n < lc.min_labels or (last is not None and data.n < last + step):
+                    continue
+            else:
+                every = self.cfg.refit_every
+                if not every or data.n < max(2 * lc.min_labels, (last or 0) + every):
+                    continue  # an existing axis is refitted only on plenty of fresh labels
+            self._attempts[name] = data.n
+            out.append(self._learn(name, examples))
+        return out
+
+    def _learn(self, name: str, examples: dict[str, LabelledSet]) -> Candidate:
+        cur = self.current
+        prompt = self.vocab.prompt(name) if name not in cur.names else None
+        backbone = self.backbone() if self.cfg.learn.learner == "text" else None
+        zero_shot = None
+        if self._reference is not None and name in self._reference.names:
+            zero_shot = self._reference.axes.select([name])
+        elif self.cfg.model.arch:
+            try:
+                zero_shot = self.backbone().axes([prompt or AffordancePrompt.default(name)])
+            except Exception:  # noqa: BLE001 - the zero-shot figure is informative only
+                log.debug("no zero-shot axis for %s", name, exc_info=True)
+        cand = learn_affordance(name, examples, config=self.cfg.learn, previous_axes=cur.axes,
+                                previous_tables=cur.tables, previous_prompts=cur.prompts, prompt=prompt,
+                                backbone=backbone, zero_shot_axes=zero_shot)
+        version = cur.version + 1  # a rejected candidate is recorded, not given a version of its own
+        figures = {**cand.figures, "accepted": cand.accepted, "reasons": cand.reasons}
+        entry = {"affordance": name, "version": version, "accepted": cand.accepted, "reasons": cand.reasons,
+                 "learner": cand.learner, "labels": cand.figures.get("labels"), "gate": cand.figures.get("gate")}
+        self._recent.append(entry)
+        if cand.accepted:
+            self._accepted[name] = entry
+        if not cand.accepted or cand.axes is None:
+            self.store.add_bundle(uuid.uuid4().hex[:16], self.lineage, version,
+                                  list(cand.axes.names) if cand.axes is not None else [*cur.names, name],
+                                  parent_version=cur.version, status="rejected", learner=cand.learner,
+                                  figures=figures)
+            self.count("candidates_rejected")
+            log.info("candidate v%d for %s rejected: %s", version, name, "; ".join(cand.reasons))
+            return cand
+        b = bundle_mod.build(**cand.bundle_kwargs(), encoder_fingerprint=cur.fingerprint, version=version,
+                             key=self.key, lineage=self.lineage, parent_version=cur.version, tau_default=self.tau)
+        self.store.add_bundle(b.bundle_id, self.lineage, b.version, b.names, parent_version=cur.version,
+                              status="accepted", learner=cand.learner, figures=figures, packed=b.pack())
+        if cand.model is not None and self._backbone is not None:
+            import dataclasses
+
+            self._backbone = dataclasses.replace(self._backbone, model=cand.model)  # the text tower moved on
+        with self._bundle_lock:
+            self.current = b
+        self.count("candidates_accepted")
+        log.info("accepted %s for %s; pushing", b.summary(), name)
+        self.push(b)
+        return cand
+
+    def push(self, b: Bundle) -> None:
+        try:
+            self._bundle_pub.put(b.pack())
+            self.count("bundles_pushed")
+        except Exception as e:  # noqa: BLE001 - the queryable still serves it to robots that ask
+            self.count("push_failed")
+            log.warning("could not publish bundle v%d: %s", b.version, e)
+
+    # ------------------------------------------------------------ status
+
+    def _status_loop(self) -> None:
+        while not self._stop.wait(self.cfg.status_interval_s):
+            try:
+                self._refresh_status()
+            except Exception:  # noqa: BLE001
+                self.count("status_failed")
+                log.debug("status refresh failed", exc_info=True)
+
+    def _refresh_status(self) -> None:
+        msg = self.status()
+        with self._status_lock:
+            self._status = msg
+
+    def status(self) -> dict:
+        counts = self.store.counts()
+        with self._counter_lock:
+            intake = dict(self.counters)
+        lc = self.cfg.learn
+        label_counts = self.store.label_counts()
+        targets = {n: {"labels": sum(label_counts.get(n, {}).values()), "needed": lc.min_labels,
+                       "positive": label_counts.get(n, {}).get(1, 0)} for n in self.learning_targets()}
+        oracle_stats = {}
+        for o in getattr(self._oracle, "oracles", [self._oracle]):
+            if o is not None and hasattr(o, "stats"):
+                oracle_stats[o.name] = o.stats()
+        msg = {
+            "schema": schema.PEER_STATUS, "peer": self.cfg.peer,
+            "uptime_s": round(time.monotonic() - self.started, 3),
+            "store": {k: counts[k] for k in ("crops", "labelled_crops", "labels", "proposals", "evicted_crops",
+                                             "crops_by_robot", "labels_by_affordance", "labels_by_oracle")
+                      if k in counts},
+            "vocabulary": {"memory": self.vocab.known_names(), "pending": self.vocab.pending_names(),
+                           "by_status": counts.get("vocabulary", {}), "in_bundle": list(self.current.names)},
+            "bundles": {"lineage": self.lineage, "current": {"id": self.current.bundle_id,
+                                                             "version": self.current.version,
+                                                             "names": list(self.current.names)},
+                        "by_status": counts.get("bundles", {}), "recent": list(self._recent),
+                        "accepted": dict(self._accepted)},
+            "fleet": counts.get("fleet", {}),
+            "intake": intake,
+            "oracles": oracle_stats,
+            "learning": {"learner": lc.learner, "targets": targets},
+        }
+        return schema.validate(schema.PEER_STATUS, json.loads(json.dumps(msg, default=str)))
+
+
+def run_peer(cfg: DiscoveryConfig, stop: threading.Event | None = None) -> int:
+    import signal
+
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    try:
+        peer = DiscoveryPeer(cfg)
+    except (OSError, ValueError) as e:
+        if isinstance(e, UserInputError):
+            raise
+        raise UserInputError(str(e)) from e
+    peer.run(stop)
+    return 0
