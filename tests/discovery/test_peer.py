@@ -1,0 +1,307 @@
+"""The discovery peer over real Zenoh on loopback: intake, bad input, learning, push, kill -9.
+
+A fake robot publishes uncertain crops the way the runtime does (JPEG + ``a4d.uncertain/v1``
+attachment). The embeddings are synthetic with a hidden rule per affordance, and the
+oracle in the in-process tests answers by that rule (a stand-in for the simulator, which
+the end-to-end demo test uses for real).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import zenoh
+
+from a4d_edge import bundle as B
+from a4d_edge import contract, schema
+from a4d_edge.discovery.config import DiscoveryConfig, load_discovery_config
+from a4d_edge.discovery.oracles import Crop, Label, OracleCannotAnswer, Proposal
+from a4d_edge.discovery.peer import DiscoveryPeer
+from a4d_edge.discovery.store import DiscoveryStore
+from a4d_edge.errors import ConfigError, InputRejected
+from a4d_edge.keys import SigningKey, TrustedKeys
+from a4d_edge.method import AxisSet, CalibrationTables, l2_normalize
+from a4d_edge.zenoh_config import ZenohSettings, build_config, free_loopback_port
+
+DIM = 16
+ENCODER = "e" * 64
+BASE = ("movable", "graspable")
+NEW = "traversable"
+
+
+def _rule(name: str) -> np.ndarray:
+    return l2_normalize(np.random.default_rng(abs(hash(name)) % 1000 + 7).normal(size=DIM))
+
+
+def truth(emb: np.ndarray, name: str) -> int:
+    return int(float(np.asarray(emb) @ _rule(name)) > 0.0)
+
+
+def objects_around(name: str, n: int, seed: int) -> np.ndarray:
+    """Embeddings in two loose clusters either side of ``name``'s rule (CLIP-like structure), 30 % positive."""
+    rng = np.random.default_rng(seed)
+    side = np.where(rng.random(n) < 0.3, 1.0, -1.0)[:, None]
+    return l2_normalize(0.5 * side * _rule(name)[None] + rng.normal(size=(n, DIM)) / np.sqrt(DIM))
+
+
+class RuleOracle:
+    """Answers by the hidden rule; proposes the base names plus the new one for any task."""
+
+    name = "rule"
+
+    def __init__(self, embeddings: dict[str, np.ndarray]):
+        self.embeddings = embeddings  # object id → embedding
+
+    def propose(self, crop: Crop, task, known):
+        z = self.embeddings[crop.object_id]
+        return Proposal({n: truth(z, n) for n in (*BASE, NEW)}, self.name)
+
+    def label(self, crop: Crop, affordance: str) -> Label:
+        if crop.object_id not in self.embeddings:
+            raise OracleCannotAnswer("unknown object")
+        return Label(affordance, truth(self.embeddings[crop.object_id], affordance), "high", self.name,
+                     evidence="the hidden rule")
+
+
+def _jpeg(seed: int) -> bytes:
+    img = np.random.default_rng(seed).integers(0, 256, (40, 48, 3), dtype=np.uint8)
+    return cv2.imencode(".jpg", img)[1].tobytes()
+
+
+def _meta(seq: int, emb: np.ndarray, oid: str, names=BASE, encoder=ENCODER, robot="r1", camera="cam0") -> dict:
+    return {"schema": schema.UNCERTAIN, "reason": "uncertain", "robot": robot, "camera": camera, "seq": seq,
+            "stamp_ns": time.time_ns(), "object_id": oid, "detector_label": "thing", "box": [0, 0, 48, 40],
+            "task": "drive onto the low platform", "names": list(names), "probs": [0.5] * len(names),
+            "uncertain": [True] * len(names), "embedding": [float(v) for v in emb],
+            "bundle": {"id": "b", "version": 1, "kind": "axis"}, "encoder": encoder, "encoding": "jpeg"}
+
+
+@pytest.fixture
+def setup(tmp_path):
+    key = SigningKey.generate("test peer")
+    key.save(tmp_path / "peer")
+    rng = np.random.default_rng(0)
+    axes = AxisSet.from_text_embeddings(BASE, rng.normal(size=(2, DIM)), rng.normal(size=(2, DIM)))
+    base = B.build(axes, CalibrationTables.identity(2), prompts=None, encoder_fingerprint=ENCODER, version=1,
+                   key=key, lineage="base")
+    B.write(base, tmp_path / "base.a4db")
+    port = free_loopback_port()
+    cfg = DiscoveryConfig(peer="lab", store=str(tmp_path / "store.sqlite"), key=str(tmp_path / "peer"),
+                          base_bundle=str(tmp_path / "base.a4db"), trusted_keys=[str(tmp_path / "peer.pub")],
+                          learn_interval_s=0.2, status_interval_s=0.2,
+                          zenoh=ZenohSettings(listen=[f"tcp/127.0.0.1:{port}"], multicast_scouting=False))
+    cfg.learn.min_labels = 16
+    cfg.learn.gate.min_labels = 16
+    return {"tmp": tmp_path, "key": key, "cfg": cfg, "port": port}
+
+
+def _robot_session(port: int):
+    return zenoh.open(build_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{port}"], multicast_scouting=False)))
+
+
+def _wait(pred, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _status(session, peer="lab") -> dict | None:
+    for r in session.get(contract.peer_status_key(peer), timeout=1.0):
+        if r.ok is not None:
+            return json.loads(r.ok.payload.to_bytes())
+    return None
+
+
+def test_peer_learns_a_new_affordance_gates_signs_and_pushes(setup):
+    cfg = setup["cfg"]
+    objects = {f"obj{i}": z for i, z in enumerate(objects_around(NEW, 80, seed=1))}
+    peer = DiscoveryPeer(cfg, oracle=RuleOracle(objects))
+    robot = _robot_session(setup["port"])
+    received, resolutions = [], []
+    try:
+        peer.start()
+        sub_b = robot.declare_subscriber(contract.BUNDLE_KEYS, lambda s: received.append(s.payload.to_bytes()))
+        sub_r = robot.declare_subscriber(contract.resolution_key("r1", "cam0"),
+                                         lambda s: resolutions.append(json.loads(s.payload.to_bytes())))
+        time.sleep(0.5)
+        for i, (oid, z) in enumerate(objects.items()):
+            robot.put(contract.uncertain_key("r1", "cam0"), _jpeg(i), attachment=json.dumps(_meta(i, z, oid)).encode())
+            time.sleep(0.01)
+        trusted = TrustedKeys([setup["key"].public])
+
+        def pushed_with_new():
+            for data in reversed(received):
+                b = B.verify(data, trusted)
+                if NEW in b.names:
+                    return b
+            return None
+
+        # base names the bundle lacks (the peer's memory has all eight) may be learned first
+        b = _wait(pushed_with_new, 60, f"a pushed bundle with {NEW}")
+        assert b.version >= 2 and b.fingerprint == ENCODER
+        assert b.manifest["discovery"]["gate"]["accepted"] is True
+        # the new axis decides like the hidden rule on objects it never saw
+        test = objects_around(NEW, 400, seed=99)
+        from a4d_edge.method import decide, project
+        pred = decide(project(test, b.axes))[:, b.names.index(NEW)]
+        y = np.array([truth(z, NEW) for z in test])
+        balanced = 0.5 * (np.mean(pred[y == 1]) + np.mean(~pred[y == 0]))
+        constant = max(y.mean(), 1 - y.mean())
+        assert balanced > 0.7 and np.mean(pred == y) > constant, (balanced, np.mean(pred == y), constant)
+        # the earlier axes are untouched by the prototype learner
+        base = B.verify(B.read(setup["tmp"] / "base.a4db"), trusted)
+        for n in BASE:
+            np.testing.assert_array_equal(b.axes.axis_pos[b.names.index(n)], base.axes.axis_pos[base.names.index(n)])
+        # fallback answers went straight back to the robot, schema-valid
+        _wait(lambda: len(resolutions) >= 16, 10, "resolutions")
+        assert all(r["source"] == "rule" for r in resolutions)
+        # a runtime that starts later gets the bundle by query
+        def settled():  # learning may still be going on: wait until status, pushes and queries agree
+            newest = max(B.verify(d, trusted).version for d in received)
+            got = [r.ok.payload.to_bytes() for r in robot.get(contract.BUNDLE_KEYS, timeout=2.0) if r.ok is not None]
+            st = _status(robot)
+            if got and st and B.verify(got[0], trusted).version == newest == st["bundles"]["current"]["version"]:
+                return st
+            return None
+
+        st = _wait(settled, 20, "status, pushes and queries to agree")
+        assert NEW in st["bundles"]["accepted"]
+        assert st["store"]["crops"] == len(objects)
+        # an ack from the robot is recorded per robot
+        ack = {"schema": schema.ACK, "robot": "r1", "accepted": True, "bundle_id": b.bundle_id, "version": b.version,
+               "kind": "axis", "reason": None, "detail": "ok",
+               "active": {"id": b.bundle_id, "version": b.version, "kind": "axis"},
+               "stamp_ns": time.time_ns()}
+        robot.put(contract.ack_key("r1"), json.dumps(ack).encode())
+        st = _wait(lambda: (s := _status(robot)) and s["fleet"].get("r1") and s, 5, "fleet")
+        assert st["fleet"]["r1"]["version"] == b.version
+        del sub_b, sub_r
+    finally:
+        robot.close()
+        peer.close()
+
+
+def test_bad_uncertain_messages_are_counted_and_never_stored(setup):
+    cfg = setup["cfg"]
+    cfg.labeling.propose = False
+    cfg.labeling.label_uncertain = False
+    peer = DiscoveryPeer(cfg, oracle=RuleOracle({}))
+    z = l2_normalize(np.ones(DIM))
+    good = json.dumps(_meta(1, z, "o1")).encode()
+    cases = {
+        "no_attachment": (_jpeg(1), None),
+        "wrong_dim": (_jpeg(2), json.dumps(_meta(2, np.ones(DIM + 3), "o2")).encode()),
+        "wrong_encoder": (_jpeg(3), json.dumps(_meta(3, z, "o3", encoder="f" * 64)).encode()),
+        "bad_jpeg": (b"\xff\xd8\xff" + os.urandom(500), json.dumps(_meta(4, z, "o4")).encode()),
+        "bad_attachment": (_jpeg(5), b"{not json"),
+        "key_mismatch": (_jpeg(6), json.dumps(_meta(6, z, "o6", robot="r2")).encode()),
+    }
+    for kind, (payload, att) in cases.items():
+        with pytest.raises(InputRejected) as e:
+            peer.ingest(contract.uncertain_key("r1", "cam0"), payload, att, time.time_ns())
+        assert e.value.kind == kind, (kind, e.value)
+    truncated = _jpeg(7)[:-200]
+    with pytest.raises(InputRejected, match="bad_jpeg"):
+        peer.ingest(contract.uncertain_key("r1", "cam0"), truncated, good, time.time_ns())
+    assert peer.store.counts()["crops"] == 0
+    # the same inputs over Zenoh: counted by kind, the good one stored, the peer still serving
+    robot = _robot_session(setup["port"])
+    try:
+        peer.start()
+        time.sleep(0.5)
+        for payload, att in cases.values():
+            robot.put(contract.uncertain_key("r1", "cam0"), payload, attachment=att)
+        robot.put(contract.uncertain_key("r1", "cam0"), _jpeg(8), attachment=good)
+        st = _wait(lambda: (s := _status(robot)) and s["store"]["crops"] == 1 and s, 10, "the good crop")
+        intake = st["intake"]
+        for kind in cases:
+            assert intake.get(f"rejected_{kind}") == 1, (kind, intake)
+        assert intake["stored"] == 1
+    finally:
+        robot.close()
+        peer.close()
+
+
+def test_config_errors_name_the_key(tmp_path):
+    with pytest.raises(ConfigError, match="oracles"):
+        load_discovery_config(None, ['oracles=["crystal_ball"]'])
+    with pytest.raises(ConfigError, match="key"):
+        DiscoveryPeer(DiscoveryConfig(store=str(tmp_path / "s.sqlite")))
+    with pytest.raises(ConfigError, match="tau"):
+        load_discovery_config(None, ["tau=0.5"])
+
+
+WRITER = r"""
+import json, sys, time
+from a4d_edge.discovery.config import load_discovery_config
+from a4d_edge.discovery.peer import run_peer
+sys.exit(run_peer(load_discovery_config(sys.argv[1])))
+"""
+
+
+def test_kill_9_mid_stream_loses_no_crop_the_peer_reported_stored(setup):
+    """The peer's status counts committed rows; after SIGKILL and a restart every one is there."""
+    tmp, cfg = setup["tmp"], setup["cfg"]
+    toml = tmp / "peer.toml"
+    toml.write_text(f"""peer = "lab"
+store = "store.sqlite"
+key = "peer"
+base_bundle = "base.a4db"
+trusted_keys = ["peer.pub"]
+oracles = ["simulator"]
+status_interval_s = 0.05
+[labeling]
+propose = false
+label_uncertain = false
+[zenoh]
+listen = ["tcp/127.0.0.1:{setup['port']}"]
+multicast_scouting = false
+""")
+    rng = np.random.default_rng(5)
+    sent: dict[str, int] = {}
+    robot = _robot_session(setup["port"])
+    seq = 0
+    try:
+        for round_ in range(2):
+            proc = subprocess.Popen([sys.executable, "-c", WRITER, str(toml)], cwd=tmp,
+                                    stdout=subprocess.DEVNULL, stderr=open(tmp / f"peer{round_}.log", "w"))
+            try:
+                _wait(lambda: _status(robot), 60, "the peer to answer")
+                reported = 0
+                deadline = time.monotonic() + 30
+                while reported < 15 * (round_ + 1) and time.monotonic() < deadline:
+                    z = l2_normalize(rng.normal(size=DIM))
+                    jpeg = _jpeg(1000 + seq)
+                    robot.put(contract.uncertain_key("r1", "cam0"), jpeg,
+                              attachment=json.dumps(_meta(seq, z, f"o{seq}")).encode())
+                    import hashlib
+                    sent[hashlib.sha256(jpeg).hexdigest()] = seq
+                    seq += 1
+                    st = _status(robot)
+                    reported = max(reported, st["store"]["crops"] if st else 0)
+                assert reported >= 15 * (round_ + 1), reported
+            finally:
+                os.kill(proc.pid, signal.SIGKILL)
+                proc.wait(10)
+            with DiscoveryStore(cfg.store) as store:
+                ids = store.crop_ids()
+                assert len(ids) >= reported, (len(ids), reported)
+                for cid in ids:
+                    c = store.crop(cid)
+                    assert c.sha256 in sent and c.embedding.shape == (DIM,)
+    finally:
+        robot.close()
