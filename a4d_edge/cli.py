@@ -31,6 +31,7 @@ SUBCOMMAND_MODULES = [
     "a4d_edge.runtime.cli",
     "a4d_edge.commands.label",
     "a4d_edge.commands.discover",
+    "a4d_edge.commands.fewshot",
 ]
 
 
@@ -78,6 +79,9 @@ def run_handler(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         log.warning("interrupted")
         return 130
+    except BrokenPipeError:  # e.g. piped into head: the reader has what it wanted
+        sys.stderr.close()
+        return 141
     except USER_ERRORS as e:
         # The user's input was wrong: one clear line, no traceback (it is under -v).
         log.debug("user error", exc_info=True)

@@ -325,13 +325,10 @@ class LoopDemo:
 
     def _relay(self, planner: ManagedProcess) -> None:
         assert planner.proc.stdout is not None  # noqa: S101 - started with stdout_pipe
-        for line in planner.proc.stdout:
-            line = line.rstrip()
-            if line:
-                with self._lock:
-                    self.story.lines.append(line)
-                if not self.opts.quiet:
-                    print(line, flush=True)
+        for raw in planner.proc.stdout:
+            text = raw.rstrip()
+            if text:  # the planner stamps its own clock; the story uses one clock
+                self.say(text.split("] ", 1)[1] if text.startswith("[") and "] " in text else text)
 
     def _progress(self, st: dict | None, last: str) -> str:
         """One line when the peer's label counts or candidates change."""
@@ -343,8 +340,8 @@ class LoopDemo:
         text = (f"discovery: {st['store']['crops']} crops stored, "
                 + (f"{t['labels']}/{t['needed']} labels for '{a}' ({t['positive']} positive)" if t else
                    f"'{a}' in bundle v{st['bundles']['current']['version']}"))
-        if t is None and last.startswith(text.split(",")[0]):
-            return last  # after learning, only new candidates are news
+        if t is None or text.split(", ", 1)[-1] == last.split(", ", 1)[-1]:
+            text = last  # only label progress is news; crop counts alone are not
         if text != last:
             self.say(text)
         for c in recent:
@@ -373,7 +370,8 @@ class LoopDemo:
         gate = None
         accepted = None
         if peer:
-            accepted = peer["bundles"].get("accepted", {}).get(o.affordance)
+            learned = peer["bundles"].get("accepted", {}).get(o.affordance)
+            accepted = learned["first"] if learned else None
             gate = accepted.get("gate") if accepted else None
         pick = planner.get("pick")
         pick_truth = None
@@ -415,7 +413,10 @@ class LoopDemo:
                                       for x in s["acks"]) + f"; versions in affordance messages: {s['versions_published']}")
         g = s["gate"]
         if g:
-            print(f"accuracy on held-out world objects (decision λ > ½ vs physics; {g['metric']}):")
+            c = s["candidate"]
+            print(f"'{a}' learned as bundle v{c['version']} ({c['learner']} learner, {c['labels']['n']} labels, "
+                  f"{c['labels']['n_pos']} positive); accuracy on held-out world objects at that point "
+                  f"(decision λ > ½ vs physics; gate metric {g['metric']}):")
             for name, f in g["per_affordance"].items():
                 zs = f.get("zero_shot")
                 zs_text = f", zero-shot axis {zs['accuracy']:.2f}/{zs['balanced_accuracy']:.2f}" if zs else ""

@@ -84,7 +84,7 @@ class DiscoveryPeer:
         self._batch_seen = 0
         self._attempts: dict[str, int] = {}  # affordance → labels it had at the last learning attempt
         self._recent: collections.deque[dict] = collections.deque(maxlen=20)  # the last candidates, for status
-        self._accepted: dict[str, dict] = {}  # affordance → its last accepted candidate (this run)
+        self._accepted: dict[str, dict] = {}  # affordance → {"first", "last"} accepted candidates (this run)
         self._stop = threading.Event()
         self._intake_q: queue.Queue[Any] = queue.Queue(maxsize=cfg.intake.queue)
         self._label_q: queue.Queue[Any] = queue.Queue(maxsize=cfg.labeling.queue)
@@ -511,8 +511,8 @@ class DiscoveryPeer:
         entry = {"affordance": name, "version": version, "accepted": cand.accepted, "reasons": cand.reasons,
                  "learner": cand.learner, "labels": cand.figures.get("labels"), "gate": cand.figures.get("gate")}
         self._recent.append(entry)
-        if cand.accepted:
-            self._accepted[name] = entry
+        if cand.accepted:  # the first acceptance is when the name was learned; later ones are refits
+            self._accepted.setdefault(name, {"first": entry})["last"] = entry
         if not cand.accepted or cand.axes is None:
             self.store.add_bundle(uuid.uuid4().hex[:16], self.lineage, version,
                                   list(cand.axes.names) if cand.axes is not None else [*cur.names, name],
