@@ -16,8 +16,9 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Callable, Iterator, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
@@ -65,15 +66,18 @@ class RobotLimits:
     open_force_n: float = 10.0  # pull at the handle
     open_time_s: float = 1.0
     open_min_fraction: float = 0.30  # of the joint's range
-    # traversable: a small wheeled robot drives over it
+    # traversable: a small four-wheel-drive rover drives onto and over it (straight along +x)
     rover_wheel_radius_m: float = 0.04
-    rover_half_extents_m: tuple[float, float, float] = (0.12, 0.08, 0.025)
-    rover_mass_kg: float = 2.0
+    rover_half_extents_m: tuple[float, float, float] = (0.12, 0.08, 0.025)  # chassis box
+    rover_ground_clearance_m: float = 0.03  # chassis floor 1 cm below the axles (0.75 × wheel radius)
+    rover_mass_kg: float = 2.0  # chassis; plus 4 × 0.1 kg wheels
+    rover_wheel_friction: float = 1.2  # rubber tyres; bullet multiplies: μ on a surface = 1.2 × its material's
     rover_speed_mps: float = 0.3
-    rover_wheel_torque_nm: float = 1.5
+    rover_wheel_torque_nm: float = 1.5  # per wheel (stall torque of a small gear motor)
     rover_max_tilt_rad: float = math.radians(45.0)
     traverse_max_object_motion_m: float = 0.05
     traverse_max_time_s: float = 8.0
+    traverse_stall_time_s: float = 1.5  # no forward progress (< 1 cm) for this long ⇒ stuck, stop early
     # simulation
     time_step_s: float = 1.0 / 240.0
     settle_time_s: float = 0.25
@@ -219,14 +223,14 @@ def _squeeze_lift(pb, plane: int, body: int, limits: RobotLimits, pad_half: tupl
     close_n = _steps(limits, 0.3)
     for k in range(close_n):
         a = (k + 1) / close_n
-        for cid, (open_pos, closed) in zip(cids, targets):
+        for cid, (open_pos, closed) in zip(cids, targets, strict=True):
             pb.changeConstraint(cid, (open_pos + a * (closed - open_pos)).tolist(), maxForce=force)
         pb.stepSimulation()
     start_z = _com(pb, body)[2]
     lift_n = _steps(limits, 0.5)
     for k in range(lift_n):
         dz = limits.lift_height_m * (k + 1) / lift_n
-        for cid, (_open, closed) in zip(cids, targets):
+        for cid, (_open, closed) in zip(cids, targets, strict=True):
             pb.changeConstraint(cid, (closed + [0, 0, dz]).tolist(), maxForce=force)
         pb.stepSimulation()
     _step(pb, _steps(limits, 0.3))
@@ -391,59 +395,137 @@ def experiment_openable(spec: ObjectSpec, limits: RobotLimits) -> LabelResult:
     return _result(fraction > limits.open_min_fraction, fraction - limits.open_min_fraction)
 
 
+_WHEEL_MASS_KG = 0.1
+
+
+def _axle_x(limits: RobotLimits) -> float:
+    """Axles sit half a wheel radius inside the chassis ends (so the wheelbase is 2 × this)."""
+    return limits.rover_half_extents_m[0] - limits.rover_wheel_radius_m * 0.5
+
+
 def _rover(pb, limits: RobotLimits, x: float, y: float) -> tuple[int, list[int]]:
-    """A four-wheeled differential rover (box chassis, cylinder wheels on revolute joints about y)."""
+    """A four-wheel-drive rover: a box chassis whose floor sits ``rover_ground_clearance_m`` up, cylinder wheels.
+
+    Why the clearance matters: a chassis centred on the axles left 1.5 cm under it, so the
+    rover high-centred on any crest steeper than ~17° and caught on slabs ≥ 3 cm and most stairs.
+    """
     r = limits.rover_wheel_radius_m
     hx, hy, hz = limits.rover_half_extents_m
+    chassis_z = limits.rover_ground_clearance_m + hz  # chassis centre height with the wheels on the ground
     chassis = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[hx, hy, hz])
     wheel_orn = pb.getQuaternionFromEuler([math.pi / 2, 0, 0])
     wheel = pb.createCollisionShape(pb.GEOM_CYLINDER, radius=r, height=0.03, collisionFrameOrientation=wheel_orn)
-    positions = [[sx * (hx - r * 0.5), sy * (hy + 0.02), 0.0] for sx in (-1, 1) for sy in (-1, 1)]
+    # wheels just outside the chassis sides; links 0, 1 rear, 2, 3 front
+    positions = [[sx * _axle_x(limits), sy * (hy + 0.02), r - chassis_z] for sx in (-1, 1) for sy in (-1, 1)]
     body = pb.createMultiBody(
-        limits.rover_mass_kg, chassis, -1, [x, y, r + 0.003],
-        linkMasses=[0.1] * 4, linkCollisionShapeIndices=[wheel] * 4, linkVisualShapeIndices=[-1] * 4,
+        limits.rover_mass_kg, chassis, -1, [x, y, chassis_z + 0.003],
+        linkMasses=[_WHEEL_MASS_KG] * 4, linkCollisionShapeIndices=[wheel] * 4, linkVisualShapeIndices=[-1] * 4,
         linkPositions=positions, linkOrientations=[[0, 0, 0, 1]] * 4,
         linkInertialFramePositions=[[0, 0, 0]] * 4, linkInertialFrameOrientations=[[0, 0, 0, 1]] * 4,
         linkParentIndices=[0] * 4, linkJointTypes=[pb.JOINT_REVOLUTE] * 4, linkJointAxis=[[0, 1, 0]] * 4)
     for j in range(4):
-        pb.changeDynamics(body, j, lateralFriction=1.2, rollingFriction=0.0, spinningFriction=0.0)
+        pb.changeDynamics(body, j, lateralFriction=limits.rover_wheel_friction, rollingFriction=0.0,
+                          spinningFriction=0.0)
     pb.changeDynamics(body, -1, lateralFriction=0.3)
     return body, list(range(4))
 
 
-def experiment_traversable(spec: ObjectSpec, limits: RobotLimits) -> LabelResult:
-    """A small wheeled rover drives over it (touches it, gets past it, stays upright); it moves < 5 cm."""
+def rover_max_slope_rad(limits: RobotLimits, surface_friction: float) -> float:
+    """The steepest incline (longer than the wheelbase) the rover climbs: min(traction, torque, breakover).
+
+    Traction: all four wheels drive, so tan θ ≤ μ (μ = tyre × surface, bullet's product rule).
+    Torque: 4 τ / r ≥ m g sin θ. Breakover: a crest of angle θ between the axles touches a
+    flat chassis floor at clearance c over wheelbase b when θ > 2 atan(2 c / b). A slope
+    shorter than the wheelbase is easier (one axle still pushes or pulls from the flat), so
+    there only the breakover binds. The traversable experiment agrees with this to ±2°.
+    """
+    r = limits.rover_wheel_radius_m
+    m = limits.rover_mass_kg + 4 * _WHEEL_MASS_KG
+    traction = math.atan(limits.rover_wheel_friction * surface_friction)
+    sin_torque = 4 * limits.rover_wheel_torque_nm / r / (m * 9.81)
+    torque = math.asin(sin_torque) if sin_torque < 1 else math.pi / 2
+    breakover = 2 * math.atan(limits.rover_ground_clearance_m / _axle_x(limits))
+    return min(traction, torque, breakover)
+
+
+class TraverseRun(NamedTuple):
+    """What the rover did: the facts the label is made of (kept for diagnosis and tests)."""
+
+    carried: bool  # a wheel rolled on the object's top (contact normal within 60° of vertical)
+    object_height_m: float  # lower than the chassis floor ⇒ the rover is over it even between its wheels
+    passed: bool  # the rover's rear wheels got past the object's far end
+    progress: float  # fraction of the start → goal distance covered
+    max_tilt_rad: float
+    object_motion_m: float
+    chassis_contact: bool  # the chassis touched the object (informative only)
+    sim_time_s: float
+
+
+def traverse_run(spec: ObjectSpec, limits: RobotLimits) -> TraverseRun:
+    """Drive the rover straight along +x over the object's centre line and record what happened."""
     with physics_world(limits) as (pb, _plane):
         obj = _settled_object(pb, spec, limits)
         lo, hi = _aabb(pb, obj.body)
         start_obj = _com(pb, obj.body)
         hx = limits.rover_half_extents_m[0]
-        start_x = lo[0] - hx - limits.rover_wheel_radius_m - 0.05
-        goal_x = hi[0] + hx + limits.rover_wheel_radius_m
+        r = limits.rover_wheel_radius_m
+        start_x = lo[0] - hx - r - 0.05  # the front tyres start 7 cm short of the object
+        goal_x = hi[0] + hx + r  # the rear tyres are past its far end
         rover, wheels = _rover(pb, limits, start_x, float(start_obj[1]))
-        omega = limits.rover_speed_mps / limits.rover_wheel_radius_m
+        omega = limits.rover_speed_mps / r
         for j in wheels:
             pb.setJointMotorControl2(rover, j, pb.VELOCITY_CONTROL, targetVelocity=omega,
                                      force=limits.rover_wheel_torque_nm)
         budget = min(limits.traverse_max_time_s, (goal_x - start_x) / limits.rover_speed_mps * 2.0 + 1.0)
-        touched, max_tilt, x = False, 0.0, start_x
+        check_every = 8
+        stall_checks = _steps(limits, limits.traverse_stall_time_s) // check_every
+        carried = chassis = False
+        max_tilt, x, best_x, since_best = 0.0, start_x, start_x, 0
+        k = 0
         for k in range(_steps(limits, budget)):
             pb.stepSimulation()
-            if k % 8:
+            if k % check_every:
                 continue
-            touched = touched or _touching(pb, rover, obj.body)
+            for c in pb.getContactPoints(bodyA=rover, bodyB=obj.body):
+                # c[3]: rover link (-1 chassis), c[7]: normal on the object pointing at the rover, c[9]: force
+                if c[3] >= 0 and c[7][2] > 0.5 and c[9] > 0:
+                    carried = True
+                elif c[3] < 0:
+                    chassis = True
             max_tilt = max(max_tilt, _tilt(pb, rover))
-            x = _com(pb, rover)[0]
+            x = float(_com(pb, rover)[0])
             if x >= goal_x or max_tilt > limits.rover_max_tilt_rad:
                 break
+            if x > best_x + 0.01:
+                best_x, since_best = x, 0
+            else:
+                since_best += 1
+                if since_best > stall_checks:
+                    break  # stuck: wheels spin or stall, nothing will change
         moved = float(np.linalg.norm(_com(pb, obj.body) - start_obj))
-    passed = x >= goal_x
-    margin = min(1.0 - moved / limits.traverse_max_object_motion_m, 1.0 - max_tilt / limits.rover_max_tilt_rad)
-    if not passed:
-        margin = min(margin, (x - start_x) / (goal_x - start_x) - 1.0)
-    if not touched:  # drove under it or round it: that is not driving over it
-        margin = min(margin, -0.01)
-    return _result(passed and touched and margin > 0, margin)
+    return TraverseRun(carried=carried, object_height_m=float(hi[2] - lo[2]), passed=bool(x >= goal_x),
+                       progress=float((x - start_x) / (goal_x - start_x)),
+                       max_tilt_rad=max_tilt, object_motion_m=moved, chassis_contact=chassis,
+                       sim_time_s=(k + 1) * limits.time_step_s)
+
+
+def experiment_traversable(spec: ObjectSpec, limits: RobotLimits) -> LabelResult:
+    """The rover gets over it: past it, < 45° tilt, the object moves < 5 cm, and the rover went *over* it.
+
+    Over = a wheel rolled on its top, or the whole object is lower than the chassis floor (it
+    passed between the wheels). Driving *under* a table (wheels touch only the legs' sides) or
+    shoving the object ahead is not driving over it. Getting stuck (a crest, step or slope
+    beyond the rover's limits, see :func:`rover_max_slope_rad`) shows as progress < 1.
+    """
+    run = traverse_run(spec, limits)
+    over = run.carried or run.object_height_m < limits.rover_ground_clearance_m
+    margin = min(1.0 - run.object_motion_m / limits.traverse_max_object_motion_m,
+                 1.0 - run.max_tilt_rad / limits.rover_max_tilt_rad)
+    if not run.passed:
+        margin = min(margin, run.progress - 1.0)
+    if not over:  # how much lower it would have to be for the rover to be over it
+        margin = min(margin, limits.rover_ground_clearance_m / max(run.object_height_m, 1e-6) - 1.0)
+    return _result(run.passed and over and margin > 0, margin)
 
 
 LabelTest = Callable[[ObjectSpec, RobotLimits], LabelResult]
@@ -477,7 +559,8 @@ def label_object(spec: ObjectSpec, affordance: str, limits: RobotLimits | None =
     """Run the named experiment on one object; unknown names raise ValueError listing the known ones."""
     test = LABEL_TESTS.get(affordance)
     if test is None:
-        raise ValueError(f"no physics label test for affordance {affordance!r}; known: {', '.join(sorted(LABEL_TESTS))}")
+        known = ", ".join(sorted(LABEL_TESTS))
+        raise ValueError(f"no physics label test for affordance {affordance!r}; known: {known}")
     return test(spec, limits or RobotLimits())
 
 
