@@ -1,5 +1,6 @@
 # One command per job; each sets up what it needs on a fresh machine.
-#   make test   full environment (torch, training, export, world) + lean robot environment
+#   make test   lint (ruff + mypy), full environment (torch, training, export, world) + lean robot environment
+#   make lint   ruff and mypy only (config in pyproject.toml); fails on any finding
 #   make demo   the main job on the shipped default model
 # A second run skips installs when pyproject.toml has not changed.
 
@@ -13,7 +14,7 @@ LEAN_STAMP := $(LEAN)/.a4d-installed
 TORCH_PAIR := torch==2.14.1 torchvision==0.29.1
 PYTEST_ARGS ?=
 
-.PHONY: install install-lean test test-full test-lean demo bench clean
+.PHONY: install install-lean lint test test-full test-lean demo bench clean
 
 install: $(FULL_STAMP)
 install-lean: $(LEAN_STAMP)
@@ -29,18 +30,24 @@ $(FULL_STAMP): pyproject.toml
 $(LEAN_STAMP): pyproject.toml $(shell find a4d_edge runtime -name '*.py' 2>/dev/null)
 	test -x $(LEAN)/bin/python || $(PYTHON) -m venv $(LEAN)
 	$(LEAN)/bin/python -m pip install -q --upgrade pip setuptools wheel
-	$(LEAN)/bin/python -m pip install -q --force-reinstall --no-deps . && $(LEAN)/bin/python -m pip install -q . pytest hypothesis
+	$(LEAN)/bin/python -m pip install -q --force-reinstall --no-deps . && $(LEAN)/bin/python -m pip install -q . pytest hypothesis tomli-w
 	touch $@
 
-test: test-full test-lean
+# ruff (lint + import order) and mypy (strict on the method, bundles, schema, contract, errors
+# and the runtime; gradual elsewhere). mypy runs on the installed layout, see .ci/typecheck.py.
+lint: $(FULL_STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/python .ci/typecheck.py
+
+test: lint test-full test-lean
 
 test-full: $(FULL_STAMP)
 	$(VENV)/bin/python -m pytest tests -q $(PYTEST_ARGS)
 
 # Runs from a directory outside the source tree, so only the installed package is importable.
+# The tests that must hold on the robot carry the `lean` marker (pytestmark in their modules).
 test-lean: $(LEAN_STAMP)
-	cd tests && A4D_LEAN=1 ../$(LEAN)/bin/python -m pytest -q -p no:cacheprovider \
-		runtime core/test_bundle.py core/test_method.py lean $(PYTEST_ARGS)
+	cd tests && A4D_LEAN=1 ../$(LEAN)/bin/python -m pytest -q -p no:cacheprovider -m lean . $(PYTEST_ARGS)
 
 demo: $(FULL_STAMP)
 	$(VENV)/bin/a4d-edge demo

@@ -15,13 +15,14 @@ import logging
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from .errors import UserInputError
 from .method import AxisSet
 from .preprocess import PreprocessCfg
 from .vocabulary import AffordancePrompt
-from .errors import UserInputError
 
 log = logging.getLogger(__name__)
 
@@ -46,8 +47,8 @@ class ModelSpec:
 
 @dataclass
 class Backbone:
-    model: object            # open_clip CLIP / CustomTextCLIP (torch.nn.Module)
-    tokenizer: object
+    model: Any               # open_clip CLIP / CustomTextCLIP (torch.nn.Module; torch is an optional extra)
+    tokenizer: Any
     preprocess: PreprocessCfg
     spec: ModelSpec
     embed_dim: int
@@ -117,11 +118,12 @@ def load_backbone(spec: ModelSpec) -> Backbone:
 
     register_configs(spec.config_file)
     if spec.arch not in open_clip.list_models():
-        raise UserInputError(f"unknown architecture {spec.arch!r}; known: {', '.join(open_clip.list_models()[:12])}, ...")
+        known = ", ".join(open_clip.list_models()[:12])
+        raise UserInputError(f"unknown architecture {spec.arch!r}; known: {known}, ...")
     quick_gelu = spec.quick_gelu
     if quick_gelu is None:
         quick_gelu = spec.arch.endswith("-quickgelu")
-    kwargs = dict(force_quick_gelu=bool(quick_gelu) and not spec.arch.endswith("-quickgelu"))
+    kwargs: dict[str, Any] = dict(force_quick_gelu=bool(quick_gelu) and not spec.arch.endswith("-quickgelu"))
     if spec.image_size:
         kwargs["force_image_size"] = spec.image_size
     if spec.preprocess:

@@ -28,6 +28,7 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -52,14 +53,14 @@ ALLOWED_FILES = {MANIFEST, SIGNATURE, *ARRAY_FILES, MODEL_FILE}
 REASONS = tuple(r.value for r in RejectReason if r not in (
     RejectReason.SMOKE_FAILED, RejectReason.QUEUE_FULL, RejectReason.SUPERSEDED))
 __all__ = ["BundleRejected", "RejectReason", "REASONS", "Bundle", "build", "pack", "unpack", "read", "write",
-           "verify", "check_against"]
+           "verify", "check_against", "npy_bytes", "file_entry", "sign_manifest"]
 
 
 @dataclass
 class Bundle:
     """A verified (or freshly built) bundle: its manifest, head arrays and raw files."""
 
-    manifest: dict
+    manifest: dict[str, Any]
     axes: AxisSet
     tables: CalibrationTables
     files: dict[str, bytes] = field(repr=False, default_factory=dict)
@@ -110,7 +111,8 @@ class Bundle:
 
 # ---------------------------------------------------------------- building and signing
 
-def _npy_bytes(a: np.ndarray) -> bytes:
+def npy_bytes(a: np.ndarray) -> bytes:
+    """An array file's bytes exactly as :func:`build` writes them (float32 ``.npy``, no pickle)."""
     buf = io.BytesIO()
     np.save(buf, np.ascontiguousarray(a, dtype=np.float32), allow_pickle=False)
     return buf.getvalue()
@@ -118,6 +120,17 @@ def _npy_bytes(a: np.ndarray) -> bytes:
 
 def _sha256(b: bytes) -> str:
     return hashlib.sha256(b).hexdigest()
+
+
+def file_entry(data: bytes) -> dict[str, Any]:
+    """The manifest's ``files`` entry for one file: what the signature covers of it."""
+    return {"sha256": _sha256(data), "size": len(data)}
+
+
+def sign_manifest(manifest: dict[str, Any], key: SigningKey) -> dict[str, bytes]:
+    """``{manifest.json: bytes, manifest.sig: Ed25519 signature of those exact bytes}``."""
+    mbytes = (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode()
+    return {MANIFEST: mbytes, SIGNATURE: key.sign(mbytes)}
 
 
 def build(
@@ -131,10 +144,10 @@ def build(
     lineage: str = "base",
     parent_version: int | None = None,
     tau_default: float = 0.1,
-    calibration: dict | None = None,
+    calibration: dict[str, Any] | None = None,
     model_onnx: bytes | None = None,
     rollback: bool = False,
-    extra: dict | None = None,
+    extra: dict[str, Any] | None = None,
 ) -> Bundle:
     """Make and sign a bundle; checks everything a runtime would check first."""
     if tables.k != axes.k:
@@ -147,10 +160,10 @@ def build(
         raise ValueError(f"version must be a positive integer, got {version!r}")
     check_tau(tau_default)
     files = {
-        "axis_pos.npy": _npy_bytes(axes.axis_pos),
-        "axis_neg.npy": _npy_bytes(axes.axis_neg),
-        "calib_x.npy": _npy_bytes(tables.x),
-        "calib_y.npy": _npy_bytes(tables.y),
+        "axis_pos.npy": npy_bytes(axes.axis_pos),
+        "axis_neg.npy": npy_bytes(axes.axis_neg),
+        "calib_x.npy": npy_bytes(tables.x),
+        "calib_y.npy": npy_bytes(tables.y),
     }
     if model_onnx is not None:
         files[MODEL_FILE] = bytes(model_onnx)
@@ -169,12 +182,10 @@ def build(
         "calibration": calibration or {"method": "identity"},
         "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "key_id": key.key_id,
-        "files": {n: {"sha256": _sha256(b), "size": len(b)} for n, b in sorted(files.items())},
+        "files": {n: file_entry(b) for n, b in sorted(files.items())},
         **(extra or {}),
     }
-    mbytes = (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode()
-    files[MANIFEST] = mbytes
-    files[SIGNATURE] = key.sign(mbytes)
+    files.update(sign_manifest(manifest, key))
     return Bundle(manifest, axes, tables, files)
 
 
@@ -188,7 +199,7 @@ def pack(files: dict[str, bytes]) -> bytes:
     return b"".join(out)
 
 
-def unpack(data: bytes, max_size: int = 512 << 20) -> dict[str, bytes]:
+def unpack(data: bytes | bytearray | memoryview, max_size: int = 512 << 20) -> dict[str, bytes]:
     """Parse the packed form; framing errors are ``truncated`` or ``malformed``."""
     data = memoryview(bytes(data))
     if len(data) > max_size:
@@ -228,7 +239,7 @@ def unpack(data: bytes, max_size: int = 512 << 20) -> dict[str, bytes]:
     return files
 
 
-def read(path: str | os.PathLike) -> dict[str, bytes]:
+def read(path: str | os.PathLike[str]) -> dict[str, bytes]:
     """Read a bundle directory or packed file into its named files (not yet verified)."""
     path = Path(path)
     if path.is_dir():
@@ -245,7 +256,7 @@ def read(path: str | os.PathLike) -> dict[str, bytes]:
     return unpack(path.read_bytes())
 
 
-def write(files: dict[str, bytes] | Bundle, path: str | os.PathLike) -> Path:
+def write(files: dict[str, bytes] | Bundle, path: str | os.PathLike[str]) -> Path:
     """Write a packed file (``*.a4db``) or a directory, atomically either way."""
     if isinstance(files, Bundle):
         files = files.files
@@ -275,7 +286,7 @@ def write(files: dict[str, bytes] | Bundle, path: str | os.PathLike) -> Path:
 
 def _load_npy(name: str, data: bytes) -> np.ndarray:
     try:
-        a = np.load(io.BytesIO(data), allow_pickle=False)
+        a: np.ndarray = np.load(io.BytesIO(data), allow_pickle=False)
     except Exception as e:  # numpy raises several kinds for a bad header
         raise BundleRejected(RejectReason.BAD_ARRAYS, f"{name}: not a valid .npy array ({e})") from None
     if a.dtype != np.float32 or a.ndim != 2:
@@ -284,7 +295,7 @@ def _load_npy(name: str, data: bytes) -> np.ndarray:
 
 
 def verify(
-    files: dict[str, bytes] | bytes,
+    files: dict[str, bytes] | bytes | bytearray | memoryview,
     trusted: TrustedKeys,
     *,
     expect_fingerprint: str | None = None,
@@ -316,7 +327,8 @@ def verify(
     listed = manifest["files"]
     present = set(files) - {MANIFEST, SIGNATURE}
     if set(listed) != present:
-        raise BundleRejected(RejectReason.HASH_MISMATCH, f"manifest lists {sorted(listed)}, bundle has {sorted(present)}")
+        raise BundleRejected(RejectReason.HASH_MISMATCH,
+                             f"manifest lists {sorted(listed)}, bundle has {sorted(present)}")
     for name, meta in listed.items():
         data = files[name]
         if len(data) != meta["size"]:
@@ -336,26 +348,30 @@ def verify(
     if tables.k != axes.k:
         raise BundleRejected(RejectReason.BAD_ARRAYS, f"{tables.k} calibration tables for {axes.k} axes")
     if axes.dim != manifest["embedding_dim"]:
-        raise BundleRejected(RejectReason.BAD_ARRAYS, f"axes are {axes.dim}-D, manifest says {manifest['embedding_dim']}")
+        raise BundleRejected(RejectReason.BAD_ARRAYS,
+                             f"axes are {axes.dim}-D, manifest says {manifest['embedding_dim']}")
     bundle = Bundle(manifest, axes, tables, dict(files))
     check_against(bundle, expect_fingerprint=expect_fingerprint, expect_dim=expect_dim,
                   active_version=active_version)
     return bundle
 
 
-def check_against(bundle: Bundle, *, expect_fingerprint=None, expect_dim=None, active_version=None) -> None:
+def check_against(bundle: Bundle, *, expect_fingerprint: str | None = None, expect_dim: int | None = None,
+                  active_version: int | None = None) -> None:
     """The checks that depend on what is running now."""
     if expect_fingerprint is not None and bundle.kind == "axis" and bundle.fingerprint != expect_fingerprint:
         raise BundleRejected(RejectReason.FINGERPRINT_MISMATCH,
                              f"bundle is for encoder {bundle.fingerprint[:16]}, running {expect_fingerprint[:16]}")
     if expect_dim is not None and bundle.kind == "axis" and bundle.axes.dim != expect_dim:
-        raise BundleRejected(RejectReason.DIM_MISMATCH, f"bundle axes are {bundle.axes.dim}-D, the encoder gives {expect_dim}-D")
+        raise BundleRejected(RejectReason.DIM_MISMATCH,
+                             f"bundle axes are {bundle.axes.dim}-D, the encoder gives {expect_dim}-D")
     if active_version is not None and bundle.version <= active_version and not bundle.manifest.get("rollback"):
-        raise BundleRejected(RejectReason.NOT_NEWER, f"version {bundle.version} is not newer than active {active_version}"
+        raise BundleRejected(RejectReason.NOT_NEWER,
+                             f"version {bundle.version} is not newer than active {active_version}"
                              " (only a signed rollback may go back)")
 
 
-def _check_manifest(manifest) -> dict:
+def _check_manifest(manifest: Any) -> dict[str, Any]:
     """The manifest's shape is the schema module's (one definition); names must be valid keys too."""
     try:
         schema.validate(schema.MANIFEST, manifest)
@@ -363,4 +379,5 @@ def _check_manifest(manifest) -> dict:
             AffordancePrompt.from_dict(a)
     except ValueError as e:
         raise BundleRejected(RejectReason.BAD_MANIFEST, str(e)) from None
-    return manifest
+    checked: dict[str, Any] = manifest
+    return checked

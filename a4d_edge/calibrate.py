@@ -7,17 +7,14 @@ must share no object and no image with the training split: we refuse otherwise.
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .dataset import Dataset
-from .method import AxisSet, CalibrationTables, expected_calibration_error, l2_normalize, project, score
 from .errors import UserInputError
-
-log = logging.getLogger(__name__)
+from .method import AxisSet, CalibrationTables, expected_calibration_error, l2_normalize, project, score
 
 
 def check_disjoint(ds: Dataset, calib_split: str = "calib", train_split: str = "train") -> None:
@@ -33,7 +30,8 @@ def check_disjoint(ds: Dataset, calib_split: str = "calib", train_split: str = "
                          "calibrating on training data would make the probabilities overconfident")
 
 
-def fit_tables(r: np.ndarray, y: np.ndarray, mask: np.ndarray, min_samples: int = 4) -> tuple[CalibrationTables, list[str]]:
+def fit_tables(r: np.ndarray, y: np.ndarray, mask: np.ndarray,
+               min_samples: int = 4) -> tuple[CalibrationTables, list[str]]:
     """One isotonic regression per axis; axes with too few samples (or one class) keep identity."""
     from sklearn.isotonic import IsotonicRegression
 
@@ -126,7 +124,8 @@ def reliability_diagram(z_by_image, ds: Dataset, axes: AxisSet, tables: Calibrat
     ax.plot([0, 1], [0, 1], "k--", lw=1, label="perfect")
     ax.set_xlabel("predicted probability")
     ax.set_ylabel("observed frequency")
-    ax.set_title(title or f"reliability on {split} (synthetic data)" if ds.meta.get("synthetic") else f"reliability on {split}")
+    ax.set_title(title or f"reliability on {split} (synthetic data)" if ds.meta.get("synthetic")
+                 else f"reliability on {split}")
     ax.legend(loc="upper left", fontsize=8)
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)

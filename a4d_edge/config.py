@@ -13,6 +13,7 @@ import sys
 import types
 import typing
 from pathlib import Path
+
 from .errors import ConfigError
 
 if sys.version_info >= (3, 11):

@@ -58,6 +58,11 @@ def alive_key(robot: str) -> str:
     return f"{ROOT}/{robot}/runtime/alive"
 
 
+def robot_keys(robot: str) -> str:
+    """Every key of one robot (a wildcard): what a monitor subscribes to."""
+    return f"{ROOT}/{robot}/**"
+
+
 def bundle_key(peer: str, lineage: str) -> str:
     return f"{DISCOVERY}/{peer}/bundle/{lineage}"
 
@@ -115,7 +120,7 @@ def check_tau(tau: object) -> float:
     """τ must lie in the open interval (0, 0.5): uncertain ⇔ τ < η < 1 − τ."""
     if isinstance(tau, (bool, str, bytes)) or not hasattr(tau, "__float__"):
         raise UserInputError(f"tau must lie in ({TAU_LOW}, {TAU_HIGH}), got {tau!r}")
-    t = float(tau)  # type: ignore[arg-type]
+    t = float(tau)
     if not (math.isfinite(t) and TAU_LOW < t < TAU_HIGH):
         raise UserInputError(f"tau must lie in ({TAU_LOW}, {TAU_HIGH}), got {tau!r}")
     return t

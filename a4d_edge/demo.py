@@ -47,7 +47,7 @@ DEFAULT_DIR = Path("models") / "default"
 DEMO_KEY = "demo_key.DEMO-ONLY.pem"
 DEMO_PUB = "demo_key.pub"
 # Scenes rich in what the story needs: things a wheeled robot can and cannot drive onto.
-STORY_TYPES = ("slab", "tray", "stairs", "ramp", "box", "table", "ball", "mug", "cube", "bin", "log", "domino")
+STORY_TYPES = ("slab", "tray", "stairs", "ramp", "box", "table", "ball", "mug", "cube", "bin", "log")
 
 
 @dataclass

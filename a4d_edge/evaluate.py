@@ -52,12 +52,16 @@ def evaluate_graph(engine, head, ds: Dataset, splits=tuple(SETTINGS), tau: float
         for r in recs:
             k = names.index(r.affordance)
             j = idx[r.image]
-            p.append(prob[j, k]); yhat.append(label[j, k]); u.append(unc[j, k]); y.append(r.label); affs.append(r.affordance)
-        p, yhat, u, y = map(np.asarray, (p, yhat, u, y))
-        correct = yhat == y.astype(bool)
+            p.append(prob[j, k])
+            yhat.append(label[j, k])
+            u.append(unc[j, k])
+            y.append(r.label)
+            affs.append(r.affordance)
+        p_a, yhat_a, u_a, y_a = (np.asarray(v) for v in (p, yhat, u, y))
+        correct = yhat_a == y_a.astype(bool)
         per = {a: float(correct[np.asarray(affs) == a].mean()) for a in sorted(set(affs))}
-        results[split] = SplitResult(split, len(recs), float(correct.mean()), expected_calibration_error(p, y),
-                                     float(u.mean()), float(correct[~u].mean()) if (~u).any() else None, per)
+        results[split] = SplitResult(split, len(recs), float(correct.mean()), expected_calibration_error(p_a, y_a),
+                                     float(u_a.mean()), float(correct[~u_a].mean()) if (~u_a).any() else None, per)
     return results
 
 

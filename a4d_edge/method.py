@@ -13,19 +13,22 @@ deployed graph computes it.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from . import contract
 
 F32 = np.float32
 
 
-def l2_normalize(x: np.ndarray, axis: int = -1, eps: float = 1e-12) -> np.ndarray:
+def l2_normalize(x: npt.ArrayLike, axis: int = -1, eps: float = 1e-12) -> np.ndarray:
     x = np.asarray(x, dtype=F32)
     norm = np.sqrt(np.sum(x * x, axis=axis, keepdims=True))
-    return (x / np.maximum(norm, F32(eps))).astype(F32)
+    out: np.ndarray = (x / np.maximum(norm, F32(eps))).astype(F32)
+    return out
 
 
 @dataclass(frozen=True)
@@ -36,7 +39,7 @@ class AxisSet:
     axis_pos: np.ndarray  # [K, D] unit-norm text embedding of each affordance prompt
     axis_neg: np.ndarray  # [K, D] unit-norm text embedding of each antonym prompt
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         pos = np.ascontiguousarray(self.axis_pos, dtype=F32)
         neg = np.ascontiguousarray(self.axis_neg, dtype=F32)
         object.__setattr__(self, "axis_pos", pos)
@@ -51,32 +54,33 @@ class AxisSet:
         if not (np.isfinite(pos).all() and np.isfinite(neg).all()):
             raise ValueError("axis embeddings contain NaN or infinity")
         if np.any(self.sq_norm <= 0):
-            bad = [n for n, s in zip(self.names, self.sq_norm) if s <= 0]
+            bad = [n for n, s in zip(self.names, self.sq_norm, strict=True) if s <= 0]
             raise ValueError(f"axes with identical affordance and antonym embeddings: {bad}")
 
     @classmethod
-    def from_text_embeddings(cls, names, z_pos, z_neg) -> "AxisSet":
+    def from_text_embeddings(cls, names: Iterable[str], z_pos: npt.ArrayLike, z_neg: npt.ArrayLike) -> AxisSet:
         return cls(tuple(names), l2_normalize(z_pos), l2_normalize(z_neg))
 
     @property
     def k(self) -> int:
-        return self.axis_pos.shape[0]
+        return int(self.axis_pos.shape[0])
 
     @property
     def dim(self) -> int:
-        return self.axis_pos.shape[1]
+        return int(self.axis_pos.shape[1])
 
     @property
     def direction(self) -> np.ndarray:
         """``u = z_a − z_ā``, [K, D]."""
-        return (self.axis_pos - self.axis_neg).astype(F32)
+        u: np.ndarray = (self.axis_pos - self.axis_neg).astype(F32)
+        return u
 
     @property
     def sq_norm(self) -> np.ndarray:
         u = self.direction
-        return np.sum(u * u, axis=1, dtype=F32)
+        return np.asarray(np.sum(u * u, axis=1, dtype=F32))
 
-    def select(self, names) -> "AxisSet":
+    def select(self, names: Sequence[str]) -> AxisSet:
         idx = [self.names.index(n) for n in names]
         return AxisSet(tuple(names), self.axis_pos[idx], self.axis_neg[idx])
 
@@ -92,11 +96,13 @@ def project(z: np.ndarray, axes: AxisSet) -> np.ndarray:
     z = np.asarray(z, dtype=F32)
     u = axes.direction
     offset = np.sum(axes.axis_neg * u, axis=1, dtype=F32)
-    return ((z @ u.T - offset) / axes.sq_norm).astype(F32)
+    lam: np.ndarray = ((z @ u.T - offset) / axes.sq_norm).astype(F32)
+    return lam
 
 
 def decide(lam: np.ndarray) -> np.ndarray:
-    return np.asarray(lam) > F32(0.5)
+    label: np.ndarray = np.asarray(lam) > F32(0.5)
+    return label
 
 
 def score(lam: np.ndarray) -> np.ndarray:
@@ -109,7 +115,8 @@ def uncertain(prob: np.ndarray, tau: float) -> np.ndarray:
     check_tau(tau)
     prob = np.asarray(prob, dtype=F32)
     t = F32(tau)
-    return (prob > t) & (prob < F32(1.0) - t)
+    band: np.ndarray = (prob > t) & (prob < F32(1.0) - t)
+    return band
 
 
 check_tau = contract.check_tau  # one definition of the τ range, shared with the wire schema
@@ -128,7 +135,7 @@ class CalibrationTables:
     x: np.ndarray  # [K, M] float32
     y: np.ndarray  # [K, M] float32
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         x = np.ascontiguousarray(self.x, dtype=F32)
         y = np.ascontiguousarray(self.y, dtype=F32)
         object.__setattr__(self, "x", x)
@@ -146,10 +153,10 @@ class CalibrationTables:
 
     @property
     def k(self) -> int:
-        return self.x.shape[0]
+        return int(self.x.shape[0])
 
     @classmethod
-    def from_knots(cls, knots: list[tuple[np.ndarray, np.ndarray]], pad_to: int | None = None) -> "CalibrationTables":
+    def from_knots(cls, knots: list[tuple[np.ndarray, np.ndarray]], pad_to: int | None = None) -> CalibrationTables:
         """Pad per-axis knot lists (e.g. sklearn's ``X_thresholds_``, ``y_thresholds_``)."""
         if not knots:
             raise ValueError("no calibration knots")
@@ -168,7 +175,7 @@ class CalibrationTables:
         return cls(xs, ys)
 
     @classmethod
-    def identity(cls, k: int) -> "CalibrationTables":
+    def identity(cls, k: int) -> CalibrationTables:
         """η = r: what an axis has before it is calibrated."""
         return cls(np.tile(np.array([[0.0, 1.0]], F32), (k, 1)), np.tile(np.array([[0.0, 1.0]], F32), (k, 1)))
 
@@ -188,7 +195,8 @@ class CalibrationTables:
         dx = x_hi - x_lo
         safe_dx = np.where(dx > 0, dx, F32(1.0))
         slope = np.where(dx > 0, (y_hi - y_lo) / safe_dx, F32(0.0)).astype(F32)
-        return (slope * (rc - x_lo) + y_lo).astype(F32)
+        eta: np.ndarray = (slope * (rc - x_lo) + y_lo).astype(F32)
+        return eta
 
 
 @dataclass(frozen=True)
@@ -218,7 +226,7 @@ def predict(z: np.ndarray, axes: AxisSet, tables: CalibrationTables, tau: float)
     return Prediction(z, sp, sn, lam, prob, decide(lam), uncertain(prob, tau))
 
 
-def expected_calibration_error(prob: np.ndarray, label: np.ndarray, bins: int = 10) -> float:
+def expected_calibration_error(prob: npt.ArrayLike, label: npt.ArrayLike, bins: int = 10) -> float:
     """ECE with equal-width bins: Σ_b |B|/N · |mean(y) − mean(p)|."""
     prob = np.asarray(prob, dtype=np.float64).ravel()
     label = np.asarray(label, dtype=np.float64).ravel()

@@ -9,12 +9,12 @@ through this same function, so the runtime sees exactly the pixels the model lea
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import cv2
 import numpy as np
 
-from .errors import InputRejected
-from .errors import UserInputError
+from .errors import InputRejected, UserInputError
 
 OPENAI_MEAN = (0.48145466, 0.4578275, 0.40821073)
 OPENAI_STD = (0.26862954, 0.26130258, 0.27577711)
@@ -51,9 +51,10 @@ class PreprocessCfg:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "PreprocessCfg":
+    def from_dict(cls, d: dict) -> PreprocessCfg:
         known = {f for f in cls.__dataclass_fields__}
-        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in known})
+        kw: dict[str, Any] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in known}
+        return cls(**kw)
 
 
 def clamp_box(box, width: int, height: int) -> tuple[int, int, int, int]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
+
 from .errors import UserInputError
 
 # Base vocabulary with the antonyms of the public A4D code.
@@ -54,7 +55,7 @@ class AffordancePrompt:
     negative: str
 
     @classmethod
-    def default(cls, name: str, template: str = PROMPT_TEMPLATE) -> "AffordancePrompt":
+    def default(cls, name: str, template: str = PROMPT_TEMPLATE) -> AffordancePrompt:
         return cls(
             name=check_name(name),
             positive=template.format(word=name.replace("_", " ")),
@@ -65,7 +66,7 @@ class AffordancePrompt:
         return {"name": self.name, "positive": self.positive, "negative": self.negative}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "AffordancePrompt":
+    def from_dict(cls, d: dict) -> AffordancePrompt:
         return cls(name=check_name(d["name"]), positive=str(d["positive"]), negative=str(d["negative"]))
 
 
@@ -74,7 +75,7 @@ class Vocabulary:
     prompts: list[AffordancePrompt] = field(default_factory=list)
 
     @classmethod
-    def from_names(cls, names, template: str = PROMPT_TEMPLATE) -> "Vocabulary":
+    def from_names(cls, names, template: str = PROMPT_TEMPLATE) -> Vocabulary:
         names = list(names)
         if len(set(names)) != len(names):
             raise UserInputError(f"duplicate affordance names in {names}")

@@ -6,13 +6,12 @@ come from one interleaved run and are printed with their ratio to torch.
 
 from __future__ import annotations
 
-import logging
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
 from .timing import interleaved
-
-log = logging.getLogger(__name__)
 
 
 def torch_pipeline(bb, axes):
@@ -53,9 +52,9 @@ def bench_export(bb, axes, tables, graphs: dict[str, bytes], threads: int = 2, r
     s = bb.preprocess.size
     for n in batches:
         images = rng.integers(0, 256, (n, s, s, 3), dtype=np.uint8)
-        fns = {"torch eager fp32": lambda: tp(images)}
+        fns: dict[str, Callable[..., Any]] = {"torch eager fp32": lambda images=images: tp(images)}
         for k, e in engines.items():
-            fns[f"ORT {k}"] = lambda e=e: e.run(images, head, 0.1)
+            fns[f"ORT {k}"] = lambda e=e, images=images: e.run(images, head, 0.1)
         res = interleaved(fns, repeats=repeats)
         base = res["torch eager fp32"]["median_ms"]
         for name, r in res.items():
@@ -65,7 +64,8 @@ def bench_export(bb, axes, tables, graphs: dict[str, bytes], threads: int = 2, r
 
 
 def format_table(rows: list[dict]) -> str:
-    head = f"{'arch':<16} {'batch':>5} {'backend':<18} {'thr':>3} {'K':>3} {'median ms':>10} {'p90 ms':>8} {'× torch':>8}"
+    head = (f"{'arch':<16} {'batch':>5} {'backend':<18} {'thr':>3} {'K':>3} {'median ms':>10} {'p90 ms':>8} "
+            f"{'× torch':>8}")
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(f"{r['arch']:<16} {r['batch']:>5} {r['backend']:<18} {r['threads']:>3} {r['K']:>3} "

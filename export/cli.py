@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import json
-import logging
 from pathlib import Path
 
 import numpy as np
 
 from a4d_edge.commands.common import add_model_args
 from a4d_edge.errors import UserInputError
-
-log = logging.getLogger(__name__)
 
 
 def register(sub) -> None:
@@ -50,7 +47,8 @@ def _head_args(p) -> None:
     g.add_argument("--affordances", nargs="+", default=None, help="zero-shot axes for these names (no bundle)")
     g.add_argument("--key", default=None, help="sign the head as base bundle out/bundle.a4db with this key")
     g.add_argument("--tau", type=float, default=0.1)
-    g.add_argument("--verify-dataset", default=None, help="dataset whose images prove parity (default: synthetic shapes)")
+    g.add_argument("--verify-dataset", default=None,
+                   help="dataset whose images prove parity (default: synthetic shapes)")
 
 
 def _backbone_and_head(args):

@@ -7,11 +7,8 @@ Input ``pixels`` float32 [N, 3, S, S] (already normalised), output ``features`` 
 from __future__ import annotations
 
 import io
-import logging
 
 import onnx
-
-log = logging.getLogger(__name__)
 
 
 def export_encoder(model, image_size: int, opset: int = 17) -> onnx.ModelProto:
@@ -34,7 +31,9 @@ def export_encoder(model, image_size: int, opset: int = 17) -> onnx.ModelProto:
     buf = io.BytesIO()
     try:
         with torch.no_grad():
-            torch.onnx.export(wrapper, (dummy,), buf, input_names=["pixels"], output_names=["features"],
+            # torch's stub says a path; the exporter takes any binary file object too
+            torch.onnx.export(wrapper, (dummy,), buf,  # type: ignore[arg-type]
+                              input_names=["pixels"], output_names=["features"],
                               dynamic_axes={"pixels": {0: "N"}, "features": {0: "N"}}, opset_version=opset,
                               do_constant_folding=True, dynamo=False)
     finally:

@@ -17,10 +17,10 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from a4d_edge.method import AxisSet, CalibrationTables
-from a4d_edge.preprocess import PreprocessCfg
 from a4d_edge import contract as C
 from a4d_edge.contract import HEAD_INPUTS, OUTPUTS
+from a4d_edge.method import AxisSet, CalibrationTables
+from a4d_edge.preprocess import PreprocessCfg
 
 __all__ = ["HEAD_INPUTS", "OUTPUTS", "IMAGE", "TAU", "OPSET", "build_fused", "metadata", "onnx_fingerprint"]
 
@@ -92,7 +92,7 @@ def build_fused(
         numpy_helper.from_array(tables.x.astype(np.float32), "calib_x"),
         numpy_helper.from_array(tables.y.astype(np.float32), "calib_y"),
     ]
-    def N(op, ins, outs, **kw):
+    def N(op, ins, outs, **kw):  # noqa: N802 - one capital letter keeps the node listing below readable
         return helper.make_node(op, ins, outs, name=outs[0] if outs[0].startswith("a4d/") else "a4d/" + outs[0], **kw)
     pre = [
         N("Cast", [IMAGE], ["a4d/img_f"], to=TensorProto.FLOAT),

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 
+from a4d_edge.errors import UserInputError
 from a4d_edge.fsutil import atomic_write_bytes, atomic_write_text
 from a4d_edge.method import AxisSet, CalibrationTables
 from a4d_edge.runtime.engine import Head, InferenceEngine
@@ -23,7 +24,6 @@ from .encoder import export_encoder
 from .graph import build_fused
 from .timing import interleaved
 from .verify import ParityReport, verify_graph
-from a4d_edge.errors import UserInputError
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +81,8 @@ def export_fused(bb, axes: AxisSet, tables: CalibrationTables, opts: ExportOptio
     if opts.int8 != "off":
         from .quantize import quantize_encoder_dynamic
 
-        fused["int8"] = build_fused(quantize_encoder_dynamic(enc), bb.preprocess, axes, tables, precision="int8", **common)
+        fused["int8"] = build_fused(quantize_encoder_dynamic(enc), bb.preprocess, axes, tables, precision="int8",
+                                    **common)
     blobs = {k: v.SerializeToString() for k, v in fused.items()}
     engines = {k: InferenceEngine(b, threads=opts.threads) for k, b in blobs.items()}
 

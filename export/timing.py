@@ -19,7 +19,7 @@ def interleaved(fns: dict, warmup: int = 3, repeats: int = 20, block: int = 5, s
     for fn in fns.values():
         for _ in range(warmup):
             fn()
-    times = {k: [] for k in fns}
+    times: dict[str, list[float]] = {k: [] for k in fns}
     t_end = time.monotonic() + max_seconds
     while min(len(v) for v in times.values()) < repeats and time.monotonic() < t_end:
         for k, fn in fns.items():

@@ -34,7 +34,8 @@ class ParityReport:
     def line(self, name: str) -> str:
         return (f"{name}: {self.n_images} images × {self.k} axes | max|Δ| embedding {self.max_abs_embedding:.2e} "
                 f"λ {self.max_abs_lambda:.2e} η {self.max_abs_prob:.2e} | decision flips {self.decision_flips}/"
-                f"{self.decisions} uncertain flips {self.uncertain_flips} | closest call |λ−½| {self.min_decision_margin:.2e}")
+                f"{self.decisions} uncertain flips {self.uncertain_flips} | "
+                f"closest call |λ−½| {self.min_decision_margin:.2e}")
 
 
 def compare(out: dict, ref: m.Prediction) -> ParityReport:

@@ -7,9 +7,7 @@ itself is only built again when the encoder changes (a model bundle).
 from __future__ import annotations
 
 import json
-import logging
 import os
-import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,8 +18,6 @@ from a4d_edge.contract import HEAD_INPUTS, OUTPUTS
 from a4d_edge.errors import UserInputError
 from a4d_edge.method import AxisSet, CalibrationTables, check_tau
 from a4d_edge.preprocess import PreprocessCfg
-
-log = logging.getLogger(__name__)
 
 CONTRACT = C.GRAPH_CONTRACT
 
@@ -107,7 +103,6 @@ class InferenceEngine:
         if missing:
             raise UserInputError(f"{where}: graph lacks inputs {sorted(missing)}")
         self.threads = threads
-        self._lock = threading.Lock()
 
     @property
     def size(self) -> int:

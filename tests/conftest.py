@@ -1,23 +1,9 @@
+"""Root of the tests: every fixture in :mod:`helpers.fixtures`; no test ever reaches a hub."""
+
 import os
-from pathlib import Path
 
-import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-TOY_GRAPH = ROOT / "tests" / "fixtures" / "toy_fused.onnx"
+pytest_plugins = ["helpers.fixtures"]
 
 # Tests must never reach a hub.
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
-
-
-@pytest.fixture(scope="session")
-def toy_graph() -> Path:
-    return TOY_GRAPH
-
-
-@pytest.fixture(scope="session")
-def shapes_dataset(tmp_path_factory):
-    from a4d_edge.synthetic import make_shapes_dataset
-
-    return make_shapes_dataset(tmp_path_factory.mktemp("shapes"), n_per_class=16, seed=0)

@@ -55,7 +55,8 @@ def _rollback(args) -> int:
     old = bundle.verify(bundle.read(args.bundle), TrustedKeys.load(args.trusted))
     key = SigningKey.load(args.key)
     rb = bundle.build(old.axes, old.tables, prompts=old.prompts, encoder_fingerprint=old.fingerprint,
-                      version=old.version, key=key, lineage=old.lineage, parent_version=old.manifest.get("parent_version"),
+                      version=old.version, key=key, lineage=old.lineage,
+                      parent_version=old.manifest.get("parent_version"),
                       tau_default=old.tau_default, calibration=old.manifest.get("calibration"),
                       model_onnx=old.model_onnx, rollback=True, extra={"rollback_of": old.bundle_id})
     bundle.write(rb, args.out)

@@ -3,12 +3,9 @@
 from __future__ import annotations
 
 import json
-import logging
 from pathlib import Path
 
 from .common import add_model_args, spec_from_args
-
-log = logging.getLogger(__name__)
 
 
 def register(sub) -> None:
@@ -28,7 +25,7 @@ def register(sub) -> None:
 def backbone_and_prompts(args, names):
     from ..backbone import ModelSpec, load_backbone
     from ..train.trainer import load_report, prompts_for
-    from ..vocabulary import AffordancePrompt, PROMPT_TEMPLATE
+    from ..vocabulary import PROMPT_TEMPLATE, AffordancePrompt
 
     prompts = None
     spec = spec_from_args(args)

@@ -9,8 +9,10 @@ from ..backbone import ModelSpec
 
 def add_model_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("model")
-    g.add_argument("--arch", default=None, help="open_clip architecture name (e.g. ViT-B-32, MobileCLIP2-S0, a4d-small)")
-    g.add_argument("--weights", default=None, help="local weights file (open_clip checkpoint, state dict or A4D checkpoint)")
+    g.add_argument("--arch", default=None,
+                   help="open_clip architecture name (e.g. ViT-B-32, MobileCLIP2-S0, a4d-small)")
+    g.add_argument("--weights", default=None,
+                   help="local weights file (open_clip checkpoint, state dict or A4D checkpoint)")
     g.add_argument("--quick-gelu", action=argparse.BooleanOptionalAction, default=None,
                    help="force QuickGELU (OpenAI-trained weights need it); default: from the arch name")
     g.add_argument("--model-config", default=None, help="extra open_clip JSON model config to register")

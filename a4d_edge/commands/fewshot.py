@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from typing import Any
 
 
 def register(sub) -> None:
@@ -64,8 +65,8 @@ def _fewshot(args) -> int:
         from ..keys import TrustedKeys
 
         ref = B.verify(B.read(args.bundle), TrustedKeys.load(args.trusted))
-    out = {"dataset": str(args.dataset), "model": str(args.model), "synthetic": bool(ds.meta.get("synthetic")),
-           "affordances": {}}
+    out: dict[str, Any] = {"dataset": str(args.dataset), "model": str(args.model),
+                           "synthetic": bool(ds.meta.get("synthetic")), "affordances": {}}
     shots = [int(s) for s in args.shots.split(",") if s]
     learners = [s for s in args.learners.split(",") if s]
     for name in args.affordance:

@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import logging
-
-log = logging.getLogger(__name__)
-
 
 def register(sub) -> None:
     p = sub.add_parser("keys", help="signing keys for bundles")

@@ -7,7 +7,8 @@ def register(sub) -> None:
     p = sub.add_parser("label", help="answer yes/no for the discovery store's uncertain crops (the human oracle)")
     p.add_argument("--store", required=True, help="the discovery peer's SQLite store")
     p.add_argument("--affordance", action="append", default=None, metavar="NAME",
-                   help="ask about this affordance (repeatable); default: every vocabulary entry short of --need labels")
+                   help="ask about this affordance (repeatable); "
+                        "default: every vocabulary entry short of --need labels")
     p.add_argument("--limit", type=int, default=None, help="ask at most N questions")
     p.add_argument("--need", type=int, default=20, help="labels wanted per affordance when none is named (default 20)")
     p.add_argument("--who", default=None, help="your name: labels are stored as oracle human:<who> (default: $USER)")

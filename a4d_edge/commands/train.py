@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import json
-import logging
-from ..errors import UserInputError
 
-log = logging.getLogger(__name__)
+from ..errors import UserInputError
 
 
 def register(sub) -> None:

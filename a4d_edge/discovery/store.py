@@ -625,6 +625,20 @@ class DiscoveryStore:
             _add_usage(c, label.oracle, u, now)
             return int(cur.lastrowid or 0)
 
+    def delete_label(self, label_id: int, *, oracle: str | None = None) -> StoredLabel | None:
+        """Withdraw one label (a person's undo of a mis-keyed answer) in one transaction.
+
+        Only the row of ``label_id`` goes (and only if its oracle is ``oracle``, when
+        given); earlier labels of the same (crop, affordance) count again. Returns the
+        deleted label, or None when there is no such label (of that oracle).
+        """
+        with self._write() as c:
+            r = c.execute(f"SELECT {_LABEL_COLS} FROM labels WHERE id = ?", (int(label_id),)).fetchone()
+            if r is None or (oracle is not None and r[6] != oracle):
+                return None
+            c.execute("DELETE FROM labels WHERE id = ?", (int(label_id),))
+        return _label_from_row(r)
+
     def labels(self, affordance: str | None = None, crop_id: int | None = None) -> list[StoredLabel]:
         """Every label row (history included), oldest first."""
         where, args = [], []

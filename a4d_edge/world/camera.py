@@ -27,9 +27,8 @@ from pathlib import Path
 
 from a4d_edge import contract
 
-from .scenes import SceneConfig
-
 from ..errors import UserInputError
+from .scenes import SceneConfig
 
 log = logging.getLogger(__name__)
 

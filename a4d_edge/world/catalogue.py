@@ -24,11 +24,13 @@ import math
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import cast
 
 import numpy as np
+
 from ..errors import UserInputError
 
 log = logging.getLogger(__name__)
@@ -98,9 +100,9 @@ class ObjectSpec:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ObjectSpec":
+    def from_dict(cls, d: dict) -> ObjectSpec:
         return cls(object_type=str(d["object_type"]), material=str(d["material"]), size=float(d["size"]),
-                   rgba=tuple(float(x) for x in d["rgba"]),
+                   rgba=cast("tuple[float, float, float, float]", tuple(float(x) for x in d["rgba"])),
                    params=tuple(sorted((str(k), float(v)) for k, v in dict(d.get("params", {})).items())))
 
 
@@ -384,7 +386,7 @@ def _build_cuboid(ratio: tuple[float, float, float]):
     """Boxes with a fixed aspect ratio (jenga, domino); ``size`` is the longest side."""
     def build(spec: ObjectSpec) -> BodyPlan:
         r = np.asarray(ratio) / max(ratio) * spec.size / 2
-        return BodyPlan(base=[box(*r, rgba=spec.rgba)])
+        return BodyPlan(base=[box(r[0], r[1], r[2], rgba=spec.rgba)])
 
     return build
 
@@ -632,8 +634,9 @@ OBJECT_TYPES: dict[str, ObjectType] = {
         ObjectType("slab", "thin board or mat lying flat; size = length", (0.25, 0.70),
                    ("wood", "rubber", "foam", "metal", "stone"), _build_slab,
                    _params(width_ratio=_u(0.5, 1.0), thickness=_u(0.004, 0.045))),
-        ObjectType("ramp", "drive-over ramp (up, flat, down along x); size = run", (0.20, 0.60), ("wood", "metal", "stone", "plastic"),
-                   _build_ramp, _params(width_ratio=_u(0.6, 1.2), slope=_u(0.08, 0.6))),
+        ObjectType("ramp", "drive-over ramp (up, flat, down along x); size = run", (0.20, 0.60),
+                   ("wood", "metal", "stone", "plastic"), _build_ramp,
+                   _params(width_ratio=_u(0.6, 1.2), slope=_u(0.08, 0.6))),
         ObjectType("stairs", "step platform (steps up then down along x); size = total run", (0.30, 0.70),
                    ("wood", "stone", "metal"), _build_stairs,
                    _params(width_ratio=_u(0.6, 1.2), steps=lambda rng: float(rng.integers(2, 4)),

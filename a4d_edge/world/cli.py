@@ -6,9 +6,6 @@ Heavy imports (pybullet, zenoh, cv2) happen inside the handlers only.
 from __future__ import annotations
 
 import argparse
-import logging
-
-log = logging.getLogger(__name__)
 
 
 def _csv(text: str) -> tuple[str, ...]:

@@ -20,18 +20,20 @@ import logging
 import multiprocessing
 import os
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ..dataset import LABELS_FILE, META_FILE, Record, append_records, write_meta
+from ..errors import UserInputError
 from ..fsutil import atomic_write_bytes, atomic_write_text
 from ..vocabulary import BASE_AFFORDANCES
-from .catalogue import MESHES, ObjectSpec, sample_spec, type_names, vhacd_file, _first_good_blob
+from .catalogue import MESHES, ObjectSpec, _first_good_blob, sample_spec, type_names, vhacd_file
 from .labels import RobotLimits, label_object
 from .render import CameraConfig, encode_png, render_object_scene_crops, render_object_views
-from ..errors import UserInputError
 
 log = logging.getLogger(__name__)
 
@@ -91,7 +93,8 @@ class GenerateConfig:
 
     def identity(self) -> dict:
         """What must match for a resume to be valid (objects may grow, workers may change)."""
-        return {"seed": self.seed, "views": self.views, "scene_views": self.scene_views, "affordances": list(self.affordances),
+        return {"seed": self.seed, "views": self.views, "scene_views": self.scene_views,
+                "affordances": list(self.affordances),
                 "unseen_affordances": list(self.unseen_affordances), "unseen_classes": list(self.unseen_classes),
                 "types": list(self.types), "limits": asdict(self.limits), "camera": asdict(self.camera)}
 
@@ -234,7 +237,7 @@ def _reconcile_labels(out: Path, done: dict[str, dict]) -> int:
 
 def prepare_assets() -> None:
     """Decompose concave meshes and probe blobs once, before workers race for them."""
-    for name, asset in MESHES.items():
+    for asset in MESHES.values():
         if asset.collision == "vhacd":
             vhacd_file(asset.visual)
     _first_good_blob()
@@ -311,7 +314,7 @@ def generate(config: GenerateConfig, stop_after: int | None = None) -> dict:
     jobs = [j for j in plan_objects(config) if j.object_id not in done]
     if stop_after is not None:
         jobs = jobs[:stop_after]
-    timing = {"label_s_per_object": None, "render_s_per_view": None, "wall_s_per_object": None}
+    timing: dict[str, Any] = {"label_s_per_object": None, "render_s_per_view": None, "wall_s_per_object": None}
     write_meta(out, _meta(config, done, complete=False, timing=timing))
     if done:
         log.info("resuming: %d object(s) already done, %d to go", len(done), len(jobs))
@@ -321,6 +324,7 @@ def generate(config: GenerateConfig, stop_after: int | None = None) -> dict:
     pool = None
     try:
         args = [(config, j) for j in jobs]
+        results: Iterator[dict[str, Any]]
         if config.workers > 1 and len(jobs) > 1:
             methods = multiprocessing.get_all_start_methods()
             ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")

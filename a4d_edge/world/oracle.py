@@ -32,7 +32,7 @@ class SimulatorOracle:
         self._registry[object_id] = spec
 
     @classmethod
-    def from_dataset(cls, root: str | Path, **kw) -> "SimulatorOracle":
+    def from_dataset(cls, root: str | Path, **kw) -> SimulatorOracle:
         """An oracle that also knows every object of a generated world dataset."""
         oracle = cls(**kw)
         with (Path(root) / "progress.jsonl").open() as f:

@@ -7,16 +7,12 @@ prepares them and run through the fused graph with the bundle's head.
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 
 from ..preprocess import prepare
 from .oracle import SimulatorOracle
 from .render import render_scene
 from .scenes import object_id, scene_specs, scene_streams
-
-log = logging.getLogger(__name__)
 
 
 def evaluate_scenes(engine, head, scenes: int = 30, seed: int = 1000, tau: float | None = None) -> dict:
@@ -25,8 +21,8 @@ def evaluate_scenes(engine, head, scenes: int = 30, seed: int = 1000, tau: float
     oracle = SimulatorOracle()
     names = list(head.names)
     known = [n for n in names if n in oracle.affordances]
-    correct = {n: [] for n in known}
-    truth = {n: [] for n in known}
+    correct: dict[str, list[bool]] = {n: [] for n in known}
+    truth: dict[str, list[int]] = {n: [] for n in known}
     uncertain = []
     for idx in range(scenes):
         specs = scene_specs(seed, idx)
@@ -45,6 +41,7 @@ def evaluate_scenes(engine, head, scenes: int = 30, seed: int = 1000, tau: float
                 uncertain.append(bool(out["uncertain"][i, k]))
     allc = [c for v in correct.values() for c in v]
     constant = sum(max(sum(v), len(v) - sum(v)) for v in truth.values()) / max(1, len(allc))
-    return {"constant_guess_accuracy": constant,"scenes": scenes, "seed": seed, "n": len(allc), "accuracy": float(np.mean(allc)) if allc else None,
+    return {"constant_guess_accuracy": constant, "scenes": scenes, "seed": seed, "n": len(allc),
+            "accuracy": float(np.mean(allc)) if allc else None,
             "uncertain_rate": float(np.mean(uncertain)) if uncertain else None,
             "per_affordance": {n: float(np.mean(v)) for n, v in correct.items() if v}}

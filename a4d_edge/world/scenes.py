@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .catalogue import ObjectSpec, sample_spec, type_names
 from ..errors import UserInputError
+from .catalogue import ObjectSpec, sample_spec, type_names
 
 _ID_RE = re.compile(r"^sim-(\d+)-(\d+)-(\d+)$")
 

@@ -6,7 +6,9 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("open_clip")
 
-from a4d_edge.backbone import ModelSpec, load_backbone, save_random_weights, uses_quick_gelu  # noqa: E402
+from a4d_edge.backbone import ModelSpec, load_backbone, save_random_weights, uses_quick_gelu
+
+pytestmark = pytest.mark.torch
 
 
 @pytest.mark.parametrize("layout", ["state_dict", "a4d"])

@@ -1,4 +1,6 @@
+import io
 import json
+import os
 
 import numpy as np
 import pytest
@@ -7,6 +9,7 @@ from a4d_edge import bundle as B
 from a4d_edge.keys import SigningKey, TrustedKeys
 from a4d_edge.method import AxisSet, CalibrationTables
 
+pytestmark = pytest.mark.lean
 FP = "f" * 64
 
 
@@ -53,8 +56,8 @@ def test_every_single_byte_change_is_rejected(key, trusted):
     for name, reason in reasons:
         by_file.setdefault(name, set()).add(reason)
     assert by_file["axis_pos.npy"] == {"hash_mismatch"}
-    assert by_file["manifest.sig"] == {"bad_signature"}
-    assert by_file["manifest.json"] <= {"bad_signature", "untrusted_key"}
+    assert by_file[B.SIGNATURE] == {"bad_signature"}
+    assert by_file[B.MANIFEST] <= {"bad_signature", "untrusted_key"}
 
 
 def test_each_failure_has_its_own_reason(tmp_path, key, trusted):
@@ -66,7 +69,7 @@ def test_each_failure_has_its_own_reason(tmp_path, key, trusted):
         "dim_mismatch": lambda: B.verify(b.files, trusted, expect_dim=512),
         "not_newer": lambda: B.verify(b.files, trusted, active_version=3),
         "truncated": lambda: B.verify(b.pack()[:-5], trusted),
-        "unsigned": lambda: B.verify({k: v for k, v in b.files.items() if k != "manifest.sig"}, trusted),
+        "unsigned": lambda: B.verify({k: v for k, v in b.files.items() if k != B.SIGNATURE}, trusted),
         "malformed": lambda: B.verify(b"garbage bytes that are not a bundle", trusted),
     }
     seen = {}
@@ -88,14 +91,13 @@ def test_signed_rollback_is_the_only_way_back(key, trusted):
 
 def test_nan_arrays_signed_by_a_trusted_key_are_still_rejected(key, trusted):
     b = tiny_bundle(key)
-    pos = np.load(__import__("io").BytesIO(b.files["axis_pos.npy"]))
+    pos = np.load(io.BytesIO(b.files["axis_pos.npy"]))
     pos[0, 0] = np.nan
     files = dict(b.files)
-    files["axis_pos.npy"] = B._npy_bytes(pos)
-    manifest = json.loads(files["manifest.json"])
-    manifest["files"]["axis_pos.npy"] = {"sha256": B._sha256(files["axis_pos.npy"]), "size": len(files["axis_pos.npy"])}
-    files["manifest.json"] = json.dumps(manifest).encode()
-    files["manifest.sig"] = key.sign(files["manifest.json"])
+    files["axis_pos.npy"] = B.npy_bytes(pos)
+    manifest = json.loads(files[B.MANIFEST])
+    manifest["files"]["axis_pos.npy"] = B.file_entry(files["axis_pos.npy"])
+    files.update(B.sign_manifest(manifest, key))
     with pytest.raises(B.BundleRejected) as exc:
         B.verify(files, trusted)
     assert exc.value.reason == "bad_arrays" and "NaN" in str(exc.value)
@@ -106,7 +108,6 @@ def test_write_is_atomic_on_failure(tmp_path, key, monkeypatch):
     target = tmp_path / "active.a4db"
     B.write(b, target)
     before = target.read_bytes()
-    import os
 
     def boom(*a, **k):
         raise OSError("disk full")

@@ -7,9 +7,11 @@ import pytest
 pytest.importorskip("sklearn")
 pytest.importorskip("torch")
 
-from a4d_edge.calibrate import calibrate, check_disjoint, fit_tables, reliability_diagram  # noqa: E402
-from a4d_edge.dataset import load_dataset  # noqa: E402
-from a4d_edge.method import expected_calibration_error  # noqa: E402
+from a4d_edge.calibrate import calibrate, check_disjoint, fit_tables, reliability_diagram
+from a4d_edge.dataset import load_dataset
+from a4d_edge.method import expected_calibration_error
+
+pytestmark = pytest.mark.torch
 
 
 def test_isotonic_tables_reduce_ece_on_miscalibrated_scores():

@@ -1,4 +1,5 @@
 import pytest
+import tomli_w
 
 from a4d_edge.config import load_config
 from a4d_edge.train.trainer import TrainConfig
@@ -6,7 +7,8 @@ from a4d_edge.train.trainer import TrainConfig
 
 def test_toml_with_overrides_and_type_checks(tmp_path):
     f = tmp_path / "train.toml"
-    f.write_text('dataset = "data/world"\n[model]\narch = "a4d-small"\n[train]\nepochs = 4\nlr = 0.001\n')
+    f.write_text(tomli_w.dumps({"dataset": "data/world", "model": {"arch": "a4d-small"},
+                                "train": {"epochs": 4, "lr": 0.001}}))
     cfg = load_config(TrainConfig, f, ["train.epochs=7", "model.weights=w.pt", "train.variant=unfrozen"])
     assert cfg.train.epochs == 7 and cfg.train.lr == 0.001 and cfg.model.weights == "w.pt"
     assert cfg.model.arch == "a4d-small" and cfg.train.variant == "unfrozen"

@@ -26,6 +26,7 @@ def test_key_expressions_are_the_documented_ones():
     assert C.ack_key("r1") == "a4d/r1/runtime/ack"
     assert C.status_key("r1") == "a4d/r1/runtime/status"
     assert C.alive_key("r1") == "a4d/r1/runtime/alive"
+    assert C.robot_keys("r1") == "a4d/r1/**"
     assert C.bundle_key("lab", "base") == "a4d/discovery/lab/bundle/base"
     assert C.peer_status_key("lab") == "a4d/discovery/lab/status"
     assert C.peer_alive_key("lab") == "a4d/discovery/lab/alive"
@@ -38,7 +39,8 @@ def test_key_expressions_are_the_documented_ones():
 
 def test_graph_names_are_pinned():
     assert C.GRAPH_CONTRACT == "a4d.fused/v1"
-    assert (C.INPUT_IMAGE, C.INPUT_TAU, *C.HEAD_INPUTS) == ("image", "tau", "axis_pos", "axis_neg", "calib_x", "calib_y")
+    assert (C.INPUT_IMAGE, C.INPUT_TAU, *C.HEAD_INPUTS) == ("image", "tau", "axis_pos", "axis_neg", "calib_x",
+                                                           "calib_y")
     assert C.OUTPUTS == ("embedding", "sim_pos", "sim_neg", "lambda", "prob", "label", "uncertain")
     meta = [C.META_CONTRACT, C.META_FINGERPRINT, C.META_PREPROCESS, C.META_AFFORDANCES, C.META_BUNDLE_VERSION,
             C.META_BUNDLE_ID, C.META_EMBEDDING_DIM, C.META_TAU_DEFAULT, C.META_PRECISION]

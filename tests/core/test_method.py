@@ -1,8 +1,11 @@
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from a4d_edge import method as m
+
+pytestmark = pytest.mark.lean
 
 
 def random_axes(rng, k, d):
@@ -64,7 +67,8 @@ def test_table_application_equals_sklearn_predict(seed):
 
 def test_single_knot_table_is_constant():
     t = m.CalibrationTables.from_knots([(np.array([0.3]), np.array([0.7]))])
-    np.testing.assert_array_equal(t.apply(np.array([[0.0], [0.3], [1.0]], np.float32)), np.full((3, 1), 0.7, np.float32))
+    np.testing.assert_array_equal(t.apply(np.array([[0.0], [0.3], [1.0]], np.float32)),
+                                  np.full((3, 1), 0.7, np.float32))
 
 
 def test_identity_table_returns_scores():

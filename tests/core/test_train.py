@@ -1,16 +1,16 @@
-import json
-
 import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 pytest.importorskip("open_clip")
 
-from a4d_edge.backbone import ModelSpec  # noqa: E402
-from a4d_edge.dataset import DatasetError, load_dataset  # noqa: E402
-from a4d_edge.method import AxisSet, l2_normalize  # noqa: E402
-from a4d_edge.train.loss import a4d_loss  # noqa: E402
-from a4d_edge.train.trainer import TrainConfig, TrainParams, train  # noqa: E402
+from a4d_edge.backbone import ModelSpec
+from a4d_edge.dataset import DatasetError, load_dataset
+from a4d_edge.method import l2_normalize
+from a4d_edge.train.loss import a4d_loss
+from a4d_edge.train.trainer import TrainConfig, TrainParams, prompts_for, train
+
+pytestmark = pytest.mark.torch
 
 
 def test_loss_matches_the_formula():
@@ -50,8 +50,8 @@ def test_variants_train_the_right_tower(shapes_dataset, tmp_path, variant):
     after = load_backbone(ModelSpec(arch="a4d-tiny", weights=rep["weights"]))
     vis_changed = before.encoder_fingerprint() != after.encoder_fingerprint()
     assert vis_changed == (variant == "unfrozen")
-    p = before.axes(__import__("a4d_edge.train.trainer", fromlist=["x"]).prompts_for(["rollable"], TrainParams().prompt_template))
-    q = after.axes(__import__("a4d_edge.train.trainer", fromlist=["x"]).prompts_for(["rollable"], TrainParams().prompt_template))
+    prompts = prompts_for(["rollable"], TrainParams().prompt_template)
+    p, q = before.axes(prompts), after.axes(prompts)
     assert not np.allclose(p.axis_pos, q.axis_pos)
 
 
@@ -68,7 +68,8 @@ def test_training_is_reproducible_and_resumable(shapes_dataset, tmp_path):
     ('{"image": "images/x.png", "affordance": "movable", "label": 2, "object_class": "c", "split": "train"}', "0 or 1"),
     ('{"image": "images/x.png", "affordance": "movable", "label": 1, "object_class": "c", "split": "val"}', "split"),
     ('{"image": "images/x.png", "label": 1, "object_class": "c", "split": "train"}', "missing field 'affordance'"),
-    ('{"image": "../x.png", "affordance": "movable", "label": 1, "object_class": "c", "split": "train"}', "relative path"),
+    ('{"image": "../x.png", "affordance": "movable", "label": 1, "object_class": "c", "split": "train"}',
+     "relative path"),
 ])
 def test_malformed_dataset_line_names_the_line(shapes_dataset, tmp_path, line, msg):
     import shutil
@@ -77,6 +78,7 @@ def test_malformed_dataset_line_names_the_line(shapes_dataset, tmp_path, line, m
     shutil.copytree(shapes_dataset, ds)
     with open(ds / "labels.jsonl", "a") as f:
         f.write(line + "\n")
-    n = sum(1 for _ in open(ds / "labels.jsonl"))
+    with open(ds / "labels.jsonl") as f:
+        n = sum(1 for _ in f)
     with pytest.raises(DatasetError, match=rf"labels.jsonl:{n}: .*{msg}"):
         load_dataset(ds)

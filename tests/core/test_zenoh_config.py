@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+import tomli_w
 import zenoh
 
 from a4d_edge.errors import ConfigError
@@ -73,6 +74,19 @@ def test_explicit_keys_override_the_file_and_the_rest_is_kept(tmp_path):
     assert get(conf, "transport/unicast/max_sessions") == 3
 
 
+@pytest.mark.lean
+def test_explicit_settings_without_a_file():
+    s = ZenohSettings(mode="client", connect=["tcp/127.0.0.1:7447"], multicast_scouting=False, gossip=False,
+                      tls={"root_ca_certificate": "/x/ca.pem", "enable_mtls": True})
+    conf = build_config(s)
+    assert get(conf, "mode") == "client" and get(conf, "connect/endpoints") == ["tcp/127.0.0.1:7447"]
+    assert get(conf, "scouting/multicast/enabled") is False and get(conf, "scouting/gossip/enabled") is False
+    assert get(conf, "transport/link/tls/root_ca_certificate") == "/x/ca.pem"
+    assert get(conf, "transport/link/tls/enable_mtls") is True
+    with pytest.raises(ValueError):
+        ZenohSettings(mode="mesh")
+
+
 def test_without_a_file_unset_keys_take_the_project_defaults():
     conf = build_config(ZenohSettings())
     assert get(conf, "mode") == "peer"
@@ -114,7 +128,7 @@ def test_relative_file_is_resolved_against_the_toml_folder(tmp_path, monkeypatch
     cfg_dir.mkdir()
     write_file(cfg_dir)
     toml = cfg_dir / "runtime.toml"
-    toml.write_text('[zenoh]\nconfig_file = "zenoh.json5"\nlisten = ["tcp/127.0.0.1:17009"]\n')
+    toml.write_text(tomli_w.dumps({"zenoh": {"config_file": "zenoh.json5", "listen": ["tcp/127.0.0.1:17009"]}}))
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
@@ -142,7 +156,7 @@ def test_a_session_from_a_file_exchanges_a_message_on_loopback(tmp_path):
     }}""")
     conf = build_config(ZenohSettings(config_file=str(path)))
     assert get(conf, "listen/endpoints") == [f"tcp/127.0.0.1:{port}"]
-    key = "a4d/test/zenoh_config/ping"
+    key = "test/zenoh_config/ping"  # not a wire key: any key crosses a session
     listener = other = None
     try:
         listener = zenoh.open(conf)

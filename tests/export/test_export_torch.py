@@ -8,14 +8,16 @@ import pytest
 pytest.importorskip("torch")
 pytest.importorskip("open_clip")
 
-from a4d_edge.backbone import ModelSpec, load_backbone, save_random_weights  # noqa: E402
-from a4d_edge.export.pipeline import ExportOptions, export_fused  # noqa: E402
-from a4d_edge.method import CalibrationTables  # noqa: E402
-from a4d_edge.preprocess import prepare  # noqa: E402
-from a4d_edge.runtime.engine import InferenceEngine  # noqa: E402
-from a4d_edge.synthetic import shape_images  # noqa: E402
-from a4d_edge.train.trainer import prompts_for  # noqa: E402
-from a4d_edge.vocabulary import BASE_AFFORDANCES  # noqa: E402
+from a4d_edge.backbone import ModelSpec, load_backbone, save_random_weights
+from a4d_edge.export.pipeline import ExportOptions, export_fused
+from a4d_edge.method import CalibrationTables
+from a4d_edge.preprocess import prepare
+from a4d_edge.runtime.engine import InferenceEngine
+from a4d_edge.synthetic import shape_images
+from a4d_edge.train.trainer import prompts_for
+from a4d_edge.vocabulary import BASE_AFFORDANCES
+
+pytestmark = pytest.mark.torch
 
 
 def images_for(bb, n=24):

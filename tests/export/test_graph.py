@@ -8,9 +8,11 @@ from a4d_edge import method as m
 from a4d_edge.preprocess import PreprocessCfg, normalize
 
 onnx = pytest.importorskip("onnx")
-from a4d_edge.export.graph import HEAD_INPUTS, OUTPUTS, build_fused, metadata, onnx_fingerprint  # noqa: E402
-from a4d_edge.export.toy import toy_encoder  # noqa: E402
-from a4d_edge.runtime.engine import Head, InferenceEngine  # noqa: E402
+from a4d_edge.export.graph import HEAD_INPUTS, OUTPUTS, build_fused, metadata, onnx_fingerprint
+from a4d_edge.export.toy import toy_encoder
+from a4d_edge.runtime.engine import Head, InferenceEngine
+
+pytestmark = pytest.mark.torch
 
 SIZE, DIM = 32, 12
 
@@ -21,7 +23,8 @@ def toy_features(images, cfg, enc):
 
 
 def random_head(rng, k, knots=7):
-    axes = m.AxisSet.from_text_embeddings([f"a{i}" for i in range(k)], rng.normal(size=(k, DIM)), rng.normal(size=(k, DIM)))
+    axes = m.AxisSet.from_text_embeddings([f"a{i}" for i in range(k)], rng.normal(size=(k, DIM)),
+                                          rng.normal(size=(k, DIM)))
     tabs = []
     for _ in range(k):
         nk = int(rng.integers(1, knots + 1))

@@ -9,6 +9,8 @@ import pytest
 
 from a4d_edge.runtime.engine import InferenceEngine
 
+pytestmark = pytest.mark.lean
+
 ROOT = Path(__file__).resolve().parents[2]
 HEAVY = ("torch", "open_clip", "sklearn", "pybullet", "onnx")
 

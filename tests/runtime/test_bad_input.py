@@ -3,20 +3,33 @@
 import json
 import subprocess
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 import zenoh
 
 from a4d_edge import schema
-from a4d_edge.bundle import pack
+from a4d_edge.bundle import SIGNATURE, pack
+from a4d_edge.contract import ack_key, affordance_key, bundle_key, image_key, rois_key
 from a4d_edge.keys import SigningKey
-from rt_helpers import (BLOCK, PY, Collector, encode, free_port, make_bundle, npy, put_frame, resign, running, save_pub,
-                        scene, status)
+from helpers.runtime import (
+    BLOCK,
+    Collector,
+    encode,
+    free_port,
+    make_bundle,
+    npy,
+    put_frame,
+    resign,
+    scene,
+    start_helper,
+    status,
+)
 
-HERE = Path(__file__).resolve().parent
+pytestmark = pytest.mark.lean
 LIMIT = 200_000
+ACKS, AFFORDANCES = ack_key("r1"), affordance_key("r1", "cam0")
 
 
 def _frame_cases():
@@ -38,7 +51,7 @@ def _bundle_cases(key, other):
     good = make_bundle(key, 5)
     f = good.files
     sig_flipped = dict(f)
-    sig_flipped["manifest.sig"] = bytes([f["manifest.sig"][0] ^ 1]) + f["manifest.sig"][1:]
+    sig_flipped[SIGNATURE] = bytes([f[SIGNATURE][0] ^ 1]) + f[SIGNATURE][1:]
     packed = pack(f)
     return [  # (reason, bytes)
         ("bad_arrays", pack(resign(f, key, {"axis_pos.npy": npy(np.full((8, 16), np.nan))}))),
@@ -62,12 +75,12 @@ def _poll(pred, timeout=5.0):
     return False
 
 
-def test_every_bad_input_is_skipped_and_counted(tmp_path):
-    key, other = SigningKey.generate(), SigningKey.generate()
-    pub = save_pub(key, tmp_path / "peer.pub")
+def test_every_bad_input_is_skipped_and_counted(peer, start_runtime):
+    key, other = peer.key, SigningKey.generate()
     port = free_port()
-    extra = f"[limits]\nmax_payload_bytes = {LIMIT}\nroi_wait_ms = 100\n"
-    with running(tmp_path, port, keys=[pub], extra=extra) as (rt, session):
+    settings = {"limits": {"max_payload_bytes": LIMIT, "roi_wait_ms": 100}}
+    bundles = bundle_key("p", "base")
+    with start_runtime(port, keys=[peer.pub], settings=settings) as (rt, session):
         col = Collector(session, "r1")
         seq = [100]
 
@@ -76,47 +89,47 @@ def test_every_bad_input_is_skipped_and_counted(tmp_path):
             seq[0] += 1
             s = seq[0]
             put_frame(session, "r1", "cam0", s, fmt="png", rois=False)
-            assert col.wait(lambda: any(m["seq"] == s for m in col.json_of("affordance/cam0")), 5), rt.log()
+            assert col.wait(lambda: any(m["seq"] == s for m in col.json_of(AFFORDANCES)), 5), rt.log()
 
         served_after()
         # a good bundle first: everything bad below must leave v2 active
-        session.put("a4d/discovery/p/bundle/base", make_bundle(key, 2).pack())
-        assert col.wait(lambda: any(a["accepted"] for a in col.json_of("runtime/ack")), 5), rt.log()
+        session.put(bundles, make_bundle(key, 2).pack())
+        assert col.wait(lambda: any(a["accepted"] for a in col.json_of(ACKS)), 5), rt.log()
         for _round in range(2):
             for kind, payload, enc, att in _frame_cases():
                 a = att if isinstance(att, str) or att is None else json.dumps(att)
                 before = status(session, "r1")["errors"].get(kind, 0)
-                session.put("a4d/r1/camera/cam0/image", payload, encoding=zenoh.Encoding(enc), congestion_control=BLOCK(),
+                session.put(image_key("r1", "cam0"), payload, encoding=zenoh.Encoding(enc), congestion_control=BLOCK,
                             attachment=None if a is None else a.encode())
                 # newest-only: wait until the worker took the bad frame up before the next one
-                assert _poll(lambda: status(session, "r1")["errors"].get(kind, 0) > before), (kind, rt.log())
+                assert _poll(lambda kind=kind, before=before: status(session, "r1")["errors"].get(kind, 0) > before), \
+                    (kind, rt.log())
                 served_after()
             # malformed and out-of-bounds ROIs
             bad_before = status(session, "r1")["errors"].get("bad_rois", 0)
             for rois in (b"{not json", json.dumps({"seq": 1, "boxes": "all"}).encode(),
                          json.dumps({"seq": 1, "boxes": [[0, 0, 1, 1]] * 100}).encode()):
-                session.put("a4d/r1/camera/cam0/rois", rois, congestion_control=BLOCK())
+                session.put(rois_key("r1", "cam0"), rois, congestion_control=BLOCK)
             # ROI callbacks run on Zenoh's callback thread: once these are counted, the runtime
             # has heard the detector, so the next frame waits for its ROIs
-            assert _poll(lambda: status(session, "r1")["errors"].get("bad_rois", 0) >= bad_before + 3), rt.log()
+            assert _poll(lambda b=bad_before: status(session, "r1")["errors"].get("bad_rois", 0) >= b + 3), rt.log()
             seq[0] += 1
             s = seq[0]
-            session.put("a4d/r1/camera/cam0/rois", json.dumps(
+            session.put(rois_key("r1", "cam0"), json.dumps(
                 {"seq": s, "boxes": [[1000, 1000, 1100, 1100], [10, 10, 50, 50], [5, 5, 5, 80]]}).encode(),
-                congestion_control=BLOCK())
+                congestion_control=BLOCK)
             put_frame(session, "r1", "cam0", s, fmt="png", rois=False)
-            assert col.wait(lambda: any(m["seq"] == s for m in col.json_of("affordance/cam0")), 5), rt.log()
-            m = next(m for m in col.json_of("affordance/cam0") if m["seq"] == s)
+            assert col.wait(lambda s=s: any(m["seq"] == s for m in col.json_of(AFFORDANCES)), 5), rt.log()
+            m = next(m for m in col.json_of(AFFORDANCES) if m["seq"] == s)
             assert [c["box"] for c in m["crops"]] == [[10, 10, 50, 50]] and m["rois"] == "detector"
-        n_acks = len(col.of("runtime/ack"))
+        n_acks = len(col.of(ACKS))
         cases = _bundle_cases(key, other)
         for reason, data in cases + cases:
-            session.put("a4d/discovery/p/bundle/base", data + (b"" if reason != "malformed" else bytes([len(col.items) % 7])))
+            session.put(bundles, data + (b"" if reason != "malformed" else bytes([len(col.items) % 7])))
             served_after()
-        assert col.wait(lambda: len(col.of("runtime/ack")) >= n_acks + len(cases), 10)
+        assert col.wait(lambda: len(col.of(ACKS)) >= n_acks + len(cases), 10)
         # a peer that disappears in the middle of sending a large bundle
-        flood = subprocess.Popen([PY, str(HERE / "bundle_flood_peer.py"), str(port), "24"], stdout=subprocess.PIPE,
-                                 text=True)
+        flood = start_helper("bundle_flood_peer", port, 24, stdout=subprocess.PIPE)
         try:
             assert flood.stdout.readline().strip() == "sending"
             time.sleep(0.15)
@@ -127,7 +140,7 @@ def test_every_bad_input_is_skipped_and_counted(tmp_path):
         time.sleep(0.5)
         st = status(session, "r1")
         served_after()
-        acks = col.json_of("runtime/ack")
+        acks = col.json_of(ACKS)
         log = rt.log()
     schema.validate(schema.STATUS, st)
     assert rt.proc.returncode is None or rt.proc.returncode == 0

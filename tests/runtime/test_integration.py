@@ -7,23 +7,21 @@ onnx installed, by a numpy re-implementation of the toy encoder, independent of
 onnxruntime.
 """
 
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
+import pytest
 
 from a4d_edge import method, schema
+from a4d_edge.contract import affordance_key
 from a4d_edge.preprocess import decode_image, normalize, prepare
 from a4d_edge.runtime.engine import InferenceEngine
-from rt_helpers import PY, TOY_GRAPH, Collector, boxes_for, encode, free_port, running, scene, status
+from helpers.runtime import Collector, boxes_for, encode, free_port, run_helper, scene, status
+from helpers.toy import TOY_GRAPH, toy_head
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "fixtures"))
-from make_fixtures import toy_head  # noqa: E402
-
-HERE = Path(__file__).resolve().parent
+pytestmark = pytest.mark.lean
 N_FRAMES = 90
+AFFORDANCES = affordance_key("r1", "cam0")
 
 
 def numpy_toy_encoder():
@@ -45,24 +43,24 @@ def numpy_toy_encoder():
     return encode_np
 
 
-def test_stream_matches_reference(tmp_path):
+def test_stream_matches_reference(start_runtime):
     port = free_port()
     axes, tables = toy_head()
     engine = InferenceEngine(TOY_GRAPH)
     cfg = engine.info.preprocess
     encode_np = numpy_toy_encoder()
-    with running(tmp_path, port, extra="[output]\ninclude_embedding = true\n[limits]\nroi_wait_ms = 200\n") \
-            as (rt, session):
+    settings = {"output": {"include_embedding": True}, "limits": {"roi_wait_ms": 200}}
+    with start_runtime(port, settings=settings) as (rt, session):
         col = Collector(session, "r1")
-        pub = subprocess.run([PY, str(HERE / "camera_publisher.py"), str(port), "r1", "cam0", str(N_FRAMES), "30",
-                              "png,jpeg,rgb8"], capture_output=True, text=True, timeout=60)
+        pub = run_helper("camera_publisher", port, "r1", "cam0", N_FRAMES, 30, "png,jpeg,rgb8", capture_output=True,
+                         timeout=60)
         assert pub.returncode == 0, pub.stderr
         sent = {int(line.split()[0]): line.split()[1] for line in pub.stdout.split("\n") if line.strip()}
         assert len(sent) == N_FRAMES
-        assert col.wait(lambda: len(col.of("affordance/cam0")) >= N_FRAMES * 0.9, timeout=10)
+        assert col.wait(lambda: len(col.of(AFFORDANCES)) >= N_FRAMES * 0.9, timeout=10)
         time.sleep(0.3)
         st = status(session, "r1")
-        msgs = col.json_of("affordance/cam0")
+        msgs = col.json_of(AFFORDANCES)
     schema.validate(schema.STATUS, st)
     cam = st["cameras"]["cam0"]
     assert cam["frames_in"] == cam["frames_out"] == len(msgs), st

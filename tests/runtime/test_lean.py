@@ -4,6 +4,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.lean
 RUNTIME_DIR = Path(__file__).resolve().parents[2] / "runtime"
 BLOCKED = ("torch", "open_clip", "sklearn", "pybullet")
 

@@ -5,27 +5,26 @@ that stands in for rmw_zenohd; the runtime subscribes as a peer of that router. 
 the SDK, the same check runs against our own CDR publisher (rosbags' serializer).
 """
 
-import json
 import os
-import subprocess
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 pytest.importorskip("rosbags")
 
-import zenoh  # noqa: E402
+import zenoh
 
-from a4d_edge import schema  # noqa: E402
-from a4d_edge.preprocess import prepare  # noqa: E402
-from a4d_edge.runtime import ros  # noqa: E402
-from a4d_edge.runtime.engine import InferenceEngine  # noqa: E402
-from a4d_edge.zenoh_config import ZenohSettings, build_config  # noqa: E402
-from rt_helpers import PY, TOY_GRAPH, Collector, free_port, running, scene, status  # noqa: E402
+from a4d_edge import schema
+from a4d_edge.contract import affordance_key
+from a4d_edge.preprocess import prepare
+from a4d_edge.runtime import ros
+from a4d_edge.runtime.engine import InferenceEngine
+from a4d_edge.zenoh_config import ZenohSettings, build_config
+from helpers.runtime import Collector, free_port, run_helper, scene, status
+from helpers.toy import TOY_GRAPH
 
-HERE = Path(__file__).resolve().parent
+pytestmark = pytest.mark.lean  # a runtime test: runs wherever the ros extra is installed
 MSGS = {
     "builtin_interfaces/msg/Time.msg": "int32 sec\nuint32 nanosec\n",
     "std_msgs/msg/Header.msg": "builtin_interfaces/Time stamp\nstring frame_id\n",
@@ -33,17 +32,13 @@ MSGS = {
                                  "uint8 is_bigendian\nuint32 step\nuint8[] data\n",
     "sensor_msgs/msg/CompressedImage.msg": "std_msgs/Header header\nstring format\nuint8[] data\n",
 }
-ROS_EXTRA = """[ros]
-enabled = true
-domain = 0
-[[ros.topics]]
-topic = "/camera/image_raw"
-type = "sensor_msgs/msg/Image"
-[[ros.topics]]
-topic = "/camera/compressed"
-type = "sensor_msgs/msg/CompressedImage"
-camera = "compressed"
-"""
+ROS_SETTINGS = {
+    "output": {"include_embedding": True},
+    "ros": {"enabled": True, "domain": 0, "topics": [
+        {"topic": "/camera/image_raw", "type": "sensor_msgs/msg/Image"},
+        {"topic": "/camera/compressed", "type": "sensor_msgs/msg/CompressedImage", "camera": "compressed"},
+    ]},
+}
 
 
 def test_cdr_round_trip_and_keys():
@@ -60,7 +55,7 @@ def test_cdr_round_trip_and_keys():
 def _check_messages(col, engine, n_min):
     msgs = {}
     for cam in ("image_raw", "compressed"):
-        got = col.json_of(f"affordance/{cam}")
+        got = col.json_of(affordance_key("r1", cam))
         assert len(got) >= n_min, (cam, len(got))
         msgs[cam] = got
         for m in got:
@@ -87,18 +82,16 @@ def _router(port):
     return zenoh.open(build_config(ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"])))
 
 
-def _run_with_publisher(tmp_path, publish):
+def _run_with_publisher(start_runtime, publish):
     router_port, port = free_port(), free_port()
     router = _router(router_port)
+    raw, compressed = affordance_key("r1", "image_raw"), affordance_key("r1", "compressed")
     try:
-        with running(tmp_path, port, cameras=(), connect_to=router_port,
-                     extra="[output]\ninclude_embedding = true\n" + ROS_EXTRA) as (rt, s):
+        with start_runtime(port, cameras=(), connect_to=router_port, settings=ROS_SETTINGS) as (rt, s):
             col = Collector(s, "r1")
             publish(router_port)
-            ok = col.wait(lambda: len(col.of("affordance/compressed")) >= 5
-                          and len(col.of("affordance/image_raw")) >= 5, 10)
-            assert ok, (len(col.of("affordance/compressed")), len(col.of("affordance/image_raw")), status(s, "r1"),
-                        rt.log()[-2000:])
+            ok = col.wait(lambda: len(col.of(compressed)) >= 5 and len(col.of(raw)) >= 5, 10)
+            assert ok, (len(col.of(compressed)), len(col.of(raw)), status(s, "r1"), rt.log()[-2000:])
             st = status(s, "r1")
             assert st["errors"] == {}, st
             _check_messages(col, InferenceEngine(TOY_GRAPH), 5)
@@ -108,7 +101,7 @@ def _run_with_publisher(tmp_path, publish):
 
 
 @pytest.mark.skipif(not _ros_sdk_available(), reason="zenoh-ros2-sdk not installed")
-def test_runtime_serves_zenoh_ros2_sdk_publisher(tmp_path):
+def test_runtime_serves_zenoh_ros2_sdk_publisher(tmp_path, start_runtime):
     msg_dir = tmp_path / "msgs"
     for rel, text in MSGS.items():
         (msg_dir / rel).parent.mkdir(parents=True, exist_ok=True)
@@ -118,18 +111,17 @@ def test_runtime_serves_zenoh_ros2_sdk_publisher(tmp_path):
         # like an rmw_zenoh node: listen on loopback (its peers connect by greater zid), no multicast
         env = dict(os.environ, GIT_TERMINAL_PROMPT="0",
                    ZENOH_CONFIG_OVERRIDE='scouting/multicast/enabled=false;listen/endpoints=["tcp/127.0.0.1:0"]')
-        r = subprocess.run([PY, str(HERE / "ros_sdk_publisher.py"), str(router_port), str(msg_dir), "25"],
-                           capture_output=True, text=True, timeout=60, env=env)
+        r = run_helper("ros_sdk_publisher", router_port, msg_dir, 25, capture_output=True, timeout=60, env=env)
         assert r.returncode == 0, r.stderr[-3000:]
         keys = [line.split()[1] for line in r.stdout.splitlines() if line.startswith("KEY")]
         assert keys[0] == ros.topic_key(0, "/camera/image_raw", ros.IMAGE, ros.type_hash(ros.IMAGE))
         assert keys[1] == ros.topic_key(0, "/camera/compressed", ros.COMPRESSED, ros.type_hash(ros.COMPRESSED))
 
-    log = _run_with_publisher(tmp_path, publish)
+    log = _run_with_publisher(start_runtime, publish)
     assert "ROS 2: /camera/image_raw" in log
 
 
-def test_runtime_serves_own_cdr_publisher(tmp_path):
+def test_runtime_serves_own_cdr_publisher(start_runtime):
     """Fallback independent of the SDK: rosbags' serializer + rmw_zenoh's attachment."""
 
     def publish(router_port):
@@ -149,4 +141,4 @@ def test_runtime_serves_own_cdr_publisher(tmp_path):
         finally:
             pub.close()
 
-    _run_with_publisher(tmp_path, publish)
+    _run_with_publisher(start_runtime, publish)

@@ -4,18 +4,22 @@ import json
 import threading
 import time
 
+import pytest
+
 from a4d_edge import schema
-from a4d_edge.keys import SigningKey
-from rt_helpers import TOY_GRAPH, Collector, free_port, make_bundle, put_frame, running, save_pub, status
+from a4d_edge.contract import ack_key, affordance_key, bundle_key
+from helpers.runtime import Collector, free_port, make_bundle, put_frame, status
+from helpers.toy import TOY_GRAPH
 
+pytestmark = pytest.mark.lean
 N_SWAPS = 10
+ACKS, AFFORDANCES = ack_key("r1"), affordance_key("r1", "cam0")
 
 
-def test_ten_hot_swaps_lose_no_frame(tmp_path):
-    key = SigningKey.generate()
-    pub = save_pub(key, tmp_path / "peer.pub")
+def test_ten_hot_swaps_lose_no_frame(peer, start_runtime):
+    key = peer.key
     port = free_port()
-    with running(tmp_path, port, keys=[pub]) as (rt, session):
+    with start_runtime(port, keys=[peer.pub]) as (rt, session):
         col = Collector(session, "r1")
         stop = threading.Event()
         sent = []
@@ -33,8 +37,8 @@ def test_ten_hot_swaps_lose_no_frame(tmp_path):
         cam.start()
         ks = {}
         try:
-            assert col.wait(lambda: len(col.of("affordance/cam0")) > 5, timeout=10)
-            bundle_pub = session.declare_publisher("a4d/discovery/peer1/bundle/base")
+            assert col.wait(lambda: len(col.of(AFFORDANCES)) > 5, timeout=10)
+            bundle_pub = session.declare_publisher(bundle_key("peer1", "base"))
             for i in range(N_SWAPS):
                 version = 2 + i
                 k = (8, 5, 12, 3)[i % 4]
@@ -42,7 +46,7 @@ def test_ten_hot_swaps_lose_no_frame(tmp_path):
                 b = make_bundle(key, version, k=k, seed=i, model_onnx=model)
                 ks[version] = (k, b.kind)
                 bundle_pub.put(b.pack())
-                assert col.wait(lambda: any(a["version"] == version for a in col.json_of("runtime/ack")),
+                assert col.wait(lambda v=version: any(a["version"] == v for a in col.json_of(ACKS)),
                                 timeout=10), rt.log()
                 time.sleep(0.25)
         finally:
@@ -51,7 +55,7 @@ def test_ten_hot_swaps_lose_no_frame(tmp_path):
         time.sleep(0.5)
         st = status(session, "r1")
         items = list(col.items)
-    acks = [json.loads(p) for key_, p, _ in items if key_.endswith("/runtime/ack")]
+    acks = [json.loads(p) for key_, p, _ in items if key_ == ACKS]
     assert [a["accepted"] for a in acks] == [True] * N_SWAPS, acks
     assert [a["version"] for a in acks] == list(range(2, 2 + N_SWAPS))
     for a in acks:
@@ -66,10 +70,10 @@ def test_ten_hot_swaps_lose_no_frame(tmp_path):
     current = 0  # index into versions of the last acked one
     n_msgs = 0
     for key_, payload, _ in items:
-        if key_.endswith("/runtime/ack"):
+        if key_ == ACKS:
             current = versions.index(json.loads(payload)["version"])
             continue
-        if not key_.endswith("/affordance/cam0"):
+        if key_ != AFFORDANCES:
             continue
         msg = json.loads(payload)
         n_msgs += 1

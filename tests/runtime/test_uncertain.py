@@ -5,17 +5,22 @@ import time
 
 import cv2
 import numpy as np
+import pytest
 
 from a4d_edge import schema
-from rt_helpers import Collector, free_port, put_frame, running, scene, status
+from a4d_edge.contract import affordance_key, alive_key, uncertain_key
+from helpers.runtime import Collector, free_port, put_frame, scene, status
+
+pytestmark = pytest.mark.lean
+AFFORDANCES = affordance_key("r1", "cam0")
 
 
-def test_uncertain_forwarding_rate_dedup_and_liveliness(tmp_path):
+def test_uncertain_forwarding_rate_dedup_and_liveliness(start_runtime):
     port = free_port()
     # τ = 0.01: nearly every crop is uncertain; 1 token/s with a burst of 3
-    extra = ("tau = 0.01\n[limits]\nuncertain_rate = 1.0\nuncertain_burst = 3\ndedup_threshold = 0.9999\n"
-             "dedup_window_s = 30.0\n")
-    with running(tmp_path, port, extra=extra) as (rt, s):
+    settings = {"tau": 0.01, "limits": {"uncertain_rate": 1.0, "uncertain_burst": 3, "dedup_threshold": 0.9999,
+                                        "dedup_window_s": 30.0}}
+    with start_runtime(port, settings=settings) as (rt, s):
         col = Collector(s, "r1")
         same = scene(0)
         t0 = time.monotonic()
@@ -25,14 +30,14 @@ def test_uncertain_forwarding_rate_dedup_and_liveliness(tmp_path):
         for seq in range(8, 30):  # different images, faster than the rate: rate-limited
             put_frame(s, "r1", "cam0", seq, fmt="png", rois=False)
             time.sleep(0.03)
-        assert col.wait(lambda: len(col.of("affordance/cam0")) >= 28, 10)
+        assert col.wait(lambda: len(col.of(AFFORDANCES)) >= 28, 10)
         elapsed = time.monotonic() - t0
         time.sleep(0.5)
         st = status(s, "r1")
-        unc = col.of("uncertain/cam0")
-        alive = list(s.liveliness().get("a4d/r1/runtime/alive", timeout=1.0))
-        msgs = col.json_of("affordance/cam0")
-    assert alive and str(alive[0].ok.key_expr) == "a4d/r1/runtime/alive"
+        unc = col.of(uncertain_key("r1", "cam0"))
+        alive = list(s.liveliness().get(alive_key("r1"), timeout=1.0))
+        msgs = col.json_of(AFFORDANCES)
+    assert alive and str(alive[0].ok.key_expr) == alive_key("r1")
     n_unc_crops = sum(any(c["uncertain"]) for m in msgs for c in m["crops"])
     assert n_unc_crops >= 20
     u = st["uncertain"]

@@ -18,7 +18,8 @@ def world_cache(tmp_path_factory):
         os.environ["A4D_WORLD_CACHE"] = old
 
 
-def repo_env() -> dict:
+@pytest.fixture(scope="session")
+def repo_env(world_cache) -> dict:
     """Environment for child processes: the repo on PYTHONPATH (works before and after pip install -e)."""
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env = dict(os.environ)

@@ -13,22 +13,22 @@ pytest.importorskip("pybullet")
 zenoh = pytest.importorskip("zenoh")
 cv2 = pytest.importorskip("cv2")
 
-from conftest import repo_env  # noqa: E402
+from a4d_edge.contract import image_key, rois_key
+from a4d_edge.world.camera import zenoh_config
+from a4d_edge.world.labels import LABEL_TESTS, LabelResult, register_label_test
+from a4d_edge.world.oracle import SimulatorOracle
+from a4d_edge.world.scenes import spec_for_object_id
+from a4d_edge.zenoh_config import free_loopback_port as free_port
 
-from a4d_edge.world.camera import zenoh_config  # noqa: E402
-from a4d_edge.world.labels import LABEL_TESTS, LabelResult, register_label_test  # noqa: E402
-from a4d_edge.world.oracle import SimulatorOracle  # noqa: E402
-from a4d_edge.world.scenes import spec_for_object_id  # noqa: E402
-from a4d_edge.zenoh_config import free_loopback_port as free_port  # noqa: E402
-
-KEY = "a4d/testbot/camera/front"
-
+pytestmark = pytest.mark.sim
 
 
-def collect(cmd: list[str], port: int, wait_s: float) -> tuple[list, list, int]:
+
+
+def collect(cmd: list[str], port: int, wait_s: float, env: dict) -> tuple[list, list, int]:
     """Run a publisher subprocess listening on ``port``; subscribe to image and rois until it ends."""
     proc = subprocess.Popen([sys.executable, "-m", "a4d_edge.world", *cmd, "--listen", f"tcp/127.0.0.1:{port}",
-                             "--robot", "testbot", "--cam", "front"], env=repo_env(),
+                             "--robot", "testbot", "--cam", "front"], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     images, rois, lock = [], [], threading.Lock()
 
@@ -45,8 +45,8 @@ def collect(cmd: list[str], port: int, wait_s: float) -> tuple[list, list, int]:
     try:
         time.sleep(0.3)
         session = zenoh.open(zenoh_config([f"tcp/127.0.0.1:{port}"], []))
-        session.declare_subscriber(f"{KEY}/image", on_image)
-        session.declare_subscriber(f"{KEY}/rois", on_rois)
+        session.declare_subscriber(image_key("testbot", "front"), on_image)
+        session.declare_subscriber(rois_key("testbot", "front"), on_rois)
         deadline = time.monotonic() + wait_s
         while proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.1)
@@ -61,10 +61,10 @@ def collect(cmd: list[str], port: int, wait_s: float) -> tuple[list, list, int]:
 
 
 @pytest.fixture(scope="module")
-def world_stream():
+def world_stream(repo_env):
     cmd = ["world", "camera", "--rate", "10", "--duration", "5", "--scene-seconds", "1", "--pool", "2",
            "--seed", "11", "--task", "clear the table"]
-    return collect(cmd, free_port(), wait_s=40)
+    return collect(cmd, free_port(), wait_s=40, env=repo_env)
 
 
 def test_world_camera_publishes_jpeg_frames_and_rois_inside_the_frame(world_stream):
@@ -107,22 +107,22 @@ def test_oracle_labels_an_object_from_a_roi_message(world_stream):
         LABEL_TESTS.pop("pocketable")
 
 
-def test_source_camera_publishes_an_image_folder(tmp_path):
+def test_source_camera_publishes_an_image_folder(tmp_path, repo_env):
     for i in range(3):
         img = np.full((120, 160, 3), 40 * i, np.uint8)
         cv2.imwrite(str(tmp_path / f"f{i}.png"), img)
     images, rois, _ = collect(["camera", "--source", str(tmp_path), "--rate", "20", "--duration", "3", "--loop"],
-                              free_port(), wait_s=20)
+                              free_port(), wait_s=20, env=repo_env)
     assert len(images) >= 5 and not rois
     payload, encoding, att = images[0]
     assert encoding.startswith("image/jpeg") and (att["width"], att["height"]) == (160, 120)
     assert cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_COLOR).shape == (120, 160, 3)
 
 
-def test_streams_stop_cleanly_on_sigterm(tmp_path):
+def test_streams_stop_cleanly_on_sigterm(tmp_path, repo_env):
     cv2.imwrite(str(tmp_path / "f0.png"), np.zeros((48, 64, 3), np.uint8))
     proc = subprocess.Popen([sys.executable, "-m", "a4d_edge.world", "camera", "--source", str(tmp_path), "--loop",
-                             "--rate", "20", "--listen", f"tcp/127.0.0.1:{free_port()}"], env=repo_env(),
+                             "--rate", "20", "--listen", f"tcp/127.0.0.1:{free_port()}"], env=repo_env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         time.sleep(2.0)

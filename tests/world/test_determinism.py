@@ -8,7 +8,7 @@ import pytest
 
 pytest.importorskip("pybullet")
 
-from conftest import repo_env  # noqa: E402
+pytestmark = pytest.mark.sim
 
 PROBE = r"""
 import hashlib, json, sys
@@ -31,17 +31,17 @@ print("RESULT " + json.dumps(out, sort_keys=True))
 """
 
 
-def run_probe(seed: int) -> dict:
+def run_probe(seed: int, env: dict) -> dict:
     r = subprocess.run([sys.executable, "-c", PROBE, str(seed)], capture_output=True, text=True, timeout=120,
-                       env=repo_env())
+                       env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][-1]
     return json.loads(line[len("RESULT "):])
 
 
-def test_same_seed_same_labels_and_image_bytes_across_processes():
-    a, b = run_probe(5), run_probe(5)
+def test_same_seed_same_labels_and_image_bytes_across_processes(repo_env):
+    a, b = run_probe(5, repo_env), run_probe(5, repo_env)
     assert a == b
     assert len(set(a["crops"].values())) == 3  # three different objects, three different images
-    c = run_probe(6)
+    c = run_probe(6, repo_env)
     assert c["crops"] != a["crops"] and c["scene"][0] != a["scene"][0]

@@ -7,9 +7,11 @@ import pytest
 
 pytest.importorskip("pybullet")
 
-from a4d_edge.dataset import SPLITS, load_dataset  # noqa: E402
-from a4d_edge.world.__main__ import main as world_main  # noqa: E402
-from a4d_edge.world.generate import PROGRESS_FILE, GenerateConfig, generate, plan_objects  # noqa: E402
+from a4d_edge.dataset import SPLITS, load_dataset
+from a4d_edge.world.__main__ import main as world_main
+from a4d_edge.world.generate import PROGRESS_FILE, GenerateConfig, generate, plan_objects
+
+pytestmark = pytest.mark.sim
 
 N_OBJECTS = 8
 

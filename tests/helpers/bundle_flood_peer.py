@@ -1,24 +1,25 @@
 """A discovery peer that puts a large bundle again and again until it is killed (test helper).
 
-    python bundle_flood_peer.py PORT MB
+    cd tests && python -m helpers.bundle_flood_peer PORT MB
 
 Prints "sending" before the first put, so the test can kill it mid-transfer.
 """
 
+from __future__ import annotations
+
 import os
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from a4d_edge import contract
 
-from rt_helpers import client_session  # noqa: E402
+from .runtime import client_session
 
 
-def main() -> int:
-    port, mb = int(sys.argv[1]), int(sys.argv[2])
+def main(argv: list[str]) -> int:
+    port, mb = int(argv[0]), int(argv[1])
     session = client_session(port)
     payload = b"A4DBNDL1" + os.urandom(mb << 20)
-    pub = session.declare_publisher("a4d/discovery/flood/bundle/base")
+    pub = session.declare_publisher(contract.bundle_key("flood", "base"))
     print("sending", flush=True)
     for _ in range(1000):
         pub.put(payload)
@@ -27,4 +28,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(sys.argv[1:]))

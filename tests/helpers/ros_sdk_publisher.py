@@ -1,33 +1,36 @@
 """Publish sensor_msgs/Image + CompressedImage with zenoh-ros2-sdk, offline (test helper).
 
-    python ros_sdk_publisher.py ROUTER_PORT MSG_DIR N
+    cd tests && python -m helpers.ros_sdk_publisher ROUTER_PORT MSG_DIR N
 
 The SDK looks message definitions up in MSG_DIR; its git download path is replaced by
 one that fails loudly, so this proves nothing is fetched from the network. Prints the
 key expressions it publishes on, then one line per message.
 """
 
+from __future__ import annotations
+
 import sys
 import time
+from typing import Any, NoReturn
 
+import cv2
 import numpy as np
 
+from .runtime import scene
 
-def main() -> int:
-    port, msg_dir, n = int(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+
+def main(argv: list[str]) -> int:
+    port, msg_dir, n = int(argv[0]), argv[1], int(argv[2])
     import zenoh_ros2_sdk._cache as cache
     from zenoh_ros2_sdk import message_registry
 
-    def no_network(*a, **k):
+    def no_network(*a: Any, **k: Any) -> NoReturn:
         raise RuntimeError("zenoh-ros2-sdk tried to clone a repository")
 
     cache.clone_to_cache = no_network
     message_registry.clone_to_cache = no_network
     message_registry.get_registry(msg_dir)
     from zenoh_ros2_sdk import ROS2Publisher
-
-    sys.path.insert(0, __file__.rsplit("/", 1)[0])
-    from rt_helpers import scene
 
     raw = ROS2Publisher(topic="/camera/image_raw", msg_type="sensor_msgs/msg/Image", router_ip="127.0.0.1",
                         router_port=port, domain_id=0)
@@ -36,8 +39,6 @@ def main() -> int:
     print("KEY", raw.keyexpr, flush=True)
     print("KEY", comp.keyexpr, flush=True)
     time.sleep(2.0)  # routes through the router settle
-    import cv2
-
     for i in range(n):
         img = scene(i)
         sec, nsec = divmod(time.time_ns(), 1_000_000_000)
@@ -55,4 +56,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(sys.argv[1:]))
