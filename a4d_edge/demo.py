@@ -198,7 +198,8 @@ class LoopDemo:
             "--set", "simulator.min_objects=4", "--set", "simulator.max_objects=6",
             "--set", f"learn.learner={json.dumps(o.learner)}", "--set", f"learn.min_labels={o.min_labels}",
             "--set", f"learn.gate.min_labels={o.min_labels}", "--set", "learn_interval_s=1.0",
-            "--set", f"zenoh.listen={json.dumps([ep['peer']])}", "--set", f"zenoh.connect={json.dumps([ep['runtime']])}",
+            "--set", f"zenoh.listen={json.dumps([ep['peer']])}",
+            "--set", f"zenoh.connect={json.dumps([ep['runtime']])}",
             "--set", "zenoh.multicast_scouting=false")
         import sys
 
@@ -409,8 +410,9 @@ class LoopDemo:
         print(f"crops sent by the runtime: {s['crops_sent']}  (stored by the peer: {s['crops_stored']}); "
               f"discovery requests: {s['requests']}")
         print(f"labels by oracle: {json.dumps(s['labels_by_oracle'])}; fallback answers sent: {s['resolutions']}")
-        print("bundles: " + ", ".join(f"v{x['version']} {'accepted' if x['accepted'] else 'refused: ' + str(x['reason'])}"
-                                      for x in s["acks"]) + f"; versions in affordance messages: {s['versions_published']}")
+        acks = ", ".join(f"v{x['version']} {'accepted' if x['accepted'] else 'refused: ' + str(x['reason'])}"
+                         for x in s["acks"])
+        print(f"bundles: {acks}; versions in affordance messages: {s['versions_published']}")
         g = s["gate"]
         if g:
             c = s["candidate"]
@@ -423,12 +425,14 @@ class LoopDemo:
                 tag = "NEW " if name == a else "    "
                 print(f"  {tag}{name:12s} n={f['n']:3d}  before {f['before']['accuracy']:.2f}/"
                       f"{f['before']['balanced_accuracy']:.2f} ({f['before_source'].split(':')[0]}) → after "
-                      f"{f['after']['accuracy']:.2f}/{f['after']['balanced_accuracy']:.2f}{zs_text}  (accuracy/balanced)")
+                      f"{f['after']['accuracy']:.2f}/{f['after']['balanced_accuracy']:.2f}{zs_text}"
+                      "  (accuracy/balanced)")
         else:
             print(f"no bundle with '{a}' was accepted within the demo's time")
         p = s["planner"].get("pick") if s["planner"] else None
         if p:
-            truth = {True: "physically right", False: "physically WRONG", None: "not checked"}[s["pick_is_physically_right"]]
+            verdicts = {True: "physically right", False: "physically WRONG", None: "not checked"}
+            truth = verdicts[s["pick_is_physically_right"]]
             print(f"planner picked {p['object_id']} ({p['detector_label']}) with η = {p['prob']} on bundle "
                   f"v{p['bundle_version']} at {p['t_s']} s ({truth})")
         print(f"annotated frames: {', '.join(s['frames']) or 'none'}")

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -21,8 +21,17 @@ from a4d_edge.errors import UserInputError
 from a4d_edge.method import AxisSet
 from a4d_edge.vocabulary import AffordancePrompt
 
-from .learn import (Examples, LabelledSet, PrototypeConfig, PrototypeLearner, TextLearner, TextLearnerConfig,
-                    axis_metrics, constant_guess, stratified_sample)
+from .learn import (
+    Examples,
+    LabelledSet,
+    PrototypeConfig,
+    PrototypeLearner,
+    TextLearner,
+    TextLearnerConfig,
+    axis_metrics,
+    constant_guess,
+    stratified_sample,
+)
 
 log = logging.getLogger("a4d_edge.discovery.fewshot")
 

@@ -16,9 +16,10 @@ import os
 import re
 import tempfile
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Sequence
+from typing import TYPE_CHECKING
 
 from ..errors import UserInputError
 from ..fsutil import atomic_write_bytes
@@ -90,7 +91,8 @@ class HumanOracle:
         import cv2
         import numpy as np
 
-        stem = f"crop{crop.crop_id}" if crop.crop_id is not None else f"crop_{hashlib.sha256(crop.jpeg).hexdigest()[:12]}"
+        stem = (f"crop{crop.crop_id}" if crop.crop_id is not None
+                else f"crop_{hashlib.sha256(crop.jpeg).hexdigest()[:12]}")
         path = self.image_dir / f"{stem}.png"
         if not path.exists():
             bgr = cv2.imdecode(np.frombuffer(crop.jpeg, np.uint8), cv2.IMREAD_COLOR)
@@ -165,7 +167,8 @@ class LabelSession:
         return self.yes + self.no
 
 
-def plan_affordances(store: "DiscoveryStore", affordances: Sequence[str] | None, need: int) -> list[tuple[str, int | None]]:
+def plan_affordances(store: DiscoveryStore, affordances: Sequence[str] | None,
+                     need: int) -> list[tuple[str, int | None]]:
     """Which affordances to ask about and how many labels each still wants (None: every crop).
 
     Named affordances must be in the store's vocabulary (not rejected) or scored by some
@@ -194,7 +197,7 @@ def plan_affordances(store: "DiscoveryStore", affordances: Sequence[str] | None,
             plan.append((name, None))
         return plan
     names = [e.name for e in vocab.values() if e.status in LABEL_STATUSES] or store.affordances_seen()
-    out = []
+    out: list[tuple[str, int | None]] = []
     for name in names:
         have = sum(counts.get(name, {}).values())
         if have < need:

@@ -25,15 +25,15 @@ import copy
 import dataclasses
 import logging
 import time
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Collection, Mapping, Protocol, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 
 from a4d_edge.calibrate import fit_tables
 from a4d_edge.errors import ConfigError, UserInputError
-from a4d_edge.method import (AxisSet, CalibrationTables, decide, expected_calibration_error, l2_normalize, project,
-                             score)
+from a4d_edge.method import AxisSet, CalibrationTables, decide, expected_calibration_error, l2_normalize, project, score
 from a4d_edge.vocabulary import AffordancePrompt
 
 log = logging.getLogger("a4d_edge.discovery.learn")
@@ -91,11 +91,11 @@ class LabelledSet:
     def dim(self) -> int:
         return int(self.embeddings.shape[1])
 
-    def subset(self, idx: np.ndarray | Sequence[int]) -> "LabelledSet":
+    def subset(self, idx: np.ndarray | Sequence[int]) -> LabelledSet:
         idx = np.asarray(idx, dtype=np.int64)
         return LabelledSet(self.embeddings[idx], self.labels[idx], [self.object_ids[i] for i in idx])
 
-    def concat(self, other: "LabelledSet") -> "LabelledSet":
+    def concat(self, other: LabelledSet) -> LabelledSet:
         return LabelledSet(np.concatenate([self.embeddings, other.embeddings]),
                            np.concatenate([self.labels, other.labels]), self.object_ids + other.object_ids)
 
@@ -114,14 +114,15 @@ def labelled_sets(embeddings: np.ndarray, labels: np.ndarray, object_ids: Sequen
     out = {}
     for k, n in enumerate(names):
         m = y[:, k] >= 0
-        out[n] = LabelledSet(np.asarray(embeddings)[m], y[m, k], [o for o, keep in zip(object_ids, m) if keep])
+        ids = [o for o, keep in zip(object_ids, m, strict=True) if keep]
+        out[n] = LabelledSet(np.asarray(embeddings)[m], y[m, k], ids)
     return out
 
 
 def _object_labels(labels: np.ndarray, object_ids: Sequence[str]) -> dict[str, int]:
     """Each object's label for stratifying: the majority of its crops (ties count as 1)."""
     tally: dict[str, list[int]] = {}
-    for y, o in zip(labels, object_ids):
+    for y, o in zip(labels, object_ids, strict=True):
         tally.setdefault(str(o), [0, 0])[int(y)] += 1
     return {o: int(c[1] >= c[0]) for o, c in tally.items()}
 
@@ -679,7 +680,7 @@ def fit_calibration(axes: AxisSet, examples_by_affordance: Examples, min_samples
             r, y, how = cross_fitted_scores(learner, name, train_examples[name], held, axes, folds, seed)
         elif held is not None and held.n:
             r, y, how = _scores(axes, name, held.embeddings), held.labels, f"held-out ({held.n} crops)"
-        if r is not None and len(r) >= min_samples and len(np.unique(y)) == 2:
+        if r is not None and y is not None and len(r) >= min_samples and len(np.unique(y)) == 2:
             t, tnotes = fit_tables(np.asarray(r, F32)[:, None], np.asarray(y, F32)[:, None],
                              np.ones((len(r), 1), bool), min_samples=min_samples)
             knots.append(_row(t, 0))
@@ -687,7 +688,8 @@ def fit_calibration(axes: AxisSet, examples_by_affordance: Examples, min_samples
             ns[name] = int(len(r))
             eces[name] = expected_calibration_error(t.apply(np.asarray(r, F32)[:, None])[:, 0], y)
             continue
-        why = "no labelled crops" if r is None else f"{len(r)} scores, {len(np.unique(y))} class(es)"
+        why = ("no labelled crops" if r is None or y is None
+               else f"{len(r)} scores, {len(np.unique(y))} class(es)")
         if name in prev_names and previous is not None:
             knots.append(_row(previous, prev_names.index(name)))
             notes[name] = f"previous table kept ({why}; needs {min_samples} with both classes)"

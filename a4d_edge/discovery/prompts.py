@@ -21,10 +21,10 @@ import hashlib
 import re
 import string
 import sys
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Mapping, Sequence
 
 from a4d_edge.errors import ConfigError
 

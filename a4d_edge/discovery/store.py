@@ -28,11 +28,12 @@ import shutil
 import sqlite3
 import threading
 import time
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from hashlib import sha256
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -427,7 +428,7 @@ class DiscoveryStore:
         with self._lock:
             self._conn.close()
 
-    def __enter__(self) -> "DiscoveryStore":
+    def __enter__(self) -> DiscoveryStore:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -501,7 +502,8 @@ class DiscoveryStore:
     def crop_ids(self, *, robot: str | None = None, unlabelled_for: str | None = None,
                  limit: int | None = None, newest_first: bool = False) -> list[int]:
         """Ids of stored crops (oldest first unless ``newest_first``), filtered like :meth:`crops`."""
-        where, args = [], []
+        where: list[str] = []
+        args: list[Any] = []
         if robot is not None:
             where.append("c.robot = ?")
             args.append(robot)
@@ -580,7 +582,8 @@ class DiscoveryStore:
             return int(cur.lastrowid or 0)
 
     def proposals(self, crop_id: int | None = None, oracle: str | None = None) -> list[StoredProposal]:
-        where, args = [], []
+        where: list[str] = []
+        args: list[Any] = []
         if crop_id is not None:
             where.append("crop_id = ?")
             args.append(int(crop_id))
@@ -641,7 +644,8 @@ class DiscoveryStore:
 
     def labels(self, affordance: str | None = None, crop_id: int | None = None) -> list[StoredLabel]:
         """Every label row (history included), oldest first."""
-        where, args = [], []
+        where: list[str] = []
+        args: list[Any] = []
         if affordance is not None:
             where.append("affordance = ?")
             args.append(affordance)
@@ -711,7 +715,8 @@ class DiscoveryStore:
 
         ``since_ns`` counts whole hours: the bucket containing it and every later one.
         """
-        where, args = [], []
+        where: list[str] = []
+        args: list[Any] = []
         if oracle is not None:
             where.append("oracle = ?")
             args.append(oracle)
@@ -827,7 +832,8 @@ class DiscoveryStore:
         try:
             with self._write() as c:
                 c.execute("INSERT INTO bundles (bundle_id, lineage, version, parent_version, status, learner, "
-                          "affordances, figures, packed, created_ns, updated_ns) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                          "affordances, figures, packed, created_ns, updated_ns) "
+                          "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                           (b.bundle_id, b.lineage, b.version, b.parent_version, b.status, b.learner,
                            json.dumps(b.affordances), json.dumps(b.figures, sort_keys=True, default=float),
                            b.packed, now, now))
@@ -859,7 +865,8 @@ class DiscoveryStore:
     def bundles(self, status: str | None = None, *, lineage: str | None = None,
                 with_packed: bool = False) -> list[StoredBundle]:
         """Bundles by lineage and version; packed bytes only with ``with_packed``."""
-        where, args = [], []
+        where: list[str] = []
+        args: list[Any] = []
         if status is not None:
             where.append("status = ?")
             args.append(status)
@@ -1027,7 +1034,8 @@ class DiscoveryStore:
                 write_meta(tmp, {
                     "affordances": affs, "synthetic": bool(synthetic), "source": "a4d-edge discovery store",
                     "store": str(self.path), "exported_ns": time.time_ns(), "seed": int(seed),
-                    "calib_fraction": float(calib_fraction), "antonyms": {a: antonyms[a] for a in affs if a in antonyms},
+                    "calib_fraction": float(calib_fraction),
+                    "antonyms": {a: antonyms[a] for a in affs if a in antonyms},
                     "counts": {"images": len(crop_ids), "labels": len(records), "objects": len(objects),
                                "calib_objects": len(calib)},
                 })
@@ -1066,7 +1074,7 @@ def _crop_row(meta: dict) -> tuple[dict, list[tuple[str, float, int]]]:
         raise InputRejected("bad_crop", "names, probs and uncertain differ in length, or box is not 4 numbers")
     if row["object_id"] is not None and not isinstance(row["object_id"], (int, str)):
         raise InputRejected("bad_crop", f"object_id must be an int, a string or null, got {row['object_id']!r}")
-    return row, list(zip(names, probs, unc))
+    return row, list(zip(names, probs, unc, strict=True))
 
 
 def _load_crops(c: sqlite3.Connection, ids: list[int]) -> list[StoredCrop]:

@@ -41,16 +41,22 @@ import logging
 import re
 import sys
 import time
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Callable, Collection, Iterable, Mapping, Sequence
 
 import numpy as np
 
 from a4d_edge.errors import ConfigError
-from a4d_edge.vocabulary import (BASE_AFFORDANCES, BASE_ANTONYMS, KNOWN_EXTRAS, PROMPT_TEMPLATE,
-                                 AffordancePrompt, check_name)
+from a4d_edge.vocabulary import (
+    BASE_AFFORDANCES,
+    BASE_ANTONYMS,
+    KNOWN_EXTRAS,
+    PROMPT_TEMPLATE,
+    AffordancePrompt,
+    check_name,
+)
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -214,9 +220,8 @@ def canonicalise(name: str, data: VocabData | None = None) -> str:
         rest = toks[1:]
     elif len(toks) >= 3 and toks[0] == "able" and toks[1] == "to":
         rest = toks[2:]
-    if rest is not None:
-        if len(rest) == 1 or (len(rest) == 2 and rest[1] in d.particles):
-            toks = [able_form(rest[0], d)]
+    if rest is not None and (len(rest) == 1 or (len(rest) == 2 and rest[1] in d.particles)):
+        toks = [able_form(rest[0], d)]
     # trailing particle: drive_over, drivable_over -> drivable
     if len(toks) == 2 and toks[1] in d.particles and toks[0] not in d.particles:
         toks = [able_form(toks[0], d)]
@@ -231,7 +236,7 @@ class StyleViolation(str):
     code: str
     detail: str
 
-    def __new__(cls, code: str, detail: str) -> "StyleViolation":
+    def __new__(cls, code: str, detail: str) -> StyleViolation:
         if code not in STYLE_CODES:
             raise ValueError(f"unknown style code {code!r}")
         obj = super().__new__(cls, f"{code}: {detail}")
@@ -501,7 +506,7 @@ class VocabularyMemory:
 
     @classmethod
     def from_dict(cls, d: Mapping, *, config: VocabConfig | None = None,
-                  text_embed: Callable[[list[str]], np.ndarray] | None = None) -> "VocabularyMemory":
+                  text_embed: Callable[[list[str]], np.ndarray] | None = None) -> VocabularyMemory:
         mem = cls(base=(), config=config, text_embed=text_embed)
         mem.batch = int(d.get("batch", 0))
         for n in d.get("order", []):
@@ -565,7 +570,7 @@ class VocabularyMemory:
             if z.ndim != 2 or z.shape[0] != len(missing):
                 raise ValueError(f"text_embed returned shape {z.shape} for {len(missing)} texts")
             z = z / np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-12)
-            self._emb.update(zip(missing, z))
+            self._emb.update(zip(missing, z, strict=True))
         sims = np.array([float(self._emb[c] @ self._emb[n]) for n in names])
         i = int(np.argmax(sims))
         if sims[i] >= self.config.synonym_threshold:

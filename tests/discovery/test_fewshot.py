@@ -1,11 +1,10 @@
 import json
 
 import numpy as np
+from learn_helpers import world
 
 from a4d_edge.discovery.fewshot import format_table, measure_fewshot
 from a4d_edge.discovery.learn import PrototypeLearner
-
-from learn_helpers import world
 
 
 def test_fewshot_curve_on_synthetic_embeddings():

@@ -10,12 +10,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from store_writer import crop_for
 
 from a4d_edge.discovery.human import HumanOracle, HumanQuit, run_label
 from a4d_edge.discovery.oracles.base import Crop, Oracle, OracleCannotAnswer, OracleChain
 from a4d_edge.discovery.store import DiscoveryStore
 from a4d_edge.errors import UserInputError
-from store_writer import crop_for
 
 
 class Answers:

@@ -2,15 +2,30 @@ import json
 
 import numpy as np
 import pytest
+from learn_helpers import world
 
 from a4d_edge import bundle
-from a4d_edge.discovery.learn import (Gate, GateConfig, LabelledSet, LearnConfig, PrototypeConfig,
-                                      PrototypeLearner, TextLearnerConfig, axis_metrics, constant_guess,
-                                      endpoints_for_rule, fit_calibration, labelled_sets, learn_affordance,
-                                      object_folds, replace_axis, stratified_sample, stratified_split)
+from a4d_edge.discovery.learn import (
+    Gate,
+    GateConfig,
+    LabelledSet,
+    LearnConfig,
+    PrototypeConfig,
+    PrototypeLearner,
+    TextLearnerConfig,
+    axis_metrics,
+    constant_guess,
+    endpoints_for_rule,
+    fit_calibration,
+    labelled_sets,
+    learn_affordance,
+    object_folds,
+    replace_axis,
+    stratified_sample,
+    stratified_split,
+)
 from a4d_edge.keys import SigningKey, TrustedKeys
 from a4d_edge.method import AxisSet, CalibrationTables, decide, l2_normalize, project, score
-from learn_helpers import world
 
 
 @pytest.fixture(scope="module")

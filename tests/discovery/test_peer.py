@@ -13,9 +13,7 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -277,8 +275,9 @@ multicast_scouting = false
     seq = 0
     try:
         for round_ in range(2):
-            proc = subprocess.Popen([sys.executable, "-c", WRITER, str(toml)], cwd=tmp,
-                                    stdout=subprocess.DEVNULL, stderr=open(tmp / f"peer{round_}.log", "w"))
+            with open(tmp / f"peer{round_}.log", "w") as log:
+                proc = subprocess.Popen([sys.executable, "-c", WRITER, str(toml)], cwd=tmp,
+                                        stdout=subprocess.DEVNULL, stderr=log)
             try:
                 _wait(lambda: _status(robot), 60, "the peer to answer")
                 reported = 0

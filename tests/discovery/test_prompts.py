@@ -4,8 +4,15 @@ import string
 
 import pytest
 
-from a4d_edge.discovery.prompts import (TemplateError, available_templates, load_template, load_template_file,
-                                        parse_template, render, template_variables)
+from a4d_edge.discovery.prompts import (
+    TemplateError,
+    available_templates,
+    load_template,
+    load_template_file,
+    parse_template,
+    render,
+    template_variables,
+)
 from a4d_edge.errors import ConfigError
 
 SMALL = '''

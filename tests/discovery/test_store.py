@@ -18,12 +18,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from store_writer import DIM, crop_for
 
 from a4d_edge.dataset import load_dataset
 from a4d_edge.discovery.oracles.base import Label, Proposal, Usage
 from a4d_edge.discovery.store import MIGRATIONS, SCHEMA_VERSION, DiscoveryStore, UnknownCrop
 from a4d_edge.errors import InputRejected, UserInputError
-from store_writer import DIM, crop_for
 
 HERE = Path(__file__).resolve().parent
 
@@ -416,10 +416,15 @@ def test_committed_crops_survive_kill_9(tmp_path):
     path = tmp_path / "crash.db"
     reported: dict[int, tuple[int, str]] = {}
     for rnd in range(3):
-        proc = subprocess.Popen([sys.executable, str(HERE / "store_writer.py"), str(path), str(rnd * 100_000), "100000"],
+        proc = subprocess.Popen([sys.executable, str(HERE / "store_writer.py"), str(path), str(rnd * 100_000),
+                                 "100000"],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         lines: queue.Queue = queue.Queue()
-        reader = threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True)
+        def pump(lines: queue.Queue = lines, proc: subprocess.Popen = proc) -> None:
+            for x in proc.stdout:
+                lines.put(x)
+
+        reader = threading.Thread(target=pump, daemon=True)
         reader.start()
         got: list[str] = []
         deadline = time.monotonic() + 60

@@ -3,8 +3,15 @@ import json
 import numpy as np
 import pytest
 
-from a4d_edge.discovery.vocab import (STYLE_CODES, VocabConfig, VocabularyMemory, able_form, canonicalise,
-                                      check_style, load_vocab_data)
+from a4d_edge.discovery.vocab import (
+    STYLE_CODES,
+    VocabConfig,
+    VocabularyMemory,
+    able_form,
+    canonicalise,
+    check_style,
+    load_vocab_data,
+)
 from a4d_edge.errors import ConfigError
 from a4d_edge.vocabulary import BASE_AFFORDANCES
 

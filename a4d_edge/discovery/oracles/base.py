@@ -9,8 +9,9 @@ know an object id, the VLM reply was unusable after retries, a person skipped).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol, Sequence, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 from a4d_edge.errors import A4DError
 
@@ -117,7 +118,7 @@ class OracleChain:
     def label(self, crop: Crop, affordance: str) -> Label:
         return self._first(lambda o: o.label(crop, affordance))
 
-    def _first(self, ask):
+    def _first(self, ask: Callable[[Oracle], Any]) -> Any:
         last: OracleError | None = None
         unavailable = False
         for o in self.oracles:

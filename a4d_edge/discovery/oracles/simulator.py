@@ -13,7 +13,8 @@ import json
 import logging
 import threading
 import time
-from typing import TYPE_CHECKING, Sequence
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 from a4d_edge.vocabulary import BASE_AFFORDANCES
 from a4d_edge.world.tasks import TaskTable, default_task_table
