@@ -9,9 +9,9 @@ know an object id, the VLM reply was unusable after retries, a person skipped).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 from a4d_edge.errors import A4DError
 
