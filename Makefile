@@ -13,6 +13,8 @@ LEAN_STAMP := $(LEAN)/.a4d-installed
 # installed first so that nothing else pulls another build.
 TORCH_PAIR := torch==2.14.1 torchvision==0.29.1
 PYTEST_ARGS ?=
+# Debian's chromium + chromium-driver for the console's browser test (root here; sudo elsewhere)
+SUDO := $(shell [ "$$(id -u)" -eq 0 ] || echo sudo)
 
 .PHONY: install install-lean lint test test-full test-lean demo bench clean
 
@@ -23,7 +25,10 @@ $(FULL_STAMP): pyproject.toml
 	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install -q --upgrade pip setuptools wheel
 	$(VENV)/bin/python -m pip install -q $(TORCH_PAIR)
-	$(VENV)/bin/python -m pip install -q -e ".[train,sim,ros,dev]"
+	$(VENV)/bin/python -m pip install -q -e ".[train,sim,ros,dev,console]"
+	command -v chromium >/dev/null 2>&1 && command -v chromedriver >/dev/null 2>&1 || { \
+	  $(SUDO) apt-get update -q && \
+	  $(SUDO) env DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium chromium-driver; }
 	touch $@
 
 # The robot's install: the base distribution alone (no extras), plus the test runner.

@@ -12,6 +12,9 @@ def register(sub) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key, e.g. --set learn.learner='\"text\"' (repeatable)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
+    p.add_argument("--console", default=None, metavar="HOST:PORT",
+                   help="serve the web console there (e.g. 127.0.0.1:8080; needs console.token or "
+                        "console.password_env; see docs/console.md); default: console.bind, empty = off")
     p.set_defaults(func=_discover)
     ps = p.add_subparsers(dest="discover_command", metavar="ACTION")
     e = ps.add_parser("export", help="write the store's labelled crops as an a4d.dataset/v1 folder",
@@ -39,8 +42,13 @@ def _discover(args) -> int:
     from ..discovery.peer import run_peer
 
     cfg = load_discovery_config(args.config, args.set)
+    if args.console is not None:  # replace() re-runs the checks: a console needs a login secret
+        cfg.console = dataclasses.replace(cfg.console, bind=args.console)
     if args.print_config:
-        print(json.dumps(dataclasses.asdict(cfg), indent=2, default=str))
+        data = dataclasses.asdict(cfg)
+        if data["console"]["token"]:
+            data["console"]["token"] = "<set>"  # a login secret is never printed
+        print(json.dumps(data, indent=2, default=str))
         return 0
     return run_peer(cfg)
 

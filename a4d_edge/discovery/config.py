@@ -15,6 +15,7 @@ from a4d_edge.errors import ConfigError
 from a4d_edge.zenoh_config import ZenohSettings
 from a4d_edge.zenoh_config import resolve_paths as resolve_zenoh_paths
 
+from .console.config import ConsoleCfg
 from .learn import LearnConfig
 from .oracles.vlm import VLMConfig
 from .vocab import VocabConfig
@@ -87,6 +88,7 @@ class DiscoveryConfig:
     intake: IntakeCfg = field(default_factory=IntakeCfg)
     labeling: LabelingCfg = field(default_factory=LabelingCfg)
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    console: ConsoleCfg = field(default_factory=ConsoleCfg)  # the web console (docs/console.md); off unless bind is set
 
     def __post_init__(self) -> None:
         if not self.peer or "/" in self.peer or "*" in self.peer:

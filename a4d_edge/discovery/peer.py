@@ -20,6 +20,7 @@ accepted bundle it serves is the newest accepted one of its lineage. See
 from __future__ import annotations
 
 import collections
+import contextlib
 import json
 import logging
 import queue
@@ -41,7 +42,7 @@ from a4d_edge.vocabulary import BASE_AFFORDANCES, AffordancePrompt
 
 from .config import DiscoveryConfig
 from .learn import Candidate, LabelledSet, learn_affordance
-from .oracles import Crop, Label, Oracle, OracleCannotAnswer, OracleChain, OracleUnavailable
+from .oracles import Label, Oracle, OracleCannotAnswer, OracleChain, OracleUnavailable
 from .store import DiscoveryStore
 from .vocab import VocabularyMemory
 
@@ -160,7 +161,7 @@ class DiscoveryPeer:
 
             self._backbone = load_backbone(ModelSpec(arch=self.cfg.model.arch, weights=self.cfg.model.weights or None,
                                                      config_file=self.cfg.model.model_config or None))
-            fp = self._backbone.encoder_fingerprint
+            fp = self._backbone.encoder_fingerprint()
             if fp != self.encoder:
                 raise ConfigError(f"model {self.cfg.model.arch} has encoder {fp[:16]}, the robots run "
                                   f"{self.encoder[:16]}: give the weights the robots' graph was exported from")
@@ -228,10 +229,8 @@ class DiscoveryPeer:
     def close(self) -> None:
         self._stop.set()
         for q in (self._intake_q, self._label_q):
-            try:
+            with contextlib.suppress(queue.Full):  # a full queue's worker sees the stop event instead
                 q.put_nowait(_STOP)
-            except queue.Full:
-                pass
         for t in self._threads:
             t.join(timeout=10.0)
         if self.session is not None:
@@ -402,7 +401,7 @@ class DiscoveryPeer:
                 log.debug("no proposal for crop %d: %s", crop_id, e)
         targets = self.learning_targets()
         if cfg.label_uncertain:
-            targets += [n for n, u in zip(stored.names, stored.uncertain) if u and n in self.current.names]
+            targets += [n for n, u in zip(stored.names, stored.uncertain, strict=True) if u and n in self.current.names]
         done = {lab.affordance for lab in self.store.labels(crop_id=crop_id)}
         labels = []
         for name in [t for t in dict.fromkeys(targets) if t not in done][: cfg.max_labels_per_crop]:
@@ -507,7 +506,7 @@ class DiscoveryPeer:
                                 previous_tables=cur.tables, previous_prompts=cur.prompts, prompt=prompt,
                                 backbone=backbone, zero_shot_axes=zero_shot)
         version = cur.version + 1  # a rejected candidate is recorded, not given a version of its own
-        figures = {**cand.figures, "accepted": cand.accepted, "reasons": cand.reasons}
+        figures = _jsonable({**cand.figures, "accepted": cand.accepted, "reasons": cand.reasons})
         entry = {"affordance": name, "version": version, "accepted": cand.accepted, "reasons": cand.reasons,
                  "learner": cand.learner, "labels": cand.figures.get("labels"), "gate": cand.figures.get("gate")}
         self._recent.append(entry)
@@ -521,7 +520,10 @@ class DiscoveryPeer:
             self.count("candidates_rejected")
             log.info("candidate v%d for %s rejected: %s", version, name, "; ".join(cand.reasons))
             return cand
-        b = bundle_mod.build(**cand.bundle_kwargs(), encoder_fingerprint=cur.fingerprint, version=version,
+        kwargs = cand.bundle_kwargs()
+        kwargs["extra"] = _jsonable(kwargs.get("extra") or {})  # the learner's log may hold non-JSON values
+        kwargs["calibration"] = _jsonable(kwargs.get("calibration") or {})
+        b = bundle_mod.build(**kwargs, encoder_fingerprint=cur.fingerprint, version=version,
                              key=self.key, lineage=self.lineage, parent_version=cur.version, tau_default=self.tau)
         self.store.add_bundle(b.bundle_id, self.lineage, b.version, b.names, parent_version=cur.version,
                               status="accepted", learner=cand.learner, figures=figures, packed=b.pack())
@@ -592,6 +594,10 @@ class DiscoveryPeer:
         return schema.validate(schema.PEER_STATUS, json.loads(json.dumps(msg, default=str)))
 
 
+def _jsonable(obj: Any) -> Any:
+    return json.loads(json.dumps(obj, default=str))
+
+
 def run_peer(cfg: DiscoveryConfig, stop: threading.Event | None = None) -> int:
     import signal
 
@@ -605,5 +611,18 @@ def run_peer(cfg: DiscoveryConfig, stop: threading.Event | None = None) -> int:
         if isinstance(e, UserInputError):
             raise
         raise UserInputError(str(e)) from e
-    peer.run(stop)
+    console = None
+    try:
+        if cfg.console.enabled:  # checked and bound before the peer starts; served once it runs
+            from .console import make_console
+
+            console = make_console(peer, cfg.console)
+        peer.start()
+        if console is not None:
+            console.start()
+        stop.wait()
+    finally:
+        if console is not None:
+            console.stop()
+        peer.close()
     return 0

@@ -37,19 +37,21 @@ BASE = ("movable", "graspable")
 NEW = "traversable"
 
 
-def _rule(name: str) -> np.ndarray:
-    return l2_normalize(np.random.default_rng(abs(hash(name)) % 1000 + 7).normal(size=DIM))
+def _rule(name: str, dim: int = DIM) -> np.ndarray:
+    seed = sum(name.encode()) + 7  # stable across processes (str hash is salted)
+    return l2_normalize(np.random.default_rng(seed).normal(size=dim))
 
 
 def truth(emb: np.ndarray, name: str) -> int:
-    return int(float(np.asarray(emb) @ _rule(name)) > 0.0)
+    emb = np.asarray(emb)
+    return int(float(emb @ _rule(name, emb.shape[-1])) > 0.0)
 
 
-def objects_around(name: str, n: int, seed: int) -> np.ndarray:
+def objects_around(name: str, n: int, seed: int, dim: int = DIM) -> np.ndarray:
     """Embeddings in two loose clusters either side of ``name``'s rule (CLIP-like structure), 30 % positive."""
     rng = np.random.default_rng(seed)
     side = np.where(rng.random(n) < 0.3, 1.0, -1.0)[:, None]
-    return l2_normalize(0.5 * side * _rule(name)[None] + rng.normal(size=(n, DIM)) / np.sqrt(DIM))
+    return l2_normalize(0.5 * side * _rule(name, dim)[None] + rng.normal(size=(n, dim)) / np.sqrt(dim))
 
 
 class RuleOracle:
@@ -65,8 +67,8 @@ class RuleOracle:
         return Proposal({n: truth(z, n) for n in (*BASE, NEW)}, self.name)
 
     def label(self, crop: Crop, affordance: str) -> Label:
-        if crop.object_id not in self.embeddings:
-            raise OracleCannotAnswer("unknown object")
+        if crop.object_id not in self.embeddings or affordance not in (*BASE, NEW):
+            raise OracleCannotAnswer("this oracle knows only its own objects and names")
         return Label(affordance, truth(self.embeddings[crop.object_id], affordance), "high", self.name,
                      evidence="the hidden rule")
 
@@ -232,6 +234,81 @@ def test_bad_uncertain_messages_are_counted_and_never_stored(setup):
     finally:
         robot.close()
         peer.close()
+
+
+def test_text_learner_updates_only_the_text_tower_and_is_gated(setup):
+    """The paper's learner in the peer: axes from a fine-tuned text tower, the encoder untouched."""
+    pytest.importorskip("torch")
+    from a4d_edge.backbone import ModelSpec, load_backbone, save_random_weights
+    from a4d_edge.vocabulary import AffordancePrompt
+
+    tmp, cfg, key = setup["tmp"], setup["cfg"], setup["key"]
+    weights = save_random_weights("a4d-tiny", tmp / "tiny.pt", seed=3)
+    bb = load_backbone(ModelSpec(arch="a4d-tiny", weights=str(weights)))
+    dim, fp = bb.embed_dim, bb.encoder_fingerprint()
+    base = B.build(bb.axes([AffordancePrompt.default(n) for n in BASE]), CalibrationTables.identity(2),
+                   prompts=None, encoder_fingerprint=fp, version=1, key=key)
+    B.write(base, tmp / "base_text.a4db")
+    cfg.base_bundle = str(tmp / "base_text.a4db")
+    cfg.store = str(tmp / "store_text.sqlite")
+    cfg.model.arch, cfg.model.weights = "a4d-tiny", str(weights)
+    cfg.learn.learner = "text"
+    cfg.learn.text.steps, cfg.learn.text.lr = 60, 1e-3
+    cfg.labeling.label_uncertain = False
+    objects = {f"obj{i}": z for i, z in enumerate(objects_around(NEW, 60, seed=2, dim=dim))}
+    peer = DiscoveryPeer(cfg, oracle=RuleOracle(objects))
+    try:
+        for i, (oid, z) in enumerate(objects.items()):
+            cid, new = peer.ingest(contract.uncertain_key("r1", "cam0"), _jpeg(i),
+                                   json.dumps(_meta(i, z, oid, encoder=fp)).encode(), time.time_ns())
+            assert new
+            peer.discover(cid)
+        peer._bundle_pub = _Recorder()
+        cands = peer.learn_once()
+        text_cands = [c for c in cands if c.learner == "text" and c.name == NEW]
+        assert text_cands, [(c.name, c.learner, c.reasons) for c in cands]
+        c = text_cands[0]
+        assert c.figures["gate"]["per_affordance"][NEW]["n"] > 0 and c.figures["training"]
+        assert peer.backbone().encoder_fingerprint() == fp  # the robots' encoder never changes
+        stored = peer.store.bundles()
+        assert any(b.learner == "text" for b in stored)
+        if c.accepted:  # then every axis came from the updated text tower and the push went out
+            b = B.verify(peer._bundle_pub.sent[-1], TrustedKeys([key.public]))
+            assert NEW in b.names and b.fingerprint == fp
+            assert not np.allclose(b.axes.axis_pos[0], base.axes.axis_pos[0])
+    finally:
+        peer.store.close()
+
+
+class _Recorder:
+    def __init__(self):
+        self.sent: list[bytes] = []
+
+    def put(self, data: bytes) -> None:
+        self.sent.append(bytes(data))
+
+
+def test_discover_export_writes_a_dataset_the_other_commands_read(setup, tmp_path):
+    from a4d_edge.cli import main
+    from a4d_edge.dataset import load_dataset
+
+    cfg = setup["cfg"]
+    cfg.labeling.label_uncertain = False
+    objects = {f"obj{i}": z for i, z in enumerate(objects_around(NEW, 30, seed=4))}
+    peer = DiscoveryPeer(cfg, oracle=RuleOracle(objects))
+    try:
+        for i, (oid, z) in enumerate(objects.items()):
+            cid, _ = peer.ingest(contract.uncertain_key("r1", "cam0"), _jpeg(i),
+                                 json.dumps(_meta(i, z, oid)).encode(), time.time_ns())
+            peer.discover(cid)
+    finally:
+        peer.store.close()
+    out = tmp_path / "exported"
+    assert main(["discover", "export", "--store", cfg.store, "--out", str(out)]) == 0
+    ds = load_dataset(out)
+    labelled = [r for r in ds.records if r.affordance == NEW]
+    assert len(labelled) == 30 and {r.split for r in ds.records} == {"train", "calib"}
+    assert main(["discover", "export", "--store", str(tmp_path / "missing.sqlite"), "--out", str(out)]) == 2
 
 
 def test_config_errors_name_the_key(tmp_path):

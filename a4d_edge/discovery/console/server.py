@@ -1,0 +1,95 @@
+"""Serve the console from the peer: uvicorn in its own thread with its own event loop.
+
+Why a thread and not the peer's loop: the peer has no event loop, and the console must
+never delay it — a slow browser stalls one connection on the console's loop, a hundred
+tabs queue for the console's few store threads, and neither holds anything the peer's
+intake, labeler or publisher wait for (the store's lock is held for one short
+transaction at a time). The socket is bound in :class:`ConsoleServer`'s constructor, so a
+port in use or a bad address fails before the peer starts.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import socket
+import threading
+import time
+from typing import Any
+
+from a4d_edge.errors import ConfigError, UserInputError
+
+from .config import ConsoleCfg, is_loopback, parse_bind
+
+log = logging.getLogger("a4d_edge.discovery.console")
+
+
+class ConsoleServer:
+    """The console of one peer. ``start()`` serves in a daemon thread, ``stop()`` ends it (idempotent)."""
+
+    def __init__(self, peer: Any, cfg: ConsoleCfg):
+        try:
+            import uvicorn  # noqa: F401 - fail here, with the fix, when the extra is missing
+
+            from .app import ConsoleApp
+        except ImportError as e:
+            raise ConfigError(f"console: the web stack is not installed ({e.name}); "
+                              "pip install 'a4d-edge[console]'") from None
+        if not cfg.enabled:
+            raise ConfigError("console.bind is empty: no console to serve")
+        self.cfg = cfg
+        self.host, port = parse_bind(cfg.bind)
+        secret = cfg.secret()  # ConfigError when missing: never a default
+        self.app = ConsoleApp(peer, cfg, secret)
+        family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
+        self._sock = socket.socket(family, socket.SOCK_STREAM)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self._sock.bind((self.host, port))
+        except OSError as e:
+            self._sock.close()
+            raise UserInputError(f"console: cannot listen on {cfg.bind} ({e.strerror or e})") from None
+        self._sock.listen(128)
+        self._sock.setblocking(False)
+        self.port = int(self._sock.getsockname()[1])
+        self._server: Any = None
+        self._thread: threading.Thread | None = None
+
+    @property
+    def url(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}"
+
+    def start(self, timeout_s: float = 10.0) -> None:
+        import uvicorn
+
+        config = uvicorn.Config(self.app.asgi, log_level="warning", access_log=False, lifespan="off",
+                                ws="none", timeout_keep_alive=5, timeout_graceful_shutdown=2,
+                                limit_concurrency=self.cfg.max_connections, server_header=False)
+        self._server = uvicorn.Server(config)
+        self.app.live.start()
+        self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [self._sock]},
+                                        name="a4d-console", daemon=True)
+        self._thread.start()
+        deadline = time.monotonic() + timeout_s
+        while not self._server.started:
+            if not self._thread.is_alive() or time.monotonic() > deadline:
+                raise UserInputError(f"console: the web server did not start on {self.url}")
+            time.sleep(0.02)
+        if is_loopback(self.host):
+            log.info("console on %s (loopback only: reachable from this machine)", self.url)
+        else:
+            log.warning("console on %s: bound to %s, NOT loopback — anyone who can reach this address can try "
+                        "to log in; put it behind TLS (console.secure_cookie) or bind 127.0.0.1", self.url, self.host)
+
+    def stop(self) -> None:
+        if self._server is not None:
+            self._server.should_exit = True
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            if self._thread.is_alive():
+                log.warning("console: the web server did not stop within 5 s")
+            self._thread = None
+        self.app.live.close()
+        with contextlib.suppress(OSError):
+            self._sock.close()

@@ -1,0 +1,207 @@
+"""The console in a real browser: headless Chromium driven by Selenium (Debian's ``chromium``
+and ``chromium-driver``, installed by ``make install``).
+
+A person logs in, labels ten queued crops with the keyboard alone (y / n, then u to undo
+and s to skip), sees the answers in the store and the counts move on the vocabulary page,
+pushes the learned bundle from the fleet page and sees the runtime's ack arrive there, and
+watches the Live page. The test saves the four screenshots of ``docs/console.md`` and
+reports the labelling rate and the page's latencies (printed, and written to
+``build/console_browser_timings.json``); speed is reported, not asserted.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import statistics
+import time
+from pathlib import Path
+
+import pytest
+
+if os.environ.get("A4D_LEAN"):
+    pytest.skip("the lean robot environment has no console extra", allow_module_level=True)
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+DRIVER = shutil.which("chromedriver")
+pytestmark = pytest.mark.skipif(not (CHROMIUM and DRIVER), reason=(
+    "headless Chromium is not installed (Debian packages chromium and chromium-driver; make install adds them)"))
+
+from console_helpers import (
+    LATE_NAME,
+    PEOPLE_LABEL,
+    TOKEN,
+    LivePublisher,
+    StandInRuntime,
+    robot_session,
+    running_rig,
+    wait,
+)
+from selenium import webdriver
+from selenium.webdriver.chrome.service import Service
+from selenium.webdriver.common.action_chains import ActionChains
+from selenium.webdriver.common.by import By
+from selenium.webdriver.common.keys import Keys
+from selenium.webdriver.support.ui import WebDriverWait
+
+from a4d_edge import bundle as B
+from a4d_edge.keys import TrustedKeys
+
+ROOT = Path(__file__).resolve().parents[2]
+DOCS = ROOT / "docs"
+N_LABELS = 10
+
+
+@pytest.fixture
+def browser(tmp_path):
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                "--window-size=1320,900", "--force-device-scale-factor=1", "--no-first-run",
+                "--disable-extensions", "--disable-background-networking", "--disable-sync",
+                "--disable-component-update", "--disable-default-apps", f"--user-data-dir={tmp_path / 'chrome'}"):
+        opts.add_argument(arg)
+    driver = webdriver.Chrome(service=Service(DRIVER), options=opts)
+    driver.set_page_load_timeout(20)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
+def _until(driver, js: str, timeout: float = 10.0, what: str = ""):
+    try:
+        return WebDriverWait(driver, timeout, poll_frequency=0.01).until(lambda d: d.execute_script(js))
+    except Exception as e:  # noqa: BLE001 - say what the page was waiting for
+        raise AssertionError(f"the page never showed {what or js!r}: {type(e).__name__}") from None
+
+
+def _shot(driver, name: str) -> None:
+    if DOCS.is_dir() and os.access(DOCS, os.W_OK):
+        driver.save_screenshot(str(DOCS / f"console_{name}.png"))
+
+
+SHOWN = ("const i = document.getElementById('crop');"
+         "return i && i.dataset.key && i.complete && i.naturalWidth > 0 && !i.hidden ? i.dataset.key : null;")
+
+
+def _shown_after(prev: str) -> str:
+    """JS: the key of the crop on screen once it is loaded and is not ``prev``."""
+    return f"if (document.getElementById('crop').dataset.key === {json.dumps(prev)}) return null; {SHOWN}"
+
+
+def test_a_person_labels_by_keyboard_pushes_a_bundle_and_sees_the_fleet(tmp_path, browser):
+    with running_rig(tmp_path) as rig:
+        store, v2 = rig.peer.store, rig.peer.current
+        robot = robot_session(rig.port)
+        base = B.verify(B.read(tmp_path / "base.a4db"), TrustedKeys([rig.key.public]))
+        runtime = StandInRuntime(robot, rig.key, "r1", active=base)  # joined late: still runs v1
+        runtime.sync()
+        live = LivePublisher(robot, list(v2.names))
+        d = browser
+        try:
+            # ---------------------------------------------------------------- log in
+            d.get(rig.url + "/label")
+            assert "/login" in d.current_url
+            d.find_element(By.ID, "who").send_keys("ana")
+            d.find_element(By.ID, "secret").send_keys(TOKEN + Keys.ENTER)
+            _until(d, "return location.pathname === '/label'", what="the label page after login")
+
+            before = {n: sum(store.label_counts().get(n, {}).values()) for n in (PEOPLE_LABEL, LATE_NAME)}
+            first = _until(d, SHOWN, what="the first crop")
+            _shot(d, "label")
+
+            # ---------------------------------------------------------------- ten crops, keyboard only
+            keys = ActionChains(d)
+            answered: list[tuple[int, str, int]] = []
+            step_ms: list[float] = []
+            shown = first
+            t_start = time.perf_counter()
+            for _ in range(N_LABELS):
+                crop_id, name = shown.split(":")
+                value = rig.truth_of(int(crop_id), name)
+                t0 = time.perf_counter()
+                keys.send_keys("y" if value else "n").perform()
+                nxt = _until(d, _shown_after(shown), what="the next crop")
+                step_ms.append((time.perf_counter() - t0) * 1e3)
+                answered.append((int(crop_id), name, value))
+                shown = nxt
+            _until(d, f"return window.a4dStats.saved === {N_LABELS}", what="every answer saved")
+            elapsed = time.perf_counter() - t_start
+            stats = d.execute_script("return window.a4dStats")
+            assert stats["failed"] == 0 and not stats["errors"], stats["errors"]
+
+            # the answers are in the store, as the human oracle, with who and when
+            human = [lab for lab in store.labels() if lab.oracle == "human:ana"]
+            assert sorted((lab.crop_id, lab.affordance, lab.value) for lab in human) == sorted(answered)
+            assert all(lab.who == "ana" and lab.created_ns > 0 for lab in human)
+            assert len({(c, n) for c, n, _ in answered}) == N_LABELS  # never the same question twice
+
+            # u: the last answer is withdrawn and its crop comes back; answer it again; s skips
+            last = answered[-1]
+            keys.send_keys("u").perform()
+            _until(d, f"return document.getElementById('crop').dataset.key === '{last[0]}:{last[1]}'",
+                   what="the undone crop again")
+            wait(lambda: len([x for x in store.labels() if x.oracle == "human:ana"]) == N_LABELS - 1, 10,
+                 "the undo in the store")
+            keys.send_keys("y" if last[2] else "n").perform()
+            _until(d, f"return window.a4dStats.saved === {N_LABELS + 1}", what="the answer saved again")
+            skipped = _until(d, SHOWN, what="a crop to skip")
+            keys.send_keys("s").perform()
+            _until(d, _shown_after(skipped), what="the crop after the skip")
+            human = [lab for lab in store.labels() if lab.oracle == "human:ana"]
+            assert len(human) == N_LABELS and sorted((x.crop_id, x.affordance, x.value) for x in human) == sorted(
+                answered)
+
+            # ---------------------------------------------------------------- the counts moved on the vocabulary page
+            d.get(rig.url + "/vocabulary")
+            for name in (PEOPLE_LABEL, LATE_NAME):
+                n = sum(1 for _, a, _ in answered if a == name)
+                shown_count = int(d.find_element(By.CSS_SELECTOR, f'span.labels[data-name="{name}"]').text)
+                assert shown_count == before[name] + n, name
+            _shot(d, "vocabulary")
+
+            # ---------------------------------------------------------------- push v2 from the page, see the ack
+            d.get(rig.url + "/bundles")
+            assert d.find_elements(By.ID, f"bundle-{v2.bundle_id}")
+            assert not d.find_elements(By.ID, "robot-r1")
+            d.find_element(By.ID, f"push-{v2.bundle_id}").click()
+            _until(d, "const r = document.getElementById('robot-r1');"
+                      "return r && r.textContent.includes('accepted v2') ? r.textContent : null;",
+                   timeout=15, what="robot r1's ack of v2 on the fleet page")
+            assert runtime.active["id"] == v2.bundle_id
+            assert "pushed bundle v2" in d.find_element(By.ID, "flash").text
+            _shot(d, "bundles")
+
+            # ---------------------------------------------------------------- live
+            d.get(rig.url + "/live")
+            _until(d, "const f = document.getElementById('cam-r1-cam0'); const i = f && f.querySelector('img');"
+                      "return i && i.complete && i.naturalWidth > 0 && f.textContent.includes('Hz');",
+                   timeout=15, what="robot r1's annotated frame")
+            time.sleep(1.2)  # one more refresh, so the rates are filled in
+            _shot(d, "live")
+
+            # ---------------------------------------------------------------- what was measured
+            metrics = json.loads(d.execute_script(
+                "return fetch('/api/metrics', {headers: {Accept: 'application/json'}}).then(r => r.text())"))
+            save = metrics["latency"]["by_route"].get("POST /api/label", {})
+            report = {
+                "crops_labelled": N_LABELS,
+                "crops_per_s": round(N_LABELS / elapsed, 2),
+                "key_to_next_crop_ms_median": round(statistics.median(step_ms), 1),
+                "key_to_next_crop_ms_max": round(max(step_ms), 1),
+                "page_save_ms_median": round(statistics.median(stats["save_ms"]), 1),
+                "page_queue_fetch_ms_median": round(statistics.median(stats["queue_ms"]), 1),
+                "server_label_post_ms_median": save.get("median_ms"),
+                "server_request_ms_median": metrics["latency"]["median_ms"],
+                "server_requests": metrics["latency"]["n"],
+            }
+            out = ROOT / "build" / "console_browser_timings.json"
+            out.parent.mkdir(exist_ok=True)
+            out.write_text(json.dumps(report, indent=2) + "\n")
+            print("\nconsole browser timings:", json.dumps(report))
+        finally:
+            live.close()
+            runtime.close()
+            robot.close()
