@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace as dataclasses_replace
 
 import cv2
 import numpy as np
@@ -309,6 +310,55 @@ def test_discover_export_writes_a_dataset_the_other_commands_read(setup, tmp_pat
     labelled = [r for r in ds.records if r.affordance == NEW]
     assert len(labelled) == 30 and {r.split for r in ds.records} == {"train", "calib"}
     assert main(["discover", "export", "--store", str(tmp_path / "missing.sqlite"), "--out", str(out)]) == 2
+
+
+def test_the_peer_with_a_vlm_oracle_stores_proposals_gated_labels_and_usage(setup, monkeypatch):
+    """oracles = ["vlm"]: the peer's own config builds the client; the server speaks chat-completions."""
+    from a4d_edge.vocabulary import BASE_AFFORDANCES
+    from helpers.chat import ChatServer, Reply, completion
+
+    server = ChatServer()
+
+    def route(body: dict) -> Reply:
+        text = body["messages"][1]["content"][0]["text"]
+        if text.startswith("Task:"):  # the proposal template's user text
+            return Reply(completion({**{n: 0 for n in BASE_AFFORDANCES}, "movable": 1, "Drivable": 1,
+                                     "has_wheels": 1}, tokens=(900, 40)))
+        low = text.splitlines()[0] == "Property: movable"  # one answer comes back unsure: the gate must turn it into 0
+        return Reply(completion({"main_object": "a low slab", "definition": "-", "evidence_for": "flat",
+                                 "evidence_against": "none", "confidence": "low" if low else "high",
+                                 "evidence": "flat and low", "label": 1}, tokens=(700, 30)))
+
+    server.route = route
+    monkeypatch.setenv("A4D_TEST_KEY", "sk-test")
+    cfg = setup["cfg"]
+    cfg.oracles = ["vlm"]
+    cfg.vlm = dataclasses_replace(cfg.vlm, base_url=server.url, model="test-vlm", api_key_env="A4D_TEST_KEY",
+                                  timeout_s=5.0, max_retries=1, backoff_s=0.01)
+    cfg.labeling.resolution = False
+    peer = DiscoveryPeer(cfg)
+    try:
+        z = objects_around(NEW, 1, seed=8)[0]
+        cid, _ = peer.ingest(contract.uncertain_key("r1", "cam0"), _jpeg(1), json.dumps(_meta(1, z, "o1")).encode(),
+                             time.time_ns())
+        labels = peer.discover(cid)
+        (prop,) = peer.store.proposals(crop_id=cid)
+        assert prop.oracle == "vlm:test-vlm" and prop.affordances["Drivable"] == 1
+        # the vocabulary memory canonicalised "Drivable" to traversable and refused "has_wheels"
+        assert NEW in peer.learning_targets() and "has_wheels" not in peer.vocab.known_names()
+        got = {lab.affordance: lab for lab in labels}
+        assert got[NEW].value == 1 and got[NEW].confidence == "high"
+        assert got["movable"].value == 0 and got["movable"].raw_value == 1 and got["movable"].confidence == "low"
+        stored = peer.store.labels(crop_id=cid)
+        assert {s.oracle for s in stored} == {"vlm:test-vlm"} and all(s.usage.tokens_in == 700 for s in stored)
+        # the image went along as a data URL, JSON mode was asked for, and the key from the environment
+        req = server.requests[-1]
+        assert req["headers"]["authorization"] == "Bearer sk-test"
+        assert req["body"]["response_format"] == {"type": "json_object"}
+        assert req["body"]["messages"][1]["content"][1]["image_url"]["url"].startswith("data:image/jpeg;base64,")
+    finally:
+        peer.store.close()
+        server.close()
 
 
 def test_config_errors_name_the_key(tmp_path):
