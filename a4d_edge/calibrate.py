@@ -3,6 +3,9 @@
 The tables are fitted on float32 scores r exactly as the pipeline produces them, so
 the graph reproduces ``IsotonicRegression.predict`` (docs/design.md §4). The calibration split
 must share no object and no image with the training split: we refuse otherwise.
+``calibration = "conformal"`` also fits split-conformal sets on the same split and folds
+them into the tables (``a4d_edge/conformal.py``): same bundle, same graph, the uncertain
+flag then means "the conformal set holds both labels".
 """
 
 from __future__ import annotations
@@ -63,6 +66,28 @@ class CalibrationResult:
                 "ece_before": self.ece_before, "ece_after": self.ece_after, "n": self.n}
 
 
+def conformal_tables(z_by_image: dict[str, np.ndarray], ds: Dataset, axes: AxisSet, res: CalibrationResult,
+                     alpha: float, tau: float) -> tuple[CalibrationTables, dict]:
+    """The isotonic tables of ``res`` with split-conformal sets (level ``alpha``, fitted on ``calib``)
+    folded in for ``tau``; and the provenance for the bundle manifest.
+
+    Axes without calibration records keep their table (no set can be fitted) and say so.
+    """
+    from .conformal import fit_thresholds, fold_into_tables
+
+    if not 0.0 < alpha < 1.0:
+        raise UserInputError(f"--alpha must lie in (0, 1), got {alpha}")
+    r, y, mask = split_scores(z_by_image, ds, axes, "calib")
+    th = fit_thresholds(r, y, mask, axes.names, alpha)
+    keep = [not mask[:, k].any() for k in range(axes.k)]
+    tables = fold_into_tables(res.tables, th, tau, keep=keep)
+    prov = {**res.provenance(), "method": "conformal", "alpha": alpha, "tau_folded": tau,
+            "conformal": th.to_dict(), "not_conformal": [n for n, kp in zip(axes.names, keep, strict=True) if kp],
+            "rule": "uncertain ⇔ the label-conditional split-conformal set at level alpha holds both labels; "
+                    "folded into the isotonic tables for tau_folded: leave the runtime's tau unset"}
+    return tables, prov
+
+
 def split_scores(z_by_image: dict[str, np.ndarray], ds: Dataset, axes: AxisSet, split: str):
     """r [N, K], labels [N, K] and a mask of which (image, axis) pairs are labelled."""
     recs = [r for r in ds.split(split) if r.affordance in axes.names]
@@ -81,7 +106,7 @@ def split_scores(z_by_image: dict[str, np.ndarray], ds: Dataset, axes: AxisSet, 
 
 
 def calibrate(z_by_image: dict[str, np.ndarray], ds: Dataset, axes: AxisSet,
-              report_splits=("calib", "test_A", "test_B")) -> CalibrationResult:
+              report_splits=("calib", "test_A", "test_C")) -> CalibrationResult:
     check_disjoint(ds)
     r, y, mask = split_scores(z_by_image, ds, axes, "calib")
     tables, notes = fit_tables(r, y, mask)

@@ -3,7 +3,8 @@
 A dataset is a folder::
 
     DATASET/
-      dataset.json     {"format": "a4d.dataset/v1", "affordances": [...], "synthetic": bool, ...}
+      dataset.json     {"format": "a4d.dataset/v1", "affordances": [...], "synthetic": bool,
+                        "split_letters": "paper", ...}
       images/...       object crops (PNG or JPEG, RGB, any size)
       labels.jsonl     one JSON object per line:
                        {"image": "images/obj0001_v0.png", "affordance": "movable",
@@ -11,14 +12,23 @@ A dataset is a folder::
                         "split": "train" | "calib" | "test_A" | "test_B" | "test_C" | "test_D",
                         "margin": 0.12  (optional, the physics experiment's continuous value)}
 
-Splits follow the paper's four settings: A seen object classes × seen affordances,
-B unseen classes × seen affordances, C seen classes × unseen affordances, D unseen × unseen.
-``calib`` holds seen classes × seen affordances on objects disjoint from ``train``.
+Splits carry the letters of the paper's Table 1 (A4D, CoRL 2026 preprint): A seen object
+classes × seen affordances, B seen classes × unseen affordances, C unseen classes × seen
+affordances, D unseen × unseen. ``calib`` holds seen classes × seen affordances on objects
+disjoint from ``train``.
+
+Datasets written before the letters were fixed called unseen classes × seen affordances
+``test_B`` and seen classes × unseen affordances ``test_C``. A dataset.json without
+``"split_letters": "paper"`` is therefore checked against its own ``seen_classes`` /
+``seen_affordances`` lists: the old naming is read with B and C swapped back (and a
+warning), a folder whose lists cannot tell is refused with what to add.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import logging
 import os
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
@@ -32,6 +42,11 @@ FORMAT = "a4d.dataset/v1"
 SPLITS = ("train", "calib", "test_A", "test_B", "test_C", "test_D")
 LABELS_FILE = "labels.jsonl"
 META_FILE = "dataset.json"
+SPLIT_LETTERS = "paper"  # dataset.json's marker: test_B/test_C carry the paper's letters
+# What each test split holds: (object class seen, affordance seen).
+SETTING_OF_SPLIT = {"test_A": (True, True), "test_B": (True, False), "test_C": (False, True), "test_D": (False, False)}
+
+log = logging.getLogger("a4d_edge.dataset")
 
 
 class DatasetError(UserInputError):
@@ -146,7 +161,60 @@ def load_dataset(root: str | os.PathLike, check_images: bool = True) -> Dataset:
             records.append(rec)
     if not records:
         raise DatasetError(f"{labels_path}: no records")
-    return Dataset(root=root, meta=meta, records=records)
+    return Dataset(root=root, meta=meta, records=_paper_letters(meta, records, meta_path))
+
+
+def record_setting(rec: Record, meta: dict) -> tuple[bool, bool] | None:
+    """(class seen, affordance seen) of a record from dataset.json's lists; None if they do not say."""
+    def seen(value: str, seen_key: str, unseen_key: str) -> bool | None:
+        if value in meta.get(seen_key, ()):
+            return True
+        if value in meta.get(unseen_key, ()):
+            return False
+        return None
+
+    c = seen(rec.object_class, "seen_classes", "unseen_classes")
+    a = seen(rec.affordance, "seen_affordances", "unseen_affordances")
+    return None if c is None or a is None else (c, a)
+
+
+def _paper_letters(meta: dict, records: list[Record], where: os.PathLike) -> list[Record]:
+    """Records with the paper's letters: checked when dataset.json can tell, old naming mapped."""
+    lettered = [r for r in records if r.split in ("test_B", "test_C")]
+    if not lettered:
+        return records
+    verdicts = set()
+    for r in lettered:
+        s = record_setting(r, meta)
+        if s is None:
+            verdicts.add("unknown")
+        elif s == SETTING_OF_SPLIT[r.split]:
+            verdicts.add("paper")
+        elif s == SETTING_OF_SPLIT["test_C" if r.split == "test_B" else "test_B"]:
+            verdicts.add("legacy")
+        else:
+            verdicts.add("wrong")
+    marked = meta.get("split_letters") == SPLIT_LETTERS
+    if verdicts == {"paper"} or (marked and "unknown" in verdicts and verdicts <= {"paper", "unknown"}):
+        meta["split_letters"] = SPLIT_LETTERS
+        return records
+    if verdicts == {"legacy"} and not marked:
+        log.warning("%s: written before the split letters were fixed (test_B held unseen classes × seen "
+                    "affordances, test_C seen classes × unseen affordances); read with the paper's letters. "
+                    "Regenerate it to drop this warning.", where)
+        meta["split_letters"] = SPLIT_LETTERS
+        meta["split_letters_mapped_from"] = "pre-paper naming (test_B and test_C swapped)"
+        swap = {"test_B": "test_C", "test_C": "test_B"}
+        return [dataclasses.replace(r, split=swap[r.split]) if r.split in swap else r for r in records]
+    if not marked and verdicts <= {"unknown", "paper", "legacy"}:
+        raise DatasetError(f"{where}: cannot tell which setting letters test_B and test_C use (dataset.json has no "
+                           f'"split_letters" and its seen/unseen class and affordance lists do not cover every '
+                           f'record). With the paper\'s letters (test_B = seen classes × unseen affordances, test_C = '
+                           f'unseen classes × seen affordances) add "split_letters": "{SPLIT_LETTERS}"; otherwise '
+                           "rename test_B ↔ test_C in labels.jsonl, or regenerate the dataset")
+    raise DatasetError(f"{where}: test_B/test_C records contradict dataset.json's seen/unseen lists "
+                       f"({', '.join(sorted(verdicts))}): test_B must hold seen classes × unseen affordances and "
+                       "test_C unseen classes × seen affordances")
 
 
 def write_meta(root: str | os.PathLike, meta: dict) -> None:

@@ -13,7 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .dataset import Record, append_records, write_meta
+from .dataset import SPLIT_LETTERS, Record, append_records, write_meta
 
 SHAPES = ("disc", "square", "triangle", "ring", "bar")
 # what each affordance means in shape-world
@@ -61,7 +61,7 @@ def make_shapes_dataset(root, n_per_class: int = 12, seed: int = 0, size: int = 
             name = f"images/{shape}_{i:03d}.png"
             cv2.imwrite(str(root / name), cv2.cvtColor(draw(shape, small, rng, size), cv2.COLOR_RGB2BGR))
             if shape in unseen_shapes:
-                split = "test_B"
+                split = "test_C"  # unseen classes × seen affordances (the paper's C)
             else:
                 split = ("train", "train", "calib", "test_A")[i % 4] if i >= 2 else ("train", "calib")[i]
             for aff in affordances:
@@ -69,6 +69,7 @@ def make_shapes_dataset(root, n_per_class: int = 12, seed: int = 0, size: int = 
                                       object_class=shape, split=split, object_id=f"obj{obj:04d}"))
             obj += 1
     write_meta(root, {"affordances": list(affordances), "synthetic": True, "source": "a4d_edge.synthetic shapes",
+                      "split_letters": SPLIT_LETTERS,
                       "seen_affordances": list(affordances), "unseen_affordances": [],
                       "seen_classes": [s for s in SHAPES if s not in unseen_shapes],
                       "unseen_classes": list(unseen_shapes), "seed": seed})

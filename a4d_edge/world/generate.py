@@ -2,9 +2,13 @@
 
 Splits: whole object *types* are held out (unseen classes) and whole *affordances* are
 held out (unseen affordances). Seen-type objects are assigned train / calib / test by a
-fixed cycle (≈ 60/20/20); test objects of seen types give test_A (seen affordances) and
-test_C (unseen affordances); unseen-type objects give test_B and test_D. ``calib`` holds
-seen types × seen affordances on objects disjoint from train (it fits the isotonic tables).
+fixed cycle (≈ 60/20/20). The split names carry the letters of the paper's Table 1: test
+objects of seen types give test_A (seen affordances) and test_B (unseen affordances);
+unseen-type objects give test_C (seen affordances) and test_D (unseen affordances).
+``calib`` holds seen types × seen affordances on objects disjoint from train (it fits the
+isotonic tables). dataset.json says so with ``split_letters = "paper"``
+(``a4d_edge.dataset.SPLIT_LETTERS``); folders written before carry no marker and are read
+with their B and C swapped back (``a4d_edge/dataset.py``).
 
 Resumable by construction: per finished object the images are written atomically, its
 records are appended as whole fsync'd lines, and only then a done-marker line goes to
@@ -27,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from ..dataset import LABELS_FILE, META_FILE, Record, append_records, write_meta
+from ..dataset import LABELS_FILE, META_FILE, SPLIT_LETTERS, Record, append_records, write_meta
 from ..errors import UserInputError
 from ..fsutil import atomic_write_bytes, atomic_write_text
 from ..vocabulary import BASE_AFFORDANCES
@@ -168,12 +172,12 @@ def _process_object(args: tuple[GenerateConfig, ObjectJob]) -> dict:
 def _records_for(job: ObjectJob, spec: ObjectSpec, labels: dict, images: list[str], config: GenerateConfig):
     seen_aff = set(config.seen_affordances)
     for aff in config.affordances:
-        if job.role == "unseen":
-            split = "test_B" if aff in seen_aff else "test_D"
+        if job.role == "unseen":  # unseen classes: C (seen affordances), D (unseen affordances)
+            split = "test_C" if aff in seen_aff else "test_D"
         elif aff in seen_aff:
             split = {"train": "train", "calib": "calib", "test": "test_A"}[job.role]
-        elif job.role == "test":
-            split = "test_C"
+        elif job.role == "test":  # seen classes × unseen affordances: B
+            split = "test_B"
         else:
             continue  # unseen affordances of train/calib objects are never written: no leak
         lab, margin = labels[aff]
@@ -277,6 +281,7 @@ def _meta(config: GenerateConfig, done: dict[str, dict], complete: bool, timing:
     return {
         "name": "a4d affordance world",
         "synthetic": True,
+        "split_letters": SPLIT_LETTERS,
         "note": "Synthetic benchmark: pybullet renders (ER_TINY_RENDERER) and physics-experiment labels.",
         "affordances": list(config.affordances),
         "seen_affordances": config.seen_affordances,

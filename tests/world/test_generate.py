@@ -37,13 +37,69 @@ def test_dataset_loads_with_all_splits_and_metadata(full_run):
     assert not set(meta["seen_classes"]) & set(meta["unseen_classes"])
     bal = meta["label_balance"]["per_affordance"]
     assert all(v["total"] == N_OBJECTS for v in bal.values())
-    # unseen classes only in B/D, unseen affordances only in C/D, calib disjoint from train
+    # the paper's letters: unseen classes only in C/D, unseen affordances only in B/D, calib disjoint from train
     for r in ds.records:
-        assert (r.object_class in meta["unseen_classes"]) == (r.split in ("test_B", "test_D"))
-        assert (r.affordance in meta["unseen_affordances"]) == (r.split in ("test_C", "test_D"))
+        assert (r.object_class in meta["unseen_classes"]) == (r.split in ("test_C", "test_D"))
+        assert (r.affordance in meta["unseen_affordances"]) == (r.split in ("test_B", "test_D"))
     train_ids = {r.object_id for r in ds.split("train")}
-    assert train_ids and not train_ids & {r.object_id for r in ds.split("calib", "test_A", "test_C")}
+    assert train_ids and not train_ids & {r.object_id for r in ds.split("calib", "test_A", "test_B")}
     assert all(r.margin is not None and (r.margin > 0) == (r.label == 1) for r in ds.records)
+
+
+def test_split_letters_are_the_papers_table_1(full_run):
+    """A = seen classes × seen affordances, B = seen × UNSEEN affordances, C = UNSEEN classes × seen,
+    D = unseen × unseen (A4D, CoRL 2026 preprint, Table 1), read from what each split holds."""
+    meta = json.loads((full_run / "dataset.json").read_text())
+    assert meta["split_letters"] == "paper"
+    held: dict[str, set] = collections.defaultdict(set)
+    for line in (full_run / "labels.jsonl").read_text().splitlines():  # the file as written, not as loaded
+        r = json.loads(line)
+        held[r["split"]].add((r["object_class"] in meta["seen_classes"], r["affordance"] in meta["seen_affordances"]))
+    assert dict(held) == {"train": {(True, True)}, "calib": {(True, True)}, "test_A": {(True, True)},
+                          "test_B": {(True, False)}, "test_C": {(False, True)}, "test_D": {(False, False)}}
+    from a4d_edge.evaluate import SETTINGS
+
+    assert SETTINGS["test_B"].startswith("B: seen classes × unseen affordances")
+    assert SETTINGS["test_C"].startswith("C: unseen classes × seen affordances")
+
+
+def _rewrite(src, dst, meta_change, swap: bool):
+    """A copy of a dataset's two files (images linked) as an older generator would have written them."""
+    dst.mkdir()
+    (dst / "images").symlink_to(src / "images")
+    meta = json.loads((src / "dataset.json").read_text())
+    meta_change(meta)
+    (dst / "dataset.json").write_text(json.dumps(meta))
+    names = {"test_B": "test_C", "test_C": "test_B"} if swap else {}
+    lines = []
+    for line in (src / "labels.jsonl").read_text().splitlines():
+        r = json.loads(line)
+        r["split"] = names.get(r["split"], r["split"])
+        lines.append(json.dumps(r))
+    (dst / "labels.jsonl").write_text("\n".join(lines) + "\n")
+    return dst
+
+
+def test_a_dataset_with_the_old_letters_is_read_with_the_papers(full_run, tmp_path, caplog):
+    from a4d_edge.dataset import DatasetError
+
+    new = load_dataset(full_run)
+    old = _rewrite(full_run, tmp_path / "old", lambda m: m.pop("split_letters"), swap=True)
+    with caplog.at_level("WARNING", logger="a4d_edge.dataset"):
+        mapped = load_dataset(old)
+    assert "split letters" in caplog.text
+    assert [(r.image, r.affordance, r.split) for r in mapped.records] == \
+        [(r.image, r.affordance, r.split) for r in new.records]
+    # without the marker and without the lists nothing can tell: refused, saying what to add
+    bare = _rewrite(full_run, tmp_path / "bare", lambda m: [m.pop(k) for k in
+                    ("split_letters", "seen_classes", "unseen_classes", "seen_affordances", "unseen_affordances")],
+                    swap=False)
+    with pytest.raises(DatasetError, match='"split_letters": "paper"'):
+        load_dataset(bare)
+    # a marked dataset whose splits contradict its own lists is refused too
+    wrong = _rewrite(full_run, tmp_path / "wrong", lambda m: None, swap=True)
+    with pytest.raises(DatasetError, match="contradict"):
+        load_dataset(wrong)
 
 
 def test_interrupted_run_resumes_without_duplicates_or_losses(full_run, tmp_path):
