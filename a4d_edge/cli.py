@@ -36,8 +36,16 @@ SUBCOMMAND_MODULES = [
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        ours = version("a4d-edge")
+    except PackageNotFoundError:  # a source tree that was never installed
+        ours = "unknown"
     parser = argparse.ArgumentParser(prog="a4d-edge", description=__doc__.splitlines()[0])
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
+    parser.add_argument("-v", "--verbose", action="count", default=0,
+                        help="more logging (-vv for debug); also accepted after the command")
+    parser.add_argument("--version", action="version", version=f"a4d-edge {ours}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     bench = sub.add_parser("bench", help="benchmarks: figures printed on demand, never timed tests")
@@ -54,7 +62,19 @@ def build_parser() -> argparse.ArgumentParser:
         mod.register(sub)
         if hasattr(mod, "register_bench"):
             mod.register_bench(bench_sub)
+    _verbose_everywhere(parser)
     return parser
+
+
+def _verbose_everywhere(parser: argparse.ArgumentParser) -> None:
+    """``-v`` after any (sub)command too; absent there, it leaves the count given before the command."""
+    from .commands.cliutil import add_verbose
+
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sp in action.choices.values():
+                add_verbose(sp)
+                _verbose_everywhere(sp)
 
 
 def setup_logging(verbosity: int) -> None:

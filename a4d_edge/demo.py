@@ -63,7 +63,7 @@ class DemoOptions:
     task: str = "drive onto the low platform"
     affordance: str = "traversable"
     types: tuple[str, ...] = STORY_TYPES
-    scene_seconds: float = 3.0
+    scene_seconds: float = 5.0
     learner: str = "prototype"
     min_labels: int = 16
     work: Path | None = None  # where configs, stores and logs go (default: a temp folder)
@@ -206,7 +206,7 @@ class LoopDemo:
         planner = [sys.executable, str(self.planner_script), "--robot", o.robot, "--camera", o.camera,
                    "--task", o.task, "--affordance", o.affordance, "--listen", ep["planner"],
                    "--connect", ep["runtime"], "--connect", ep["peer"], "--duration", str(o.duration),
-                   "--request-interval", "4", "--result", str(w / "planner.json")]
+                   "--request-interval", "4", "--patience", "20", "--result", str(w / "planner.json")]
         return {"base": base, "ep": ep, "argv": {"camera": camera, "runtime": runtime, "peer": peer,
                                                   "planner": planner}}
 
@@ -433,8 +433,10 @@ class LoopDemo:
         if p:
             verdicts = {True: "physically right", False: "physically WRONG", None: "not checked"}
             truth = verdicts[s["pick_is_physically_right"]]
+            how = ("its own confident prediction" if p["source"] == "model"
+                   else "an oracle's answer (the robot stayed unsure)")
             print(f"planner picked {p['object_id']} ({p['detector_label']}) with η = {p['prob']} on bundle "
-                  f"v{p['bundle_version']} at {p['t_s']} s ({truth})")
+                  f"v{p['bundle_version']} at {p['t_s']} s from {how} ({truth})")
         print(f"annotated frames: {', '.join(s['frames']) or 'none'}")
         print(f"logs: {s['logs']}")
 

@@ -8,7 +8,11 @@ deployed graph computes it.
 - projection ``λ_a(z) = ⟨z − z_ā, u_a⟩ / ‖u_a‖²`` (0 at the antonym, 1 at the affordance);
 - decision ``λ_a > ½`` (⇔ ``cos(z, z_a) > cos(z, z_ā)`` for unit-norm text embeddings);
 - score ``r_a = clip(λ_a, 0, 1)``; calibrated ``η_a = iso_a(r_a)``;
-- uncertain ⇔ ``τ < η_a < 1 − τ``.
+- uncertain ⇔ ``τ < η_a < 1 − τ``;
+- state: ``present`` (η_a ≥ 1 − τ), ``absent`` (η_a ≤ τ), else ``uncertain`` — the one
+  decision a planner should act on. The paper's label ``λ_a > ½`` is geometric and can
+  disagree with a calibrated η (η = 0.86 with λ < ½ happens), so it is kept for the paper's
+  rule only.
 """
 
 from __future__ import annotations
@@ -117,6 +121,24 @@ def uncertain(prob: np.ndarray, tau: float) -> np.ndarray:
     t = F32(tau)
     band: np.ndarray = (prob > t) & (prob < F32(1.0) - t)
     return band
+
+
+# The three states of one affordance, in the order of their codes (see :func:`state`).
+STATES = ("absent", "uncertain", "present")
+
+
+def state(prob: npt.ArrayLike, tau: float) -> np.ndarray:
+    """Per affordance ``present`` (η ≥ 1 − τ), ``absent`` (η ≤ τ) or ``uncertain``, as strings.
+
+    The complement of :func:`uncertain` split by side, in the same float32 arithmetic as the
+    graph's ``uncertain`` output, so ``state == "uncertain"`` ⇔ ``uncertain`` exactly.
+    """
+    check_tau(tau)
+    p = np.asarray(prob, dtype=F32)
+    t = F32(tau)
+    code = np.where(p >= F32(1.0) - t, 2, np.where(p <= t, 0, 1))
+    out: np.ndarray = np.asarray(STATES, dtype=object)[code]
+    return out
 
 
 check_tau = contract.check_tau  # one definition of the τ range, shared with the wire schema

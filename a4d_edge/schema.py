@@ -13,11 +13,13 @@ the first problem, e.g. ``crops[2].prob[0]: expected a number in [0, 1]``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-
-from .errors import UserInputError
+from typing import Any
 
 from . import contract
+from .errors import UserInputError
+from .method import STATES
 
 AFFORDANCE = contract.SCHEMA_AFFORDANCE
 UNCERTAIN = contract.SCHEMA_UNCERTAIN
@@ -30,6 +32,7 @@ DISCOVERY_REQUEST = contract.SCHEMA_DISCOVERY_REQUEST
 PEER_STATUS = contract.SCHEMA_PEER_STATUS
 
 RAW_ENCODINGS = ("rgb8", "bgr8")
+SEQ_MAX = (1 << 63) - 1  # frame and ROI seq: a non-negative int64, as rmw_zenoh's sequence numbers
 IMAGE_ENCODINGS = ("jpeg", "png", *RAW_ENCODINGS)
 
 
@@ -45,13 +48,13 @@ class SchemaError(UserInputError):
 # ---------------------------------------------------------------- spec building blocks
 
 class Spec:
-    def check(self, v, path: str) -> None:  # pragma: no cover - abstract
+    def check(self, v: Any, path: str) -> None:  # pragma: no cover - abstract
         raise NotImplementedError
 
 
 @dataclass
 class Anything(Spec):
-    def check(self, v, path):
+    def check(self, v: Any, path: str) -> None:
         pass
 
 
@@ -59,7 +62,7 @@ class Anything(Spec):
 class Tau(Spec):
     """τ in the open interval of :func:`a4d_edge.contract.check_tau`."""
 
-    def check(self, v, path):
+    def check(self, v: Any, path: str) -> None:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise SchemaError(path, f"expected a number, got {v!r}")
         try:
@@ -70,14 +73,14 @@ class Tau(Spec):
 
 @dataclass
 class Null(Spec):
-    def check(self, v, path):
+    def check(self, v: Any, path: str) -> None:
         if v is not None:
             raise SchemaError(path, "expected null")
 
 
 @dataclass
 class Bool(Spec):
-    def check(self, v, path):
+    def check(self, v: Any, path: str) -> None:
         if not isinstance(v, bool):
             raise SchemaError(path, f"expected a boolean, got {type(v).__name__}")
 
@@ -87,7 +90,7 @@ class Num(Spec):
     lo: float | None = None
     hi: float | None = None
 
-    def check(self, v, path):
+    def check(self, v: Any, path: str) -> None:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise SchemaError(path, f"expected a finite number, got {v!r}")
         if (self.lo is not None and v < self.lo) or (self.hi is not None and v > self.hi):
@@ -99,7 +102,7 @@ class Int(Spec):
     lo: int | None = None
     hi: int | None = None
 
-    def check(self, v, path):
+    def check(self, v: Any, path: str) -> None:
         if isinstance(v, bool) or not isinstance(v, int):
             raise SchemaError(path, f"expected an integer, got {v!r}")
         if (self.lo is not None and v < self.lo) or (self.hi is not None and v > self.hi):
@@ -112,7 +115,7 @@ class Str(Spec):
     max_len: int = 4096
     min_len: int = 0
 
-    def check(self, v, path):
+    def check(self, v: Any, path: str) -> None:
         if not isinstance(v, str):
             raise SchemaError(path, f"expected a string, got {type(v).__name__}")
         if not (self.min_len <= len(v) <= self.max_len):
@@ -127,7 +130,7 @@ class Arr(Spec):
     min_items: int = 0
     max_items: int = 1 << 20
 
-    def check(self, v, path):
+    def check(self, v: Any, path: str) -> None:
         if not isinstance(v, list):
             raise SchemaError(path, f"expected an array, got {type(v).__name__}")
         if not (self.min_items <= len(v) <= self.max_items):
@@ -140,7 +143,7 @@ class Arr(Spec):
 class OneOf(Spec):
     options: tuple[Spec, ...]
 
-    def check(self, v, path):
+    def check(self, v: Any, path: str) -> None:
         errors = []
         for opt in self.options:
             try:
@@ -157,7 +160,7 @@ class Obj(Spec):
     optional: dict[str, Spec] = field(default_factory=dict)
     extra: bool = False  # allow keys not listed (inputs from others: be lenient)
 
-    def check(self, v, path):
+    def check(self, v: Any, path: str) -> None:
         if not isinstance(v, dict):
             raise SchemaError(path, f"expected an object, got {type(v).__name__}")
         for k, spec in self.required.items():
@@ -181,7 +184,7 @@ class Map(Spec):
     values: Spec
     max_items: int = 1 << 16
 
-    def check(self, v, path):
+    def check(self, v: Any, path: str) -> None:
         if not isinstance(v, dict):
             raise SchemaError(path, f"expected an object, got {type(v).__name__}")
         if len(v) > self.max_items:
@@ -216,7 +219,10 @@ CROP = Obj(
         "label": Arr(Bool()),
         "uncertain": Arr(Bool()),
     },
-    optional={"detector_label": nullable(Str(max_len=256)), "embedding": Arr(Num())},
+    # state: present (η ≥ 1 − τ) / absent (η ≤ τ) / uncertain, a4d_edge.method.state — what planners act on.
+    # Optional for older producers; the runtime always sends it. `label` is the paper's λ > ½.
+    optional={"detector_label": nullable(Str(max_len=256)), "embedding": Arr(Num()),
+              "state": Arr(Str(enum=STATES))},
 )
 
 AFFORDANCE_SPEC = Obj(
@@ -292,18 +298,20 @@ STATUS_SPEC = Obj(
         "uncertain": Obj({"sent": Int(lo=0), "dropped": Int(lo=0), "dropped_by_cause": Obj({}, extra=True)}),
     },
     optional={"requests": Obj({"received": Int(lo=0), "served_frames": Int(lo=0), "refused": Obj({}, extra=True)}),
-              "cameras_configured": Arr(NAME)},
+              "cameras_configured": Arr(NAME),
+              # lines C libraries wrote to stderr, when the runtime captures them (runtime/native_log.py)
+              "native_stderr": Obj({"lines": Int(lo=0), "by_source": Obj({}, extra=True)})},
 )
 
 IMAGE_META_SPEC = Obj(
     required={},
-    optional={"seq": Int(lo=0), "stamp_ns": Int(lo=0), "encoding": Str(enum=IMAGE_ENCODINGS),
+    optional={"seq": Int(lo=0, hi=SEQ_MAX), "stamp_ns": Int(lo=0), "encoding": Str(enum=IMAGE_ENCODINGS),
               "width": Int(lo=1, hi=1 << 16), "height": Int(lo=1, hi=1 << 16)},
     extra=True,
 )
 
 ROIS_SPEC = Obj(
-    required={"seq": Int(lo=0), "boxes": Arr(BOX, max_items=1024)},
+    required={"seq": Int(lo=0, hi=SEQ_MAX), "boxes": Arr(BOX, max_items=1024)},
     optional={"stamp_ns": Int(lo=0), "object_ids": Arr(OBJECT_ID), "labels": Arr(nullable(Str(max_len=256))),
               "task": nullable(Str(max_len=4096))},
     extra=True,
@@ -383,13 +391,13 @@ SPECS: dict[str, Spec] = {
 }
 
 
-def _per_name(msg: dict, keys, where: str, k: int) -> None:
+def _per_name(msg: dict[str, Any], keys: Sequence[str], where: str, k: int) -> None:
     for key in keys:
         if len(msg[key]) != k:
             raise SchemaError(_join(where, key), f"{len(msg[key])} entries for {k} affordance names")
 
 
-def validate(kind: str, msg) -> dict:
+def validate(kind: str, msg: Any) -> dict[str, Any]:
     """Check ``msg`` against schema ``kind`` (one of :data:`SPECS`); returns it unchanged."""
     try:
         spec = SPECS[kind]
@@ -402,6 +410,11 @@ def validate(kind: str, msg) -> dict:
         for i, crop in enumerate(msg["crops"]):
             where = f"crops[{i}]"
             _per_name(crop, ("prob", "label", "uncertain"), where, k)
+            if "state" in crop:
+                _per_name(crop, ("state",), where, k)
+                for j, (st, unc) in enumerate(zip(crop["state"], crop["uncertain"], strict=True)):
+                    if (st == "uncertain") != unc:
+                        raise SchemaError(f"{where}.state[{j}]", f"{st!r} contradicts uncertain = {unc}")
             if "embedding" in crop:
                 dim = len(crop["embedding"]) if dim is None else dim
                 if len(crop["embedding"]) != dim:
@@ -415,15 +428,16 @@ def validate(kind: str, msg) -> dict:
         for key in ("object_ids", "labels"):
             if key in msg and len(msg[key]) != n:
                 raise SchemaError(key, f"{len(msg[key])} entries for {n} boxes")
-    return msg
+    checked: dict[str, Any] = msg
+    return checked
 
 
-def _check_box(box, path: str) -> None:
+def _check_box(box: Sequence[Any], path: str) -> None:
     if not (box[2] > box[0] and box[3] > box[1]):
         raise SchemaError(path, f"box {box} is empty (need x1 > x0 and y1 > y0)")
 
 
-def is_valid(kind: str, msg) -> bool:
+def is_valid(kind: str, msg: Any) -> bool:
     try:
         validate(kind, msg)
         return True

@@ -4,7 +4,8 @@ The A4D paper's "move the cart" example, on the wire protocol (docs/design.md §
 
 1. read the robot's affordance messages (``a4d/<robot>/affordance/<cam>``);
 2. if the needed affordance is in the active bundle, pick the crop whose calibrated
-   probability η is highest among the *confident* ones (η ≥ 1 − τ and not uncertain);
+   probability η is highest among those whose ``state`` is ``present`` (η ≥ 1 − τ,
+   ``a4d_edge.method.state``; the paper's ``label`` is not what a planner acts on);
 3. if the affordance is unknown to the robot, or nothing is confident, ask the runtime to
    send every crop of its next frame to discovery (``a4d/<robot>/discovery/request/<cam>``,
    with the task), at most once per ``--request-interval`` seconds;
@@ -25,6 +26,7 @@ Only the base install is needed (zenoh and a4d_edge's contract and schema module
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import sys
@@ -67,10 +69,13 @@ class PlannerResult:
 
 class Planner:
     def __init__(self, session, robot: str, camera: str, task: str, affordance: str, *,
-                 request_interval_s: float = 5.0, confident_frames: int = 2, say=print):
+                 request_interval_s: float = 5.0, confident_frames: int = 2, patience_s: float = 20.0, say=print):
         self.session, self.robot, self.camera = session, robot, camera
         self.task, self.affordance = task, affordance
         self.request_interval_s = request_interval_s
+        self.patience_s = patience_s  # how long to wait for a confident prediction before using the fallback
+        self._oracle_says: dict[str, bool] = {}  # object id → the oracle's latest answer
+        self._last_frame: tuple[dict, int, int] | None = None  # the newest message that had the affordance
         self.confident_frames = confident_frames  # the same object confident this many frames in a row
         self.say = say
         self.t0 = time.monotonic()
@@ -108,9 +113,12 @@ class Planner:
                 self.say(f"[{self.now():6.1f}s] planner: bundle v{version} knows '{self.affordance}' now")
             k = msg["names"].index(self.affordance)
             tau = float(msg["tau"])
-            confident = [c for c in msg["crops"] if not c["uncertain"][k] and c["prob"][k] >= 1.0 - tau]
+            self._last_frame = (msg, k, version)
+            confident = [c for c in msg["crops"] if _state(c, k, tau) == "present"]
             if not confident:
                 self._streak = (None, 0)
+                if self._fallback_pick(msg, k, version):
+                    return
                 self._request(f"no object is confidently '{self.affordance}' (τ = {tau})")
                 return
             best = max(confident, key=lambda c: c["prob"][k])
@@ -123,6 +131,25 @@ class Planner:
                 self.say(f"[{self.now():6.1f}s] planner: PICK {oid} ({best.get('detector_label')}) for "
                          f"'{self.task}': η({self.affordance}) = {best['prob'][k]:.3f}, bundle v{version}")
                 self.done.set()
+
+    def _fallback_pick(self, msg: dict, k: int, version: int) -> bool:
+        """The paper's uncertainty-guided fallback: when the robot stays unsure for ``patience_s`` after
+        learning the affordance, act on an object in view that an oracle confirmed (highest η first)."""
+        learned = self.result.learned_at_s
+        if learned is None or self.now() - learned < self.patience_s:
+            return False
+        confirmed = [c for c in msg["crops"] if self._oracle_says.get(str(c["object_id"])) is True
+                     and _state(c, k, float(msg["tau"])) != "absent"]
+        if not confirmed:
+            return False
+        best = max(confirmed, key=lambda c: c["prob"][k])
+        self.result.pick = Pick(best["object_id"], best.get("detector_label"), round(best["prob"][k], 4), version,
+                                msg["seq"], "fallback", self.now())
+        self.say(f"[{self.now():6.1f}s] planner: PICK {best['object_id']} ({best.get('detector_label')}) for "
+                 f"'{self.task}': the robot is unsure (η = {best['prob'][k]:.3f} on bundle v{version}), "
+                 "the oracle confirmed it")
+        self.done.set()
+        return True
 
     def _request(self, why: str) -> None:
         now = time.monotonic()
@@ -148,20 +175,30 @@ class Planner:
         if msg["affordance"] != self.affordance:
             return
         with self._lock:
+            self._oracle_says[str(msg["object_id"])] = bool(msg["label"]) and msg["confidence"] != "low"
             self.result.fallbacks.append({k: msg[k] for k in ("object_id", "label", "confidence", "source", "seq")})
             verdict = "is" if msg["label"] else "is not"
             self.say(f"[{self.now():6.1f}s] planner: fallback from {msg['source']}: object {msg['object_id']} "
                      f"{verdict} {self.affordance} ({msg['confidence']} confidence)")
+            if self._last_frame is not None and not self.done.is_set():
+                self._fallback_pick(*self._last_frame)  # the confirmed object may still be in view
             if msg["label"] and msg["confidence"] != "low" and self.result.fallback_pick is None:
                 self.result.fallback_pick = Pick(msg["object_id"], None, 1.0, -1, msg["seq"], "fallback", self.now())
                 self.say(f"[{self.now():6.1f}s] planner: can act now on the fallback: {msg['object_id']}")
 
     def close(self) -> None:
         for s in self._subs:
-            try:
+            with contextlib.suppress(Exception):  # the session may already be closed
                 s.undeclare()
-            except Exception:  # noqa: BLE001 - the session may already be closed
-                pass
+
+
+def _state(crop: dict, k: int, tau: float) -> str:
+    """The crop's state for affordance k; from η for producers older than the ``state`` field."""
+    if "state" in crop:
+        return str(crop["state"][k])
+    from a4d_edge.method import state
+
+    return str(state([crop["prob"][k]], tau)[0])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -175,6 +212,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint to listen on")
     p.add_argument("--duration", type=float, default=120.0, help="give up after this many seconds")
     p.add_argument("--request-interval", type=float, default=5.0, help="seconds between discovery requests")
+    p.add_argument("--patience", type=float, default=20.0,
+                   help="seconds after the robot learns the affordance before acting on an oracle's answer")
     p.add_argument("--result", default=None, help="write the JSON summary here")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
@@ -183,7 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     planner = None
     try:
         planner = Planner(session, args.robot, args.camera, args.task, args.affordance,
-                          request_interval_s=args.request_interval, say=lambda s: print(s, flush=True))
+                          request_interval_s=args.request_interval, patience_s=args.patience,
+                          say=lambda s: print(s, flush=True))
         print(f"[{planner.now():6.1f}s] planner: task '{args.task}' needs '{args.affordance}'", flush=True)
         planner.done.wait(args.duration)
         if planner.result.pick is None:

@@ -13,7 +13,15 @@ import logging
 import signal
 import sys
 import threading
+from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING
+
+from a4d_edge.errors import BundleRejected, ConfigError
+
+if TYPE_CHECKING:
+    from .config import RuntimeConfig
+    from .node import RuntimeNode
 
 log = logging.getLogger("a4d_edge.runtime")
 
@@ -22,8 +30,9 @@ Subparsers = argparse._SubParsersAction  # what add_subparsers() returns (argpar
 
 
 def _run(args: argparse.Namespace) -> int:
+    from a4d_edge.commands.cliutil import DEFAULT_ENDPOINT
+
     from .config import load
-    from .node import RuntimeNode
 
     overrides = list(args.set or [])
     for flag, key in (("robot", "robot"), ("model", "model"), ("state_dir", "state_dir"), ("tau", "tau"),
@@ -35,10 +44,19 @@ def _run(args: argparse.Namespace) -> int:
         eps = getattr(args, flag) or []
         if eps:
             overrides.append(f"zenoh.{flag}=" + json.dumps(eps))
+    if args.config is None and not any(o.strip().startswith("zenoh.") for o in overrides):
+        # No config and no endpoints: listen where `a4d-edge camera` connects by default.
+        overrides.insert(0, f"zenoh.listen={json.dumps([DEFAULT_ENDPOINT])}")
     cfg = load(args.config, overrides)
     if args.print_config:
         print(json.dumps(cfg.to_dict(), indent=2))
         return 0
+    check_paths(cfg)
+    warn_if_unreachable(cfg)
+    if cfg.native_stderr == "log":  # libjpeg/libpng/OpenCV stderr → logging; decoder warnings refuse frames
+        from . import native_log
+
+        native_log.install()
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
@@ -47,7 +65,7 @@ def _run(args: argparse.Namespace) -> int:
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, on_signal)
-    node = RuntimeNode(cfg)
+    node = _make_node(cfg)
     node.start()
     try:
         while not stop.wait(0.5):
@@ -55,7 +73,59 @@ def _run(args: argparse.Namespace) -> int:
     finally:
         node.close()
         log.info("stopped: %s", node.stats.snapshot())
+        from . import native_log
+
+        native_log.uninstall()
     return 0
+
+
+def _make_node(cfg: RuntimeConfig) -> RuntimeNode:
+    from a4d_edge.commands.cliutil import is_onnxruntime_error
+
+    from .node import RuntimeNode
+
+    try:
+        return RuntimeNode(cfg)
+    except Exception as e:
+        if is_onnxruntime_error(e):
+            raise ConfigError(f"model {cfg.model} is not a loadable ONNX graph ({type(e).__name__})") from None
+        raise
+
+
+def check_paths(cfg: RuntimeConfig) -> None:
+    """Every file the config names must be there at start: the model, each trusted key, the ``bundle``.
+
+    A missing or unreadable one is a config error (exit 2), the same for all three; a bundle
+    that reads but fails verification is a rejected bundle, acked with its reason.
+    """
+    from a4d_edge import bundle as B
+    from a4d_edge.commands.cliutil import check_model_path
+
+    check_model_path(cfg.model)
+    for k in cfg.trusted_keys:
+        if not Path(k).exists():
+            raise ConfigError(f"trusted_keys: {k} does not exist (make a key pair with `a4d-edge keys new "
+                              f"keys/ops` and trust keys/ops.pub, or copy the signer's .pub here)")
+    if cfg.bundle:
+        if not Path(cfg.bundle).exists():
+            raise ConfigError(f"bundle: {cfg.bundle} does not exist (bundle = \"\" applies none at start)")
+        try:
+            B.read(cfg.bundle)
+        except BundleRejected as e:
+            raise ConfigError(f"bundle: {cfg.bundle} is not a bundle file ({e.reason.value}: {e.detail})") from None
+
+
+def unreachable(cfg: RuntimeConfig) -> bool:
+    """No Zenoh config file, no listen and no connect endpoint: nothing can reach this runtime."""
+    z = cfg.zenoh
+    return not z.config_file and not z.listen and not z.connect
+
+
+def warn_if_unreachable(cfg: RuntimeConfig) -> None:
+    if unreachable(cfg):
+        log.warning("zenoh: listen = [] and connect = [] with multicast scouting off: nothing can reach this "
+                    "runtime; set zenoh.listen (e.g. --listen tcp/127.0.0.1:7447, where `a4d-edge camera` connects "
+                    "by default) or zenoh.connect (a router)")
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -64,40 +134,69 @@ def _bench(args: argparse.Namespace) -> int:
     return bench_main(args)
 
 
+def _bench_faults(args: argparse.Namespace) -> int:
+    from .faults import main as faults_main
+
+    return faults_main(args)
+
+
+def _faults_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quick", action="store_true", help="a short campaign (the one `make test` runs)")
+    p.add_argument("--model", help="fused .onnx (default: models/default/model.onnx, else the toy test graph)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the fuzzed inputs (default 0)")
+    p.add_argument("--budget-s", type=float, default=0.0,
+                   help="stop starting new phases after this many seconds (default: 120, --quick 60)")
+    p.add_argument("--no-discovery", action="store_true", help="leave out the discovery peer phases")
+    p.add_argument("--json", action="store_true", help="print the results as JSON too")
+    p.set_defaults(func=_bench_faults)
+
+
 def _add_run(sub: Subparsers[argparse.ArgumentParser]) -> None:
+    from a4d_edge.commands.cliutil import DEFAULT_ENDPOINT, HelpFormatter, add_verbose
+
     p = sub.add_parser("run", help="run the edge runtime (onnxruntime on Eclipse Zenoh)",
-                       description="Serve affordances for camera frames on Zenoh; see docs/runtime.md.")
+                       description="Serve affordances for camera frames on Zenoh; see docs/runtime.md. Without "
+                                   f"--config it serves robot 'robot', camera 'cam0' and listens on "
+                                   f"{DEFAULT_ENDPOINT}, where `a4d-edge camera` connects by default.",
+                       formatter_class=HelpFormatter)
+    add_verbose(p)
     p.add_argument("--config", "-c", metavar="FILE.toml", help="runtime config (configs/runtime.example.toml)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help='override any config key, TOML value syntax: --set tau=0.2 '
-                        '--set zenoh.connect=["tcp/127.0.0.1:7447"] (repeatable)')
+                        '--set zenoh.connect=["tcp/127.0.0.1:7447"] (repeatable; all keys: --print-config)')
     p.add_argument("--robot", help="= --set robot=NAME")
     p.add_argument("--model", help="= --set model=PATH (fused .onnx)")
     p.add_argument("--state-dir", dest="state_dir", help="= --set state_dir=DIR")
     p.add_argument("--tau", type=float, help="= --set tau=T")
     p.add_argument("--threads", type=int, help="= --set threads=N")
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="= --set zenoh.connect=[ENDPOINT]")
-    p.add_argument("--listen", action="append", metavar="ENDPOINT", help="= --set zenoh.listen=[ENDPOINT]")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help=f"= --set zenoh.listen=[ENDPOINT] (without --config or any zenoh key: {DEFAULT_ENDPOINT})")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     p.set_defaults(func=_run)
 
 
 def _bench_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", help="fused .onnx (default: models/default/model.onnx, else the toy test graph)")
-    p.add_argument("--frames", type=int, default=300, help="frames for the latency phase")
+    p.add_argument("--frames", type=int, default=300, help="frames for the latency phase (default 300)")
     p.add_argument("--saturation-s", type=float, default=5.0, help="seconds of the saturation phase")
-    p.add_argument("--width", type=int, default=640)
-    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--width", type=int, default=640, help="frame width in pixels (default 640)")
+    p.add_argument("--height", type=int, default=480, help="frame height in pixels (default 480)")
     p.add_argument("--crops", type=int, default=1, help="ROIs per frame (0 = whole frame)")
-    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (default 0: its choice)")
     p.add_argument("--json", action="store_true", help="print the results as JSON too")
     p.set_defaults(func=_bench)
 
 
 def register_bench(bench_sub: Subparsers[argparse.ArgumentParser]) -> None:
-    """Add ``runtime`` to another module's ``bench`` group."""
+    """Add ``runtime`` and ``faults`` to another module's ``bench`` group."""
     p = bench_sub.add_parser("runtime", help="end-to-end runtime latency vs bare inference, fps, CPU, memory")
     _bench_args(p)
+    f = bench_sub.add_parser("faults", help="the fault campaign against a runtime it starts (malformed and "
+                             "amplifying inputs, bundle bursts, hot-swaps, kill -9, router restart), one table",
+                             description="Replays the reliability campaign of docs/runtime.md against runtimes "
+                                         "(and a discovery peer) it starts on loopback; bounded in count and time.")
+    _faults_args(f)
 
 
 def register(subparsers: Subparsers[argparse.ArgumentParser]) -> None:

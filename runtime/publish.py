@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from a4d_edge import schema
+from a4d_edge import method, schema
 from a4d_edge.contract import (
     BUNDLE_KEYS,
     ack_key,
@@ -42,8 +42,10 @@ def affordance_message(*, robot: str, camera: str, seq: int, stamp_ns: int, sour
                        include_embedding: bool) -> dict[str, Any]:
     """``crops`` is [(box, object_id, detector_label)], ``outputs`` the engine's dict (None without crops)."""
     out_crops = []
+    # What planners act on (a4d_edge.method.state): from η and the τ the graph was run with.
+    states = method.state(outputs["prob"], active.tau) if outputs is not None and len(crops) else None
     for i, (box, oid, label) in enumerate(crops):
-        if outputs is None:
+        if outputs is None or states is None:
             raise ValueError("crops without engine outputs")
         c: dict[str, Any] = {
             "box": [int(v) for v in box],
@@ -51,6 +53,7 @@ def affordance_message(*, robot: str, camera: str, seq: int, stamp_ns: int, sour
             "prob": outputs["prob"][i].tolist(),
             "label": [bool(v) for v in outputs["label"][i]],
             "uncertain": [bool(v) for v in outputs["uncertain"][i]],
+            "state": [str(v) for v in states[i]],
         }
         if label is not None:
             c["detector_label"] = label

@@ -1,4 +1,5 @@
-"""ROS 2 camera topics through rmw_zenoh (optional; needs the ``ros`` extra, ``rosbags``).
+"""ROS 2 topics through rmw_zenoh (optional; needs the ``ros`` extra, ``rosbags``): camera images in,
+``vision_msgs/msg/Detection2DArray`` out (:mod:`a4d_edge.runtime.ros_out`).
 
 rmw_zenoh publishes a topic on the key ``<domain>/<topic>/<pkg>::msg::dds_::<Type>_/<RIHS01 hash>``
 with CDR payloads and a 33-byte attachment ``<qqB16s`` (sequence number, source
@@ -18,15 +19,31 @@ from typing import Any
 import cv2
 import numpy as np
 
-from a4d_edge.errors import InputRejected
+from a4d_edge.errors import ConfigError, InputRejected
 
-from .intake import Frame, decode_payload
+from .intake import Frame, FrameLimits, check_size, decode_payload
 
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED = "sensor_msgs/msg/CompressedImage"
-TYPES = (IMAGE, COMPRESSED)
+TYPES = (IMAGE, COMPRESSED)  # inputs
+DETECTIONS = "vision_msgs/msg/Detection2DArray"
+OUTPUT_TYPES = (DETECTIONS,)
 ATTACHMENT = struct.Struct("<qqB16s")  # 33 bytes
 STORE = "ROS2_JAZZY"
+
+# vision_msgs 4.1.1 (Humble, Jazzy, Rolling): not in rosbags' stores, so registered from the
+# package's own definitions (comments dropped: they are not part of the type hash).
+VISION_MSGS = {
+    "vision_msgs/msg/Point2D": "float64 x\nfloat64 y\n",
+    "vision_msgs/msg/Pose2D": "vision_msgs/Point2D position\nfloat64 theta\n",
+    "vision_msgs/msg/BoundingBox2D": "vision_msgs/Pose2D center\nfloat64 size_x\nfloat64 size_y\n",
+    "vision_msgs/msg/ObjectHypothesis": "string class_id\nfloat64 score\n",
+    "vision_msgs/msg/ObjectHypothesisWithPose": "ObjectHypothesis hypothesis\n"
+                                                "geometry_msgs/PoseWithCovariance pose\n",
+    "vision_msgs/msg/Detection2D": "std_msgs/Header header\nObjectHypothesisWithPose[] results\n"
+                                   "BoundingBox2D bbox\nstring id\n",
+    "vision_msgs/msg/Detection2DArray": "std_msgs/Header header\nDetection2D[] detections\n",
+}
 
 _typestore: Any = None  # a rosbags Typestore (rosbags is optional: untyped here)
 
@@ -38,7 +55,12 @@ def typestore() -> Any:
             from rosbags.typesys import Stores, get_typestore
         except ImportError as e:
             raise RuntimeError("ROS 2 topics need rosbags: pip install 'a4d-edge[ros]'") from e
-        _typestore = get_typestore(getattr(Stores, STORE))
+        from rosbags.typesys import get_types_from_msg
+
+        ts = get_typestore(getattr(Stores, STORE))
+        for name, text in VISION_MSGS.items():
+            ts.register(get_types_from_msg(text, name))
+        _typestore = ts
     return _typestore
 
 
@@ -49,9 +71,41 @@ def dds_type(ros_type: str) -> str:
 
 
 def topic_key(domain: int, topic: str, ros_type: str, type_hash: str = "*") -> str:
-    if ros_type not in TYPES:
-        raise ValueError(f"ROS type {ros_type!r}: only {TYPES} are supported")
+    if ros_type not in TYPES + OUTPUT_TYPES:
+        raise ValueError(f"ROS type {ros_type!r}: only {TYPES + OUTPUT_TYPES} are supported")
     return f"{int(domain)}/{topic.strip('/')}/{dds_type(ros_type)}/{type_hash}"
+
+
+def _check_types(topics: list[Any]) -> None:
+    for t in topics:
+        if t.type not in TYPES + OUTPUT_TYPES:
+            raise ConfigError(f"ros.topics: {t.topic} has type {t.type!r}; inputs are {list(TYPES)}, "
+                              f"outputs {list(OUTPUT_TYPES)}")
+
+
+def input_topics(topics: list[Any]) -> list[Any]:
+    """The ``[[ros.topics]]`` entries that are camera inputs; an unknown type is a config error."""
+    _check_types(topics)
+    return [t for t in topics if t.type in TYPES]
+
+
+def output_topics(topics: list[Any]) -> list[Any]:
+    """The ``[[ros.topics]]`` entries the runtime publishes its results on (``camera = ""``: every camera)."""
+    _check_types(topics)
+    return [t for t in topics if t.type in OUTPUT_TYPES]
+
+
+# camera → (seq, stamp_ns, frame_id) of the last ROS frame decoded for it. The camera's worker
+# decodes a frame and publishes its results in turn, so the output can carry the input's frame id.
+_frame_ids: dict[str, tuple[int | None, int, str]] = {}
+
+
+def frame_id_for(camera: str, seq: int | None, stamp_ns: int) -> str | None:
+    """The header frame id of the ROS frame with this seq and stamp on ``camera``, if it was one."""
+    last = _frame_ids.get(camera)
+    if last is None or last[1] != stamp_ns or (seq is not None and last[0] is not None and last[0] != seq):
+        return None
+    return last[2]
 
 
 def type_hash(ros_type: str) -> str:
@@ -69,10 +123,12 @@ def parse_attachment(raw: bytes | None) -> tuple[int | None, int | None]:
     return (seq if seq >= 0 else None), (stamp if stamp >= 0 else None)
 
 
-def image_from_msg(msg: Any) -> np.ndarray:
-    """sensor_msgs/Image → RGB uint8 (rgb8, bgr8, rgba8, bgra8, mono8)."""
+def image_from_msg(msg: Any, limits: FrameLimits | None = None) -> np.ndarray:
+    """sensor_msgs/Image → RGB uint8 (rgb8, bgr8, rgba8, bgra8, mono8), after the size checks."""
     enc = str(msg.encoding).lower()
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    if h >= 1 and w >= 1:
+        check_size(w, h, limits or FrameLimits(), "sensor_msgs/Image")
     channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3}.get(enc)
     if channels is None:
         kind = "bad_depth" if enc.endswith("16") or "16u" in enc or "32f" in enc else "unknown_encoding"
@@ -92,18 +148,20 @@ def image_from_msg(msg: Any) -> np.ndarray:
     return np.ascontiguousarray(rows)
 
 
-def image_from_compressed(msg: Any) -> np.ndarray:
+def image_from_compressed(msg: Any, limits: FrameLimits | None = None) -> np.ndarray:
     fmt = str(msg.format).lower()
     data = np.asarray(msg.data, np.uint8).tobytes()
     kind = "png" if "png" in fmt else "jpeg" if ("jpeg" in fmt or "jpg" in fmt) else None
     if kind is None:
         kind = "png" if data[:8] == b"\x89PNG\r\n\x1a\n" else "jpeg"
-    return decode_payload(data, kind, {})
+    return decode_payload(data, kind, {}, limits)
 
 
-def make_decoder(camera: str, ros_type: str, max_payload: int) -> Callable[[Any], Frame]:
-    """A function Zenoh sample → :class:`Frame` for the camera worker."""
+def make_decoder(camera: str, ros_type: str, limits: FrameLimits | int) -> Callable[[Any], Frame]:
+    """A function Zenoh sample → :class:`Frame` for the camera worker (``limits``: or just the payload limit)."""
     ts = typestore()
+    lim = limits if isinstance(limits, FrameLimits) else FrameLimits(max_payload_bytes=int(limits))
+    max_payload = lim.max_payload_bytes
 
     def decode(sample: Any) -> Frame:  # a zenoh.Sample
         received = time.time_ns()
@@ -116,12 +174,13 @@ def make_decoder(camera: str, ros_type: str, max_payload: int) -> Callable[[Any]
             msg = ts.deserialize_cdr(raw, ros_type)
         except Exception as e:  # noqa: BLE001 - rosbags raises several kinds for bad CDR
             raise InputRejected("bad_cdr", f"{ros_type}: {type(e).__name__}: {e}") from None
-        image = image_from_msg(msg) if ros_type == IMAGE else image_from_compressed(msg)
+        image = image_from_msg(msg, lim) if ros_type == IMAGE else image_from_compressed(msg, lim)
         seq, src_stamp = parse_attachment(None if sample.attachment is None else sample.attachment.to_bytes())
         st = msg.header.stamp
         stamp = int(st.sec) * 1_000_000_000 + int(st.nanosec)
         if stamp <= 0:
             stamp = src_stamp or received
+        _frame_ids[camera] = (seq, stamp, str(msg.header.frame_id))
         return Frame(camera=camera, seq=seq, stamp_ns=stamp, image=image, encoding=ros_type.rsplit("/", 1)[-1],
                      received_ns=received, decode_ms=(time.perf_counter() - t0) * 1e3, source="ros")
     return decode

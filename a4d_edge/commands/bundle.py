@@ -1,32 +1,55 @@
-"""``a4d-edge bundle show|verify|resign|rollback``: inspect and manage axis bundles."""
+"""``a4d-edge bundle show|verify|rollback|push``: inspect, manage and deliver axis bundles.
+
+A rejected bundle is bad input, whichever action found it: one line on stderr naming the
+reason (``a4d-edge: error: bundle rejected (<reason>): ...``) and exit status 2.
+"""
 
 from __future__ import annotations
 
 import json
+import threading
+import time
+from typing import Any
+
+from .cliutil import add_endpoint_args, add_parser, endpoints, open_zenoh, wait_for_match
 
 
-def register(sub) -> None:
-    p = sub.add_parser("bundle", help="inspect, verify, re-sign or roll back axis bundles")
+def _add_trusted(p: Any, what: str) -> None:
+    p.add_argument("--trusted", action="append", required=True, metavar="KEY.pub",
+                   help=what + " (a .pub file or a folder of them; repeatable, before or after the bundle)")
+
+
+def register(sub: Any) -> None:
+    p = add_parser(sub, "bundle", help="inspect, verify, roll back or push signed axis bundles")
     bs = p.add_subparsers(dest="bundle_command", metavar="ACTION")
     bs.required = True
-    s = bs.add_parser("show", help="print a bundle's manifest (no verification)")
-    s.add_argument("bundle")
+    s = add_parser(bs, "show", help="print a bundle's manifest (no verification)")
+    s.add_argument("bundle", help="a .a4db file or bundle folder")
     s.set_defaults(func=_show)
-    v = bs.add_parser("verify", help="verify signature, hashes and arrays against trusted keys")
-    v.add_argument("bundle")
-    v.add_argument("--trusted", nargs="+", required=True, help=".pub files or directories of them")
-    v.add_argument("--fingerprint", default=None, help="expected encoder fingerprint")
-    v.add_argument("--active-version", type=int, default=None)
+    v = add_parser(bs, "verify", help="verify signature, hashes and arrays against trusted keys")
+    v.add_argument("bundle", help="a .a4db file or bundle folder")
+    _add_trusted(v, "a key the bundle must be signed by")
+    v.add_argument("--fingerprint", default=None, help="expected encoder fingerprint (sha256 hex)")
+    v.add_argument("--active-version", type=int, default=None,
+                   help="the robot's active version: the bundle must be newer (or a signed rollback)")
     v.set_defaults(func=_verify)
-    r = bs.add_parser("rollback", help="re-issue an older bundle as a signed rollback (the only way back)")
+    r = add_parser(bs, "rollback", help="re-issue an older bundle as a signed rollback (the only way back)")
     r.add_argument("bundle", help="the older bundle to return to")
     r.add_argument("--key", required=True, help="private signing key")
-    r.add_argument("--trusted", nargs="+", required=True, help="keys the older bundle must verify against")
-    r.add_argument("--out", required=True)
+    _add_trusted(r, "a key the older bundle must verify against")
+    r.add_argument("--out", required=True, help="where the rollback bundle goes (.a4db file or folder)")
     r.set_defaults(func=_rollback)
+    u = add_parser(bs, "push", help="send a bundle to running robots and wait for each robot's ack")
+    u.add_argument("bundle", help="a signed .a4db file or bundle folder")
+    u.add_argument("--peer", default="cli", help="the <peer> segment of the bundle key a4d/discovery/<peer>/bundle/…")
+    u.add_argument("--robot", action="append", default=[], metavar="NAME",
+                   help="wait for this robot's ack (repeatable; default: every runtime alive now)")
+    u.add_argument("--timeout", type=float, default=15.0, help="seconds to wait for the acks")
+    add_endpoint_args(u)
+    u.set_defaults(func=_push)
 
 
-def _show(args) -> int:
+def _show(args: Any) -> int:
     from .. import bundle
 
     files = bundle.read(args.bundle)
@@ -34,21 +57,18 @@ def _show(args) -> int:
     return 0
 
 
-def _verify(args) -> int:
+def _verify(args: Any) -> int:
     from .. import bundle
     from ..keys import TrustedKeys
 
-    try:
-        b = bundle.verify(bundle.read(args.bundle), TrustedKeys.load(args.trusted),
-                          expect_fingerprint=args.fingerprint, active_version=args.active_version)
-    except bundle.BundleRejected as e:
-        print(str(e))
-        return 1
+    # BundleRejected is a UserInputError: one line on stderr, exit 2 (like rollback and push)
+    b = bundle.verify(bundle.read(args.bundle), TrustedKeys.load(args.trusted),
+                      expect_fingerprint=args.fingerprint, active_version=args.active_version)
     print("ok:", b.summary())
     return 0
 
 
-def _rollback(args) -> int:
+def _rollback(args: Any) -> int:
     from .. import bundle
     from ..keys import SigningKey, TrustedKeys
 
@@ -61,4 +81,109 @@ def _rollback(args) -> int:
                       model_onnx=old.model_onnx, rollback=True, extra={"rollback_of": old.bundle_id})
     bundle.write(rb, args.out)
     print("wrote signed rollback", rb.summary(), "->", args.out)
+    return 0
+
+
+# ---------------------------------------------------------------- push
+
+class _Acks:
+    """Acks from every robot for one bundle id, as they arrive."""
+
+    def __init__(self, bundle_id: str) -> None:
+        self.bundle_id = bundle_id
+        self.by_robot: dict[str, dict[str, Any]] = {}
+        self._cond = threading.Condition()
+
+    def on_sample(self, sample: Any) -> None:
+        try:
+            msg = json.loads(sample.payload.to_bytes())
+            robot = str(msg["robot"])
+        except (ValueError, KeyError, TypeError):
+            return
+        if msg.get("bundle_id") != self.bundle_id:
+            return
+        with self._cond:
+            self.by_robot[robot] = msg
+            self._cond.notify_all()
+
+    def wait(self, robots: list[str], timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not all(r in self.by_robot for r in robots):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return
+                self._cond.wait(min(left, 0.2))
+
+
+def alive_robots(session: Any, timeout: float = 2.0) -> list[str]:
+    """Robots whose runtime's liveliness token is visible (``a4d/<robot>/runtime/alive``)."""
+    from .. import contract
+
+    robots = set()
+    for r in session.liveliness().get(contract.ALL_RUNTIMES_ALIVE, timeout=timeout):
+        if r.ok is not None:
+            parts = str(r.ok.key_expr).split("/")
+            if len(parts) == 4:
+                robots.add(parts[1])
+    return sorted(robots)
+
+
+def _active_id(session: Any, robot: str) -> str | None:
+    from .. import contract
+
+    for r in session.get(contract.status_key(robot), timeout=2.0):
+        if r.ok is not None:
+            try:
+                return str(json.loads(r.ok.payload.to_bytes())["active"]["id"])
+            except (ValueError, KeyError, TypeError):
+                return None
+    return None
+
+
+def _push(args: Any) -> int:
+    from .. import bundle, contract
+    from ..errors import UserInputError
+
+    files = bundle.read(args.bundle)  # a truncated or malformed file is refused here, before any robot sees it
+    manifest = json.loads(files[bundle.MANIFEST])
+    bid, version, lineage = str(manifest["bundle_id"]), manifest.get("version"), str(manifest.get("lineage", "base"))
+    data = bundle.pack(files)
+    connect, listen = endpoints(args)
+    session = open_zenoh(connect, listen)
+    try:
+        robots = sorted(set(args.robot)) or alive_robots(session)
+        if not robots:
+            raise UserInputError(f"no runtime is alive (no {contract.ALL_RUNTIMES_ALIVE} token reachable via "
+                                 f"connect {connect} listen {listen}); start one or name it with --robot")
+        acks = _Acks(bid)
+        subs = [session.declare_subscriber(contract.ack_key(r), acks.on_sample) for r in robots]
+        key = contract.bundle_key(args.peer, lineage)
+        pub = session.declare_publisher(key)
+        if not wait_for_match(pub, min(args.timeout, 10.0)):
+            raise UserInputError(f"nobody subscribes to {key}: no runtime is reachable")
+        pub.put(data)
+        print(f"pushed {bid[:12]} v{version} ({len(data)} bytes) on {key}; waiting up to {args.timeout:g} s "
+              f"for {', '.join(robots)}", flush=True)
+        acks.wait(robots, args.timeout)
+        failed = []
+        for r in robots:
+            ack = acks.by_robot.get(r)
+            if ack is None:
+                if _active_id(session, r) == bid:  # identical to the active bundle: not acked again
+                    print(f"{r}: already active v{version}")
+                    continue
+                print(f"{r}: no ack within {args.timeout:g} s")
+                failed.append(f"{r} (no ack)")
+            elif ack.get("accepted"):
+                print(f"{r}: accepted v{ack.get('version')}")
+            else:
+                print(f"{r}: refused ({ack.get('reason')}): {ack.get('detail')}")
+                failed.append(f"{r} ({ack.get('reason')})")
+        del subs
+    finally:
+        session.close()
+    if failed:
+        raise UserInputError(f"bundle {bid[:12]} v{version} not accepted by {len(failed)} of {len(robots)} "
+                             f"robot(s): {', '.join(failed)}")
     return 0

@@ -1,28 +1,66 @@
-"""``a4d-edge calibrate``: isotonic tables on the held-out split → a signed axis bundle."""
+"""``a4d-edge calibrate``: isotonic tables (or conformal sets folded into them) on the held-out split →
+a signed axis bundle."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-from .common import add_model_args, spec_from_args
+from ..errors import UserInputError
+from .cliutil import add_parser, quiet_open_clip
+from .common import add_model_args, refuse_random, spec_from_args
 
 
 def register(sub) -> None:
-    p = sub.add_parser("calibrate", help="fit per-axis isotonic calibration and write a signed axis bundle")
+    p = add_parser(sub, "calibrate", help="fit per-axis isotonic calibration and write a signed axis bundle")
     add_model_args(p)
-    p.add_argument("--dataset", required=True)
-    p.add_argument("--train-report", default=None, help="train_report.json: takes model, weights and prompts from it")
+    p.add_argument("--dataset", required=True, help="an a4d.dataset/v1 folder; its calib split is used")
+    p.add_argument("--train-report", default=None,
+                   help="train_report.json: takes model, weights and prompts from it (the model flags may only "
+                        "repeat what it says; --weights overrides its weights)")
     p.add_argument("--key", required=True, help="private signing key (a4d-edge keys new)")
     p.add_argument("--out", required=True, help="bundle path (.a4db file or directory)")
-    p.add_argument("--version", type=int, default=1)
-    p.add_argument("--lineage", default="base")
+    p.add_argument("--version", type=int, default=1,
+                   help="the bundle's version; a robot accepts only a version above its active one")
+    p.add_argument("--lineage", default="base",
+                   help="the bundle's lineage (its key: a4d/discovery/<peer>/bundle/<lineage>)")
     p.add_argument("--tau", type=float, default=0.1, help="default uncertainty band τ carried by the bundle")
     p.add_argument("--plot", default=None, help="reliability diagram PNG (default: next to the bundle)")
+    p.add_argument("--calibration", choices=["isotonic", "conformal"], default="isotonic",
+                   help="conformal: uncertain means the split-conformal set at level --alpha holds both labels "
+                        "(folded into the tables for --tau; the graph and runtime are unchanged)")
+    p.add_argument("--alpha", type=float, default=0.1, help="conformal miscoverage level (each class ≥ 1 − alpha)")
     p.set_defaults(func=_calibrate)
 
 
-def backbone_and_prompts(args, names):
+def report_path(report: str | Path, value: str | None) -> str | None:
+    """A path from a train report: absolute, else relative to the report's folder, else (reports
+    written before paths were stored so) relative to where train ran, else the report's folder by name."""
+    if value is None:
+        return None
+    p = Path(value)
+    if p.is_absolute():
+        return str(p)
+    base = Path(report).resolve().parent
+    for cand in (base / p, Path.cwd() / p, base / p.name):
+        if cand.exists():
+            return str(cand)
+    return str(base / p)
+
+
+def _conflicts(args, model: dict) -> list[str]:
+    """Model flags that contradict the train report's model."""
+    out = []
+    if args.arch is not None and args.arch != model.get("arch"):
+        out.append(f"--arch {args.arch} (the report says {model.get('arch')})")
+    if args.quick_gelu is not None and model.get("quick_gelu") is not None and args.quick_gelu != model["quick_gelu"]:
+        out.append(f"--{'' if args.quick_gelu else 'no-'}quick-gelu (the report says {model['quick_gelu']})")
+    if args.model_config is not None and args.model_config != model.get("config_file"):
+        out.append(f"--model-config {args.model_config} (the report says {model.get('config_file')})")
+    return out
+
+
+def backbone_and_prompts(args, names, what: str = "sign a bundle"):
     from ..backbone import ModelSpec, load_backbone
     from ..train.trainer import load_report, prompts_for
     from ..vocabulary import PROMPT_TEMPLATE, AffordancePrompt
@@ -30,12 +68,22 @@ def backbone_and_prompts(args, names):
     prompts = None
     spec = spec_from_args(args)
     if getattr(args, "train_report", None):
-        rep = load_report(args.train_report)
-        spec = ModelSpec(**rep["model"])
-        spec.weights = args.weights or rep["weights"]
+        try:
+            rep = load_report(args.train_report)
+        except ValueError as e:
+            raise UserInputError(str(e)) from None
+        bad = _conflicts(args, rep["model"])
+        if bad:
+            raise UserInputError(f"{args.train_report} fixes the model; conflicting flags: {', '.join(bad)}")
+        model = dict(rep["model"])
+        model["config_file"] = report_path(args.train_report, model.get("config_file"))
+        spec = ModelSpec(**model)
+        spec.weights = args.weights or report_path(args.train_report, rep["weights"])
         trained = {d["name"]: AffordancePrompt.from_dict(d) for d in rep["prompts"]}
         prompts = [trained.get(n) or prompts_for([n], PROMPT_TEMPLATE)[0] for n in names]
-    bb = load_backbone(spec)
+    refuse_random(spec, args, what)
+    with quiet_open_clip():
+        bb = load_backbone(spec)
     if prompts is None:
         prompts = prompts_for(names, PROMPT_TEMPLATE)
     return bb, prompts
@@ -54,9 +102,14 @@ def _calibrate(args) -> int:
     axes = bb.axes(prompts)
     z = embed_dataset(bb, ds)
     res = calibrate(z, ds, axes)
-    b = bundle.build(axes, res.tables, prompts=prompts, encoder_fingerprint=bb.encoder_fingerprint(),
+    tables, prov = res.tables, res.provenance()
+    if args.calibration == "conformal":
+        from ..calibrate import conformal_tables
+
+        tables, prov = conformal_tables(z, ds, axes, res, args.alpha, args.tau)
+    b = bundle.build(axes, tables, prompts=prompts, encoder_fingerprint=bb.encoder_fingerprint(),
                      version=args.version, key=key, lineage=args.lineage, tau_default=args.tau,
-                     calibration={**res.provenance(), "dataset": str(args.dataset),
+                     calibration={**prov, "dataset": str(args.dataset),
                                   "synthetic": bool(ds.meta.get("synthetic"))})
     out = bundle.write(b, args.out)
     plot = Path(args.plot) if args.plot else Path(str(out).removesuffix(".a4db") + "_reliability.png")

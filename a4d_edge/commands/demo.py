@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
+
+from .cliutil import add_parser
+
+CHECKOUT_MODELS = Path(__file__).resolve().parents[2] / "models" / "default"
 
 
 def register(sub) -> None:
-    p = sub.add_parser("demo", help="run the main job: the discovery loop on the shipped default model",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = add_parser(sub, "demo", help="run the main job: the discovery loop on the shipped default model")
     p.add_argument("--model-dir", default=None,
-                   help="a folder laid out like models/default (default: the checkout's models/default)")
+                   help=f"a folder laid out like models/default (default: the checkout's, {CHECKOUT_MODELS})")
     p.add_argument("--out", default="out/demo", help="where annotated PNG frames go")
     p.add_argument("--duration", type=float, default=150.0, help="upper bound in seconds (the story ends earlier)")
     p.add_argument("--rate", type=float, default=5.0, help="camera frames per second")
@@ -27,9 +29,10 @@ def register(sub) -> None:
 def _demo(args) -> int:
     from ..demo import DemoOptions, run_demo
 
-    model_dir = Path(args.model_dir) if args.model_dir else Path(__file__).resolve().parents[2] / "models" / "default"
-    res = run_demo(DemoOptions(model_dir=model_dir, out=Path(args.out), duration=args.duration, rate=args.rate,
-                               frames_to_save=args.frames, task=args.task, affordance=args.affordance,
-                               learner=args.learner, min_labels=args.min_labels, seed=args.seed,
-                               work=Path(args.work) if args.work else None))
+    # Absolute paths: the demo's processes run in their own folder, and it may start from any directory.
+    model_dir = (Path(args.model_dir) if args.model_dir else CHECKOUT_MODELS).resolve()
+    res = run_demo(DemoOptions(model_dir=model_dir, out=Path(args.out).resolve(), duration=args.duration,
+                               rate=args.rate, frames_to_save=args.frames, task=args.task,
+                               affordance=args.affordance, learner=args.learner, min_labels=args.min_labels,
+                               seed=args.seed, work=Path(args.work).resolve() if args.work else None))
     return 0 if (res["planner"] or {}).get("pick") else 1

@@ -1,20 +1,24 @@
-"""``a4d-edge model random``: write random weights for an architecture (tests, smoke runs)."""
+"""``a4d-edge model random|list``: random weights for an architecture (tests, smoke runs); the architectures."""
 
 from __future__ import annotations
 
+from .cliutil import add_parser
+
 
 def register(sub) -> None:
-    p = sub.add_parser("model", help="model utilities")
+    p = add_parser(sub, "model", help="model utilities: random weights, the known architectures")
     ms = p.add_subparsers(dest="model_command", metavar="ACTION")
     ms.required = True
-    r = ms.add_parser("random", help="save random weights for an open_clip architecture to a local file")
-    r.add_argument("--arch", required=True)
-    r.add_argument("--out", required=True)
+    r = add_parser(ms, "random", help="save random weights for an open_clip architecture to a local file")
+    r.add_argument("--arch", required=True, help="architecture name (see `a4d-edge model list`)")
+    r.add_argument("--out", required=True, help="the weights file to write")
     r.add_argument("--layout", choices=["state_dict", "a4d"], default="state_dict",
                    help="a4d: the A4D checkpoint layout (state_dict key, module. prefix)")
-    r.add_argument("--quick-gelu", action="store_true")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--quick-gelu", action="store_true", help="build the QuickGELU variant")
+    r.add_argument("--seed", type=int, default=0, help="seed of the random initialisation")
     r.set_defaults(func=_random)
+    ls = add_parser(ms, "list", help="list the architectures --arch accepts (the project's own first)")
+    ls.set_defaults(func=_list)
 
 
 def _random(args) -> int:
@@ -22,4 +26,21 @@ def _random(args) -> int:
 
     path = save_random_weights(args.arch, args.out, seed=args.seed, layout=args.layout, quick_gelu=args.quick_gelu)
     print(path)
+    return 0
+
+
+def _list(args) -> int:
+    import open_clip
+
+    from ..backbone import CONFIG_DIR, register_configs
+
+    register_configs(None)
+    own = sorted(p.stem for p in CONFIG_DIR.glob("*.json"))
+    print("project architectures (a4d_edge/model_configs):")
+    for name in own:
+        print(f"  {name}")
+    print("open_clip architectures:")
+    for name in open_clip.list_models():
+        if name not in own:
+            print(f"  {name}")
     return 0

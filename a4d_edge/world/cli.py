@@ -13,39 +13,42 @@ def _csv(text: str) -> tuple[str, ...]:
 
 
 def _add_zenoh_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--robot", default="robot0", help="robot name in the key expression (default robot0)")
-    p.add_argument("--cam", default="cam0", help="camera name in the key expression (default cam0)")
-    p.add_argument("--rate", type=float, default=10.0, help="frames per second (default 10)")
-    p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0 = until Ctrl-C)")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    p.add_argument("--jpeg-quality", type=int, default=90)
+    from ..commands.cliutil import add_endpoint_args
+
+    p.add_argument("--robot", default="robot", help="robot name in the key expression (the runtime's default robot)")
+    p.add_argument("--cam", default="cam0", help="camera name in the key expression (the runtime's default camera)")
+    p.add_argument("--rate", type=float, default=10.0, help="frames per second")
+    p.add_argument("--duration", type=float, default=0.0,
+                   help="stop after this many seconds (default 0: until Ctrl-C)")
+    add_endpoint_args(p)
+    p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality of published frames (1-100)")
 
 
 def register(subparsers) -> None:
+    from ..commands.cliutil import HelpFormatter, add_parser, add_verbose
+
     world = subparsers.add_parser("world", help="the synthetic affordance world (pybullet): data, labels, camera",
                                   description="The synthetic affordance world: physics labels and CPU renders.")
     wsub = world.add_subparsers(dest="world_command", metavar="WORLD_COMMAND")
     wsub.required = True
 
-    ev = wsub.add_parser("eval-scenes", help="accuracy on detector boxes cut from world scenes (physics labels)")
+    ev = add_parser(wsub, "eval-scenes", help="accuracy on detector boxes cut from world scenes (physics labels)")
     ev.add_argument("--model", required=True, help="fused graph (.onnx)")
     ev.add_argument("--bundle", required=True, help="axis bundle whose head is fed")
-    ev.add_argument("--trusted", nargs="+", required=True, help="keys the bundle must verify against")
-    ev.add_argument("--scenes", type=int, default=30)
+    ev.add_argument("--trusted", action="append", required=True, metavar="KEY.pub",
+                    help="a key (or folder of .pub keys) the bundle must verify against (repeatable)")
+    ev.add_argument("--scenes", type=int, default=30, help="scenes to render and evaluate")
     ev.add_argument("--seed", type=int, default=1000, help="scene seed (the demo streams seed 0)")
     ev.set_defaults(func=_eval_scenes)
 
-    g = wsub.add_parser("generate", help="write a dataset (resumable, multiprocess)")
+    g = add_parser(wsub, "generate", help="write a dataset (resumable, multiprocess)")
     g.add_argument("--out", required=True, help="dataset folder (created; an interrupted run resumes here)")
-    g.add_argument("--objects", type=int, default=60)
+    g.add_argument("--objects", type=int, default=60, help="objects to sample and label")
     g.add_argument("--views", type=int, default=2, help="rendered crops per object")
     g.add_argument("--scene-views", type=int, default=0,
                    help="extra crops per object cut from scene frames, as the runtime's detector boxes cut them")
-    g.add_argument("--workers", type=int, default=1)
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--workers", type=int, default=1, help="worker processes (pybullet renders and labels)")
+    g.add_argument("--seed", type=int, default=0, help="world seed: the same seed gives the same dataset")
     g.add_argument("--unseen-classes", type=_csv, default=None, metavar="T1,T2",
                    help="object types held out as unseen classes (default: teddy,bin,ramp,lid_box,capsule)")
     g.add_argument("--unseen-affordances", type=_csv, default=None, metavar="A1,A2",
@@ -54,9 +57,9 @@ def register(subparsers) -> None:
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.set_defaults(func=_cmd_generate)
 
-    c = wsub.add_parser("camera", help="publish rendered multi-object scenes + ROIs over zenoh")
+    c = add_parser(wsub, "camera", help="publish rendered multi-object scenes + ROIs over zenoh")
     _add_zenoh_args(c)
-    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--seed", type=int, default=0, help="scene seed")
     c.add_argument("--scene-seconds", type=float, default=3.0, help="show a new scene this often")
     c.add_argument("--pool", type=int, default=3, help="scenes pre-rendered before streaming")
     c.add_argument("--task", default=None, help="optional task string carried in the ROI messages")
@@ -66,18 +69,38 @@ def register(subparsers) -> None:
     c.add_argument("--max-objects", type=int, default=6, help="objects per scene, at most")
     c.set_defaults(func=_cmd_world_camera)
 
-    lab = wsub.add_parser("label", help="run one physics label test and print label and margin")
+    lab = add_parser(wsub, "label", help="run one physics label test and print label and margin")
     lab.add_argument("--type", required=True, dest="object_type", help="object type (see --list-types)")
-    lab.add_argument("--seed", type=int, default=0)
+    lab.add_argument("--seed", type=int, default=0, help="seed of the sampled object")
     lab.add_argument("--affordance", default="all", help="affordance name, or 'all'")
     lab.set_defaults(func=_cmd_label)
 
-    cam = subparsers.add_parser("camera", help="publish frames from a video file, image folder or V4L2 device",
-                                description="Publish frames from a real source on a4d/<robot>/camera/<cam>/image.")
-    cam.add_argument("--source", required=True, help="video file, image folder, or device index (0, 1, ...)")
-    cam.add_argument("--loop", action="store_true", help="restart files/folders at the end")
+    cam = subparsers.add_parser(
+        "camera", help="publish frames from a video, image folder, V4L2 device or MCAP recording",
+        description="Publish frames from a real source on a4d/<robot>/camera/<cam>/image. With the defaults it "
+                    "meets `a4d-edge run` on this machine (robot 'robot', camera 'cam0', tcp/127.0.0.1:7447).",
+        formatter_class=HelpFormatter)
+    add_verbose(cam)
+    cam.add_argument("--source", required=True,
+                     help="video file, image folder, device index (0, 1, ...) or .mcap recording (rosbag2 "
+                          "sensor_msgs/Image or CompressedImage, or an `a4d-edge record` file)")
+    cam.add_argument("--topic", default=None,
+                     help="the MCAP topic to replay, e.g. /camera/image_raw (default: its only image topic)")
+    cam.add_argument("--as-fast-as-possible", action="store_true",
+                     help="do not wait for the recorded times or --rate: send each frame once the runtime has "
+                          "answered the previous one (no frame is skipped as stale)")
+    cam.add_argument("--reply-timeout", type=float, default=5.0,
+                     help="with --as-fast-as-possible: seconds to wait for the runtime's answer to a frame")
+    cam.add_argument("--wait-subscriber", type=float, default=10.0,
+                     help="seconds to wait for a subscriber (the runtime) before the first frame; 0 = do not wait")
+    cam.add_argument("--loop", action="store_true", help="restart files/folders/recordings at the end")
     _add_zenoh_args(cam)
     cam.set_defaults(func=_cmd_source_camera)
+
+    # The sink beside the real sources: `a4d-edge record` (a4d_edge/commands/record.py).
+    from ..commands import record
+
+    record.register(subparsers)
 
 
 def _cmd_generate(args) -> int:
@@ -132,7 +155,9 @@ def _cmd_world_camera(args) -> int:
 def _cmd_source_camera(args) -> int:
     from .camera import StreamConfig, stream_source_camera
 
-    return stream_source_camera(StreamConfig.from_args(args), source=args.source, loop=args.loop)
+    return stream_source_camera(StreamConfig.from_args(args), source=args.source, loop=args.loop, topic=args.topic,
+                                as_fast_as_possible=args.as_fast_as_possible, reply_timeout=args.reply_timeout,
+                                wait_subscriber=args.wait_subscriber)
 
 
 def _eval_scenes(args) -> int:

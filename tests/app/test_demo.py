@@ -40,9 +40,11 @@ def test_a_new_affordance_goes_from_unknown_to_published_by_the_runtime(tmp_path
     for name, f in gate.items():
         if name != a:
             assert f["after"]["balanced_accuracy"] >= f["before"]["balanced_accuracy"] - limit, (name, f)
-    # the planner picked from the robot's own predictions on the new bundle, and physics agrees
+    # the planner picked on the new bundle — from the robot's own confident prediction, or, where the
+    # robot stayed unsure, from an oracle's answer for an object in view — and physics agrees
     pick = res["planner"]["pick"]
     assert pick is not None and pick["bundle_version"] >= cand["version"], res["planner"]
+    assert pick["source"] in ("model", "fallback")
     assert res["pick_is_physically_right"] is True, pick
     frames = [Path(f) for f in res["frames"]]
     assert frames and all(f.read_bytes()[:4] == b"\x89PNG" for f in frames)

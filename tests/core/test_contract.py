@@ -70,7 +70,8 @@ def _source_files():
 
 def test_each_key_prefix_and_metadata_key_is_spelled_once():
     """Grep the installed source: wire strings live in contract.py and nowhere else."""
-    key_literal = re.compile(r"""["']a4d/(\{|[a-z*])""")  # "a4d/<robot>/..." or "a4d/discovery/..."
+    # a key expression has at least two segments after "a4d/"; "a4d/img_n" is a graph node name
+    key_literal = re.compile(r"""["']a4d/[^"'/\s]+/""")
     meta_literal = re.compile(r"""["']a4d\.(contract|encoder_fingerprint|preprocess|affordances|bundle_version|"""
                               r"""bundle_id|embedding_dim|tau_default|precision)["']""")
     offenders = []
@@ -79,9 +80,6 @@ def test_each_key_prefix_and_metadata_key_is_spelled_once():
             continue
         for i, line in enumerate(path.read_text().splitlines(), 1):
             if line.lstrip().startswith("#"):
-                continue
-            # export/graph.py names its internal graph nodes "a4d/<node>": not a key expression
-            if path.name == "graph.py" and re.search(r"""["']a4d/[a-z0-9_]+["']""", line) and "{" not in line:
                 continue
             if key_literal.search(line) or meta_literal.search(line):
                 offenders.append(f"{path.relative_to(ROOT)}:{i}: {line.strip()}")

@@ -30,4 +30,4 @@ def test_config_toml_and_overrides(tmp_path):
 
 def test_example_config_loads():
     cfg = runtime_config.load(TESTS.parent / "configs" / "runtime.example.toml")
-    assert [c.name for c in cfg.cameras] == ["front", "wrist"] and not cfg.zenoh.multicast_scouting
+    assert [c.name for c in cfg.cameras] == ["cam0", "wrist"] and not cfg.zenoh.multicast_scouting

@@ -1,0 +1,71 @@
+"""``a4d-edge pretrain``: the CLIP-style foundation stage (world images ↔ property captions).
+
+``pretrain world`` renders a label-free world (images + specs); ``pretrain run`` trains
+both towers contrastively on world folders. See ``a4d_edge/train/pretrain.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+
+log = logging.getLogger(__name__)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("pretrain", help="CLIP-style pretraining on world images and property captions")
+    ps = p.add_subparsers(dest="pretrain_command", metavar="WHAT")
+    ps.required = True
+
+    w = ps.add_parser("world", help="render a label-free world (images + object specs) for pretraining")
+    w.add_argument("--out", required=True, help="folder (created; an interrupted run resumes here)")
+    w.add_argument("--objects", type=int, default=400)
+    w.add_argument("--views", type=int, default=2, help="fixed-distance crops per object")
+    w.add_argument("--scene-views", type=int, default=2, help="crops cut from scene frames per object")
+    w.add_argument("--seed", type=int, default=100, help="world seed (keep it apart from the datasets' seeds)")
+    w.add_argument("--workers", type=int, default=2)
+    w.add_argument("--no-progress", action="store_true")
+    w.set_defaults(func=_world)
+
+    r = ps.add_parser("run", help="pretrain both towers (symmetric InfoNCE image↔caption + view↔view)")
+    r.add_argument("--config", default=None, help="TOML with data/out keys and [model], [pretrain] tables")
+    r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key, e.g. --set pretrain.epochs=4 --set model.arch='a4d-tiny'")
+    r.add_argument("--data", action="append", default=None, metavar="DIR[:ROLE+ROLE]",
+                   help="world folder, optionally only some object roles (train, calib, test, unseen, pretrain); "
+                        "repeatable")
+    r.add_argument("--out", default=None)
+    r.add_argument("--no-resume", action="store_true", help="start again even if checkpoints exist")
+    r.add_argument("--no-progress", action="store_true")
+    r.set_defaults(func=_run)
+
+
+def _world(args) -> int:
+    from ..errors import UserInputError
+    from ..train.pretrain import generate_pretrain_world
+
+    if args.objects < 2 or args.views < 1 or args.scene_views < 0 or args.workers < 1:
+        raise UserInputError("--objects ≥ 2, --views ≥ 1, --scene-views ≥ 0 and --workers ≥ 1 are needed")
+    info = generate_pretrain_world(args.out, args.objects, args.views, args.scene_views, args.seed, args.workers,
+                                   progress=not args.no_progress)
+    print(json.dumps(info, indent=2))
+    return 0
+
+
+def _run(args) -> int:
+    from ..config import load_config
+    from ..errors import UserInputError
+    from ..train.pretrain import PretrainConfig, pretrain
+
+    overrides = list(args.overrides)
+    if args.data:
+        overrides.append(f"data={json.dumps(list(args.data))}")
+    if args.out is not None:
+        overrides.append(f"out={json.dumps(args.out)}")
+    cfg = load_config(PretrainConfig, args.config, overrides)
+    if not cfg.data:
+        raise UserInputError("no data: pass --data DIR (repeatable) or set data in the config")
+    report = pretrain(cfg, resume=not args.no_resume, progress=not args.no_progress)
+    last = report["history"][-1] if report["history"] else {}
+    print(json.dumps({"weights": report["weights"], "objects": report["objects"], "last_epoch": last}, indent=2))
+    return 0
