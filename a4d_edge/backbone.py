@@ -126,8 +126,9 @@ def load_backbone(spec: ModelSpec) -> Backbone:
     kwargs: dict[str, Any] = dict(force_quick_gelu=bool(quick_gelu) and not spec.arch.endswith("-quickgelu"))
     if spec.image_size:
         kwargs["force_image_size"] = spec.image_size
-    if spec.preprocess:
-        kwargs["force_preprocess_cfg"] = dict(spec.preprocess)
+    forced = {k: v for k, v in (spec.preprocess or {}).items() if k != "interpolation"}  # ours: applied below
+    if forced:
+        kwargs["force_preprocess_cfg"] = forced
     torch.manual_seed(spec.seed)
     weights = spec.weights
     if weights is not None and not Path(weights).exists():
@@ -162,12 +163,36 @@ def load_backbone(spec: ModelSpec) -> Backbone:
     size = size[0] if isinstance(size, (tuple, list)) else size
     cfg = PreprocessCfg(size=int(size), mean=tuple(pp.get("mean", (0.48145466, 0.4578275, 0.40821073))),
                         std=tuple(pp.get("std", (0.26862954, 0.26130258, 0.27577711))),
-                        interpolation=pp.get("interpolation", "bicubic"),
+                        interpolation=default_interpolation(spec, pp.get("interpolation", "bicubic")),
                         resize_mode=pp.get("resize_mode", "shortest"))
     embed_dim = int(open_clip.get_model_config(spec.arch)["embed_dim"])
     log.info("loaded %s (%s weights, quick_gelu=%s), input %d px, embedding %d-D",
              spec.arch, weights or "random", quick_gelu, cfg.size, embed_dim)
     return Backbone(model, tokenizer, cfg, spec, embed_dim)
+
+
+def is_project_arch(arch: str) -> bool:
+    """One of the project's own architectures (``a4d_edge/model_configs``), trained on its OpenCV resize."""
+    return (CONFIG_DIR / f"{arch}.json").is_file()
+
+
+def default_interpolation(spec: ModelSpec, open_clip_interpolation: str) -> str:
+    """The resize a model's pixels go through (docs/design.md §2: preprocessing drift flips decisions).
+
+    An explicit ``spec.preprocess["interpolation"]`` wins. The project's own architectures
+    keep OpenCV's filter they were trained with; any other open_clip architecture gets
+    open_clip's own transform (``pil_bicubic`` / ``pil_bilinear``: Pillow's antialiased
+    filter and torchvision's crop arithmetic), which its checkpoints were trained on.
+    """
+    from .preprocess import PIL_INTERPOLATION
+
+    explicit = (spec.preprocess or {}).get("interpolation")
+    if explicit:
+        return str(explicit)
+    if is_project_arch(spec.arch):
+        return open_clip_interpolation
+    pil = f"pil_{open_clip_interpolation}"
+    return pil if pil in PIL_INTERPOLATION else open_clip_interpolation
 
 
 def uses_quick_gelu(model) -> bool:
