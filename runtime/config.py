@@ -8,15 +8,25 @@ errors: a typo in a robot's config should stop it at start, not be ignored silen
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
+from a4d_edge import config as _config
 from a4d_edge.contract import check_tau
-from a4d_edge.config import apply_override, apply_overrides, from_dict, parse_value, read_toml
+from a4d_edge.errors import ConfigError
 from a4d_edge.zenoh_config import TlsSettings, ZenohSettings
 from a4d_edge.zenoh_config import resolve_paths as resolve_zenoh_paths
-from a4d_edge.errors import ConfigError
 
+# a4d_edge.config is not annotated; typed handles to it for this strictly checked module
+from_dict: Callable[..., Any] = _config.from_dict
+apply_override: Callable[..., Any] = _config.apply_override
+apply_overrides: Callable[..., Any] = _config.apply_overrides
+parse_value: Callable[[str], Any] = _config.parse_value
+read_toml: Callable[..., dict[str, Any]] = _config.read_toml
+
+NATIVE_STDERR = ("log", "inherit")
 
 
 @dataclass
@@ -25,7 +35,7 @@ class CameraCfg:
     # Fixed crop [x0, y0, x1, y1] in pixels used when no detector ROIs come with a frame.
     crop: list[float] | None = None
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if not self.name or "/" in self.name or "*" in self.name:
             raise ConfigError(f"camera name {self.name!r} must be a non-empty key segment")
         if self.crop is not None and (len(self.crop) != 4 or not (self.crop[2] > self.crop[0]
@@ -37,6 +47,13 @@ class CameraCfg:
 class Limits:
     max_payload_bytes: int = 8 << 20  # images and bundles over this are dropped unread
     max_bundle_bytes: int = 256 << 20
+    # Bounded work per frame, checked from the header before decoding (docs/runtime.md)
+    max_pixels: int = 4096 * 2304  # 9.4 Mpx: DCI 4K (4096×2160) fits
+    max_side: int = 8192
+    max_aspect_ratio: float = 16.0  # long side / short side of a frame
+    max_attachment_bytes: int = 64 << 10
+    max_roi_bytes: int = 64 << 10  # an ROI message over this is refused unread (rois_too_large)
+    min_roi_side_px: int = 8  # a detector box thinner than this is skipped (roi_too_small)
     roi_wait_ms: float = 30.0  # how long a frame waits for its ROIs once a detector has been seen
     max_rois: int = 64
     uncertain_rate: float = 2.0  # tokens per second
@@ -47,10 +64,73 @@ class Limits:
     uncertain_queue: int = 16
     bundle_queue: int = 4
     roi_cache: int = 64
+    roi_queue: int = 64  # ROI messages waiting for the camera worker (the oldest is dropped, counted)
     # Discovery on request (a planner asks for every crop of the next frames, docs/runtime.md)
     request_max_frames: int = 3  # a request for more frames is cut to this
     request_min_interval_s: float = 1.0  # per camera; requests closer together are refused
     request_max_crops: int = 32  # crops forwarded per requested frame
+
+    def __post_init__(self) -> None:
+        for name in ("max_payload_bytes", "max_bundle_bytes", "max_pixels", "max_side", "max_attachment_bytes",
+                     "max_roi_bytes", "min_roi_side_px", "max_rois", "roi_queue", "bundle_queue"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"limits.{name} must be at least 1, got {getattr(self, name)}")
+        if self.max_aspect_ratio < 1:
+            raise ConfigError(f"limits.max_aspect_ratio must be at least 1, got {self.max_aspect_ratio}")
+
+
+@dataclass
+class ConnectRetry:
+    """Zenoh's ``connect/retry``: how soon a lost or refused connect endpoint is tried again.
+
+    ``None`` = not set: the Zenoh config file's value, else :data:`ROBOT_RETRY` (Zenoh's own
+    1 s → 4 s back-off leaves a robot deaf for up to 4 s after its router restarts).
+    """
+
+    period_init_ms: int | None = None
+    period_max_ms: int | None = None
+    period_increase_factor: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("period_init_ms", "period_max_ms"):
+            v = getattr(self, name)
+            if v is not None and v < 1:
+                raise ConfigError(f"zenoh.connect_retry.{name} must be at least 1 ms, got {v}")
+        if self.period_increase_factor is not None and self.period_increase_factor < 1:
+            raise ConfigError(f"zenoh.connect_retry.period_increase_factor must be ≥ 1, "
+                              f"got {self.period_increase_factor}")
+
+
+# Robot defaults: a restarted router is found again within half a second.
+ROBOT_RETRY: dict[str, Any] = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2.0}
+
+
+@dataclass
+class RuntimeZenohSettings(ZenohSettings):
+    """The runtime's ``[zenoh]`` table: :class:`ZenohSettings` plus the reconnect settings."""
+
+    connect_retry: ConnectRetry = field(default_factory=ConnectRetry)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if isinstance(self.connect_retry, dict):
+            self.connect_retry = ConnectRetry(**self.connect_retry)
+
+    def retry(self) -> dict[str, Any]:
+        """``connect/retry`` as it will be set (empty: left to the config file)."""
+        r = self.connect_retry
+        given = {k: v for k, v in (("period_init_ms", r.period_init_ms), ("period_max_ms", r.period_max_ms),
+                                   ("period_increase_factor", r.period_increase_factor)) if v is not None}
+        if self.config_file and not given:
+            return {}
+        return {**ROBOT_RETRY, **given}
+
+    def explicit(self) -> dict[str, Any]:
+        out: dict[str, Any] = super().explicit()
+        retry = self.retry()
+        if retry:
+            out["connect/retry"] = retry
+        return out
 
 
 @dataclass
@@ -81,15 +161,20 @@ class RuntimeConfig:
     bundle: str = ""  # optional bundle file to apply at start (if newer than the persisted one)
     tau: float | None = None  # None: the active bundle's default
     threads: int = 0  # onnxruntime intra-op threads; 0 = onnxruntime's choice
+    # "onnxruntime" (base install) or "openvino" (pip install 'a4d-edge[openvino]'); same graph, same contract
+    backend: str = "onnxruntime"
     trusted_keys: list[str] = field(default_factory=list)
     query_bundles_at_start: bool = True
     query_timeout_s: float = 2.0
-    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    # "log": what C libraries write to stderr (libjpeg, libpng, OpenCV, ...) goes through the
+    # runtime's logging, rate-limited, and JPEG decoder warnings refuse the frame; "inherit": raw stderr.
+    native_stderr: str = "log"
+    zenoh: RuntimeZenohSettings = field(default_factory=RuntimeZenohSettings)
     limits: Limits = field(default_factory=Limits)
     output: OutputCfg = field(default_factory=OutputCfg)
     ros: RosCfg = field(default_factory=RosCfg)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if not self.robot or "/" in self.robot or "*" in self.robot:
             raise ConfigError(f"robot {self.robot!r} must be a non-empty key segment")
         names = [c.name for c in self.cameras]
@@ -97,32 +182,39 @@ class RuntimeConfig:
             raise ConfigError(f"duplicate camera names {names}")
         if self.tau is not None:
             check_tau(self.tau)
+        if self.native_stderr not in NATIVE_STDERR:
+            raise ConfigError(f"native_stderr {self.native_stderr!r}; expected one of {NATIVE_STDERR}")
+        from .engine import BACKENDS
+
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"backend {self.backend!r}; expected one of {BACKENDS}")
 
     def camera(self, name: str) -> CameraCfg | None:
         return next((c for c in self.cameras if c.name == name), None)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
 # ---------------------------------------------------------------- loading
 
-def load(path: str | Path | None, overrides: list[str] = ()) -> RuntimeConfig:
+def load(path: str | Path | None, overrides: Sequence[str] = ()) -> RuntimeConfig:
     """TOML file (optional) + ``--set`` overrides → a checked :class:`RuntimeConfig`.
 
     Relative paths in the file (model, state_dir, bundle, trusted_keys) are taken
     relative to the file's directory, so a config and its keys can move together.
     """
-    data: dict = {}
+    data: dict[str, Any] = {}
     if path is not None:
         data = _resolve_paths(read_toml(path), Path(path).resolve().parent)
-    apply_overrides(data, overrides)
+    apply_overrides(data, list(overrides))
     # --set paths are relative to the working directory, like any command-line path
-    return from_dict(RuntimeConfig, data)
+    cfg: RuntimeConfig = from_dict(RuntimeConfig, data)
+    return cfg
 
 
-def _resolve_paths(data: dict, base: Path) -> dict:
-    def fix(p):
+def _resolve_paths(data: dict[str, Any], base: Path) -> dict[str, Any]:
+    def fix(p: str) -> str:
         return p if not p or Path(p).is_absolute() else str(base / p)
 
     data = dict(data)
@@ -132,9 +224,11 @@ def _resolve_paths(data: dict, base: Path) -> dict:
     if isinstance(data.get("trusted_keys"), list):
         data["trusted_keys"] = [fix(p) if isinstance(p, str) else p for p in data["trusted_keys"]]
     if isinstance(data.get("zenoh"), dict):  # zenoh.config_file and zenoh.tls.* paths
-        data["zenoh"] = resolve_zenoh_paths(data["zenoh"], base)
+        resolved: dict[str, Any] = resolve_zenoh_paths(data["zenoh"], base)
+        data["zenoh"] = resolved
     return data
 
 
 __all__ = ["RuntimeConfig", "CameraCfg", "Limits", "OutputCfg", "RosCfg", "RosTopic", "ZenohSettings",
-           "TlsSettings", "load", "from_dict", "apply_override", "parse_value"]
+           "RuntimeZenohSettings", "ConnectRetry", "ROBOT_RETRY", "TlsSettings", "load", "from_dict",
+           "apply_override", "parse_value"]

@@ -14,19 +14,27 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
 
 from a4d_edge import schema
+
+from .status import Stats
 from .workers import stop_worker
+
+Clock = Callable[[], float]
+# publish(camera, jpeg bytes, attachment bytes)
+PublishFn = Callable[[str, bytes, bytes], None]
 
 log = logging.getLogger("a4d_edge.runtime.forward")
 
 
 class TokenBucket:
-    def __init__(self, rate: float, burst: int, clock=time.monotonic):
+    def __init__(self, rate: float, burst: int, clock: Clock = time.monotonic):
         self.rate = float(rate)
         self.burst = float(max(burst, 0))
         self.tokens = self.burst
@@ -46,7 +54,7 @@ class TokenBucket:
 class Dedup:
     """Is this embedding within ``threshold`` cosine of one seen in the last ``window_s``?"""
 
-    def __init__(self, window_s: float, threshold: float, max_items: int = 256, clock=time.monotonic):
+    def __init__(self, window_s: float, threshold: float, max_items: int = 256, clock: Clock = time.monotonic):
         self.window_s = window_s
         self.threshold = threshold
         self.clock = clock
@@ -72,13 +80,13 @@ class Dedup:
 @dataclass
 class UncertainItem:
     crop_rgb: np.ndarray  # the crop at source resolution (a copy: frames are reused)
-    meta: dict  # the JSON attachment, already complete
+    meta: dict[str, Any]  # the JSON attachment, already complete
 
 
 class UncertainForwarder:
-    def __init__(self, publish, stats, *, rate: float, burst: int, dedup_window_s: float, dedup_threshold: float,
-                 dedup_max: int = 256, queue_size: int = 16, jpeg_quality: int = 90):
-        self._publish = publish  # (key_camera, jpeg bytes, attachment bytes) -> None
+    def __init__(self, publish: PublishFn, stats: Stats, *, rate: float, burst: int, dedup_window_s: float,
+                 dedup_threshold: float, dedup_max: int = 256, queue_size: int = 16, jpeg_quality: int = 90):
+        self._publish = publish
         self.stats = stats
         self.bucket = TokenBucket(rate, burst)
         self.dedup = Dedup(dedup_window_s, dedup_threshold, dedup_max)
@@ -94,7 +102,7 @@ class UncertainForwarder:
     def stop(self) -> None:
         stop_worker(self._stop, self._q, self._thread, 2.0)
 
-    def offer(self, crop_rgb: np.ndarray, embedding: np.ndarray, meta: dict, requested: bool = False) -> bool:
+    def offer(self, crop_rgb: np.ndarray, embedding: np.ndarray, meta: dict[str, Any], requested: bool = False) -> bool:
         """Called from a camera worker: cheap, never blocks; True if queued.
 
         ``requested`` crops (a planner asked for the whole frame) skip dedup and the token

@@ -1,10 +1,13 @@
 """The runtime process: Zenoh in, onnxruntime, Zenoh out (docs/design.md §1, §6).
 
-One worker thread per camera takes the newest frame, waits briefly for its ROIs, runs
-every crop of the frame in one batched engine call and publishes one affordance
-message. Bundles are decided on the swap thread, uncertain crops leave on the forwarder
-thread, and the status queryable only reads counters: nothing heavy ever runs in a Zenoh
-callback, and nothing that goes wrong with one input stops the process.
+One worker thread per camera takes the newest frame together with the ROI messages that
+arrived before it (one :class:`~.rois.CameraInbox`, filled in arrival order on Zenoh's
+receive thread), waits briefly for ROIs still to come, runs every crop of the frame in one
+batched engine call and publishes one affordance message. Bundles are decided on the swap
+thread, uncertain crops leave on the forwarder thread, and the status queryable only
+reads counters: nothing heavy ever runs in a Zenoh callback, and nothing that goes wrong
+with one input stops the process. Every frame received ends in exactly one counter
+(served, refused by kind, or replaced unread): see :mod:`.status`.
 """
 
 from __future__ import annotations
@@ -13,33 +16,44 @@ import json
 import logging
 import threading
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import zenoh
 
+from a4d_edge import schema, zenoh_config
+from a4d_edge.errors import InputRejected, RejectReason
 from a4d_edge.keys import TrustedKeys
 from a4d_edge.preprocess import prepare
-from a4d_edge import schema
 from a4d_edge.schema import SchemaError
-from a4d_edge.zenoh_config import build_config, open_session
 
 from . import publish as P
 from .config import CameraCfg, RuntimeConfig
 from .engine import InferenceEngine
 from .forward import UncertainForwarder
-from a4d_edge.errors import InputRejected
-
-from .intake import Frame, frame_from_sample
-from .rois import RoiBoard, crop_boxes, parse_rois
+from .intake import Frame, FrameLimits, frame_from_sample
+from .rois import CameraInbox, Crop, RoiBoard, RoiItem, RoiSet, crop_boxes, parse_rois
 from .status import Stats
-from .swap import ActiveSlot, BundleManager, builtin_active
+from .swap import Active, ActiveSlot, BundleManager, Claim, builtin_active
 
 log = logging.getLogger("a4d_edge.runtime")
 
+Decoder = Callable[[zenoh.Sample], Frame]
+# a4d_edge.zenoh_config is not annotated; typed handles for this strictly checked module
+build_config: Callable[[Any], zenoh.Config] = zenoh_config.build_config
+open_session: Callable[[zenoh.Config], zenoh.Session] = zenoh_config.open_session
 
-def _zbytes(z) -> bytes | None:
+
+def _zbytes(z: zenoh.ZBytes | None) -> bytes | None:
     return None if z is None else z.to_bytes()
+
+
+def frame_limits(cfg: RuntimeConfig) -> FrameLimits:
+    lim = cfg.limits
+    return FrameLimits(max_payload_bytes=lim.max_payload_bytes, max_pixels=lim.max_pixels, max_side=lim.max_side,
+                       max_aspect=lim.max_aspect_ratio, max_attachment_bytes=lim.max_attachment_bytes)
 
 
 class RuntimeNode:
@@ -50,13 +64,15 @@ class RuntimeNode:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._boards: dict[str, RoiBoard] = {}
-        self._pubs: dict[str, object] = {}
-        self._decl: list = []  # keep declarations alive
+        self._inboxes: dict[str, CameraInbox] = {}
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._decl: list[Any] = []  # keep declarations alive
         self._last_crops: np.ndarray | None = None
         # camera → (frames still to forward whole, task, monotonic time of the last accepted request)
         self._requests: dict[str, tuple[int, str | None, float]] = {}
         self._requests_lock = threading.Lock()
         self._local_seq: dict[str, int] = {}
+        self._ros_out: Any = None  # runtime.ros_out.RosOut when a Detection2DArray topic is configured
         self.trusted = TrustedKeys.load(cfg.trusted_keys) if cfg.trusted_keys else TrustedKeys()
         for kid in self.trusted.demo_key_ids():
             log.warning("trusting DEMO key %s (%s): its private half is public, anyone can sign bundles "
@@ -94,29 +110,26 @@ class RuntimeNode:
         s = self.session
         self._ack_pub = s.declare_publisher(P.ack_key(robot))
         for cam in cfg.cameras:
-            self._declare_camera(cam.name)
-            sub = s.declare_subscriber(P.image_key(robot, cam.name), zenoh.handlers.RingChannel(1))
-            self._decl.append(sub)
-            decode = self._zenoh_decoder(cam.name)
-            self._spawn(f"a4d-cam-{cam.name}", self._camera_loop, cam, sub, decode)
+            inbox = self._declare_camera(cam.name)
+            self._subscribe_frames(P.image_key(robot, cam.name), inbox, self._zenoh_decoder(cam.name))
         if cfg.ros.enabled:
-            from . import ros
+            from . import ros, ros_out
 
-            for topic in cfg.ros.topics:
+            self._ros_out = ros_out.RosOut.declare(s, cfg.ros, self.stats.error)
+            for topic in ros.input_topics(cfg.ros.topics):
                 cam_name = topic.camera or topic.topic.strip("/").split("/")[-1]
-                cam = cfg.camera(cam_name) or CameraCfg(cam_name)
-                self._declare_camera(cam_name)
+                inbox = self._declare_camera(cam_name)
                 key = ros.topic_key(cfg.ros.domain, topic.topic, topic.type)
-                sub = s.declare_subscriber(key, zenoh.handlers.RingChannel(1))
-                self._decl.append(sub)
                 log.info("ROS 2: %s (%s) on key %s as camera %s", topic.topic, topic.type, key, cam_name)
-                self._spawn(f"a4d-ros-{cam_name}", self._camera_loop, cam, sub,
-                            ros.make_decoder(cam_name, topic.type, cfg.limits.max_payload_bytes))
+                self._subscribe_frames(key, inbox, ros.make_decoder(cam_name, topic.type, frame_limits(cfg)))
+        for name, inbox in self._inboxes.items():
+            cam = cfg.camera(name) or CameraCfg(name)
+            self._spawn(f"a4d-cam-{name}", self._camera_loop, cam, inbox)
         self._decl.append(s.declare_subscriber(P.BUNDLE_KEYS, self._on_bundle_sample))
         self._decl.append(s.declare_queryable(P.status_key(robot), self._on_status_query))
         self._decl.append(s.declare_subscriber(P.discovery_request_key(robot, "*"), self._on_discovery_request))
         self.forwarder.start()
-        tasks = []
+        tasks: list[Callable[[], object]] = []
         if cfg.bundle:
             tasks.append(self._apply_bundle_file)
         if cfg.query_bundles_at_start:
@@ -124,25 +137,61 @@ class RuntimeNode:
         self.bundles.start(tasks)
         self._token = s.liveliness().declare_token(P.alive_key(robot))
         log.info("serving robot %s, cameras %s, zenoh %s listen=%s connect=%s", robot,
-                 [c for c in self._boards], cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect)
+                 list(self._boards), cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect)
 
-    def _declare_camera(self, name: str) -> None:
-        robot = self.cfg.robot
-        if name in self._boards:
-            return
-        self._boards[name] = RoiBoard(self.cfg.limits.roi_cache)
-        self._pubs[name] = self.session.declare_publisher(P.affordance_key(robot, name))
-        self._pubs["uncertain/" + name] = self.session.declare_publisher(P.uncertain_key(robot, name))
-        self._decl.append(self.session.declare_subscriber(P.rois_key(robot, name), self._rois_callback(name)))
+    def _declare_camera(self, name: str) -> CameraInbox:
+        """A camera's inbox, ROI board, publishers and ROI subscriber (once per name)."""
+        if name in self._inboxes:
+            return self._inboxes[name]
+        s = self._session()
+        robot, lim = self.cfg.robot, self.cfg.limits
+        inbox = self._inboxes[name] = CameraInbox(name, self.stats, lim.roi_queue)
+        self._boards[name] = RoiBoard(lim.roi_cache)
+        self.stats.declare_camera(name)  # listed in status (zero counts) before its first frame
+        self._pubs[name] = s.declare_publisher(P.affordance_key(robot, name))
+        self._pubs["uncertain/" + name] = s.declare_publisher(P.uncertain_key(robot, name))
 
-    def _spawn(self, name, fn, *args) -> None:
+        def on_rois(sample: zenoh.Sample) -> None:  # Zenoh's receive thread: copy and queue only
+            try:
+                n = len(sample.payload)
+                if n > lim.max_roi_bytes:  # never copied out of Zenoh
+                    inbox.put_rois(InputRejected("rois_too_large", f"ROI message of {n} bytes is over the "
+                                                 f"{lim.max_roi_bytes}-byte limit"))
+                else:
+                    inbox.put_rois(sample.payload.to_bytes())
+            except Exception as e:  # noqa: BLE001 - never let a callback raise
+                self.stats.error("rois_intake", f"{type(e).__name__}: {e}", name)
+
+        self._decl.append(s.declare_subscriber(P.rois_key(robot, name),
+                                               zenoh.handlers.Callback(on_rois, indirect=False)))
+        return inbox
+
+    def _subscribe_frames(self, key: str, inbox: CameraInbox, decode: Decoder) -> None:
+        """Frames into the inbox's one slot, on Zenoh's receive thread (after the ROIs that came first)."""
+
+        def on_frame(sample: zenoh.Sample) -> None:
+            try:
+                inbox.put_frame((sample, decode))
+            except Exception as e:  # noqa: BLE001 - never let a callback raise
+                self.stats.error("frame_intake", f"{type(e).__name__}: {e}", inbox.camera)
+
+        self._decl.append(self._session().declare_subscriber(key, zenoh.handlers.Callback(on_frame, indirect=False)))
+
+    def _session(self) -> zenoh.Session:
+        if self.session is None:
+            raise RuntimeError("the runtime node is not started")
+        return self.session
+
+    def _spawn(self, name: str, fn: Callable[..., None], *args: Any) -> None:
         t = threading.Thread(target=fn, args=args, name=name, daemon=True)
         t.start()
         self._threads.append(t)
 
     def close(self) -> None:
-        """Stop threads by closing the session (recv() then raises); never undeclare across threads."""
+        """Stop the workers (their inboxes close), then the session; never undeclare across threads."""
         self._stop.set()
+        for inbox in self._inboxes.values():
+            inbox.close()
         self.bundles.stop()
         self.forwarder.stop()
         if self.session is not None:
@@ -162,30 +211,19 @@ class RuntimeNode:
 
     # ------------------------------------------------------------ callbacks (cheap only)
 
-    def _rois_callback(self, cam: str):
-        board = self._boards[cam]
-        lim = self.cfg.limits
-
-        def on_rois(sample) -> None:
-            board.heard()
-            try:
-                board.put(parse_rois(sample.payload.to_bytes(), lim.max_payload_bytes, lim.max_rois))
-            except InputRejected as e:
-                self.stats.error(e.kind, e.detail, cam)
-            except Exception as e:  # noqa: BLE001 - never let a callback raise
-                self.stats.error("bad_rois", f"{type(e).__name__}: {e}", cam)
-        return on_rois
-
-    def _on_bundle_sample(self, sample) -> None:
+    def _on_bundle_sample(self, sample: zenoh.Sample) -> None:
         try:
-            if len(sample.payload) > self.cfg.limits.max_bundle_bytes:
-                self.stats.error("bundle_too_large", f"{len(sample.payload)} bytes on {sample.key_expr}")
+            n = len(sample.payload)
+            if n > self.cfg.limits.max_bundle_bytes:  # never copied out of Zenoh; acked all the same
+                self.bundles.refuse(Claim(), RejectReason.MALFORMED,
+                                    f"{n} bytes on {sample.key_expr} is over the "
+                                    f"{self.cfg.limits.max_bundle_bytes}-byte bundle limit", str(sample.key_expr))
                 return
             self.bundles.offer(sample.payload.to_bytes(), str(sample.key_expr))
         except Exception as e:  # noqa: BLE001
             self.stats.error("bundle_intake", f"{type(e).__name__}: {e}")
 
-    def _on_discovery_request(self, sample) -> None:
+    def _on_discovery_request(self, sample: zenoh.Sample) -> None:
         """A planner asks: forward every crop of the next frame(s) to discovery, with its task."""
         try:
             self.stats.request("received")
@@ -199,7 +237,7 @@ class RuntimeNode:
                 raise InputRejected("bad_request", f"request of {len(data)} bytes is over the 64 KiB limit")
             try:
                 req = schema.validate(schema.DISCOVERY_REQUEST, json.loads(data))
-            except (ValueError, UnicodeDecodeError) as e:
+            except (ValueError, UnicodeDecodeError, RecursionError) as e:
                 raise InputRejected("bad_request", f"discovery request: {e}") from None
             lim = self.cfg.limits
             now = time.monotonic()
@@ -226,7 +264,7 @@ class RuntimeNode:
             self._requests[cam] = (left - 1, task, last)
         return True, task
 
-    def _on_status_query(self, query) -> None:
+    def _on_status_query(self, query: zenoh.Query) -> None:
         try:
             msg = self.status()
             query.reply(P.status_key(self.cfg.robot), json.dumps(msg).encode(),
@@ -234,7 +272,7 @@ class RuntimeNode:
         except Exception as e:  # noqa: BLE001
             self.stats.error("status_failed", f"{type(e).__name__}: {e}")
 
-    def status(self) -> dict:
+    def status(self) -> dict[str, Any]:
         return P.status_message(robot=self.cfg.robot, active=self.slot.active, snapshot=self.stats.snapshot())
 
     # ------------------------------------------------------------ bundles at start
@@ -252,19 +290,23 @@ class RuntimeNode:
 
     def _query_bundles(self) -> None:
         """Ask discovery peers for their newest bundles (their cache / queryable)."""
-        replies = list(self.session.get(P.BUNDLE_KEYS, timeout=self.cfg.query_timeout_s))
+        replies = list(self._session().get(P.BUNDLE_KEYS, timeout=self.cfg.query_timeout_s))
         n = 0
         for r in replies:
             if r.ok is None:
                 continue
             n += 1
-            if len(r.ok.payload) > self.cfg.limits.max_bundle_bytes:
-                self.stats.error("bundle_too_large", f"{len(r.ok.payload)} bytes from {r.ok.key_expr}")
+            size = len(r.ok.payload)
+            if size > self.cfg.limits.max_bundle_bytes:
+                self.stats.error("bundle_too_large", f"{size} bytes from {r.ok.key_expr}")
+                self.bundles.refuse(Claim(), RejectReason.MALFORMED,
+                                    f"{size} bytes from {r.ok.key_expr} is over the bundle limit", "query")
                 continue
             self.bundles.consider(r.ok.payload.to_bytes(), f"query {r.ok.key_expr}")
         log.info("start-up bundle query: %d replies", n)
 
-    def _publish_ack(self, accepted, bundle_id, version, kind, reason, detail) -> None:
+    def _publish_ack(self, accepted: bool, bundle_id: str | None, version: int | None, kind: str | None,
+                     reason: str | None, detail: str) -> None:
         try:
             msg = P.ack_message(robot=self.cfg.robot, accepted=accepted, bundle_id=bundle_id, version=version,
                                 kind=kind, reason=reason, detail=detail, active=self.slot.active)
@@ -277,90 +319,146 @@ class RuntimeNode:
 
     # ------------------------------------------------------------ camera workers
 
-    def _zenoh_decoder(self, cam: str):
-        limit = self.cfg.limits.max_payload_bytes
+    def _zenoh_decoder(self, cam: str) -> Decoder:
+        limits = frame_limits(self.cfg)
 
-        def decode(sample) -> Frame:
+        def decode(sample: zenoh.Sample) -> Frame:
             received = time.time_ns()
-            if len(sample.payload) > limit:  # before copying it out of Zenoh
-                raise InputRejected("payload_too_large", f"{len(sample.payload)} bytes is over the {limit}-byte limit")
+            n = len(sample.payload)
+            if n > limits.max_payload_bytes:  # before copying it out of Zenoh
+                raise InputRejected("payload_too_large",
+                                    f"{n} bytes is over the {limits.max_payload_bytes}-byte limit")
             return frame_from_sample(cam, sample.payload.to_bytes(), str(sample.encoding),
-                                     _zbytes(sample.attachment), limit, received)
+                                     _zbytes(sample.attachment), limits, received)
         return decode
 
-    def _camera_loop(self, cam: CameraCfg, sub, decode) -> None:
-        while not self._stop.is_set():
+    def _read_rois(self, cam: str, items: Sequence[RoiItem]) -> list[RoiSet]:
+        """Parse queued ROI messages on the worker; each bad one counted under its kind."""
+        board, lim = self._boards[cam], self.cfg.limits
+        sets: list[RoiSet] = []
+        for item in items:
+            board.heard()  # even a malformed message says a detector publishes here
             try:
-                sample = sub.recv()
-            except zenoh.ZError:
-                break  # the session was closed
-            except Exception as e:  # noqa: BLE001
-                self.stats.error("recv_failed", f"{type(e).__name__}: {e}", cam.name)
-                break
+                if isinstance(item, InputRejected):
+                    raise item
+                sets.append(parse_rois(item, lim.max_roi_bytes, lim.max_rois))
+            except InputRejected as e:
+                self.stats.error(e.kind, e.detail, cam)
+            except Exception as e:  # noqa: BLE001 - one message never stops the worker
+                self.stats.error("bad_rois", f"{type(e).__name__}: {e}", cam)
+        for r in sets:
+            board.put(r)
+        return sets
+
+    def _camera_loop(self, cam: CameraCfg, inbox: CameraInbox) -> None:
+        """Each frame taken ends in exactly one of: ``frame_out`` or ``frame_failed(kind)``."""
+        while not self._stop.is_set() and not inbox.closed:
+            item, rois = inbox.take(0.5)
+            self._read_rois(cam.name, rois)
+            if item is None:
+                continue
+            sample, decode = item
+            del item
+            self.stats.frame_in(cam.name)
             t_start = time.perf_counter()
             try:
                 frame = decode(sample)
             except InputRejected as e:
-                self.stats.error(e.kind, e.detail, cam.name)
+                self.stats.frame_failed(cam.name, e.kind, e.detail)
                 continue
-            except Exception as e:  # noqa: BLE001
-                self.stats.error("bad_image", f"{type(e).__name__}: {e}", cam.name)
+            except Exception as e:  # noqa: BLE001 - an input our checks did not foresee
+                log.debug("decode failed", exc_info=True)
+                self.stats.frame_failed(cam.name, "decode_failed", f"{type(e).__name__}: {e}")
                 continue
+            finally:
+                del sample
             try:
-                self.process(cam, frame, t_start)
+                self.process(cam, frame, t_start, inbox)
             except Exception as e:  # noqa: BLE001 - one frame's failure never stops the worker
                 log.debug("frame failed", exc_info=True)
-                self.stats.error("frame_failed", f"{type(e).__name__}: {e}", cam.name)
+                self.stats.frame_failed(cam.name, "frame_failed", f"{type(e).__name__}: {e}")
 
-    def process(self, cam: CameraCfg, frame: Frame, t_start: float | None = None) -> dict | None:
-        """Serve one decoded frame; returns the published message."""
+    def process(self, cam: CameraCfg, frame: Frame, t_start: float | None = None,
+                inbox: CameraInbox | None = None) -> dict[str, Any] | None:
+        """Serve one decoded frame; returns the published message (None: refused, counted).
+
+        Counts the frame as served (``frame_out``) once its message is published, or as
+        ``schema_violation``; anything raised before publishing is the caller's to count.
+        """
         t_start = time.perf_counter() - frame.decode_ms / 1e3 if t_start is None else t_start
-        cfg = self.cfg
+        cfg, name = self.cfg, cam.name
         seq = frame.seq
         if seq is None:
-            seq = self._local_seq.get(cam.name, 0)
-            self._local_seq[cam.name] = seq + 1
-        self.stats.frame_in(cam.name, frame.seq)
+            seq = self._local_seq.get(name, 0)
+            self._local_seq[name] = seq + 1
         t0 = time.perf_counter()
-        rois = self._boards[cam.name].wait_for(frame.seq, cfg.limits.roi_wait_ms / 1e3)
+
+        def more(left_s: float) -> list[RoiSet]:
+            return [] if inbox is None else self._read_rois(name, inbox.wait_rois(left_s))
+
+        rois = self._boards[name].wait_for(frame.seq, cfg.limits.roi_wait_ms / 1e3, more)
         t_roi = time.perf_counter()
 
-        def bad_box(detail: str) -> None:
-            self.stats.error("bad_roi_box", detail, cam.name)
+        def bad_box(kind: str, detail: str) -> None:
+            self.stats.error(kind, detail, name)
 
-        mode, boxes = crop_boxes(rois, cam.crop, frame.width, frame.height, bad_box)
-        with self.slot.use(cam.name) as active:
+        mode, boxes = crop_boxes(rois, cam.crop, frame.width, frame.height, bad_box, cfg.limits.min_roi_side_px)
+        with self.slot.use(name) as active:
             t1 = time.perf_counter()
             pcfg = active.engine.info.preprocess
-            crops = [prepare(frame.image, pcfg, box) for box, _, _ in boxes]
+            kept: list[Crop] = []
+            crops: list[np.ndarray] = []
+            for box in boxes:
+                try:
+                    crops.append(prepare(frame.image, pcfg, box[0]))
+                    kept.append(box)
+                except InputRejected as e:  # bounded work: a crop too thin to resize is skipped, counted
+                    bad_box(e.kind, e.detail)
+            boxes = kept
             t2 = time.perf_counter()
+            out: dict[str, np.ndarray] | None = None
             if crops:
                 batch = np.stack(crops)
                 out = active.engine.run(batch, active.head, active.tau)
                 self._last_crops = batch[:4]
-            else:
-                out = None
             t3 = time.perf_counter()
             timings = {"decode": frame.decode_ms, "roi_wait": (t_roi - t0) * 1e3, "preprocess": (t2 - t1) * 1e3,
                        "inference": (t3 - t2) * 1e3, "total": (t3 - t_start) * 1e3}
             try:
                 msg = P.affordance_message(
-                    robot=cfg.robot, camera=cam.name, seq=seq, stamp_ns=frame.stamp_ns, source=frame.source,
+                    robot=cfg.robot, camera=name, seq=seq, stamp_ns=frame.stamp_ns, source=frame.source,
                     active=active, task=rois.task if rois else None, rois_mode=mode,
                     image_size=(frame.width, frame.height), crops=boxes, outputs=out, timings=timings,
                     include_embedding=cfg.output.include_embedding)
             except SchemaError as e:
-                self.stats.error("schema_violation", f"outgoing affordance message: {e}", cam.name)
+                self.stats.frame_failed(name, "schema_violation", f"outgoing affordance message: {e}")
                 return None
             msg["timings_ms"]["total"] = round((time.perf_counter() - t_start) * 1e3, 4)
-            self._pubs[cam.name].put(json.dumps(msg).encode(), encoding=zenoh.Encoding.APPLICATION_JSON)
-            total_ms = (time.perf_counter() - t_start) * 1e3
-            if out is not None:
-                self._forward_uncertain(cam.name, frame, seq, boxes, out, active, rois)
-        self.stats.frame_out(cam.name, total_ms)
+            payload = json.dumps(msg).encode()
+            # counted before the put, so whoever receives the message and then asks for status sees it
+            self.stats.frame_out(name, (time.perf_counter() - t_start) * 1e3)
+            try:
+                self._pubs[name].put(payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+            except Exception as e:  # noqa: BLE001 - the session may be closing: refused after all, counted once
+                self.stats.frame_unserved(name, "publish_failed", f"{type(e).__name__}: {e}")
+                return None
+            self._after_publish(name, frame, seq, boxes, out, active, rois, msg)
         return msg
 
-    def _forward_uncertain(self, cam, frame, seq, boxes, out, active, rois) -> None:
+    def _after_publish(self, cam: str, frame: Frame, seq: int, boxes: list[Crop], out: dict[str, np.ndarray] | None,
+                       active: Active, rois: RoiSet | None, msg: dict[str, Any]) -> None:
+        """Extra outputs of a served frame (ROS 2, uncertain crops): a failure is counted, the frame stays served."""
+        try:
+            if self._ros_out is not None:
+                self._ros_out.publish(msg)
+            if out is not None:
+                self._forward_uncertain(cam, frame, seq, boxes, out, active, rois)
+        except Exception as e:  # noqa: BLE001 - the affordance message is already out
+            log.debug("after publish", exc_info=True)
+            self.stats.error("output_failed", f"{type(e).__name__}: {e}", cam)
+
+    def _forward_uncertain(self, cam: str, frame: Frame, seq: int, boxes: list[Crop], out: dict[str, np.ndarray],
+                           active: Active, rois: RoiSet | None) -> None:
         unc = out["uncertain"]
         requested, req_task = self._take_request(cam)
         if requested:

@@ -1,9 +1,13 @@
-"""Detector ROIs, matched to frames by seq with a bounded wait.
+"""A camera's inbox (ROI messages in order, the newest frame), and ROIs matched to frames by seq.
 
-ROI messages are small JSON, so they are parsed in the Zenoh callback (bounded by the
-payload limit) and kept in a small per-camera table by seq; the camera worker waits on
-a condition for its frame's seq. A frame waits only once a detector has been heard on
-that camera: without one it goes straight to the fixed crop or the whole frame.
+Both subscribers of a camera put what they receive into one :class:`CameraInbox` from
+Zenoh's own receive thread (``indirect=False`` callbacks: nothing but a lock and an
+append there), so the inbox holds them in the order they arrived. The camera worker takes
+the frame together with every ROI message that arrived before it, and parses those ROIs
+itself before it serves the frame: a frame never overtakes the ROIs published before it.
+ROIs arriving after their frame are still waited for, up to ``limits.roi_wait_ms``, once
+a detector has been heard on that camera; without one a frame goes straight to the fixed
+crop or the whole frame.
 """
 
 from __future__ import annotations
@@ -17,8 +21,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from a4d_edge import schema
-from a4d_edge.errors import InputRejected
+from a4d_edge.errors import InputRejected, UserInputError
 from a4d_edge.preprocess import clamp_box
+
+from .status import Stats
 
 
 @dataclass(frozen=True)
@@ -32,11 +38,13 @@ class RoiSet:
 
 def parse_rois(data: bytes, max_bytes: int, max_rois: int) -> RoiSet:
     if len(data) > max_bytes:
-        raise InputRejected("payload_too_large", f"ROI message of {len(data)} bytes is over the limit")
+        raise InputRejected("rois_too_large", f"ROI message of {len(data)} bytes is over the {max_bytes}-byte limit")
     try:
         msg = json.loads(data)
     except (ValueError, UnicodeDecodeError):
         raise InputRejected("bad_rois", f"ROI message of {len(data)} bytes is not JSON") from None
+    except RecursionError:
+        raise InputRejected("bad_rois", f"ROI message of {len(data)} bytes is nested too deeply") from None
     try:
         schema.validate(schema.ROIS, msg)
     except schema.SchemaError as e:
@@ -50,13 +58,93 @@ def parse_rois(data: bytes, max_bytes: int, max_rois: int) -> RoiSet:
     return RoiSet(seq=msg["seq"], boxes=boxes, object_ids=list(ids), labels=list(labels), task=msg.get("task"))
 
 
+# What a frame slot holds: (sample, decode function) as the subscriber got it.
+FrameItem = tuple[Any, Callable[[Any], Any]]
+# An ROI message as queued: its bytes, or why it was refused unread (too large to copy).
+RoiItem = bytes | InputRejected
+
+
+class CameraInbox:
+    """ROI messages in arrival order and the newest frame; filled from Zenoh callbacks, emptied by one worker.
+
+    A frame that replaces one the worker has not taken yet is counted as ``stale_skipped``
+    right here (``Stats.frame_received``), so the count is exact whatever the frames' seq.
+    """
+
+    def __init__(self, camera: str, stats: Stats, roi_capacity: int = 64):
+        self.camera = camera
+        self.stats = stats
+        self.roi_capacity = max(1, roi_capacity)
+        self._cond = threading.Condition()
+        self._frame: FrameItem | None = None
+        self._rois: collections.deque[RoiItem] = collections.deque()
+        self._closed = False
+
+    def put_frame(self, item: FrameItem) -> None:
+        """From a subscriber callback: the newest frame wins the one slot."""
+        with self._cond:
+            replaced = self._frame is not None
+            self._frame = item
+            self.stats.frame_received(self.camera, replaced)
+            self._cond.notify_all()
+
+    def put_rois(self, data: RoiItem) -> None:
+        """From the ROI subscriber's callback: queued in order (the oldest dropped, counted, when full)."""
+        dropped = False
+        with self._cond:
+            if len(self._rois) >= self.roi_capacity:
+                self._rois.popleft()
+                dropped = True
+            self._rois.append(data)
+            self.stats.rois_received(self.camera)
+            self._cond.notify_all()
+        if dropped:
+            self.stats.error("roi_queue_full", f"{self.roi_capacity} ROI messages waiting; dropped the oldest",
+                             self.camera)
+
+    def take(self, timeout_s: float) -> tuple[FrameItem | None, list[RoiItem]]:
+        """Wait up to ``timeout_s`` for anything; → (the frame or None, the ROI messages before it, in order)."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._frame is None and not self._rois and not self._closed:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cond.wait(left)
+            frame, self._frame = self._frame, None
+            rois = list(self._rois)
+            self._rois.clear()
+        return frame, rois
+
+    def wait_rois(self, timeout_s: float) -> list[RoiItem]:
+        """ROI messages that arrive within ``timeout_s`` (a frame that arrives meanwhile stays in its slot)."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while not self._rois and not self._closed:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cond.wait(left)
+            rois = list(self._rois)
+            self._rois.clear()
+        return rois
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+
 class RoiBoard:
-    """ROI sets of one camera by seq, newest ``capacity`` kept."""
+    """ROI sets of one camera by seq, newest ``capacity`` kept (used by that camera's worker only)."""
 
     def __init__(self, capacity: int = 64):
         self.capacity = capacity
         self._sets: collections.OrderedDict[int, RoiSet] = collections.OrderedDict()
-        self._cond = threading.Condition()
         self.detector_seen = False
 
     def heard(self) -> None:
@@ -64,52 +152,61 @@ class RoiBoard:
         self.detector_seen = True
 
     def put(self, rois: RoiSet) -> None:
-        with self._cond:
-            self.detector_seen = True
-            self._sets[rois.seq] = rois
-            self._sets.move_to_end(rois.seq)
-            while len(self._sets) > self.capacity:
-                self._sets.popitem(last=False)
-            self._cond.notify_all()
+        self.detector_seen = True
+        self._sets[rois.seq] = rois
+        self._sets.move_to_end(rois.seq)
+        while len(self._sets) > self.capacity:
+            self._sets.popitem(last=False)
 
-    def wait_for(self, seq: int | None, timeout_s: float) -> RoiSet | None:
-        """The ROI set of frame ``seq``, waiting up to ``timeout_s`` if a detector exists."""
+    def wait_for(self, seq: int | None, timeout_s: float,
+                 more: Callable[[float], Sequence[RoiSet]] | None = None) -> RoiSet | None:
+        """The ROI set of frame ``seq``; if a detector exists and it is not here yet, ``more(seconds)``
+        is asked for newly arrived sets until ``timeout_s`` has passed."""
         if seq is None:
             return None
         deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while True:
-                hit = self._sets.pop(seq, None)
-                if hit is not None:
-                    return hit
-                left = deadline - time.monotonic()
-                if not self.detector_seen or left <= 0:
-                    return None
-                self._cond.wait(left)
+        while True:
+            hit = self._sets.pop(seq, None)
+            if hit is not None:
+                return hit
+            left = deadline - time.monotonic()
+            if not self.detector_seen or left <= 0 or more is None:
+                return None
+            for r in more(left):
+                self.put(r)
 
 
 # (box clamped to the image, object_id, detector_label)
 Crop = tuple[list[int], Any, str | None]
+# on_bad_box(kind, detail): one box skipped, the rest of the frame still served
+BadBox = Callable[[str, str], None]
 
 
 def crop_boxes(rois: RoiSet | None, fixed_crop: Sequence[float] | None, width: int, height: int,
-               on_bad_box: Callable[[str], None]) -> tuple[str, list[Crop]]:
+               on_bad_box: BadBox, min_side: int = 2) -> tuple[str, list[Crop]]:
     """→ (mode, [(box, object_id, detector_label)]) with boxes clamped to the image.
 
-    A box that is malformed or outside the image is reported through ``on_bad_box`` and
-    skipped; the other boxes of the frame are still served.
+    A box that is malformed or outside the image (``bad_roi_box``) or smaller than
+    ``min_side`` pixels on a side after clamping (``roi_too_small``) is reported through
+    ``on_bad_box`` and skipped; the other boxes of the frame are still served.
     """
     if rois is not None:
         out: list[Crop] = []
         for box, oid, label in zip(rois.boxes, rois.object_ids, rois.labels, strict=True):  # parse_rois checks lengths
             try:
-                out.append((list(clamp_box(box, width, height)), oid, label))
+                clamped = list(clamp_box(box, width, height))
             except (ValueError, TypeError) as e:
-                on_bad_box(str(e))
+                on_bad_box("bad_roi_box", str(e))
+                continue
+            if min(clamped[2] - clamped[0], clamped[3] - clamped[1]) < min_side:
+                on_bad_box("roi_too_small", f"box {box} is {clamped[2] - clamped[0]}x{clamped[3] - clamped[1]} px "
+                           f"in the {width}x{height} image, under the {min_side} px minimum side")
+                continue
+            out.append((clamped, oid, label))
         return "detector", out
     if fixed_crop is not None:
         try:
             return "crop", [(list(clamp_box(fixed_crop, width, height)), None, None)]
-        except ValueError as e:
-            on_bad_box(f"configured crop: {e}")
+        except UserInputError as e:
+            on_bad_box("bad_roi_box", f"configured crop: {e}")
     return "frame", [([0, 0, width, height], None, None)]

@@ -2,6 +2,17 @@
 
 Every problem is counted by kind and logged once per kind (with its reason), so a camera
 that sends garbage at 30 Hz fills a counter, not the log.
+
+Per camera, every frame the subscriber received ends in exactly one place, so that once
+the camera is idle ``frames_received = frames_out + Σ frame_errors + stale_skipped``:
+
+- ``stale_skipped``: replaced in the one-frame mailbox before the worker took it (counted by
+  the mailbox itself, whatever the frames' ``seq`` or how many publishers there are);
+- ``frame_errors[kind]``: taken and refused (bad input, or a failure while serving it);
+- ``frames_out``: taken and answered with one affordance message.
+
+Problems that do not end a frame (a bad ROI box, an ROI message, a bundle) are counted in
+``errors`` only.
 """
 
 from __future__ import annotations
@@ -13,6 +24,8 @@ import time
 from typing import Any
 
 import numpy as np
+
+from . import native_log
 
 log = logging.getLogger("a4d_edge.runtime")
 
@@ -57,18 +70,22 @@ class RateMeter:
 
 class CameraStats:
     def __init__(self) -> None:
-        self.frames_in = 0
-        self.frames_out = 0
-        self.stale_skipped = 0
-        self.errors = 0
-        self.last_seq: int | None = None
+        self.frames_received = 0  # delivered to the subscriber
+        self.frames_in = 0  # taken up by the worker
+        self.frames_out = 0  # answered
+        self.stale_skipped = 0  # replaced unread
+        self.frame_errors: collections.Counter[str] = collections.Counter()  # taken and refused, by kind
+        self.errors = 0  # every error attributed to this camera (frames, boxes, ROI messages)
+        self.rois_received = 0
         self.rate_in = RateMeter()
         self.rate_out = RateMeter()
 
     def to_dict(self) -> dict[str, Any]:
         return {"in_hz": round(self.rate_in.rate(), 3), "out_hz": round(self.rate_out.rate(), 3),
-                "frames_in": self.frames_in, "frames_out": self.frames_out,
-                "stale_skipped": self.stale_skipped, "errors": self.errors}
+                "frames_received": self.frames_received, "frames_in": self.frames_in,
+                "frames_out": self.frames_out, "stale_skipped": self.stale_skipped,
+                "frame_errors": dict(self.frame_errors), "errors": self.errors,
+                "rois_received": self.rois_received}
 
 
 class Stats:
@@ -90,22 +107,55 @@ class Stats:
         self.log_once = OnceLogger()
 
     def error(self, kind: str, detail: str, camera: str | None = None) -> None:
+        """A problem that does not end a frame (a box, an ROI message, a bundle, the forwarder)."""
         with self._lock:
             self.errors[kind] += 1
             if camera is not None:
                 self.cameras[camera].errors += 1
         self.log_once(kind, "%s%s", f"camera {camera}: " if camera else "", detail)
 
-    def frame_in(self, camera: str, seq: int | None) -> None:
-        """Count a frame taken up; a seq gap means frames replaced unseen (newest-only)."""
+    def declare_camera(self, camera: str) -> None:
+        """List a configured camera in status before its first frame arrives."""
+        with self._lock:
+            self.cameras[camera]  # noqa: B018 - the defaultdict creates its zero counters
+
+    def frame_failed(self, camera: str, kind: str, detail: str) -> None:
+        """A frame the worker took ends here, refused under ``kind`` (never also served)."""
+        with self._lock:
+            self.errors[kind] += 1
+            cs = self.cameras[camera]
+            cs.errors += 1
+            cs.frame_errors[kind] += 1
+        self.log_once(kind, "camera %s: %s", camera, detail)
+
+    def frame_unserved(self, camera: str, kind: str, detail: str) -> None:
+        """A frame counted as served whose message could not be sent after all: moved to ``kind``."""
+        with self._lock:
+            self.errors[kind] += 1
+            cs = self.cameras[camera]
+            cs.frames_out -= 1
+            cs.errors += 1
+            cs.frame_errors[kind] += 1
+        self.log_once(kind, "camera %s: %s", camera, detail)
+
+    def frame_received(self, camera: str, replaced: bool) -> None:
+        """The subscriber got a frame; ``replaced``: it pushed out one the worker never took."""
+        with self._lock:
+            cs = self.cameras[camera]
+            cs.frames_received += 1
+            if replaced:
+                cs.stale_skipped += 1
+
+    def rois_received(self, camera: str) -> None:
+        with self._lock:
+            self.cameras[camera].rois_received += 1
+
+    def frame_in(self, camera: str) -> None:
+        """The worker took a frame up (it ends in ``frames_out`` or ``frame_errors``)."""
         with self._lock:
             cs = self.cameras[camera]
             cs.frames_in += 1
             cs.rate_in.tick()
-            if seq is not None:
-                if cs.last_seq is not None and seq > cs.last_seq + 1:
-                    cs.stale_skipped += seq - cs.last_seq - 1
-                cs.last_seq = seq
 
     def frame_out(self, camera: str, total_ms: float) -> None:
         with self._lock:
@@ -138,8 +188,9 @@ class Stats:
 
     def snapshot(self) -> dict[str, Any]:
         lat = self.latency()
+        cap = native_log.current()  # decoder messages, when this process captures its stderr
         with self._lock:
-            return {
+            snap: dict[str, Any] = {
                 "uptime_s": round(time.monotonic() - self.started, 3),
                 "cameras": {name: cs.to_dict() for name, cs in self.cameras.items()},
                 "errors": dict(self.errors),
@@ -151,6 +202,9 @@ class Stats:
                 "requests": {"received": self.requests_received, "served_frames": self.requests_served,
                              "refused": dict(self.requests_refused)},
             }
+        if cap is not None:
+            snap["native_stderr"] = cap.snapshot()
+        return snap
 
     def request(self, outcome: str) -> None:
         """A discovery request: ``received``, ``served`` (one frame forwarded whole) or a refusal cause."""

@@ -7,6 +7,13 @@ in :class:`ActiveSlot`. Workers read the reference once per frame, so a frame is
 wholly by the old or wholly by the new bundle; the ack is published only after every
 frame that started on the old one has been published, so each message after an ack
 carries the new version. Any failure leaves the old ``Active`` in place.
+
+No bundle is dropped without an ack. Bundles wait for the swap thread in a small queue
+that coalesces per lineage: a newer version of a lineage (by a manifest signed with a
+trusted key, checked when it arrives) replaces the queued older one, which is acked
+``superseded``; a bundle that finds the queue full is acked ``queue_full``. So a burst of
+40 versions ends with the newest active, one decision per version that got as far as the
+swap thread, and an ack for every other one.
 """
 
 from __future__ import annotations
@@ -16,7 +23,7 @@ import contextlib
 import hashlib
 import json
 import logging
-import queue
+import struct
 import threading
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -34,12 +41,12 @@ from a4d_edge.preprocess import prepare
 
 from .engine import Head, InferenceEngine
 from .status import Stats
-from .workers import stop_worker
 
 log = logging.getLogger("a4d_edge.runtime.swap")
 
 ACTIVE_FILE = "active.a4db"
 SMOKE_FAILED = RejectReason.SMOKE_FAILED
+MAX_MANIFEST_BYTES = 1 << 20  # a claim is read only from a manifest this small
 
 # (bundle_id, version, kind) of a bundle, as far as it is known
 Ident = tuple[str | None, int | None, str | None]
@@ -148,12 +155,76 @@ def smoke_test(active: Active, extra: np.ndarray | None = None) -> None:
             raise ValueError("graph outputs disagree with the numpy reference for this head")
 
 
+@dataclass(frozen=True)
+class Claim:
+    """What a packed bundle's manifest says about itself, read without unpacking its files.
+
+    ``signed``: the manifest's signature verifies with a trusted key, so its lineage and
+    version may decide which queued bundle supersedes which (nothing else is trusted yet).
+    """
+
+    bundle_id: str | None = None
+    version: int | None = None
+    kind: str | None = None
+    lineage: str | None = None
+    rollback: bool = False
+    signed: bool = False
+
+    @property
+    def ident(self) -> Ident:
+        return (self.bundle_id, self.version, self.kind)
+
+
+def read_claim(data: bytes, trusted: TrustedKeys | None = None) -> Claim:
+    """The manifest's claim from the container headers (cheap: no file but the manifest is copied)."""
+    try:
+        mv = memoryview(data)
+        if bytes(mv[:8]) != bundle_mod.MAGIC:
+            return Claim()
+        (count,) = struct.unpack_from("<I", mv, 8)
+        if count > bundle_mod.MAX_FILES:
+            return Claim()
+        pos, found = 12, {}
+        for _ in range(count):
+            (nlen,) = struct.unpack_from("<H", mv, pos)
+            name = bytes(mv[pos + 2:pos + 2 + nlen])
+            (size,) = struct.unpack_from("<Q", mv, pos + 2 + nlen)
+            pos += 10 + nlen
+            if name in (bundle_mod.MANIFEST.encode(), bundle_mod.SIGNATURE.encode()) and size <= MAX_MANIFEST_BYTES:
+                if pos + size > len(mv):
+                    return Claim()
+                found[name.decode()] = bytes(mv[pos:pos + size])
+            pos += size
+        mbytes = found.get(bundle_mod.MANIFEST)
+        if mbytes is None:
+            return Claim()
+        m = json.loads(mbytes)
+        bid, ver, kind, lineage = m.get("bundle_id"), m.get("version"), m.get("kind"), m.get("lineage")
+        sig, kid = found.get(bundle_mod.SIGNATURE), m.get("key_id")
+        signed = bool(trusted is not None and sig is not None and isinstance(kid, str) and kid in trusted
+                      and len(sig) == 64 and trusted.verify(kid, sig, mbytes))
+        return Claim(bundle_id=bid[:128] if isinstance(bid, str) else None,
+                     version=ver if isinstance(ver, int) and not isinstance(ver, bool) else None,
+                     kind=kind[:16] if isinstance(kind, str) else None,
+                     lineage=lineage[:64] if isinstance(lineage, str) else None,
+                     rollback=m.get("rollback") is True, signed=signed)
+    except Exception:  # noqa: BLE001 - garbage claims nothing
+        return Claim()
+
+
+@dataclass
+class _Pending:
+    data: bytes
+    source: str
+    claim: Claim
+
+
 class BundleManager:
     """Receives bundle bytes (from callbacks), decides on its own thread, installs, acks."""
 
     def __init__(self, slot: ActiveSlot, trusted: TrustedKeys, stats: Stats, *, state_dir: str | Path,
                  tau: float | None, threads: int, ack: AckFn, max_bytes: int, queue_size: int = 4,
-                 last_crops: Callable[[], np.ndarray | None] = lambda: None):
+                 last_crops: Callable[[], np.ndarray | None] = lambda: None, max_pending_bytes: int | None = None):
         self.slot = slot
         self.trusted = trusted
         self.stats = stats
@@ -162,7 +233,12 @@ class BundleManager:
         self.threads = threads
         self._ack = ack  # (accepted, bundle_id, version, kind, reason, detail) -> None
         self.max_bytes = max_bytes
-        self._q: queue.Queue[tuple[bytes, str] | None] = queue.Queue(maxsize=max(1, queue_size))
+        self.queue_size = max(1, queue_size)
+        self.max_pending_bytes = max_pending_bytes if max_pending_bytes is not None else 2 * max_bytes
+        self._cond = threading.Condition()
+        self._pending: list[_Pending] = []  # waiting for the swap thread, in arrival order
+        self._pending_bytes = 0
+        self._acks: list[tuple[Ident, RejectReason, str, str]] = []  # (ident, reason, detail, source) to publish
         self._seen: collections.OrderedDict[str, None] = collections.OrderedDict()
         self._last_crops = last_crops
         self._thread: threading.Thread | None = None
@@ -204,11 +280,54 @@ class BundleManager:
     # ------------------------------------------------------------ intake (any thread)
 
     def offer(self, data: bytes, source: str = "") -> None:
-        """Queue bundle bytes for a decision; cheap, never blocks the caller."""
-        try:
-            self._q.put_nowait((data, source))
-        except queue.Full:
-            self.stats.error("bundle_queue_full", f"dropped a bundle from {source}: swap queue full")
+        """Queue bundle bytes for a decision; cheap (reads the manifest only), never blocks the caller.
+
+        Coalesces per lineage: of two queued bundles of one lineage (both signed by a trusted
+        key) the later arrival stays if it is newer or a rollback, the other is acked
+        ``superseded``; the same bundle twice is queued once. A bundle that does not fit
+        (``limits.bundle_queue`` entries, twice ``max_bundle_bytes``) is acked ``queue_full``.
+        """
+        claim = read_claim(data, self.trusted)
+        item = _Pending(data, source, claim)
+        with self._cond:
+            if claim.signed and claim.lineage is not None and claim.version is not None:
+                for i, p in enumerate(self._pending):
+                    pc = p.claim
+                    if not (pc.signed and pc.lineage == claim.lineage and pc.version is not None):
+                        continue
+                    if (pc.bundle_id, pc.version) == (claim.bundle_id, claim.version):
+                        return  # the same bundle again (a peer's cache replayed): one decision, one ack
+                    if claim.rollback or claim.version > pc.version:
+                        self._pending[i] = item
+                        self._pending_bytes += len(data) - len(p.data)
+                        self._acks.append((pc.ident, RejectReason.SUPERSEDED,
+                                           f"v{claim.version} of lineage {claim.lineage} (from {source or '?'}) "
+                                           f"arrived before v{pc.version} was decided", p.source))
+                    else:
+                        self._acks.append((claim.ident, RejectReason.SUPERSEDED,
+                                           f"v{pc.version} of lineage {claim.lineage} was already waiting for a "
+                                           "decision", source))
+                    self._cond.notify_all()
+                    return
+            if len(self._pending) >= self.queue_size or self._pending_bytes + len(data) > self.max_pending_bytes:
+                self._acks.append((claim.ident, RejectReason.QUEUE_FULL,
+                                   f"{len(self._pending)} bundles ({self._pending_bytes} bytes) are waiting for a "
+                                   "decision; send it again later", source))
+            else:
+                self._pending.append(item)
+                self._pending_bytes += len(data)
+            self._cond.notify_all()
+
+    def refuse(self, claim: Claim, reason: RejectReason, detail: str, source: str = "") -> None:
+        """Ack a bundle that never reaches a decision (too large to read, ...), from the swap thread."""
+        with self._cond:
+            self._acks.append((claim.ident, reason, detail, source))
+            self._cond.notify_all()
+
+    @property
+    def pending(self) -> int:
+        with self._cond:
+            return len(self._pending)
 
     def start(self, startup_tasks: Iterable[Callable[[], object]] = ()) -> None:
         self._startup_tasks = list(startup_tasks)
@@ -216,7 +335,11 @@ class BundleManager:
         self._thread.start()
 
     def stop(self) -> None:
-        stop_worker(self._stop, self._q, self._thread, 5.0)
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
 
     def _loop(self) -> None:
         for task in self._startup_tasks:
@@ -227,14 +350,17 @@ class BundleManager:
             except Exception as e:  # noqa: BLE001 - a start-up query must not kill the swap thread
                 self.stats.error("bundle_query_failed", f"start-up bundle task failed: {e}")
         while not self._stop.is_set():
-            item = self._q.get()
-            if item is None:
-                return
-            try:
-                self.consider(*item)
-            except Exception as e:  # noqa: BLE001 - keep serving the old bundle whatever happens
-                log.exception("unexpected error while considering a bundle")
-                self.stats.error("swap_internal", f"{type(e).__name__}: {e}")
+            with self._cond:
+                while not self._pending and not self._acks and not self._stop.is_set():
+                    self._cond.wait(1.0)
+                acks, self._acks = self._acks, []
+                item = self._pending.pop(0) if self._pending else None
+                if item is not None:
+                    self._pending_bytes -= len(item.data)
+            for ident, reason, detail, source in acks:
+                self._reject(None, reason, detail, source, claimed=ident)
+            if item is not None and not self._stop.is_set():
+                self.consider(item.data, item.source)
 
     # ------------------------------------------------------------ decision (swap thread)
 
@@ -274,7 +400,20 @@ class BundleManager:
         return active_from_bundle(engine, b, self.tau)
 
     def consider(self, data: bytes, source: str = "") -> bool:
-        """Verify, smoke-test, install, persist, ack. True if the bundle became active."""
+        """Verify, smoke-test, install, persist, ack. True if the bundle became active.
+
+        Whatever goes wrong, the bundle is acked (an unexpected error as ``malformed``,
+        counted as ``swap_internal`` too) and the old one keeps serving.
+        """
+        try:
+            return self._consider(data, source)
+        except Exception as e:  # noqa: BLE001 - a bundle our checks did not foresee is still acked
+            log.exception("unexpected error while considering a bundle from %s", source or "?")
+            self.stats.error("swap_internal", f"{type(e).__name__}: {e}")
+            return self._reject(None, RejectReason.MALFORMED, f"{type(e).__name__}: {e}", source,
+                                claimed=read_claim(data).ident)
+
+    def _consider(self, data: bytes, source: str) -> bool:
         if len(data) > self.max_bytes:
             return self._reject(None, "malformed", f"{len(data)} bytes from {source} is over the bundle size limit")
         if not self._remember(data):
@@ -291,7 +430,7 @@ class BundleManager:
                         return False
                 except BundleRejected:
                     pass
-            return self._reject(None, e.reason, e.detail, source, claimed=_claimed(data))
+            return self._reject(None, e.reason, e.detail, source, claimed=read_claim(data).ident)
         try:
             cand = self._candidate(b)
         except BundleRejected as e:
@@ -323,17 +462,5 @@ class BundleManager:
         return False
 
 
-def _claimed(data: bytes) -> Ident:
-    """(bundle_id, version, kind) as an unverified manifest claims them, for the ack only."""
-    try:
-        m = json.loads(bundle_mod.unpack(data)[bundle_mod.MANIFEST])
-        bid, ver, kind = m.get("bundle_id"), m.get("version"), m.get("kind")
-        return (bid[:128] if isinstance(bid, str) else None,
-                ver if isinstance(ver, int) and not isinstance(ver, bool) else None,
-                kind[:16] if isinstance(kind, str) else None)
-    except Exception:  # noqa: BLE001 - garbage says nothing
-        return (None, None, None)
-
-
-__all__ = ["Active", "ActiveSlot", "BundleManager", "builtin_active", "active_from_bundle", "smoke_test",
-           "SMOKE_FAILED", "ACTIVE_FILE"]
+__all__ = ["Active", "ActiveSlot", "BundleManager", "Claim", "read_claim", "builtin_active", "active_from_bundle",
+           "smoke_test", "SMOKE_FAILED", "ACTIVE_FILE"]

@@ -317,3 +317,106 @@ def running(tmp: Path, port: int, robot: str = "r1", name: str = "rt",
         if session is not None:
             session.close()
         rt.stop()
+
+
+# ---------------------------------------------------------------- TLS certificates (cryptography)
+
+def make_ca(tmp: Path, name: str = "a4d test CA") -> tuple[Path, Any, Any]:
+    """A self-signed CA: (its PEM file, certificate, private key)."""
+    import datetime
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)])
+    now = datetime.datetime.now(datetime.timezone.utc)
+    cert = (x509.CertificateBuilder().subject_name(subject).issuer_name(subject).public_key(key.public_key())
+            .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(minutes=5))
+            .not_valid_after(now + datetime.timedelta(days=1))
+            .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False, key_encipherment=False,
+                                         data_encipherment=False, key_agreement=False, key_cert_sign=True,
+                                         crl_sign=True, encipher_only=False, decipher_only=False), critical=True)
+            .sign(key, hashes.SHA256()))
+    path = tmp / f"{name.replace(' ', '_')}.pem"
+    path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    return path, cert, key
+
+
+def make_cert(tmp: Path, ca: tuple[Path, Any, Any], common_name: str, *, server: bool) -> tuple[Path, Path]:
+    """A certificate signed by ``ca`` for 127.0.0.1 / localhost: (cert PEM, key PEM)."""
+    import datetime
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    _, ca_cert, ca_key = ca
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = datetime.datetime.now(datetime.timezone.utc)
+    usage = ExtendedKeyUsageOID.SERVER_AUTH if server else ExtendedKeyUsageOID.CLIENT_AUTH
+    cert = (x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)]))
+            .issuer_name(ca_cert.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(minutes=5)).not_valid_after(now + datetime.timedelta(days=1))
+            .add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost"),
+                                                        x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
+                           critical=False)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+                                                 if server else [usage]), critical=False)
+            .sign(ca_key, hashes.SHA256()))
+    stem = f"{ca[0].stem}-{common_name}".replace(" ", "_").replace(".", "_")
+    cert_path, key_path = tmp / f"{stem}.crt", tmp / f"{stem}.key"
+    cert_path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    key_path.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                           serialization.NoEncryption()))
+    return cert_path, key_path
+
+
+def tls_session(port: int, ca: Path | None, cert: tuple[Path, Path] | None, mtls: bool = True,
+                **extra: str) -> zenoh.Session:
+    """A peer session connecting to ``tls/127.0.0.1:port`` (``cert``: its client certificate and key)."""
+    from a4d_edge.zenoh_config import TlsSettings
+
+    tls = TlsSettings(root_ca_certificate=str(ca) if ca else "", enable_mtls=mtls,
+                      connect_certificate=str(cert[0]) if cert else "",
+                      connect_private_key=str(cert[1]) if cert else "")
+    return zenoh.open(build_config(ZenohSettings(mode="peer", connect=[f"tls/127.0.0.1:{port}"], listen=[],
+                                                 multicast_scouting=False, tls=tls, extra=dict(extra))))
+
+
+# ---------------------------------------------------------------- a Zenoh router in its own process
+
+ROUTER_CODE = """
+import json, sys, time, zenoh
+c = zenoh.Config()
+c.insert_json5("mode", '"router"')
+c.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:" + sys.argv[1]]))
+c.insert_json5("scouting/multicast/enabled", "false")
+s = zenoh.open(c)
+print("up", flush=True)
+time.sleep(600)
+"""
+
+
+def start_router(port: int, timeout: float = 30.0) -> subprocess.Popen[str]:
+    """A router-mode Zenoh session on ``tcp/127.0.0.1:port``, returned once it listens (the caller kills it)."""
+    proc = subprocess.Popen([PY, "-c", ROUTER_CODE, str(port)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            text=True)
+    if proc.stdout is None:
+        raise RuntimeError("no stdout pipe")
+    box: list[str] = []
+    reader = threading.Thread(target=lambda: box.append(proc.stdout.readline() if proc.stdout else ""), daemon=True)
+    reader.start()
+    reader.join(timeout)
+    if not box or box[0].strip() != "up":
+        proc.kill()
+        proc.wait(5)
+        raise TimeoutError(f"router on port {port} did not start")
+    return proc

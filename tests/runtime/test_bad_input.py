@@ -110,8 +110,8 @@ def test_every_bad_input_is_skipped_and_counted(peer, start_runtime):
             for rois in (b"{not json", json.dumps({"seq": 1, "boxes": "all"}).encode(),
                          json.dumps({"seq": 1, "boxes": [[0, 0, 1, 1]] * 100}).encode()):
                 session.put(rois_key("r1", "cam0"), rois, congestion_control=BLOCK)
-            # ROI callbacks run on Zenoh's callback thread: once these are counted, the runtime
-            # has heard the detector, so the next frame waits for its ROIs
+            # the camera worker parses ROI messages as they arrive: once these are counted, the
+            # runtime has heard the detector, so the next frame waits for its ROIs
             assert _poll(lambda b=bad_before: status(session, "r1")["errors"].get("bad_rois", 0) >= b + 3), rt.log()
             seq[0] += 1
             s = seq[0]
@@ -164,4 +164,6 @@ def test_every_bad_input_is_skipped_and_counted(peer, start_runtime):
         assert log.count(f"[bundle_{reason}]") == 1, (reason, log)
     assert "Traceback" not in log
     cam = st["cameras"]["cam0"]
-    assert cam["frames_in"] == cam["frames_out"]
+    # every frame taken ends served or refused under exactly one kind
+    assert cam["frames_in"] == cam["frames_out"] + sum(cam["frame_errors"].values()), cam
+    assert cam["frames_received"] == cam["frames_in"] + cam["stale_skipped"], cam

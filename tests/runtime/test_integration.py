@@ -64,18 +64,15 @@ def test_stream_matches_reference(start_runtime):
     schema.validate(schema.STATUS, st)
     cam = st["cameras"]["cam0"]
     assert cam["frames_in"] == cam["frames_out"] == len(msgs), st
-    assert cam["frames_in"] + cam["stale_skipped"] == N_FRAMES, st
+    assert cam["frames_received"] == N_FRAMES and cam["frames_in"] + cam["stale_skipped"] == N_FRAMES, st
     assert st["errors"] == {}, st
     assert len(msgs) >= N_FRAMES * 0.9  # a few may be replaced unseen (newest-only), never queued
-    # A frame waits for ROIs only once the detector has been heard on its camera (ROI
-    # callbacks run on Zenoh's callback thread, frames on the worker), so the very first
-    # frames may be served whole; after the first detector-matched frame, every one is.
+    # The publisher sends each frame's ROIs before the frame, and the worker takes ROIs and
+    # frames from one inbox in arrival order: every frame, the first one too, has its ROIs.
     modes = [m["rois"] for m in msgs]
-    assert "detector" in modes, modes
-    first = modes.index("detector")
-    assert first <= 2 and all(mode == "detector" for mode in modes[first:]), modes
+    assert all(mode == "detector" for mode in modes), modes
     n_crops = 0
-    for msg in msgs[first:]:
+    for msg in msgs:
         schema.validate(schema.AFFORDANCE, msg)
         seq = msg["seq"]
         assert msg["bundle"]["kind"] == "builtin" and msg["names"] == list(axes.names)

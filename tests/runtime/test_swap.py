@@ -84,5 +84,6 @@ def test_ten_hot_swaps_lose_no_frame(peer, start_runtime):
             k, kind = ks[v]
             assert len(msg["names"]) == k and msg["bundle"]["kind"] == kind
             assert all(len(c["prob"]) == k for c in msg["crops"])
-    assert n_msgs == cs["frames_out"] and n_msgs + cs["stale_skipped"] >= len(sent) - 3
+    assert n_msgs == cs["frames_out"] and cs["frames_received"] == len(sent)
+    assert n_msgs + cs["stale_skipped"] == len(sent)  # every frame answered or replaced unread, none lost
     assert n_msgs >= 60  # the stream really ran through the swaps (≈ 3 s at 30 Hz)

@@ -75,11 +75,21 @@ def test_rois_parse_match_and_clamp():
     assert board.wait_for(4, 0.5) is None  # no detector heard yet: no wait
     board.put(r)
     assert board.wait_for(4, 0.01) is r and board.wait_for(4, 0.01) is None
-    bad = []
-    mode, boxes = crop_boxes(r, None, 100, 50, bad.append)
-    assert mode == "detector" and [b for b, _, _ in boxes] == [[0, 0, 10, 10], [0, 0, 20, 50]] and len(bad) == 1
-    assert crop_boxes(None, [10, 10, 40, 40], 100, 50, bad.append)[0] == "crop"
-    assert crop_boxes(None, None, 100, 50, bad.append) == ("frame", [([0, 0, 100, 50], None, None)])
+    bad: list[tuple[str, str]] = []
+
+    def on_bad(kind: str, detail: str) -> None:
+        bad.append((kind, detail))
+
+    mode, boxes = crop_boxes(r, None, 100, 50, on_bad)
+    assert mode == "detector" and [b for b, _, _ in boxes] == [[0, 0, 10, 10], [0, 0, 20, 50]]
+    assert [k for k, _ in bad] == ["bad_roi_box"]
+    assert crop_boxes(None, [10, 10, 40, 40], 100, 50, on_bad)[0] == "crop"
+    assert crop_boxes(None, None, 100, 50, on_bad) == ("frame", [([0, 0, 100, 50], None, None)])
+    # a box thinner than the minimum side is skipped under its own kind, the others are kept
+    thin = parse_rois(json.dumps({"seq": 5, "boxes": [[0, 0, 90, 3], [0, 0, 40, 40]]}).encode(), LIMIT, 8)
+    bad.clear()
+    assert [b for b, _, _ in crop_boxes(thin, None, 100, 50, on_bad, min_side=8)[1]] == [[0, 0, 40, 40]]
+    assert [k for k, _ in bad] == ["roi_too_small"]
     for payload in (b"nope", b'{"seq": 1}', b'{"seq": 1, "boxes": [[1, 2, "x", 4]]}',
                     b'{"seq": 1, "boxes": [[0,0,1,1]], "object_ids": [1, 2]}'):
         with pytest.raises(InputRejected) as e:

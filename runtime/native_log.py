@@ -1,0 +1,220 @@
+"""What C libraries write to stderr (libjpeg, libpng, OpenCV, onnxruntime, Zenoh) goes through logging.
+
+libjpeg reports a corrupt or truncated JPEG only as a warning printed with ``fprintf(stderr)``
+("Corrupt JPEG data: premature end of data segment") and still returns an image with the
+rest filled in; OpenCV does not expose that warning. So :func:`install` points file
+descriptor 2 at a pipe (Python's own ``sys.stderr`` and the log handlers keep the real
+stderr), and:
+
+- :meth:`NativeStderr.decoding` holds one process-wide lock around a decode and returns the
+  lines written during it: the runtime refuses a JPEG its decoder warned about;
+- a reader thread turns every other line into a log record on ``a4d_edge.runtime.native``,
+  rate-limited per source (a few per minute at WARNING, the rest at DEBUG), and counts them.
+
+The write end is non-blocking: if nobody drains the pipe, C writers lose lines instead of
+stalling. Only the runtime process installs this (``native_stderr = "log"``, the default);
+anything that merely imports the runtime (tests, benchmarks) keeps its stderr as it was.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import fcntl
+import io
+import logging
+import os
+import select
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+log = logging.getLogger("a4d_edge.runtime.native")
+
+PIPE_BYTES = 1 << 20  # F_SETPIPE_SZ: room for bursts between two reads
+WARN_PER_MINUTE = 5  # per source; further lines in the same minute are DEBUG
+_F_SETPIPE_SZ = 1031  # Linux fcntl; absent elsewhere (then the default pipe size applies)
+
+_installed: NativeStderr | None = None
+_guard = threading.Lock()
+
+
+class _RateLimit:
+    """At most ``per_minute`` lines per source at WARNING in any minute, the rest at DEBUG."""
+
+    def __init__(self, per_minute: int = WARN_PER_MINUTE) -> None:
+        self.per_minute = per_minute
+        self._seen: dict[str, collections.deque[float]] = collections.defaultdict(collections.deque)
+
+    def level(self, source: str, now: float) -> tuple[int, bool]:
+        """(log level, whether this is the last WARNING of the minute)."""
+        q = self._seen[source]
+        while q and now - q[0] > 60.0:
+            q.popleft()
+        if len(q) < self.per_minute:
+            q.append(now)
+            return logging.WARNING, len(q) == self.per_minute
+        return logging.DEBUG, False
+
+
+class NativeStderr:
+    """fd 2 → pipe → logging; one instance per process (see :func:`install`)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()  # held by a decode, or by the reader while it drains
+        self._emit_lock = threading.Lock()  # counters and the rate limiter
+        self._buf = b""
+        self.counts: collections.Counter[str] = collections.Counter()
+        self._limit = _RateLimit()
+        self._stop = threading.Event()
+        sys.stderr.flush()
+        self.saved_fd = os.dup(2)  # the real stderr, for Python's own output
+        r, w = os.pipe()
+        with contextlib.suppress(OSError):
+            fcntl.fcntl(w, _F_SETPIPE_SZ, PIPE_BYTES)
+        os.set_blocking(w, False)
+        os.set_blocking(r, False)
+        self._r = r
+        self._old_stderr = sys.stderr
+        self.stream = io.TextIOWrapper(io.FileIO(self.saved_fd, "w", closefd=False), line_buffering=True,
+                                       encoding=getattr(sys.stderr, "encoding", None) or "utf-8",
+                                       errors="backslashreplace")
+        self._retarget_handlers(self._old_stderr, self.stream)
+        sys.stderr = self.stream
+        os.dup2(w, 2)
+        os.close(w)
+        self._thread = threading.Thread(target=self._reader, name="a4d-native-stderr", daemon=True)
+        self._thread.start()
+
+    @staticmethod
+    def _retarget_handlers(old: Any, new: Any) -> None:
+        """Log handlers writing to the old ``sys.stderr`` object write to the real stderr instead."""
+        loggers = [logging.getLogger(), *(lg for lg in logging.Logger.manager.loggerDict.values()
+                                          if isinstance(lg, logging.Logger))]
+        for lg in loggers:
+            for h in lg.handlers:
+                if isinstance(h, logging.StreamHandler) and h.stream in (old, sys.__stderr__):
+                    h.setStream(new)
+
+    # ------------------------------------------------------------ reading
+
+    def _read_lines(self) -> list[str]:
+        """Every complete line in the pipe now (caller holds the lock)."""
+        chunks = [self._buf]
+        while True:
+            try:
+                chunk = os.read(self._r, 65536)
+            except BlockingIOError:
+                break
+            except OSError:
+                break
+            if not chunk:
+                break
+            chunks.append(chunk)
+        data = b"".join(chunks)
+        *lines, self._buf = data.split(b"\n")
+        if len(self._buf) > 65536:  # a line without end: flush it as it is
+            lines.append(self._buf)
+            self._buf = b""
+        return [ln.decode("utf-8", "backslashreplace").rstrip("\r") for ln in lines if ln.strip()]
+
+    def _emit(self, source: str, lines: list[str]) -> None:
+        if not lines:
+            return
+        now = time.monotonic()
+        out = []
+        with self._emit_lock:
+            for line in lines:
+                self.counts[source] += 1
+                level, last = self._limit.level(source, now)
+                out.append((level, line, last))
+        for level, line, last in out:
+            log.log(level, "[%s] %s%s", source, line,
+                    " (further lines from this source are logged at DEBUG for a minute)" if last else "")
+
+    def _reader(self) -> None:
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select([self._r], [], [], 0.2)
+            except (OSError, ValueError):
+                return
+            if not ready:
+                continue
+            with self._lock:
+                lines = self._read_lines()
+            self._emit("native", lines)
+
+    @contextlib.contextmanager
+    def decoding(self, source: str) -> Iterator[list[str]]:
+        """Hold the lock around a decode; the list gets the lines written while it ran."""
+        lines: list[str] = []
+        with self._lock:
+            earlier = self._read_lines()  # not ours: someone else's, before we started
+            try:
+                yield lines
+            finally:
+                lines.extend(self._read_lines())
+        self._emit("native", earlier)
+        self._emit(source, lines)
+
+    def snapshot(self) -> dict[str, Any]:
+        with self._emit_lock:
+            return {"lines": sum(self.counts.values()), "by_source": dict(self.counts)}
+
+    def close(self) -> None:
+        """Give fd 2 back to the real stderr and log what is left in the pipe."""
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        sys.stderr.flush()
+        os.dup2(self.saved_fd, 2)
+        with self._lock:
+            lines = self._read_lines()
+        if self._buf:
+            lines.append(self._buf.decode("utf-8", "backslashreplace"))
+            self._buf = b""
+        self._emit("native", lines)
+        os.close(self._r)
+
+
+def install() -> NativeStderr:
+    """Capture fd 2 for this process (idempotent); also sets OpenCV's own log level to WARNING."""
+    global _installed
+    with _guard:
+        if _installed is None:
+            try:
+                import cv2
+
+                cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_WARNING)
+            except (ImportError, AttributeError):  # pragma: no cover - an OpenCV without utils.logging
+                pass
+            _installed = NativeStderr()
+        return _installed
+
+
+def uninstall() -> None:
+    global _installed
+    with _guard:
+        if _installed is not None:
+            _installed.close()
+            _installed = None
+
+
+def current() -> NativeStderr | None:
+    """The capture if this process installed it, else None (decoders then cannot see warnings)."""
+    return _installed
+
+
+@contextlib.contextmanager
+def decoding(source: str) -> Iterator[list[str]]:
+    """:meth:`NativeStderr.decoding` if installed, else an empty list (no lock, no capture)."""
+    cap = _installed
+    if cap is None:
+        yield []
+        return
+    with cap.decoding(source) as lines:
+        yield lines
+
+
+__all__ = ["NativeStderr", "install", "uninstall", "current", "decoding"]

@@ -1,0 +1,45 @@
+"""``a4d-edge bench faults --quick`` as a test: the campaign's structural facts, never its timings."""
+
+import pytest
+
+from a4d_edge.runtime.faults import format_table, run_campaign
+from helpers.toy import TOY_GRAPH
+
+pytestmark = pytest.mark.lean
+
+
+def test_quick_fault_campaign(capsys):
+    r = run_campaign(TOY_GRAPH, quick=True, seed=3, budget_s=240)
+    table = format_table(r)
+    with capsys.disabled():
+        print("\n" + table)
+    assert not r.get("failed") and not r.get("skipped"), table
+    fr = r["frames"]
+    assert fr["truncated_eoi"]["served"] == 0 and fr["foreign_declared"]["served"] == 0, table
+    assert fr["trailing_bytes"]["served"] == fr["trailing_bytes"]["n"], table
+    assert fr["good_frame_after_ms"] is not None
+    assert all("expected" not in v for v in r["attachments"].values()), r["attachments"]
+    assert r["rois"]["good_frames_answered"] == 2
+    for name, row in r["amplification"]["inputs"].items():
+        assert row["good_frame_answered"], (name, row)
+    amp = r["amplification"]["inputs"]
+    assert amp["jpeg_65500x2"]["refused_as"] == "bad_aspect_ratio"
+    assert amp["png_16384x16384_zeros"]["refused_as"] == "too_many_pixels"
+    assert amp["raw_65536x2"]["refused_as"] == "bad_aspect_ratio"
+    assert amp["4096x2160_with_64_rois_2px"]["boxes_refused"] == {"roi_too_small": 64}
+    assert r["bad_bundles"]["accepted"] == 0 and r["bad_bundles"]["acked"] == r["bad_bundles"]["sent"]
+    assert r["bad_bundles"]["active_unchanged"]
+    b = r["burst"]
+    assert b["unacked"] == 0 and b["acked"] == b["sent"] == 40 and b["newest_active"], b
+    f = r["flood"]
+    assert f["identity"] and f["all_received"], f
+    assert r["swaps"]["accepted"] == r["swaps"]["swaps"] and r["swaps"]["frames_lost"] == 0
+    assert r["kill9"]["corrupt_state"] == 0 and r["kill9"]["acked_but_lost"] == 0
+    assert all(x["reconnect_s"] is not None and x["liveliness_back"] for x in r["router"]["rounds"])
+    assert r["stderr"]["log"]["raw_stderr_lines"] == 0 and r["stderr"]["inherit"]["raw_stderr_lines"] > 0
+    assert r["main_stderr_raw_lines"] == 0 and r["main_tracebacks"] == 0 and r["main_exit"] == 0
+    peer = r["peer"]
+    if "skipped" not in peer:  # the discovery peer needs its package (absent from some installs)
+        assert peer["malformed"]["rejected"] == peer["malformed"]["sent"]
+        assert peer["malformed"]["stored"] == peer["malformed"]["good_sent"]
+        assert all(x["lost"] == 0 and x["integrity"] == "ok" for x in peer["kill9"])
