@@ -44,6 +44,9 @@ def register_bench(bench_sub) -> None:
     b.add_argument("--verify-images", type=int, default=32, help="images the gate runs on")
     _gate_args(b)
     b.add_argument("--no-peak", action="store_true", help="skip measuring the machine's GEMM peak")
+    b.add_argument("--cpu-time", action="store_true",
+                   help="time CPU seconds, not wall time (needs --threads 1): latency without preemption, for a "
+                        "shared, overloaded machine")
     b.add_argument("--no-reparameterize", action="store_true",
                    help="keep MobileOne/FastViT train-time branches on both sides (to see what folding buys)")
     b.add_argument("--save-graphs", default=None, metavar="DIR",
@@ -186,6 +189,8 @@ def _bench(args) -> int:
     from .verify import verify_against
 
     backends = cand.resolve_backends(args.backends)
+    if args.cpu_time and args.threads != 1:
+        raise UserInputError("--cpu-time measures a latency only with --threads 1")
     torch_fn, folded = None, 0
     if args.graph:
         from .surgery import encoder_of, head_of, refuse
@@ -244,7 +249,7 @@ def _bench(args) -> int:
     wbytes = candidate_weight_bytes(cands, graphs)
     rows = bench_export(engines, cfg.size, axes.k, torch_fn=torch_fn, arch=arch, threads=args.threads,
                         repeats=args.repeats, batches=args.batches, tau=tau, gflops_per_image=flops["gflops"],
-                        weight_bytes=wbytes)
+                        weight_bytes=wbytes, clock="cpu" if args.cpu_time else "wall")
     batch1 = {r["backend"]: r for r in rows if r["batch"] == min(args.batches)}
     limits = cand.Limits(args.max_flip_rate, args.max_prob_drift)
     decision = cand.choose(cands, parity, batch1, limits)

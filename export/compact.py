@@ -44,3 +44,28 @@ def store_fp16(model: onnx.ModelProto, min_elements: int = 1024) -> onnx.ModelPr
     del g.node[:]
     g.node.extend(nodes)
     return out
+
+
+def expand_fp16(model: onnx.ModelProto) -> onnx.ModelProto:
+    """The inverse of :func:`store_fp16`: float32 initializers again, the Casts gone (quantisers
+    and FLOP counters want to see a weight where a Conv or MatMul reads it)."""
+    out = onnx.ModelProto()
+    out.CopyFrom(model)
+    g = out.graph
+    inits = {t.name: t for t in g.initializer}
+    expanded, casts = [], set()
+    for node in g.node:
+        if (node.op_type == "Cast" and node.name.startswith("fp16_storage/") and len(node.input) == 1
+                and node.input[0] in inits and inits[node.input[0]].data_type == TensorProto.FLOAT16):
+            a = numpy_helper.to_array(inits[node.input[0]]).astype(np.float32)
+            expanded.append(numpy_helper.from_array(a, node.output[0]))
+            casts.add(node.input[0])
+    if not casts:
+        return out
+    keep_nodes = [n for n in g.node if not (n.op_type == "Cast" and n.input and n.input[0] in casts)]
+    keep_inits = [t for t in g.initializer if t.name not in casts] + expanded
+    del g.node[:]
+    g.node.extend(keep_nodes)
+    del g.initializer[:]
+    g.initializer.extend(keep_inits)
+    return out

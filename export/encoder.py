@@ -1,7 +1,8 @@
 """The image tower as an ONNX graph (TorchScript exporter, opset 17).
 
 Input ``pixels`` float32 [N, 3, S, S] (already normalised), output ``features`` [N, D]
-(not normalised: the fused graph's head normalises, as the reference does).
+(not normalised: the fused graph's head normalises, as the reference does). Towers with
+train-time branches (MobileCLIP) are reparameterised first, on a copy (export/reparam.py).
 """
 
 from __future__ import annotations
@@ -11,18 +12,22 @@ import io
 import onnx
 
 
-def export_encoder(model, image_size: int, opset: int = 17) -> onnx.ModelProto:
+def export_encoder(model, image_size: int, opset: int = 17, reparameterize: bool = True) -> onnx.ModelProto:
     import torch
 
+    from .reparam import reparameterized
+
+    visual = reparameterized(model.visual)[0] if reparameterize else model.visual
+
     class Visual(torch.nn.Module):
-        def __init__(self, clip):
+        def __init__(self, tower):
             super().__init__()
-            self.visual = clip.visual
+            self.visual = tower
 
         def forward(self, pixels):
             return self.visual(pixels)
 
-    wrapper = Visual(model).eval()
+    wrapper = Visual(visual).eval()
     dummy = torch.zeros(1, 3, image_size, image_size)
     # The fused MHA fast path exports as aten::_native_multi_head_attention, which the
     # TorchScript exporter does not know (docs/design.md §8).

@@ -1,8 +1,10 @@
-"""``a4d-edge export``: fused graph, optional int8, parity proof, report.
+"""``a4d-edge export``: fused graph, candidate precisions and backends, parity proof, report.
 
-int8 is kept only when it is faster on *this* machine and its decision flips and η
-drift against the fp32 torch reference stay within the printed limits; otherwise the
-fp32 graph ships and the report says why.
+The encoder is reparameterised first where it has train-time branches (export/reparam.py).
+A reduced-precision or other-backend candidate (export/candidates.py) replaces onnxruntime
+fp32 only when it is faster on *this* machine and its decision flips and η drift against
+the fp32 torch reference stay within the printed limits; otherwise fp32 ships and the
+report says why.
 """
 
 from __future__ import annotations
@@ -18,12 +20,12 @@ import onnx
 from a4d_edge.errors import UserInputError
 from a4d_edge.fsutil import atomic_write_bytes, atomic_write_text
 from a4d_edge.method import AxisSet, CalibrationTables
-from a4d_edge.runtime.engine import Head, InferenceEngine
+from a4d_edge.runtime.engine import Head
 
 from .encoder import export_encoder
 from .graph import build_fused
 from .timing import interleaved
-from .verify import ParityReport, verify_graph
+from .verify import ParityReport, verify_against
 
 log = logging.getLogger(__name__)
 
@@ -35,11 +37,13 @@ class ExportOptions:
     tau: float = 0.1
     verify_images: int = 32
     threads: int = 2
-    max_flip_rate: float = 0.01      # int8 gate: decision flips / decisions vs torch fp32
-    max_prob_drift: float = 0.05     # int8 gate: max |Δη|
-    min_speedup: float = 1.05        # int8 must be at least this much faster at batch 1
+    max_flip_rate: float = 0.01      # gate: decision flips / decisions vs torch fp32
+    max_prob_drift: float = 0.05     # gate: max |Δη|
+    min_speedup: float = 1.05        # a candidate must be at least this much faster at batch 1
     timing_repeats: int = 15
     weights_fp16: bool = False       # round encoder weights to fp16 and store them so (half the file)
+    backends: tuple[str, ...] | str = "auto"   # auto: every backend installed here
+    reparameterize: bool = True      # fold train-time branches (MobileCLIP) before export
 
     def __post_init__(self):
         if self.int8 not in ("auto", "off", "force"):
@@ -47,19 +51,29 @@ class ExportOptions:
 
 
 def export_fused(bb, axes: AxisSet, tables: CalibrationTables, opts: ExportOptions, images: np.ndarray,
-                 bundle_version: int = 0, bundle_id: str = "") -> dict:
-    """Export, verify and pick the precision; returns (and writes) the report."""
+                 bundle_version: int = 0, bundle_id: str = "", calib: np.ndarray | None = None) -> dict:
+    """Export, verify and pick backend and precision; returns (and writes) the report.
+
+    ``images`` (uint8 crops) prove parity; ``calib`` (uint8 crops of the dataset's ``calib``
+    split) calibrates static and NNCF int8, which are not built without it.
+    """
     import torch
 
+    from a4d_edge import method as m
+    from a4d_edge.preprocess import normalize
     from a4d_edge.train.trainer import image_embeddings
 
+    from . import candidates as cand
+    from .flops import graph_flops
+    from .quantize import encoder_input_name
+    from .reparam import reparameterizable
+
     torch.set_num_threads(opts.threads)
+    backends = cand.resolve_backends(opts.backends)
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     rounding = None
     if opts.weights_fp16:
-        from a4d_edge import method as m
-
         from .compact import round_weights_to_fp16
         from .verify import compare
 
@@ -70,61 +84,75 @@ def export_fused(bb, axes: AxisSet, tables: CalibrationTables, opts: ExportOptio
                             "label": after.label, "uncertain": after.uncertain}, before).to_dict()
         log.info("fp16 weight rounding: %d decision flips of %d, max |Δη| %.2e", rounding["decision_flips"],
                  rounding["decisions"], rounding["max_abs_prob"])
-    fp = bb.encoder_fingerprint()
-    enc = export_encoder(bb.model, bb.preprocess.size)
+    fp = bb.encoder_fingerprint()  # of the trained (unfolded) weights: what bundles are checked against
+    folded = reparameterizable(bb.model.visual) if opts.reparameterize else 0
+    enc = export_encoder(bb.model, bb.preprocess.size, reparameterize=opts.reparameterize)
+    flops = graph_flops(enc, {encoder_input_name(enc): normalize(images[:1], bb.preprocess)})
     if opts.weights_fp16:
         from .compact import store_fp16
 
         enc = store_fp16(enc)
     common = dict(fingerprint=fp, tau_default=opts.tau, bundle_version=bundle_version, bundle_id=bundle_id)
-    fused = {"fp32": build_fused(enc, bb.preprocess, axes, tables, precision="fp32", **common)}
-    if opts.int8 != "off":
-        from .quantize import quantize_encoder_dynamic
 
-        fused["int8"] = build_fused(quantize_encoder_dynamic(enc), bb.preprocess, axes, tables, precision="int8",
-                                    **common)
-    blobs = {k: v.SerializeToString() for k, v in fused.items()}
-    engines = {k: InferenceEngine(b, threads=opts.threads) for k, b in blobs.items()}
+    def wrap(e: onnx.ModelProto, precision: str) -> bytes:
+        data: bytes = build_fused(e, bb.preprocess, axes, tables, precision=precision, **common).SerializeToString()
+        return data
 
-    def torch_features(batch):
-        return image_embeddings(bb, batch)
-
-    parity: dict[str, ParityReport] = {k: verify_graph(e, torch_features, images, axes, tables, opts.tau)
-                                      for k, e in engines.items()}
+    calib_px = normalize(calib, bb.preprocess) if calib is not None and len(calib) else None
+    graphs, notes = cand.build_graphs(enc, wrap, int8=opts.int8, conv_share=flops["conv_share"],
+                                      calib_pixels=calib_px, backends=backends)
+    cands = cand.candidates(graphs, backends, notes)
+    engines = cand.engines(cands, opts.threads)
+    head = Head(axes, tables)
+    ref = m.predict(image_embeddings(bb, images), axes, tables, opts.tau)
+    parity: dict[str, ParityReport] = {k: verify_against(e, images, ref, head, opts.tau) for k, e in engines.items()}
     for k, p in parity.items():
         log.info(p.line(k))
-    one = images[:1]
-    head = Head(axes, tables)
-    timing = interleaved({k: (lambda e=e: e.run(one, head, opts.tau)) for k, e in engines.items()},
-                         repeats=opts.timing_repeats)
-    chosen, why = "fp32", "int8 not built (--int8 off)"
-    if "int8" in parity:
-        p8 = parity["int8"]
-        speedup = timing["fp32"]["median_ms"] / timing["int8"]["median_ms"]
-        gate_ok = p8.flip_rate <= opts.max_flip_rate and p8.max_abs_prob <= opts.max_prob_drift
-        fast_ok = speedup >= opts.min_speedup
-        why = (f"int8 {speedup:.2f}× fp32 at batch 1 (needs ≥ {opts.min_speedup}); flip rate {p8.flip_rate:.4f} "
-               f"(limit {opts.max_flip_rate}); max |Δη| {p8.max_abs_prob:.4f} (limit {opts.max_prob_drift})")
-        if opts.int8 == "force" or (gate_ok and fast_ok):
-            chosen = "int8"
     if parity["fp32"].decision_flips:
         raise RuntimeError(f"fp32 graph disagrees with the reference on {parity['fp32'].decision_flips} decisions: "
                            + parity["fp32"].line("fp32"))
-    atomic_write_bytes(out / "model.onnx", blobs[chosen])
-    if chosen != "fp32":
-        atomic_write_bytes(out / "model.fp32.onnx", blobs["fp32"])
+    one = images[:1]
+    timing = interleaved({k: (lambda e=e: e.run(one, head, opts.tau)) for k, e in engines.items()},
+                         repeats=opts.timing_repeats)
+    limits = cand.Limits(opts.max_flip_rate, opts.max_prob_drift, opts.min_speedup)
+    decision = cand.choose(cands, parity, timing, limits, opts.int8)
+    chosen = next(c for c in cands if c.name == decision.chosen)
+    atomic_write_bytes(out / "model.onnx", chosen.blob)
+    if chosen.graph != "fp32":  # an int8 graph ships: keep the fp32 one beside it
+        atomic_write_bytes(out / "model.fp32.onnx", graphs["fp32"])
+    reduced = [ln for c, ln in zip(cands, decision.lines, strict=True) if c.reduced]
     report = {
         "arch": bb.spec.arch, "encoder_fingerprint": fp, "embedding_dim": bb.embed_dim,
         "preprocess": bb.preprocess.to_dict(), "affordances": list(axes.names), "threads": opts.threads,
+        "reparameterized_blocks": folded,
         "parity": {k: v.to_dict() for k, v in parity.items()}, "timing_batch1": timing,
-        "chosen": chosen, "int8_decision": why, "options": asdict(opts),
-        "size_bytes": {k: len(b) for k, b in blobs.items()},
+        "chosen": decision.chosen, "backend": decision.backend, "decision": decision.to_dict(),
+        "int8_decision": "; ".join(reduced) if reduced else notes.get("int8", "no reduced-precision candidate"),
+        "candidates": {c.name: {"backend": c.backend, "graph": c.graph, "note": c.note} for c in cands},
+        "graph_notes": notes, "backends": list(backends), "options": asdict(opts),
+        "size_bytes": {k: len(b) for k, b in graphs.items()},
+        "gflops_per_image": flops["gflops"], "gflops_by_op": flops["by_op"],
+        "weight_bytes": candidate_weight_bytes(cands, graphs),
+        "calibration_crops": 0 if calib_px is None else len(calib_px),
         "fp16_weight_rounding": rounding,
-        "weights_stored_fp16": stored_fp16_fraction(fused[chosen]),
+        "weights_stored_fp16": stored_fp16_fraction(onnx.load_from_string(graphs["fp32"])),
     }
     atomic_write_text(out / "export_report.json", json.dumps(report, indent=2))
-    log.info("wrote %s (%s): %s", out / "model.onnx", chosen, why)
+    log.info("wrote %s (%s): %s", out / "model.onnx", decision.chosen, decision.why)
     return report
+
+
+def candidate_weight_bytes(cands, graphs: dict[str, bytes]) -> dict[str, int]:
+    """Weight bytes each candidate reads per inference (export/flops.py), each graph parsed once."""
+    from .flops import weight_bytes
+
+    out: dict[str, int] = {}
+    for key, blob in graphs.items():
+        model = onnx.load_from_string(blob)
+        for c in cands:
+            if c.graph == key:
+                out[c.name] = weight_bytes(model, 2.0 if c.bf16 else 4.0)
+    return out
 
 
 def stored_fp16_fraction(model: onnx.ModelProto) -> float:

@@ -19,6 +19,7 @@ class ParityReport:
     decision_flips: int
     uncertain_flips: int
     min_decision_margin: float   # min |λ − ½| in the reference: how close the closest call was
+    p99_abs_prob: float = 0.0    # the 99th percentile of |Δη|: the max is set by the steepest table segment
 
     @property
     def decisions(self) -> int:
@@ -47,6 +48,7 @@ def compare(out: dict, ref: m.Prediction) -> ParityReport:
         decision_flips=int(np.sum(out["label"] != ref.label)),
         uncertain_flips=int(np.sum(out["uncertain"] != ref.uncertain)),
         min_decision_margin=float(np.min(np.abs(ref.lam - 0.5))),
+        p99_abs_prob=float(np.percentile(np.abs(out["prob"] - ref.prob), 99)),
     )
 
 
@@ -59,3 +61,9 @@ def verify_graph(engine, features_fn, images: np.ndarray, axes, tables, tau: flo
     out = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
     ref = m.predict(features_fn(images), axes, tables, tau)
     return compare(out, ref)
+
+
+def verify_against(engine, images: np.ndarray, ref: m.Prediction, head, tau: float, batch: int = 16) -> ParityReport:
+    """Like :func:`verify_graph` with the reference computed once (many candidates, one torch run)."""
+    outs = [engine.run(images[i:i + batch], head, tau) for i in range(0, len(images), batch)]
+    return compare({k: np.concatenate([o[k] for o in outs]) for k in outs[0]}, ref)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,6 +21,7 @@ from a4d_edge.method import AxisSet, CalibrationTables, check_tau
 from a4d_edge.preprocess import PreprocessCfg
 
 CONTRACT = C.GRAPH_CONTRACT
+BACKENDS = ("onnxruntime", "openvino")
 
 
 @dataclass(frozen=True)
@@ -88,17 +90,36 @@ def session_options(threads: int = 0) -> ort.SessionOptions:
 
 
 class InferenceEngine:
-    """The fused graph on the CPU; ``run`` takes prepared uint8 crops and a head."""
+    """The fused graph on the CPU; ``run`` takes prepared uint8 crops and a head.
 
-    def __init__(self, model: str | os.PathLike[str] | bytes, threads: int = 0):
+    ``backend`` is ``onnxruntime`` (the base install) or ``openvino`` (the optional extra,
+    :mod:`a4d_edge.runtime.backend_openvino`, imported only when chosen). Both run the same
+    graph under the same contract: any head, fed on any run.
+    """
+
+    def __init__(self, model: str | os.PathLike[str] | bytes, threads: int = 0, backend: str = "onnxruntime"):
         where = "<bytes>" if isinstance(model, (bytes, bytearray)) else str(model)
         src = bytes(model) if isinstance(model, (bytes, bytearray)) else os.fspath(model)
-        self.session = ort.InferenceSession(src, sess_options=session_options(threads),
-                                            providers=["CPUExecutionProvider"])
-        self.info = GraphInfo.from_metadata(self.session.get_modelmeta().custom_metadata_map, where)
-        # ORT lists initializers that are also inputs apart from the plain inputs
-        names = {i.name for i in self.session.get_inputs()}
-        names |= {i.name for i in self.session.get_overridable_initializers()}
+        if backend not in BACKENDS:
+            raise UserInputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        self.backend = backend
+        self._run: Callable[[dict[str, np.ndarray]], list[np.ndarray]]
+        if backend == "openvino":
+            from .backend_openvino import OpenVinoSession
+
+            ov = OpenVinoSession(src, threads=threads)
+            meta, names = ov.metadata, set(ov.input_names)
+            self._run = ov.run
+        else:
+            self.session = ort.InferenceSession(src, sess_options=session_options(threads),
+                                                providers=["CPUExecutionProvider"])
+            meta = self.session.get_modelmeta().custom_metadata_map
+            # ORT lists initializers that are also inputs apart from the plain inputs
+            names = {i.name for i in self.session.get_inputs()}
+            names |= {i.name for i in self.session.get_overridable_initializers()}
+            session = self.session
+            self._run = lambda feeds: list(session.run(list(OUTPUTS), feeds))
+        self.info = GraphInfo.from_metadata(meta, where)
         missing = {C.INPUT_IMAGE, C.INPUT_TAU, *HEAD_INPUTS} - names
         if missing:
             raise UserInputError(f"{where}: graph lacks inputs {sorted(missing)}")
@@ -124,5 +145,4 @@ class InferenceEngine:
         if head is not None:
             self.check_head(head)
             feeds.update(head.feeds())
-        out = self.session.run(list(OUTPUTS), feeds)
-        return dict(zip(OUTPUTS, out, strict=True))
+        return dict(zip(OUTPUTS, self._run(feeds), strict=True))

@@ -30,22 +30,30 @@ def steep_tables(k):
     return CalibrationTables.from_knots([(x, y)] * k)
 
 
-def _export(bb, tmp_path, int8="off", n=24):
+def _export(bb, tmp_path, int8="off", n=24, backends=("onnxruntime",), calib=None):
     axes = bb.axes(prompts_for(BASE_AFFORDANCES, "a photo of an object that is {word}"))
-    rep = export_fused(bb, axes, steep_tables(axes.k), ExportOptions(out=str(tmp_path), int8=int8, timing_repeats=3),
-                       images_for(bb, n), bundle_version=4, bundle_id="b")
+    rep = export_fused(bb, axes, steep_tables(axes.k), ExportOptions(out=str(tmp_path), int8=int8, timing_repeats=3,
+                                                                     backends=backends),
+                       images_for(bb, n), bundle_version=4, bundle_id="b", calib=calib)
     return rep, axes
 
 
-def test_tiny_model_export_int8_gate_and_report(tmp_path):
+def test_tiny_model_export_int8_gate_and_report(tmp_path, shapes_dataset):
+    from a4d_edge.export.crops import calibration_crops
+
     bb = load_backbone(ModelSpec(arch="a4d-tiny", seed=2))
-    rep, axes = _export(bb, tmp_path, int8="auto")
+    calib = calibration_crops(str(shapes_dataset), bb.preprocess, 16)
+    rep, axes = _export(bb, tmp_path, int8="auto", backends="auto", calib=calib)
     assert rep["parity"]["fp32"]["decision_flips"] == 0
     assert rep["parity"]["fp32"]["uncertain_flips"] == 0
     assert rep["parity"]["fp32"]["max_abs_embedding"] < 1e-5
-    assert "int8" in rep["parity"] and rep["chosen"] in ("fp32", "int8")
-    assert "flip rate" in rep["int8_decision"]
-    eng = InferenceEngine(tmp_path / "model.onnx")
+    assert "int8" in rep["parity"] and rep["chosen"] in rep["candidates"]
+    assert set(rep["parity"]) == set(rep["timing_batch1"]) == set(rep["candidates"])
+    assert "flip rate" in rep["int8_decision"] and rep["decision"]["why"]
+    # a ViT: static QDQ is for convolutional encoders, and says so
+    assert "int8-static" not in rep["parity"] and "Conv is" in rep["graph_notes"]["int8-static"]
+    assert rep["gflops_per_image"] > 0 and rep["reparameterized_blocks"] == 0
+    eng = InferenceEngine(tmp_path / "model.onnx", backend=rep["backend"])
     assert eng.info.fingerprint == bb.encoder_fingerprint()
     assert eng.info.bundle_version == 4 and eng.info.affordances == axes.names
     saved = json.loads((tmp_path / "export_report.json").read_text())
@@ -102,3 +110,39 @@ def test_fp16_weight_storage_keeps_exact_parity_and_halves_the_file(tmp_path):
     assert half["fp16_weight_rounding"]["decisions"] == 16 * axes.k
     assert half["encoder_fingerprint"] != full["encoder_fingerprint"]  # the rounded weights are a new encoder
     assert half["size_bytes"]["fp32"] < 0.75 * full["size_bytes"]["fp32"]
+
+
+def test_static_int8_for_a_cnn_is_calibrated_on_calib_crops_and_keeps_the_head_feedable(tmp_path, shapes_dataset):
+    import onnx
+
+    from a4d_edge.export.candidates import build_graphs
+    from a4d_edge.export.crops import calibration_crops
+    from a4d_edge.export.encoder import export_encoder
+    from a4d_edge.export.graph import build_fused
+    from a4d_edge.preprocess import normalize
+    from a4d_edge.runtime.engine import Head
+
+    bb = load_backbone(ModelSpec(arch="a4d-small-cnn", seed=1))
+    calib = calibration_crops(str(shapes_dataset), bb.preprocess, 16)
+    rep, axes = _export(bb, tmp_path / "exp", int8="auto", n=16, calib=calib)
+    assert rep["calibration_crops"] == len(calib) and "calib crops" in rep["graph_notes"]["int8-static"]
+    assert rep["gflops_by_op"]["Conv"] / rep["gflops_per_image"] > 0.9
+    p = rep["parity"]["int8-static"]
+    assert p["decisions"] == 16 * axes.k and 0 <= p["flip_rate"] <= 1
+    assert rep["weight_bytes"]["int8-static"] < 0.4 * rep["weight_bytes"]["fp32"]  # int8 weights
+    # the graph itself: QDQ inside the encoder, the head untouched and still fed
+    enc = export_encoder(bb.model, bb.preprocess.size)
+    graphs, _ = build_graphs(enc, lambda e, prec: build_fused(e, bb.preprocess, axes, steep_tables(axes.k),
+                                                              fingerprint="f", precision=prec).SerializeToString(),
+                             int8="auto", conv_share=1.0, calib_pixels=normalize(calib, bb.preprocess),
+                             backends=("onnxruntime",))
+    model = onnx.load_from_string(graphs["int8-static"])
+    assert {"QuantizeLinear", "DequantizeLinear"} <= {n.op_type for n in model.graph.node}
+    assert not [n.name for n in model.graph.node if n.op_type == "QuantizeLinear" and n.name.startswith("a4d/")]
+    inputs, inits = {i.name for i in model.graph.input}, {t.name for t in model.graph.initializer}
+    assert {"tau", "axis_pos", "axis_neg", "calib_x", "calib_y"} <= inputs & inits
+    eng = InferenceEngine(graphs["int8-static"])
+    assert eng.info.precision == "int8"
+    sub = axes.select(axes.names[:3])
+    out = eng.run(images_for(bb, 2), Head(sub, CalibrationTables.identity(3)), 0.1)
+    assert out["lambda"].shape == (2, 3)
