@@ -1,18 +1,26 @@
 """``a4d-edge recipe default``: rebuild the shipped default model from nothing.
 
-world dataset → train (a4d-small) → round encoder weights to fp16 → calibrate (signed
-with the demo key) → export (fp16-stored fused graph, int8 only if it wins here) →
-evaluate per setting A–D against the untrained model's zero-shot axes → model card.
-Every step is the public command a user would run; this only strings them together.
+world dataset → label-free pretraining world → CLIP-style pretraining (captions of object
+properties, ``a4d-edge pretrain``) → A4D fine-tuning (``a4d-edge train``) → BatchNorm
+folded and every weight rounded to fp16 → calibrate the base vocabulary (signed with the
+demo key) → export (fp16-stored fused graph, int8 only if it wins here) → evaluate per
+setting through the graph, few-shot curves of the held-out affordances → the fp16
+checkpoint (both towers, for the text learner) → model card from
+``a4d_edge/templates/model_card.md``. Each step is a public command or library call a
+user would make; this only strings them together and records what came out.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import shutil
+import string
 import time
-from dataclasses import asdict, dataclass
+import typing
+from dataclasses import asdict, dataclass, fields
+from importlib import resources
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -20,6 +28,8 @@ log = logging.getLogger(__name__)
 DEMO_KEY = "demo_key.DEMO-ONLY.pem"
 DEMO_PUB = "demo_key.pub"
 DEMO_COMMENT = "DEMO KEY - publicly known, shipped in the repo; never trust it on a real robot"
+CHECKPOINT = "model.pt"
+UNSEEN_PROBE = ("containable", "traversable")  # held-out affordances whose few-shot curves the card reports
 
 
 @dataclass
@@ -32,12 +42,36 @@ class RecipeOptions:
     workers: int = 2
     seed: int = 0
     arch: str = "a4d-small-cnn"   # a ViT from scratch on ~2k crops learnt less (test_A 0.80 vs 0.85 at 600 objects)
-    variant: str = "frozen_text"
+    # stage 1: CLIP-style pretraining (set pretrain_epochs 0 to train from random initialisation as before)
+    pretrain_objects: int = 600   # label-free pretraining world, on top of the dataset's train + calib objects
+    pretrain_views: int = 2
+    pretrain_scene_views: int = 2
+    pretrain_seed_offset: int = 100  # pretraining world seed = seed + this (apart from dataset and eval seeds)
+    pretrain_epochs: int = 24
+    pretrain_batch_size: int = 64
+    pretrain_lr: float = 2e-3
+    view_weight: float = 0.5
+    # stage 2: A4D fine-tuning
+    variant: str = "frozen_vision"  # the foundation's image tower is the encoder: A4D moves only the axes
     epochs: int = 15
     lr: float = 1e-3
     batch_size: int = 32
+    caption_weight: float = 0.0   # keep the caption terms during fine-tuning (a4d_edge/train/trainer.py)
+    bf16: bool = True             # bfloat16 autocast in both training stages (fp32 weights; export is fp32)
     tau: float = 0.1
+    fold_batchnorm: bool = True   # graph weights stored as fp16 (see a4d_edge/train/ship.py)
     eval_scenes: int = 30         # world scenes (seed 1000, not the demo's) for the deployed-path accuracy
+    fewshot_draws: int = 5
+
+    def __post_init__(self) -> None:
+        from .errors import UserInputError
+
+        if self.objects < 2 or self.views < 1 or self.scene_views < 0 or self.workers < 1:
+            raise UserInputError("--objects ≥ 2, --views ≥ 1, --scene-views ≥ 0, --workers ≥ 1 are needed")
+        if self.pretrain_epochs < 0 or self.pretrain_objects < 0 or self.epochs < 1:
+            raise UserInputError("--pretrain-epochs and --pretrain-objects must be ≥ 0, --epochs ≥ 1")
+        if self.variant not in ("frozen_text", "frozen_vision", "unfrozen"):
+            raise UserInputError(f"--variant {self.variant!r}: expected frozen_text, frozen_vision or unfrozen")
 
 
 def _cli(*argv: str) -> None:
@@ -49,40 +83,32 @@ def _cli(*argv: str) -> None:
         raise RuntimeError(f"a4d-edge {' '.join(argv)} failed with exit code {rc}")
 
 
-def round_checkpoint_fp16(src: Path, dst: Path) -> None:
-    """Encoder weights rounded to fp16 before calibration, so the shipped fp16 graph is the calibrated encoder."""
-    import torch
-
-    sd = torch.load(src, map_location="cpu", weights_only=True)
-    out = {k: (v.half().float() if k.startswith("visual.") and v.is_floating_point() else v) for k, v in sd.items()}
-    torch.save(out, dst)
-
-
-def zero_shot_baseline(opts: RecipeOptions, dataset: Path) -> dict:
-    """The untrained model's zero-shot axes (same architecture and seed), per split."""
+def zero_shot_baseline(arch: str, seed: int, dataset: Path, weights: str | None = None,
+                       names: typing.Sequence[str] | None = None) -> dict:
+    """Zero-shot axes (default prompts) of a model that never saw the A4D loss, per split."""
     from .backbone import ModelSpec, load_backbone
     from .dataset import load_dataset
     from .train.trainer import ImageCache, evaluate, prompts_for
     from .vocabulary import PROMPT_TEMPLATE
 
     ds = load_dataset(dataset)
-    bb = load_backbone(ModelSpec(arch=opts.arch, seed=opts.seed))
-    axes = bb.axes(prompts_for(ds.affordances, PROMPT_TEMPLATE))
+    bb = load_backbone(ModelSpec(arch=arch, seed=seed, weights=weights))
+    axes = bb.axes(prompts_for(list(names or ds.affordances), PROMPT_TEMPLATE))
     cache = ImageCache(ds, bb.preprocess)
     return {s: evaluate(bb, ds, cache, axes, s) for s in ("test_A", "test_B", "test_C", "test_D")}
 
 
-def constant_baseline(ds, splits=("test_A", "test_B", "test_C", "test_D")) -> dict:
+def constant_baseline(ds, splits=("test_A", "test_B", "test_C", "test_D"), names=None) -> dict:
     """The best constant guess per affordance, chosen on the split itself: an upper bound for
     anything that ignores the image (labels are imbalanced; a rare affordance is mostly 0)."""
     import numpy as np
 
     out = {}
     for split in splits:
-        recs = ds.split(split)
+        recs = [r for r in ds.split(split) if names is None or r.affordance in names]
         if not recs:
             continue
-        by_aff = {}
+        by_aff: dict[str, list[int]] = {}
         for r in recs:
             by_aff.setdefault(r.affordance, []).append(r.label)
         correct = sum(max(sum(v), len(v) - sum(v)) for v in by_aff.values())
@@ -91,181 +117,359 @@ def constant_baseline(ds, splits=("test_A", "test_B", "test_C", "test_D")) -> di
     return out
 
 
-def build_default(opts: RecipeOptions) -> dict:
+def split_meanings(ds) -> dict[str, dict]:
+    """What each test split holds, read from its records (not from its name): seen/unseen classes and affordances."""
+    seen_c, seen_a = set(ds.meta.get("seen_classes", [])), set(ds.meta.get("seen_affordances", []))
+    out = {}
+    for split in ("test_A", "test_B", "test_C", "test_D"):
+        recs = ds.split(split)
+        if not recs:
+            continue
+        cls = {r.object_class in seen_c for r in recs}
+        aff = {r.affordance in seen_a for r in recs}
+        c = "seen classes" if cls == {True} else "unseen classes" if cls == {False} else "mixed classes"
+        a = "seen affordances" if aff == {True} else "unseen affordances" if aff == {False} else "mixed affordances"
+        letter = {("seen classes", "seen affordances"): "A", ("seen classes", "unseen affordances"): "B",
+                  ("unseen classes", "seen affordances"): "C",
+                  ("unseen classes", "unseen affordances"): "D"}.get((c, a), "—")
+        out[split] = {"meaning": f"{c} × {a}", "paper": letter}
+    return out
+
+
+def calibrate_base(data: Path, train_report: Path, key: Path, out: Path, tau: float, plot: Path,
+                   names: typing.Sequence[str]) -> dict:
+    """``a4d-edge calibrate`` with an explicit axis list: the base bundle holds exactly ``names``.
+
+    Why not the command: it takes every affordance of the dataset, which would put the
+    held-out ``traversable`` into the base bundle that discovery is meant to teach.
+    Names without calibration records (held-out ``containable``) keep identity tables.
+    """
+    from . import bundle
+    from .backbone import ModelSpec, load_backbone
+    from .calibrate import calibrate, reliability_diagram
     from .dataset import load_dataset
-    from .evaluate import SETTINGS, evaluate_graph
+    from .keys import SigningKey
+    from .train.trainer import embed_dataset, load_report, prompts_for
+    from .vocabulary import PROMPT_TEMPLATE, AffordancePrompt
+
+    rep = load_report(train_report)
+    spec = ModelSpec(**{**rep["model"], "weights": rep["weights"]})
+    trained = {d["name"]: AffordancePrompt.from_dict(d) for d in rep["prompts"]}
+    prompts = [trained.get(n) or prompts_for([n], PROMPT_TEMPLATE)[0] for n in names]
+    bb = load_backbone(spec)
+    ds = load_dataset(data)
+    axes = bb.axes(prompts)
+    z = embed_dataset(bb, ds)
+    res = calibrate(z, ds, axes)
+    b = bundle.build(axes, res.tables, prompts=prompts, encoder_fingerprint=bb.encoder_fingerprint(), version=1,
+                     key=SigningKey.load(key), lineage="base", tau_default=tau,
+                     calibration={**res.provenance(), "dataset": str(data),
+                                  "synthetic": bool(ds.meta.get("synthetic"))})
+    bundle.write(b, out)
+    reliability_diagram(z, ds, axes, res.tables, plot)
+    return {"summary": b.summary(), "names": list(names), "ece_before": res.ece_before, "ece_after": res.ece_after}
+
+
+def fewshot_stage(engine, data: Path, checkpoint: Path, arch: str, names: typing.Sequence[str] = UNSEEN_PROBE,
+                  draws: int = 5, shots: typing.Sequence[int] = (4, 8, 16, 32)) -> dict:
+    """Few-shot curves of held-out affordances on the dataset's test objects, through the graph's embedding.
+
+    Test and unseen-class objects never reached pretraining or fine-tuning, and the
+    world folder keeps every object's labels (``progress.jsonl``).
+    """
+    from .backbone import ModelSpec, load_backbone
+    from .train.probe import embed_crops, fewshot_curve, world_crops
+    from .train.trainer import prompts_for
+    from .vocabulary import PROMPT_TEMPLATE
+
+    crops = world_crops(data, roles=("test", "unseen"), affordances=names)
+    z = embed_crops(crops, lambda x: engine.run(x)["embedding"], engine.size, engine.info.preprocess)
+    bb = load_backbone(ModelSpec(arch=arch, weights=str(checkpoint)))
+    zero = bb.axes(prompts_for(list(names), PROMPT_TEMPLATE))
+    return {"objects": "test and unseen-class objects of the dataset", "crops": crops.n,
+            "curves": [fewshot_curve(n, z, crops.labels[n], crops.object_ids, shots, draws, seed=0, zero_shot=zero)
+                       for n in names]}
+
+
+def ship_checkpoint(src: Path, out: Path, arch: str) -> dict:
+    """The fp16 checkpoint (both towers) and its model config, next to the graph."""
+    import torch
+
+    from .backbone import CONFIG_DIR
+    from .train.ship import save_fp16
+
+    save_fp16(torch.load(src, map_location="cpu", weights_only=True), out / CHECKPOINT)
+    cfg = CONFIG_DIR / f"{arch}.json"
+    if cfg.is_file():
+        shutil.copyfile(cfg, out / cfg.name)
+    return {"checkpoint": CHECKPOINT, "config": cfg.name if cfg.is_file() else None,
+            "size_bytes": (out / CHECKPOINT).stat().st_size}
+
+
+def build_default(opts: RecipeOptions) -> dict:
     from . import bundle as B
+    from .dataset import load_dataset
+    from .evaluate import evaluate_graph
     from .keys import SigningKey, TrustedKeys
     from .runtime.engine import Head, InferenceEngine
+    from .train.ship import shippable_checkpoint
+    from .vocabulary import BASE_AFFORDANCES
 
-    t0 = time.monotonic()
+    t_start = time.monotonic()
     out, work = Path(opts.out), Path(opts.work)
     out.mkdir(parents=True, exist_ok=True)
     work.mkdir(parents=True, exist_ok=True)
-    timings = {}
+    timings: dict[str, float] = {}
+    clock = [time.monotonic()]
+
+    def lap(name: str) -> None:
+        now = time.monotonic()
+        timings[name] = round(now - clock[0], 1)
+        clock[0] = now
+
     key = out / DEMO_KEY
     if not key.exists():
         SigningKey.generate(DEMO_COMMENT).save(key)
         shutil.move(str(key) + ".pub", out / DEMO_PUB)
     data = work / "data"
     _cli("world", "generate", "--out", str(data), "--objects", str(opts.objects), "--views", str(opts.views),
-         "--scene-views", str(opts.scene_views), "--workers", str(opts.workers), "--seed", str(opts.seed), "--no-progress")
-    timings["world_generate_s"] = time.monotonic() - t0
+         "--scene-views", str(opts.scene_views), "--workers", str(opts.workers), "--seed", str(opts.seed),
+         "--no-progress")
+    lap("world_generate_s")
+    pre_report = None
+    init_weights = None
+    if opts.pretrain_epochs:
+        sources = [f"{data}:train+calib"]
+        if opts.pretrain_objects:
+            pre_world = work / "pretrain_world"
+            _cli("pretrain", "world", "--out", str(pre_world), "--objects", str(opts.pretrain_objects),
+                 "--views", str(opts.pretrain_views), "--scene-views", str(opts.pretrain_scene_views),
+                 "--seed", str(opts.seed + opts.pretrain_seed_offset), "--workers", str(opts.workers), "--no-progress")
+            sources.append(str(pre_world))
+        lap("pretrain_world_s")
+        pre_run = work / "pretrain"
+        argv = ["pretrain", "run", "--out", str(pre_run), "--no-progress",
+                "--set", f"model.arch={json.dumps(opts.arch)}", "--set", f"model.seed={opts.seed}",
+                "--set", f"pretrain.epochs={opts.pretrain_epochs}", "--set", f"pretrain.lr={opts.pretrain_lr}",
+                "--set", f"pretrain.batch_size={opts.pretrain_batch_size}", "--set", f"pretrain.seed={opts.seed}",
+                "--set", f"pretrain.view_weight={opts.view_weight}",
+                "--set", f"pretrain.bf16={json.dumps(opts.bf16)}"]
+        for s in sources:
+            argv += ["--data", s]
+        _cli(*argv)
+        pre_report = json.loads((pre_run / "pretrain_report.json").read_text())
+        init_weights = pre_report["weights"]
+        lap("pretrain_s")
     run = work / "train"
-    _cli("train", "--dataset", str(data), "--out", str(run), "--variant", opts.variant,
-         "--set", f"model.arch={json.dumps(opts.arch)}", "--set", f"model.seed={opts.seed}",
-         "--set", f"train.epochs={opts.epochs}", "--set", f"train.lr={opts.lr}",
-         "--set", f"train.batch_size={opts.batch_size}", "--set", f"train.seed={opts.seed}")
-    timings["train_s"] = time.monotonic() - t0 - timings["world_generate_s"]
+    argv = ["train", "--dataset", str(data), "--out", str(run), "--variant", opts.variant,
+            "--set", f"model.arch={json.dumps(opts.arch)}", "--set", f"model.seed={opts.seed}",
+            "--set", f"train.epochs={opts.epochs}", "--set", f"train.lr={opts.lr}",
+            "--set", f"train.batch_size={opts.batch_size}", "--set", f"train.seed={opts.seed}",
+            "--set", f"train.caption_weight={opts.caption_weight}", "--set", f"train.bf16={json.dumps(opts.bf16)}"]
+    if init_weights:
+        argv += ["--set", f"model.weights={json.dumps(init_weights)}"]
+    _cli(*argv)
+    lap("train_s")
     report = json.loads((run / "train_report.json").read_text())
-    rounded = run / "model_fp16_encoder.pt"
-    round_checkpoint_fp16(Path(report["weights"]), rounded)
+    rounded = run / "model_shippable.pt"
+    ship = shippable_checkpoint(Path(report["weights"]), rounded, opts.arch, fold_bn=opts.fold_batchnorm,
+                                seed=opts.seed)
     report["weights"] = str(rounded)
-    report_path = run / "train_report_fp16.json"
+    report_path = run / "train_report_shippable.json"
     report_path.write_text(json.dumps(report, indent=2))
-    t1 = time.monotonic()
-    _cli("calibrate", "--dataset", str(data), "--train-report", str(report_path), "--key", str(key),
-         "--out", str(out / "bundle.a4db"), "--tau", str(opts.tau), "--plot", str(out / "reliability.png"))
+    cal = calibrate_base(data, report_path, key, out / "bundle.a4db", opts.tau, out / "reliability.png",
+                         list(BASE_AFFORDANCES))
     _cli("export", "--train-report", str(report_path), "--bundle", str(out / "bundle.a4db"), "--trusted",
          str(out / DEMO_PUB), "--out", str(out), "--weights-fp16", "--int8", "auto", "--verify-dataset", str(data),
          "--verify-images", "64", "--tau", str(opts.tau))
-    timings["calibrate_export_s"] = time.monotonic() - t1
+    shipped = ship_checkpoint(rounded, out, opts.arch)
+    lap("calibrate_export_s")
     trusted = TrustedKeys.load([out / DEMO_PUB])
     b = B.verify(B.read(out / "bundle.a4db"), trusted)
     eng = InferenceEngine(out / "model.onnx", threads=2)
     ds = load_dataset(data)
-    trained = evaluate_graph(eng, Head(b.axes, b.tables, b.version, b.bundle_id), ds)
-    baseline = zero_shot_baseline(opts, data)
+    head = Head(b.axes, b.tables, b.version, b.bundle_id)
+    trained = evaluate_graph(eng, head, ds)
+    untrained = zero_shot_baseline(opts.arch, opts.seed, data, names=b.names)
+    foundation = zero_shot_baseline(opts.arch, opts.seed, data, init_weights, names=b.names) if init_weights else {}
     from .world.scene_eval import evaluate_scenes
 
-    scenes = evaluate_scenes(eng, Head(b.axes, b.tables, b.version, b.bundle_id), scenes=opts.eval_scenes)
-    timings["total_s"] = time.monotonic() - t0
+    scenes = evaluate_scenes(eng, head, scenes=opts.eval_scenes)
+    lap("evaluate_s")
+    fewshot = fewshot_stage(eng, data, out / CHECKPOINT, opts.arch, draws=opts.fewshot_draws)
+    lap("fewshot_s")
+    timings["total_s"] = round(time.monotonic() - t_start, 1)
     export_report = json.loads((out / "export_report.json").read_text())
     result = {"options": asdict(opts), "timings": timings, "trained": {k: vars(v) for k, v in trained.items()},
-              "zero_shot_untrained": baseline, "constant_baseline": constant_baseline(ds),
-              "scene_crops": scenes, "train_history": report["history"],
-              "calibration": b.manifest["calibration"], "export": {k: export_report[k] for k in
-              ("chosen", "int8_decision", "parity", "timing_batch1", "size_bytes", "weights_stored_fp16")
-              if k in export_report},
+              "settings": split_meanings(ds),
+              "zero_shot_untrained": untrained, "zero_shot_foundation": foundation,
+              "constant_baseline": constant_baseline(ds, names=b.names),
+              "scene_crops": scenes, "fewshot": fewshot, "train_history": report["history"],
+              "pretrain": ({k: pre_report[k] for k in ("data", "objects", "images", "history", "params")}
+                           if pre_report else None),
+              "shippable": ship, "shipped_checkpoint": shipped,
+              "calibration": b.manifest["calibration"], "calibrated_names": cal["names"],
+              "export": {k: export_report[k] for k in
+                         ("chosen", "int8_decision", "parity", "timing_batch1", "size_bytes", "weights_stored_fp16",
+                          "encoder_fingerprint") if k in export_report},
               "dataset": {k: ds.meta[k] for k in ("objects", "views", "scene_views", "seen_classes", "unseen_classes",
                                                   "seen_affordances", "unseen_affordances", "label_balance")
                           if k in ds.meta},
-              "bundle": b.summary()}
+              "bundle": b.summary(), "bundle_names": list(b.names),
+              "files": {p.name: p.stat().st_size for p in sorted(out.iterdir()) if p.is_file()}}
     (out / "recipe_report.json").write_text(json.dumps(result, indent=2, default=str))
-    (out / "MODEL_CARD.md").write_text(model_card(result, SETTINGS))
+    (out / "MODEL_CARD.md").write_text(model_card(result))
+    result["files"] = {p.name: p.stat().st_size for p in sorted(out.iterdir()) if p.is_file()}
+    (out / "recipe_report.json").write_text(json.dumps(result, indent=2, default=str))
     return result
 
 
-def model_card(r: dict, settings: dict) -> str:
-    o, t = r["options"], r["timings"]
-    ex = r["export"]
-    lines = [
-        "# a4d-edge default model (`models/default`)",
-        "",
-        "**Synthetic.** Trained and evaluated only on the project's own pybullet affordance world",
-        "(no pretrained weights or public datasets could be downloaded where it was built). It shows the",
-        "pipeline works end to end; it is not a model of real-world affordances. Bring your own",
-        "checkpoint (e.g. the A4D ViT-B-32) and photos through the same commands for real use.",
-        "",
-        "## Reproduce from nothing",
-        "",
-        "```sh",
-        f"a4d-edge recipe default --out {o['out']} --objects {o['objects']} --views {o['views']} "
-        f"--scene-views {o['scene_views']} --epochs {o['epochs']} --seed {o['seed']}",
-        "```",
-        f"Measured on this machine (2 vCPUs, shared): world {t['world_generate_s'] / 60:.1f} min, "
-        f"training {t['train_s'] / 60:.1f} min, calibrate + export {t['calibrate_export_s'] / 60:.1f} min, "
-        f"total {t['total_s'] / 60:.1f} min.",
-        "",
-        "## What it is",
-        "",
-        f"- Architecture `{o['arch']}` (open_clip-style CLIP, config `a4d_edge/model_configs/{o['arch']}.json`),",
-        f"  trained from random initialisation with the A4D loss, variant `{o['variant']}`, {o['epochs']} epochs,",
-        f"  lr {o['lr']}, batch {o['batch_size']} images, seed {o['seed']}.",
-        "- Encoder weights rounded to fp16 before calibration (the bundle and the graph share that",
-        f"  encoder's fingerprint); {100 * ex.get('weights_stored_fp16', 0):.0f} % of the graph's weights are stored as fp16 "
-        "(arithmetic stays float32;",
-        "  convolutions with BatchNorm folded in by the exporter are no longer fp16-exact and stay float32).",
-        f"- Graph precision shipped: **{ex['chosen']}** — {ex['int8_decision']}.",
-        f"- Base axis bundle: {r['bundle']}, signed by the **demo key** `{DEMO_KEY}` "
-        "(publicly known: never trust it on a real robot; make your own with `a4d-edge keys new`).",
-        "",
-        "## Data it saw",
-        "",
-    ]
-    d = r["dataset"]
-    lines += [
-        f"- {d.get('objects')} objects × ({d.get('views')} fixed-distance crops + {d.get('scene_views', 0)} crops cut "
-        f"from scene frames) from `a4d-edge world generate --seed {o['seed']}`.",
-        f"- Seen classes: {', '.join(d.get('seen_classes', []))}.",
-        f"- Unseen classes (settings B, D): {', '.join(d.get('unseen_classes', []))}.",
-        f"- Seen affordances: {', '.join(d.get('seen_affordances', []))}; unseen (settings C, D): "
-        f"{', '.join(d.get('unseen_affordances', []))}.",
-        "- Labels come from physics experiments with the robot's limits as thresholds (`docs/world.md`).",
-        "",
-        "## Accuracy per setting (decision λ > ½ vs physics label), measured through the fused graph",
-        "",
-        "| setting | n | default model | untrained zero-shot | best constant guess | ECE (calibrated) | uncertain rate (τ) |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for split, label in settings.items():
+# ----------------------------------------------------------------------------- model card
+
+FILE_NOTES = {
+    "model.onnx": "fused graph the robot runs (encoder + axis head + calibration), onnxruntime only",
+    "bundle.a4db": "signed base axis bundle (demo key)",
+    CHECKPOINT: "both towers (open_clip state dict, fp16): torch side, discovery's `text` learner",
+    "MODEL_CARD.md": "this card",
+    "recipe_report.json": "every figure below, the options and the training histories",
+    "export_report.json": "export: precision decision, parity, timing, sizes",
+    "reliability.png": "reliability diagram before/after calibration",
+    DEMO_KEY: "demo signing key (publicly known)",
+    DEMO_PUB: "its public key",
+}
+
+
+def _file_note(name: str) -> str:
+    if name in FILE_NOTES:
+        return FILE_NOTES[name]
+    return "model config (open_clip JSON), for `ModelSpec(config_file=...)`" if name.endswith(".json") else ""
+
+
+def _f(x, digits: int = 3) -> str:
+    return "—" if x is None or x != x else f"{x:.{digits}f}"
+
+
+def load_template(name: str = "model_card.md") -> string.Template:
+    return string.Template(resources.files("a4d_edge").joinpath("templates", name).read_text(encoding="utf-8"))
+
+
+def model_card(r: dict) -> str:
+    """Fill ``a4d_edge/templates/model_card.md`` from a recipe report."""
+    o, t, ex, d = r["options"], r["timings"], r["export"], r["dataset"]
+    defaults = RecipeOptions()
+    flags = [f"--out {o['out']}"] + [f"--{k.replace('_', '-')} {v}" for k, v in o.items()
+                                      if k not in ("out", "work") and v != getattr(defaults, k)
+                                      and not isinstance(v, bool)]
+    flags += [f"--{'' if v else 'no-'}{k.replace('_', '-')}" for k, v in o.items()
+              if isinstance(v, bool) and v != getattr(defaults, k)]
+    stage_names = {"world_generate_s": "world", "pretrain_world_s": "pretraining world", "pretrain_s": "pretraining",
+                   "train_s": "A4D fine-tuning", "calibrate_export_s": "calibrate + export", "evaluate_s": "evaluation",
+                   "fewshot_s": "few-shot curves"}
+    stage_times = ", ".join(f"{stage_names[k]} {v / 60:.1f} min" for k, v in t.items() if k in stage_names)
+    rows = []
+    for split, m in r.get("settings", {}).items():
         tr = r["trained"].get(split)
         zs = r["zero_shot_untrained"].get(split, {})
-        if not tr:
-            lines.append(f"| {label} | 0 | — | — | — | — | — |")
-            continue
+        fz = (r.get("zero_shot_foundation") or {}).get(split, {})
         cb = r["constant_baseline"].get(split, {})
-        lines.append(f"| {label} | {tr['n']} | {tr['accuracy']:.3f} | {zs.get('accuracy', float('nan')):.3f} | "
-                     f"{cb.get('accuracy', float('nan')):.3f} | {tr['ece']:.3f} | {tr['uncertain_rate']:.3f} |")
-    lines += ["", "The constant guess is the better of always-0 / always-1 per affordance, chosen on the test split",
-              "itself: labels are imbalanced, so accuracy has to be read against it."]
-    sc = r.get("scene_crops")
-    if sc and sc.get("accuracy") is not None:
-        lines += ["", "## Accuracy on detector boxes cut from world scenes (what the demo runtime sees)", "",
-                  f"{sc['scenes']} scenes (seed {sc['seed']}, not the demo's), {sc['n']} (object, affordance) pairs,",
-                  f"physics labels from the simulator oracle: accuracy **{sc['accuracy']:.3f}** vs "
-                  f"{sc['constant_guess_accuracy']:.3f} for the best constant guess; uncertain rate "
-                  f"{sc['uncertain_rate']:.3f}. Per affordance: "
-                  + ", ".join(f"{k} {v:.2f}" for k, v in sc["per_affordance"].items()) + "."]
+        if not tr:
+            rows.append(f"| {m['meaning']} | {m['paper']} | `{split}` | 0 | — | — | — | — | — | — |")
+            continue
+        rows.append(f"| {m['meaning']} | {m['paper']} | `{split}` | {tr['n']} | **{_f(tr['accuracy'])}** | "
+                    f"{_f(fz.get('accuracy'))} | {_f(zs.get('accuracy'))} | {_f(cb.get('accuracy'))} | "
+                    f"{_f(tr['ece'])} | {_f(tr['uncertain_rate'])} |")
+    pre = r.get("pretrain")
+    last = pre["history"][-1] if pre and pre.get("history") else {}
+    fs = r.get("fewshot")
+    if fs:
+        from .train.probe import fewshot_table
+
+        fewshot_intro = (f"Held-out affordances (never in any caption, label or prompt during training), learnt from n "
+                         f"labelled objects (half positive; one crop each) of the {fs['objects']} ({fs['crops']} "
+                         "crops) with a prototype axis — z_a, z_ā = normalised means of the positive and negative "
+                         "embeddings from `model.onnx`, decision λ > ½ (`a4d_edge.method.project`) — evaluated on "
+                         f"every crop of the other objects; mean ± std over {o['fewshot_draws']} draws. Constant guess "
+                         "and the zero-shot axis (default prompts through the shipped text tower) on the same crops.")
+        fewshot_table_text = fewshot_table(fs["curves"])
+    else:
+        fewshot_intro, fewshot_table_text = "Not measured.", ""
+    sc = r.get("scene_crops") or {}
+    if sc.get("accuracy") is not None:
+        scene_text = (f"{sc['scenes']} scenes (seed {sc['seed']}, not the demo's), {sc['n']} (object, affordance) "
+                      "pairs of the bundle's axes, physics labels from the simulator oracle: accuracy "
+                      f"**{sc['accuracy']:.3f}** "
+                      f"vs {sc['constant_guess_accuracy']:.3f} for the best constant guess; uncertain rate "
+                      f"{sc['uncertain_rate']:.3f}. Per affordance: "
+                      + ", ".join(f"{k} {v:.2f}" for k, v in sc["per_affordance"].items()) + ".")
+    else:
+        scene_text = "Not measured."
     cal = r["calibration"]
-    lines += [
-        "",
-        "Unseen affordances (C, D) have no calibration data (identity tables) and rely on the text tower's",
-        "zero-shot axes; a text tower trained from scratch on eight words has little to transfer, so expect",
-        "near-chance there. That is what discovery (new axes from a few labels) is for.",
-        "",
-        "## Calibration (isotonic per axis, fitted on `calib`, disjoint from `train`)",
-        "",
-        "| split | ECE before (raw r) | ECE after (η) |",
-        "|---|---|---|",
-    ]
-    for split in cal.get("ece_before", {}):
-        lines.append(f"| {split} | {cal['ece_before'][split]:.3f} | {cal['ece_after'][split]:.3f} |")
+    cal_rows = [f"| {s} | {cal['ece_before'][s]:.3f} | {cal['ece_after'][s]:.3f} |" for s in cal.get("ece_before", {})]
     p = ex["parity"]["fp32"]
-    lines += [
-        "",
-        "Reliability diagram: `reliability.png`.",
-        "",
-        "## Export parity (fused graph vs torch + numpy reference, on dataset crops)",
-        "",
-        f"fp32: max |Δ| embedding {p['max_abs_embedding']:.1e}, λ {p['max_abs_lambda']:.1e}, η {p['max_abs_prob']:.1e}; "
-        f"decision flips {p['decision_flips']}/{p['decisions']}, uncertain flips {p['uncertain_flips']}.",
-    ]
+    parity = (f"fp32: max |Δ| embedding {p['max_abs_embedding']:.1e}, λ {p['max_abs_lambda']:.1e}, "
+              f"η {p['max_abs_prob']:.1e}; decision flips {p['decision_flips']}/{p['decisions']}, "
+              f"uncertain flips {p['uncertain_flips']}.")
     if "int8" in ex["parity"]:
         q = ex["parity"]["int8"]
-        lines.append(f"int8: decision flips {q['decision_flips']}/{q['decisions']}, max |Δη| {q['max_abs_prob']:.1e}.")
-    lines += ["", "Batch-1 latency here (ms, median): " + ", ".join(
-        f"ORT {k} {v['median_ms']:.2f}" for k, v in ex["timing_batch1"].items()), "",
-        "Training history (loss, accuracy on train / calib / test_A per epoch) is in `recipe_report.json`.", ""]
-    return "\n".join(lines)
+        parity += f"\nint8: decision flips {q['decision_flips']}/{q['decisions']}, max |Δη| {q['max_abs_prob']:.1e}."
+    names = r.get("bundle_names", [])
+    extra = [n for n in d.get("unseen_affordances", []) if n not in names]
+    bundle_note = (f"Not in it: {', '.join(extra)} (held out; the demo teaches it through discovery)." if extra else "")
+    files_table = "\n".join(f"| `{n}` | {_file_note(n)} ({size / 1e6:.2f} MB) |"
+                            for n, size in r.get("files", {}).items())
+    ship = r.get("shippable") or {}
+    fields_ = {
+        "command": "a4d-edge recipe default " + " ".join(flags),
+        "stage_times": stage_times, "total_min": f"{t['total_s'] / 60:.1f}",
+        "arch": o["arch"], "view_weight": o["view_weight"],
+        "pre_temperature": _f(last.get("temperature")), "pre_epochs": o["pretrain_epochs"],
+        "pre_batch": o["pretrain_batch_size"], "pre_lr": o["pretrain_lr"], "seed": o["seed"],
+        "pre_objects": pre["objects"] if pre else 0, "pre_images": pre["images"] if pre else 0,
+        "pre_sources": ", ".join(f"`{s}`" for s in pre["data"]) if pre else "none (random initialisation)",
+        "pre_type_acc": _f(last.get("type_accuracy"), 2), "pre_material_acc": _f(last.get("material_accuracy"), 2),
+        "variant": o["variant"], "epochs": o["epochs"], "lr": o["lr"], "batch_size": o["batch_size"],
+        "finetune_extra": (f", with the pretraining's caption terms kept at weight {o['caption_weight']} so the image "
+                           "tower keeps the property structure new affordances are read from"
+                           if o.get("caption_weight") else ""),
+        "bf16": "yes" if o.get("bf16") else "no",
+        "fold_note": (f" after folding the scale of {ship['batchnorm_folded']} BatchNorm layers into their "
+                      "convolutions (`a4d_edge/train/ship.py`; eval-mode function unchanged)"
+                      if ship.get("batchnorm_folded") else ""),
+        "fingerprint": str(ex.get("encoder_fingerprint", ""))[:12],
+        "fp16_pct": f"{100 * ex.get('weights_stored_fp16', 0):.0f}",
+        "precision": ex["chosen"], "int8_decision": ex["int8_decision"],
+        "bundle": r["bundle"], "demo_key": DEMO_KEY, "bundle_names": ", ".join(f"`{n}`" for n in names),
+        "bundle_note": bundle_note, "files_table": files_table, "out": o["out"], "checkpoint": CHECKPOINT,
+        "objects": d.get("objects"), "views": d.get("views"), "scene_views": d.get("scene_views", 0),
+        "seen_classes": ", ".join(d.get("seen_classes", [])), "unseen_classes": ", ".join(d.get("unseen_classes", [])),
+        "seen_affordances": ", ".join(d.get("seen_affordances", [])),
+        "unseen_affordances": ", ".join(d.get("unseen_affordances", [])),
+        "settings_table": "\n".join(rows), "fewshot_intro": fewshot_intro, "fewshot_table": fewshot_table_text,
+        "scene_text": scene_text, "calibration_table": "\n".join(cal_rows), "parity_text": parity,
+        "latency": ", ".join(f"ORT {k} {v['median_ms']:.2f}" for k, v in ex["timing_batch1"].items()),
+    }
+    return load_template().substitute(fields_)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def _add_option(parser: argparse.ArgumentParser, name: str, tp, default) -> None:
+    flag = "--" + name.replace("_", "-")
+    if tp is bool:
+        parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
+    else:
+        parser.add_argument(flag, type=tp, default=default, metavar=tp.__name__.upper())
 
 
 def register(sub) -> None:
     p = sub.add_parser("recipe", help="rebuild a shipped model from nothing")
     rs = p.add_subparsers(dest="recipe_command", metavar="NAME")
     rs.required = True
-    d = rs.add_parser("default", help="the default model in models/default (world → train → calibrate → export)")
-    for f in RecipeOptions.__dataclass_fields__.values():
-        d.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
-    d.set_defaults(func=lambda args: (build_default(RecipeOptions(**{k: getattr(args, k) for k in
-                                                                    RecipeOptions.__dataclass_fields__})), 0)[1])
+    d = rs.add_parser("default", help="the default model in models/default (world → pretrain → train → calibrate → "
+                                      "export → evaluate)")
+    hints = typing.get_type_hints(RecipeOptions)
+    for f in fields(RecipeOptions):
+        _add_option(d, f.name, hints[f.name], f.default)
+    d.set_defaults(func=lambda args: (build_default(RecipeOptions(**{f.name: getattr(args, f.name)
+                                                                    for f in fields(RecipeOptions)})), 0)[1])

@@ -1,6 +1,6 @@
 """Training loop: seeded, resumable, a checkpoint per epoch, progress bars.
 
-Variants (DESIGN §2): ``frozen_text`` trains the image tower, ``frozen_vision`` the
+Variants (docs/design.md §2): ``frozen_text`` trains the image tower, ``frozen_vision`` the
 text tower (the default for discovery: the encoder stays fixed, so every update is a
 small axis bundle), ``unfrozen`` both.
 """
@@ -39,12 +39,19 @@ class TrainParams:
     prompt_template: str = "a photo of an object that is {word}"
     max_steps_per_epoch: int = 0   # 0: the whole split
     hflip: bool = True             # mirror images at random: a mirrored object affords the same
+    # Keep the pretrained foundation: also pull each image to a caption of its object's properties
+    # (a4d_edge/world/captions.py; needs a world dataset). 0 = the A4D loss alone, as in the paper.
+    caption_weight: float = 0.0
+    caption_focuses: list[str] = field(default_factory=lambda: ["type", "material", "size", "shape"])
+    bf16: bool = False             # bfloat16 autocast for the training passes (fp32 weights; evaluation stays fp32)
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
             raise ValueError(f"variant {self.variant!r}; expected one of {VARIANTS}")
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.temperature <= 0:
             raise ValueError("epochs, batch_size, lr and temperature must be positive")
+        if self.caption_weight < 0:
+            raise ValueError("caption_weight must be ≥ 0")
 
 
 @dataclass
@@ -98,6 +105,19 @@ def set_trainable(model, variant: str) -> list:
     return chosen
 
 
+def set_train_mode(model, variant: str) -> None:
+    """Train mode for the towers being trained only: a frozen CNN tower in train mode would
+    still move its BatchNorm statistics (part of the encoder fingerprint) and embed with
+    batch statistics instead of the ones the export uses."""
+    model.train()
+    if variant == "frozen_vision":
+        model.visual.eval()
+    elif variant == "frozen_text":
+        for name, module in model.named_children():
+            if name != "visual":
+                module.eval()
+
+
 def text_axes(bb: Backbone, prompts):
     import torch.nn.functional as F
 
@@ -119,8 +139,12 @@ def image_embeddings(bb: Backbone, images_uint8: np.ndarray, batch: int = 64) ->
     return np.concatenate(out) if out else np.zeros((0, bb.embed_dim), np.float32)
 
 
-def evaluate(bb: Backbone, ds: Dataset, cache: ImageCache, axes: AxisSet, split: str) -> dict:
-    """Decision accuracy (λ > ½ vs label) on a split, per affordance and overall."""
+def evaluate(bb: Backbone, ds: Dataset, cache: ImageCache, axes: AxisSet, split: str,
+             features: FrozenFeatures | None = None) -> dict:
+    """Decision accuracy (λ > ½ vs label) on a split, per affordance and overall.
+
+    ``features``: the image features of a frozen encoder, computed once (frozen-vision training).
+    """
     recs = [r for r in ds.split(split) if r.affordance in axes.names]
     if not recs:
         return {"n": 0}
@@ -129,7 +153,10 @@ def evaluate(bb: Backbone, ds: Dataset, cache: ImageCache, axes: AxisSet, split:
         first.setdefault(r.image, r)
     images = sorted(first)
     idx = {name: i for i, name in enumerate(images)}
-    z = image_embeddings(bb, cache.batch([first[im] for im in images]))
+    if features is not None:
+        z = features.get(images)
+    else:
+        z = image_embeddings(bb, cache.batch([first[im] for im in images]))
     from ..method import l2_normalize
 
     lam = project(l2_normalize(z), axes)
@@ -142,6 +169,71 @@ def evaluate(bb: Backbone, ds: Dataset, cache: ImageCache, axes: AxisSet, split:
         per.setdefault(r.affordance, []).append(ok)
     return {"n": len(recs), "accuracy": float(np.mean(correct)),
             "per_affordance": {a: float(np.mean(v)) for a, v in sorted(per.items())}}
+
+
+class _Captioner:
+    """The pretraining's image↔caption terms on a fine-tuning batch (the ``caption_weight`` term).
+
+    With ``frozen_text`` the caption embeddings are fixed targets, so the image tower keeps
+    the property structure new affordances are read from while it learns the A4D axes.
+    Images of the same object in a batch are positives of each other.
+    """
+
+    def __init__(self, ds: Dataset, seed: int, focuses):
+        from ..world.captions import object_facts
+        from ..world.catalogue import ObjectSpec
+        from ..world.generate import PROGRESS_FILE
+
+        path = Path(ds.root) / PROGRESS_FILE
+        if not path.is_file():
+            raise ValueError(f"train.caption_weight needs a world dataset ({path} holds the object specs)")
+        self.seed, self.focuses = seed, list(focuses)
+        self.objects: dict[str, tuple] = {}
+        with open(path) as f:
+            for line in f:
+                if line.strip():
+                    m = json.loads(line)
+                    spec = ObjectSpec.from_dict(m["spec"])
+                    self.objects[m["object_id"]] = (int(m["index"]), spec, object_facts(spec))
+        self.object_of = {r.image: r.object_id for r in ds.records}
+
+    def loss(self, bb: Backbone, z, batch_images: list[str], draw: int):
+        import torch
+
+        from .pretrain import caption_terms
+
+        oids = [self.object_of[im] for im in batch_images]
+        text_trains = any(p.requires_grad for n, p in bb.model.named_parameters() if not n.startswith("visual."))
+        with torch.set_grad_enabled(text_trains):
+            scale = bb.model.logit_scale.exp().clamp(max=100.0)
+            l_full, l_focus, _ = caption_terms(bb.model, bb.tokenizer, [z], [self.objects[o] for o in oids],
+                                               self.seed, draw, self.focuses, scale, keys=oids)
+        return l_full + l_focus
+
+
+class FrozenFeatures:
+    """Image features of an encoder that does not train, each image (and its mirror) encoded once.
+
+    Why: frozen-vision training only moves the text tower, so encoding every batch and
+    every evaluation again would spend almost all the time recomputing the same features.
+    """
+
+    def __init__(self, bb: Backbone, ds: Dataset, cache: ImageCache):
+        self.bb, self.ds, self.cache = bb, ds, cache
+        self._z: dict[tuple[str, bool], np.ndarray] = {}
+        self.first = {r.image: r for r in ds.records}
+
+    def get(self, images, flips=None) -> np.ndarray:
+        flips = [False] * len(images) if flips is None else [bool(f) for f in flips]
+        missing = sorted({(im, f) for im, f in zip(images, flips, strict=True) if (im, f) not in self._z})
+        if missing:
+            crops = self.cache.batch([self.first[im] for im, _ in missing])
+            for i, (_, f) in enumerate(missing):
+                if f:
+                    crops[i] = crops[i][:, ::-1]
+            for key, z in zip(missing, image_embeddings(self.bb, crops), strict=True):
+                self._z[key] = z
+        return np.stack([self._z[(im, f)] for im, f in zip(images, flips, strict=True)])
 
 
 def _latest_checkpoint(out: Path) -> Path | None:
@@ -170,6 +262,7 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     params = set_trainable(bb.model, p.variant)
+    bb.model.visual.to(memory_format=torch.channels_last)  # ~1.5× faster CPU convolutions; same weights
     opt = torch.optim.AdamW(params, lr=p.lr, weight_decay=p.weight_decay)
     history, start_epoch = [], 0
     ck = _latest_checkpoint(out) if resume else None
@@ -185,7 +278,9 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
     for r in train_recs:
         by_image.setdefault(r.image, []).append(r)
     images = sorted(by_image)
-    zero_shot = evaluate(bb, ds, cache, bb.axes(prompts), "test_A") if start_epoch == 0 else None
+    captioner = _Captioner(ds, p.seed, p.caption_focuses) if p.caption_weight > 0 else None
+    frozen = FrozenFeatures(bb, ds, cache) if p.variant == "frozen_vision" and not p.caption_weight else None
+    zero_shot = evaluate(bb, ds, cache, bb.axes(prompts), "test_A", frozen) if start_epoch == 0 else None
     for epoch in range(start_epoch, p.epochs):
         rng = np.random.default_rng([p.seed, epoch])  # order depends on seed and epoch only
         order = rng.permutation(len(images))
@@ -193,32 +288,42 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
         if p.max_steps_per_epoch:
             steps = list(steps)[: p.max_steps_per_epoch]
         torch.manual_seed(p.seed * 1000 + epoch)
-        bb.model.train()
+        set_train_mode(bb.model, p.variant)
         losses = []
         bar = tqdm(steps, desc=f"epoch {epoch + 1}/{p.epochs}", disable=not progress, unit="batch")
         for s in bar:
             batch_images = [images[i] for i in order[s:s + p.batch_size]]
             pairs = [(j, aff_index[r.affordance], r.label) for j, im in enumerate(batch_images) for r in by_image[im]]
-            crops = cache.batch([by_image[im][0] for im in batch_images])
-            if p.hflip:
-                flip = rng.random(len(crops)) < 0.5
+            flip = rng.random(len(batch_images)) < 0.5 if p.hflip else np.zeros(len(batch_images), bool)
+            if frozen is None:
+                crops = cache.batch([by_image[im][0] for im in batch_images])
                 crops[flip] = crops[flip][:, :, ::-1]
-            x = torch.from_numpy(normalize(crops, bb.preprocess))
+                x = torch.from_numpy(normalize(crops, bb.preprocess)).contiguous(memory_format=torch.channels_last)
             img_idx = torch.tensor([q[0] for q in pairs])
             aff = torch.tensor([q[1] for q in pairs])
             lab = torch.tensor([q[2] for q in pairs])
             with torch.set_grad_enabled(True):
-                z = torch.nn.functional.normalize(bb.model.encode_image(x), dim=-1)
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=p.bf16):
+                    if frozen is None:
+                        z = torch.nn.functional.normalize(bb.model.encode_image(x).float(), dim=-1)
+                    else:
+                        z = torch.nn.functional.normalize(torch.from_numpy(frozen.get(batch_images, flip)), dim=-1)
+                    cap = (captioner.loss(bb, z, batch_images, epoch * 100_000 + s)
+                           if captioner is not None else None)
+                # the axes in float32: z_a − z_ā can be short, and bfloat16 would round it away
                 zp, zn = text_axes(bb, prompts)
                 loss = a4d_loss(z[img_idx], zp, zn, aff, lab, p.temperature)
+                if cap is not None:
+                    loss = loss + p.caption_weight * cap
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
             losses.append(loss.item())
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
         axes = bb.axes(prompts)
-        ev = {split: evaluate(bb, ds, cache, axes, split) for split in ("train", "calib", "test_A")}
-        history.append({"epoch": epoch + 1, "loss": float(np.mean(losses)), **{k: v.get("accuracy") for k, v in ev.items()}})
+        ev = {split: evaluate(bb, ds, cache, axes, split, frozen) for split in ("train", "calib", "test_A")}
+        history.append({"epoch": epoch + 1, "loss": float(np.mean(losses)),
+                        **{k: v.get("accuracy") for k, v in ev.items()}})
         log.info("epoch %d: loss %.4f, accuracy train %s calib %s test_A %s", epoch + 1, history[-1]["loss"],
                  ev["train"].get("accuracy"), ev["calib"].get("accuracy"), ev["test_A"].get("accuracy"))
         tmp = out / f".checkpoint_epoch{epoch + 1}.pt.tmp"
@@ -226,11 +331,13 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
                     "history": history, "config": {"model": cfg.model.to_dict(), "train": asdict(p)}}, tmp)
         tmp.replace(out / f"checkpoint_epoch{epoch + 1}.pt")
     final = out / "model.pt"
+    bb.model.visual.to(memory_format=torch.contiguous_format)
     torch.save(bb.model.state_dict(), final)
     report = {"dataset": str(cfg.dataset), "synthetic": bool(ds.meta.get("synthetic")), "variant": p.variant,
               "affordances": names, "prompts": [pr.to_dict() for pr in prompts], "history": history,
               "zero_shot_test_A": zero_shot, "weights": str(final), "model": cfg.model.to_dict(),
-              "encoder_fingerprint": bb.encoder_fingerprint(), "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+              "encoder_fingerprint": bb.encoder_fingerprint(),
+              "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     (out / "train_report.json").write_text(json.dumps(report, indent=2))
     return report
 
@@ -242,7 +349,7 @@ def embed_dataset(bb: Backbone, ds: Dataset, splits=None) -> dict[str, np.ndarra
     images = sorted({r.image for r in recs})
     by_image = {r.image: r for r in recs}
     z = image_embeddings(bb, np.stack([cache.get(by_image[im]) for im in images])) if images else []
-    return dict(zip(images, z))
+    return dict(zip(images, z, strict=True))
 
 
 def load_report(path) -> dict:
