@@ -150,9 +150,10 @@ def test_cpu_clock_counts_work_not_sleep():
         for _ in range(20):
             x = np.sqrt(x + 1.0)
 
-    res = interleaved({"sleep": lambda: time.sleep(0.02), "work": work}, warmup=1, repeats=3, block=3,
-                      settle_s=0.0, clock="cpu")
-    assert res["sleep"]["median_ms"] < 5.0 < 20.0  # asleep: almost no CPU time, though 20 ms of wall time
-    assert res["work"]["median_ms"] > 0
+    fns = {"sleep": lambda: time.sleep(0.02), "work": work}
+    cpu = interleaved(fns, warmup=1, repeats=3, block=3, settle_s=0.0, clock="cpu")
+    wall = interleaved(fns, warmup=1, repeats=3, block=3, settle_s=0.0)
+    assert wall["sleep"]["median_ms"] >= 20.0 and cpu["sleep"]["median_ms"] < 5.0  # asleep: no CPU time
+    assert cpu["work"]["median_ms"] > 0
     with pytest.raises(ValueError, match="clock"):
         interleaved({"x": work}, clock="gpu")
