@@ -39,6 +39,7 @@ from a4d_edge.keys import SigningKey, TrustedKeys
 from a4d_edge.method import AxisSet, CalibrationTables, l2_normalize
 from a4d_edge.vocabulary import BASE_AFFORDANCES
 from a4d_edge.zenoh_config import ZenohSettings, build_config, free_loopback_port
+from helpers.wait import wait_until
 
 DIM = 16
 ENCODER = "c" * 64
@@ -217,14 +218,7 @@ def _settled(peer: DiscoveryPeer):
     return pred
 
 
-def wait(pred, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+wait = wait_until
 
 
 # ---------------------------------------------------------------- HTTP

@@ -31,6 +31,7 @@ from a4d_edge.errors import ConfigError, InputRejected
 from a4d_edge.keys import SigningKey, TrustedKeys
 from a4d_edge.method import AxisSet, CalibrationTables, l2_normalize
 from a4d_edge.zenoh_config import ZenohSettings, build_config, free_loopback_port
+from helpers.wait import wait_until
 
 DIM = 16
 ENCODER = "e" * 64
@@ -110,14 +111,7 @@ def _robot_session(port: int):
     return zenoh.open(build_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{port}"], multicast_scouting=False)))
 
 
-def _wait(pred, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
+_wait = wait_until
 
 
 def _status(session, peer="lab") -> dict | None:
