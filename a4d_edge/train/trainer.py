@@ -264,13 +264,14 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
     params = set_trainable(bb.model, p.variant)
     bb.model.visual.to(memory_format=torch.channels_last)  # ~1.5× faster CPU convolutions; same weights
     opt = torch.optim.AdamW(params, lr=p.lr, weight_decay=p.weight_decay)
-    history, start_epoch = [], 0
+    history, start_epoch, zero_shot = [], 0, None
     ck = _latest_checkpoint(out) if resume else None
     if ck is not None:
         state = torch.load(ck, map_location="cpu", weights_only=False)
         bb.model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         history, start_epoch = state["history"], state["epoch"]
+        zero_shot = state.get("zero_shot")  # measured once, before the first epoch
         log.info("resumed from %s (epoch %d)", ck, start_epoch)
     aff_index = {n: i for i, n in enumerate(names)}
     # Each image goes through the encoder once per step, with all of its labelled axes.
@@ -280,7 +281,8 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
     images = sorted(by_image)
     captioner = _Captioner(ds, p.seed, p.caption_focuses) if p.caption_weight > 0 else None
     frozen = FrozenFeatures(bb, ds, cache) if p.variant == "frozen_vision" and not p.caption_weight else None
-    zero_shot = evaluate(bb, ds, cache, bb.axes(prompts), "test_A", frozen) if start_epoch == 0 else None
+    if start_epoch == 0:
+        zero_shot = evaluate(bb, ds, cache, bb.axes(prompts), "test_A", frozen)
     for epoch in range(start_epoch, p.epochs):
         rng = np.random.default_rng([p.seed, epoch])  # order depends on seed and epoch only
         order = rng.permutation(len(images))
@@ -328,14 +330,17 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
                  ev["train"].get("accuracy"), ev["calib"].get("accuracy"), ev["test_A"].get("accuracy"))
         tmp = out / f".checkpoint_epoch{epoch + 1}.pt.tmp"
         torch.save({"model": bb.model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
-                    "history": history, "config": {"model": cfg.model.to_dict(), "train": asdict(p)}}, tmp)
+                    "history": history, "zero_shot": zero_shot,
+                    "config": {"model": cfg.model.to_dict(), "train": asdict(p)}}, tmp)
         tmp.replace(out / f"checkpoint_epoch{epoch + 1}.pt")
     final = out / "model.pt"
     bb.model.visual.to(memory_format=torch.contiguous_format)
     torch.save(bb.model.state_dict(), final)
-    report = {"dataset": str(cfg.dataset), "synthetic": bool(ds.meta.get("synthetic")), "variant": p.variant,
+    # Absolute paths: calibrate and export may run from any directory.
+    report = {"dataset": str(Path(cfg.dataset).resolve()), "synthetic": bool(ds.meta.get("synthetic")),
+              "variant": p.variant, "epochs": p.epochs, "lr": p.lr, "train": asdict(p),
               "affordances": names, "prompts": [pr.to_dict() for pr in prompts], "history": history,
-              "zero_shot_test_A": zero_shot, "weights": str(final), "model": cfg.model.to_dict(),
+              "zero_shot_test_A": zero_shot, "weights": str(final.resolve()), "model": cfg.model.to_dict(),
               "encoder_fingerprint": bb.encoder_fingerprint(),
               "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     (out / "train_report.json").write_text(json.dumps(report, indent=2))

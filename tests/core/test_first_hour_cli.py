@@ -54,18 +54,18 @@ def test_keys_new_on_an_existing_key_or_a_folder(tmp_path, capsys):
     assert "is a folder" in one_line_error(capsys, ["keys", "new", tmp_path / "k"])
 
 
-def test_a_missing_folder_or_non_onnx_model_in_eval_and_run(tmp_path, capsys):
+def test_a_missing_folder_or_non_onnx_model_in_eval_and_run(tmp_path, capfd):
     junk = tmp_path / "junk.onnx"
     junk.write_text("not a graph")
     (tmp_path / "dir").mkdir()
     for model, says in ((tmp_path / "missing.onnx", "does not exist"), (junk, "not a loadable ONNX graph"),
                         (tmp_path / "dir", "is a folder")):
-        assert says in one_line_error(capsys, ["eval", "--model", model, "--dataset", tmp_path])
-        assert says in one_line_error(capsys, ["run", "--model", model, "--state-dir", tmp_path / "st"])
+        assert says in one_line_error(capfd, ["eval", "--model", model, "--dataset", tmp_path])
+        assert says in one_line_error(capfd, ["run", "--model", model, "--state-dir", tmp_path / "st"])
     # a folder holding the graph gets the file named
     (tmp_path / "m").mkdir()
     (tmp_path / "m" / "model.onnx").write_bytes(TOY_GRAPH.read_bytes())
-    assert "did you mean" in one_line_error(capsys, ["run", "--model", tmp_path / "m"])
+    assert "did you mean" in one_line_error(capfd, ["run", "--model", tmp_path / "m"])
 
 
 def test_a_port_in_use_is_one_line(tmp_path, capsys, busy_port):
