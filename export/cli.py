@@ -118,10 +118,21 @@ def _verification_images(args, cfg) -> np.ndarray:
 
 
 def _calibration_images(args, cfg) -> np.ndarray | None:
+    """The calib split's crops; None (static and NNCF int8 not built, said so) if there is none."""
+    import logging
+
     from .crops import calibration_crops
 
     root = args.calib_dataset or args.verify_dataset
-    return calibration_crops(root, cfg, args.calib_images) if root else None
+    if not root:
+        return None
+    try:
+        return calibration_crops(root, cfg, args.calib_images)
+    except UserInputError as e:
+        if args.calib_dataset:  # asked for explicitly: a dataset without a calib split is an error
+            raise
+        logging.getLogger("a4d_edge.export").warning("no calibration crops (%s): static and NNCF int8 not built", e)
+        return None
 
 
 def _print_decision(rep: dict) -> None:
