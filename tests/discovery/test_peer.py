@@ -122,7 +122,9 @@ def _status(session, peer="lab") -> dict | None:
 
 
 def test_peer_learns_a_new_affordance_gates_signs_and_pushes(setup):
-    cfg = setup["cfg"]
+    # no refits of the base axes here (every object is labelled for them too, and a fast
+    # machine refits movable before the check below); refits have their own test
+    cfg = dataclasses_replace(setup["cfg"], refit_every=0)
     objects = {f"obj{i}": z for i, z in enumerate(objects_around(NEW, 80, seed=1))}
     peer = DiscoveryPeer(cfg, oracle=RuleOracle(objects))
     robot = _robot_session(setup["port"])
@@ -185,6 +187,50 @@ def test_peer_learns_a_new_affordance_gates_signs_and_pushes(setup):
         st = _wait(lambda: (s := _status(robot)) and s["fleet"].get("r1") and s, 5, "fleet")
         assert st["fleet"]["r1"]["version"] == b.version
         del sub_b, sub_r
+    finally:
+        robot.close()
+        peer.close()
+
+
+def test_peer_refits_an_existing_axis_on_plenty_of_fresh_labels(setup):
+    """A base axis the labels contradict is refitted, gated against the old one, and pushed."""
+    cfg = dataclasses_replace(setup["cfg"], refit_every=16)
+    cfg.learn.min_labels = cfg.learn.gate.min_labels = 16  # a refit needs max(2·16, last + 16) labels
+    objects = {f"obj{i}": z for i, z in enumerate(objects_around("movable", 80, seed=3))}
+    peer = DiscoveryPeer(cfg, oracle=RuleOracle(objects))
+    robot = _robot_session(setup["port"])
+    received = []
+    trusted = TrustedKeys([setup["key"].public])
+    base = B.verify(B.read(setup["tmp"] / "base.a4db"), trusted)
+    k = base.names.index("movable")
+    try:
+        peer.start()
+        sub_b = robot.declare_subscriber(contract.BUNDLE_KEYS, lambda s: received.append(s.payload.to_bytes()))
+        time.sleep(0.5)
+        for i, (oid, z) in enumerate(objects.items()):
+            robot.put(contract.uncertain_key("r1", "cam0"), _jpeg(i), attachment=json.dumps(_meta(i, z, oid)).encode())
+            time.sleep(0.01)
+
+        def refitted():
+            for data in received:
+                b = B.verify(data, trusted)
+                if not np.array_equal(b.axes.axis_pos[b.names.index("movable")], base.axes.axis_pos[k]):
+                    return b
+            return None
+
+        b = _wait(refitted, 60, "a pushed bundle with movable refitted")
+        assert b.version >= 2 and b.manifest["parent_version"] is not None
+        assert b.manifest["discovery"]["gate"]["accepted"] is True
+        test = objects_around("movable", 400, seed=98)
+        y = np.array([truth(z, "movable") for z in test])
+        from a4d_edge.method import decide, project
+
+        def balanced(bundle):
+            pred = decide(project(test, bundle.axes))[:, bundle.names.index("movable")]
+            return 0.5 * (np.mean(pred[y == 1]) + np.mean(~pred[y == 0]))
+
+        assert balanced(b) > 0.7 and balanced(b) > balanced(base) + 0.1, (balanced(b), balanced(base))
+        sub_b.undeclare()
     finally:
         robot.close()
         peer.close()

@@ -141,19 +141,38 @@ def test_bench_export_on_a_graph(toy_graph, tmp_path, capsys):
 
 
 def test_cpu_clock_counts_work_not_sleep():
-    import time
+    """The CPU clock is the whole process's: measured in a fresh one, without other tests' threads.
+
+    In the test process, thread pools left by earlier tests (onnxruntime's spinning
+    intra-op pool, a Zenoh runtime) burn CPU during the sleep and are counted too; CI
+    saw a 20 ms sleep take 20 ms of process CPU that way.
+    """
+    import subprocess
+    import sys
 
     from a4d_edge.export.timing import interleaved
 
-    def work():
-        x = np.ones(20000)
-        for _ in range(20):
-            x = np.sqrt(x + 1.0)
-
-    fns = {"sleep": lambda: time.sleep(0.02), "work": work}
-    cpu = interleaved(fns, warmup=1, repeats=3, block=3, settle_s=0.0, clock="cpu")
-    wall = interleaved(fns, warmup=1, repeats=3, block=3, settle_s=0.0)
-    assert wall["sleep"]["median_ms"] >= 20.0 and cpu["sleep"]["median_ms"] < 5.0  # asleep: no CPU time
+    code = (
+        "import json, time\n"
+        "import numpy as np\n"
+        "from a4d_edge.export.timing import interleaved\n"
+        "def work():\n"
+        "    x = np.ones(20000)\n"
+        "    for _ in range(20):\n"
+        "        x = np.sqrt(x + 1.0)\n"
+        "fns = {'sleep': lambda: time.sleep(0.02), 'work': work}\n"
+        "cpu = interleaved(fns, warmup=1, repeats=3, block=3, settle_s=0.0, clock='cpu')\n"
+        "wall = interleaved(fns, warmup=1, repeats=3, block=3, settle_s=0.0)\n"
+        "print(json.dumps({'cpu': cpu, 'wall': wall}))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    figures = json.loads(out.stdout.strip().splitlines()[-1])
+    cpu, wall = figures["cpu"], figures["wall"]
+    assert wall["sleep"]["median_ms"] >= 20.0 and cpu["sleep"]["median_ms"] < 5.0, figures  # asleep: no CPU
     assert cpu["work"]["median_ms"] > 0
+
+    def work():
+        pass
+
     with pytest.raises(ValueError, match="clock"):
         interleaved({"x": work}, clock="gpu")
