@@ -38,6 +38,17 @@ def _conv_bn_pairs(module):
     return pairs
 
 
+def unit_variance(eps: float) -> float:
+    """A float32 var' with fl(√(var' + ε)) == 1 exactly (1 − ε itself may round either way)."""
+    import torch
+
+    e = torch.tensor(eps, dtype=torch.float32)
+    v = torch.ones((), dtype=torch.float32) - e
+    while torch.sqrt(v + e) != 1.0:
+        v = torch.nextafter(v, torch.zeros(()))
+    return float(v)
+
+
 def fold_batchnorm_scale(visual) -> int:
     """Fold every BatchNorm's scale into its convolution in place; returns how many were folded."""
     import torch
@@ -45,33 +56,30 @@ def fold_batchnorm_scale(visual) -> int:
     pairs = _conv_bn_pairs(visual)
     with torch.no_grad():
         for conv, bn in pairs:
-            eps = torch.tensor(bn.eps, dtype=torch.float32)
-            one_minus = (torch.ones((), dtype=torch.float32) - eps)
-            # the largest var' ≤ 1 − ε with fl(var' + ε) == 1 exactly
-            while torch.sqrt(one_minus + eps) != 1.0:
-                one_minus = torch.nextafter(one_minus, torch.zeros(()))
+            one_minus = unit_variance(bn.eps)
             s = bn.weight / torch.sqrt(bn.running_var + bn.eps)
             conv.weight.mul_(s.view(-1, *([1] * (conv.weight.ndim - 1))))
             if conv.bias is not None:
                 conv.bias.mul_(s)
             bn.running_mean.mul_(s)
-            bn.running_var.fill_(float(one_minus))
+            bn.running_var.fill_(one_minus)
             bn.weight.fill_(1.0)
     log.info("folded %d BatchNorm scales into their convolutions", len(pairs))
     return len(pairs)
 
 
-def round_state_fp16(state: dict) -> dict:
-    """Every float tensor rounded to fp16-representable values (kept float32)."""
-    return {k: (v.half().float() if v.is_floating_point() else v) for k, v in state.items()}
+def round_state_fp16(state: dict, keep: set[str] | frozenset[str] = frozenset()) -> dict:
+    """Every float tensor but those in ``keep`` rounded to fp16-representable values (kept float32)."""
+    return {k: (v.half().float() if v.is_floating_point() and k not in keep else v) for k, v in state.items()}
 
 
 def save_fp16(state: dict, path: str | Path) -> Path:
-    """Store float tensors as fp16 (lossless after :func:`round_state_fp16`); ints untouched."""
+    """Store float tensors as fp16 where that is lossless (all but a folded BatchNorm's var'); ints untouched."""
     import torch
 
     path = Path(path)
-    out = {k: (v.half() if v.is_floating_point() else v) for k, v in state.items()}
+    out = {k: (v.half() if v.is_floating_point() and torch.equal(v.half().float(), v.float()) else v)
+           for k, v in state.items()}
     tmp = path.with_name(path.name + ".tmp")
     torch.save(out, tmp)
     tmp.replace(path)
@@ -85,11 +93,15 @@ def shippable_checkpoint(src: str | Path, dst: str | Path, arch: str, fold_bn: b
     ``load_backbone(ModelSpec(arch=arch, weights=dst))``.
     """
     import torch
+    import torch.nn as nn
 
     from ..backbone import ModelSpec, load_backbone
 
     bb = load_backbone(ModelSpec(arch=arch, weights=str(src), seed=seed))
     folded = fold_batchnorm_scale(bb.model.visual) if fold_bn else 0
-    state = round_state_fp16(bb.model.state_dict())
+    # var' = 1 − ε must stay exact (fp16 would round it to 1 and break the exact fold)
+    keep = {f"visual.{n}.running_var" for n, m in bb.model.visual.named_modules()
+            if isinstance(m, nn.BatchNorm2d)} if fold_bn else set()
+    state = round_state_fp16(bb.model.state_dict(), keep)
     torch.save(state, dst)
     return {"batchnorm_folded": folded, "fp16_rounded": True}

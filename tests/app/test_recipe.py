@@ -93,3 +93,14 @@ def test_shipped_checkpoint_is_the_graphs_encoder_and_the_bundles_text_tower():
     axes = bb.axes(b.prompts)
     np.testing.assert_allclose(axes.axis_pos, b.axes.axis_pos, atol=1e-5)
     np.testing.assert_allclose(axes.axis_neg, b.axes.axis_neg, atol=1e-5)
+
+
+@pytest.mark.skipif(not (DEFAULT / "model.pt").is_file(), reason="models/default predates the pretrained recipe")
+def test_shipped_base_bundle_is_the_base_vocabulary():
+    """The demo teaches traversable through discovery: the shipped base bundle must not have it."""
+    from a4d_edge import bundle as B
+    from a4d_edge.keys import TrustedKeys
+    from a4d_edge.vocabulary import BASE_AFFORDANCES
+
+    b = B.verify(B.read(DEFAULT / "bundle.a4db"), TrustedKeys.load([DEFAULT / "demo_key.pub"]))
+    assert list(b.names) == list(BASE_AFFORDANCES)

@@ -151,7 +151,10 @@ def test_shippable_checkpoint_is_fp16_and_loads_with_the_same_fingerprint(tmp_pa
     rounded = load_backbone(ModelSpec(arch="a4d-small-cnn", weights=str(dst)))
     shipped = save_fp16(torch.load(dst, weights_only=True), tmp_path / "model.pt")
     sd = torch.load(shipped, weights_only=True)
-    assert all(v.dtype == torch.float16 for v in sd.values() if v.is_floating_point())
+    floats = {k: v for k, v in sd.items() if v.is_floating_point()}
+    assert all(v.dtype == torch.float16 for k, v in floats.items() if not k.endswith("running_var"))
+    # a folded BatchNorm's var' stays float32 so that √(var' + ε) is exactly 1 for the exporter's fold
+    assert all(torch.all(torch.sqrt(v.float() + 1e-5) == 1) for k, v in floats.items() if k.endswith("running_var"))
     loaded = load_backbone(ModelSpec(arch="a4d-small-cnn", weights=str(shipped)))
     assert loaded.encoder_fingerprint() == rounded.encoder_fingerprint()
     np.testing.assert_array_equal(loaded.text_embeddings(["a red cube"]), rounded.text_embeddings(["a red cube"]))
