@@ -77,7 +77,8 @@ def _pct(x: Sequence[float], q: float) -> float:
 
 
 def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, width: int = 640, height: int = 480,
-              crops: int = 1, threads: int = 0, log: Callable[..., object] = print) -> dict[str, Any]:
+              crops: int = 1, threads: int = 0, backend: str = "onnxruntime",
+              log: Callable[..., object] = print) -> dict[str, Any]:
     import zenoh
 
     from a4d_edge.preprocess import decode_image, prepare
@@ -90,6 +91,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
     cfg_path = tmp / "bench.toml"
     cfg_path.write_text(
         f'robot = "bench"\nmodel = "{model.resolve()}"\nstate_dir = "{tmp / "state"}"\nthreads = {threads}\n'
+        f'backend = "{backend}"\n'
         f'query_bundles_at_start = false\n[[cameras]]\nname = "cam0"\n'
         f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\nmulticast_scouting = false\n'
         f'[limits]\nroi_wait_ms = 100.0\nuncertain_rate = 0.0\nuncertain_burst = 0\n')
@@ -139,7 +141,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
                 cond.wait_for(lambda: seq in received, timeout=5.0)
             return (received[seq] - sent[seq]) * 1e3 if seq in received else None
 
-        engine = InferenceEngine(model, threads=threads)
+        engine = InferenceEngine(model, threads=threads, backend=backend)
         pcfg = engine.info.preprocess
         batch = np.stack([prepare(img, pcfg, b) for b in crop_boxes])
         for s in range(-20, 0):  # warm-up both paths
@@ -229,7 +231,7 @@ def main(args: argparse.Namespace) -> int:
     if not model.is_file():
         raise FileNotFoundError(f"no fused graph at {model}")
     r = run_bench(model, frames=args.frames, saturation_s=args.saturation_s, width=args.width, height=args.height,
-                  crops=args.crops, threads=args.threads)
+                  crops=args.crops, threads=args.threads, backend=getattr(args, "backend", "onnxruntime"))
     print(format_table(r))
     if args.json:
         print(json.dumps(r, indent=2))

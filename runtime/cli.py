@@ -184,6 +184,8 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--height", type=int, default=480, help="frame height in pixels (default 480)")
     p.add_argument("--crops", type=int, default=1, help="ROIs per frame (0 = whole frame)")
     p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (default 0: its choice)")
+    p.add_argument("--backend", choices=["onnxruntime", "openvino"], default="onnxruntime",
+                   help="inference backend of both the runtime and the bare-inference side")
     p.add_argument("--json", action="store_true", help="print the results as JSON too")
     p.set_defaults(func=_bench)
 

@@ -82,7 +82,7 @@ class RuntimeNode:
         model = Path(cfg.model)
         if not model.is_file():
             raise FileNotFoundError(f"model {model} does not exist (set model = \"...\" or --set model=PATH)")
-        engine = InferenceEngine(model, threads=cfg.threads)
+        engine = InferenceEngine(model, threads=cfg.threads, backend=cfg.backend)
         self.slot = ActiveSlot(builtin_active(engine, cfg.tau))
         log.info("loaded %s in %.0f ms: encoder %s, D=%d, %dpx, precision %s, graph head v%d %s",
                  model, (time.perf_counter() - t0) * 1e3, engine.info.fingerprint[:16], engine.info.embedding_dim,
@@ -90,7 +90,7 @@ class RuntimeNode:
         if not len(self.trusted):
             log.warning("no trusted bundle keys configured: every bundle will be rejected (untrusted_key)")
         self.bundles = BundleManager(self.slot, self.trusted, self.stats, state_dir=cfg.state_dir, tau=cfg.tau,
-                                     threads=cfg.threads, ack=self._publish_ack,
+                                     threads=cfg.threads, backend=cfg.backend, ack=self._publish_ack,
                                      max_bytes=cfg.limits.max_bundle_bytes, queue_size=cfg.limits.bundle_queue,
                                      last_crops=lambda: self._last_crops)
         self.bundles.resume()

@@ -224,6 +224,7 @@ class BundleManager:
 
     def __init__(self, slot: ActiveSlot, trusted: TrustedKeys, stats: Stats, *, state_dir: str | Path,
                  tau: float | None, threads: int, ack: AckFn, max_bytes: int, queue_size: int = 4,
+                 backend: str = "onnxruntime",
                  last_crops: Callable[[], np.ndarray | None] = lambda: None, max_pending_bytes: int | None = None):
         self.slot = slot
         self.trusted = trusted
@@ -231,6 +232,7 @@ class BundleManager:
         self.state_dir = Path(state_dir)
         self.tau = tau
         self.threads = threads
+        self.backend = backend  # a model bundle's encoder runs on the backend the runtime was started with
         self._ack = ack  # (accepted, bundle_id, version, kind, reason, detail) -> None
         self.max_bytes = max_bytes
         self.queue_size = max(1, queue_size)
@@ -387,7 +389,7 @@ class BundleManager:
             try:
                 if model is None:
                     raise ValueError("the bundle has no model.onnx")
-                engine = InferenceEngine(model, threads=self.threads)
+                engine = InferenceEngine(model, threads=self.threads, backend=self.backend)
             except Exception as e:  # noqa: BLE001 - onnxruntime raises several kinds
                 raise ValueError(f"model.onnx does not load: {e}") from None
             if engine.info.fingerprint != b.fingerprint:

@@ -13,5 +13,5 @@ def stop_worker(stop: threading.Event, q: queue.Queue[Any], thread: threading.Th
     stop.set()
     with contextlib.suppress(queue.Full):  # a full queue means the worker is awake anyway and will see ``stop``
         q.put_nowait(None)
-    if thread is not None:
+    if thread is not None and thread.ident is not None:  # a node closed before start() has nothing to join
         thread.join(timeout=timeout_s)

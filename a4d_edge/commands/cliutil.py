@@ -104,13 +104,13 @@ def is_onnxruntime_error(e: BaseException) -> bool:
     return type(e).__module__.startswith("onnxruntime")
 
 
-def load_engine(path: str | os.PathLike[str], threads: int = 0) -> Any:
+def load_engine(path: str | os.PathLike[str], threads: int = 0, backend: str = "onnxruntime") -> Any:
     """An :class:`InferenceEngine` for a user-given path; a missing, folder or non-ONNX file is one line."""
     from ..runtime.engine import InferenceEngine
 
     p = check_model_path(path)
     try:
-        return InferenceEngine(p, threads=threads)
+        return InferenceEngine(p, threads=threads, backend=backend)
     except Exception as e:
         if is_onnxruntime_error(e):
             raise UserInputError(f"model {p} is not a loadable ONNX graph ({type(e).__name__})") from None

@@ -19,6 +19,8 @@ def register(sub) -> None:
     p.add_argument("--dataset", default=None, help="an a4d.dataset/v1 folder with test_A..test_D splits (required)")
     p.add_argument("--tau", type=float, default=None, help="uncertainty band τ (default: the graph's)")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
+    p.add_argument("--backend", choices=["onnxruntime", "openvino"], default="onnxruntime",
+                   help="inference backend (openvino needs the extra: pip install 'a4d-edge[openvino]')")
     p.add_argument("--json", default=None, help="write the results as JSON too")
     p.add_argument("--compare", default=None, metavar="RESULTS.json",
                    help="an eval report's results.json (or another --json): is each setting within sampling error?")
@@ -56,6 +58,8 @@ def _register_report(sub) -> None:
     r.add_argument("--seed", type=int, default=0, help="training and sampling seed")
     r.add_argument("--seeds", type=int, default=5, help="random draws per few-shot point")
     r.add_argument("--threads", type=int, default=2, help="torch and onnxruntime threads")
+    r.add_argument("--backend", choices=["onnxruntime", "openvino"], default="onnxruntime",
+                   help="backend the shipped graph runs on in the report (openvino needs the extra)")
     r.add_argument("--tau", type=float, default=0.1, help="uncertainty band τ")
     r.add_argument("--alpha", type=float, default=0.1, help="conformal miscoverage level")
     r.add_argument("--loo", type=int, default=0, help="held-out affordances in section 3 (0: every seen one)")
@@ -87,7 +91,8 @@ def _report(args) -> int:
     cfg = ReportConfig(dataset=args.dataset, out=args.out, quick=args.quick, model=args.model, trusted=args.trusted,
                        checkpoint=args.checkpoint, arch=args.arch, init_weights=args.init_weights, variant=args.variant,
                        epochs=args.epochs, lr=args.lr, batch_size=args.batch_size, train_set=_parse_set(args.train_set),
-                       seed=args.seed, seeds=args.seeds, threads=args.threads, tau=args.tau, alpha=args.alpha,
+                       seed=args.seed, seeds=args.seeds, threads=args.threads, backend=args.backend, tau=args.tau,
+                       alpha=args.alpha,
                        loo=args.loo, sections=tuple(s for s in args.sections.split(",") if s),
                        progress=not args.no_progress)
     res = run_report(cfg, argv=sys.argv[1:])
@@ -144,7 +149,7 @@ def _eval(args) -> int:
     from ..keys import TrustedKeys
     from ..runtime.engine import Head
 
-    eng = load_engine(args.model, threads=args.threads)
+    eng = load_engine(args.model, threads=args.threads, backend=args.backend)
     if args.bundle:
         if not args.trusted:
             raise UserInputError("--bundle needs --trusted keys")

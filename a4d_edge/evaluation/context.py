@@ -55,6 +55,7 @@ class ReportConfig:
     seed: int = 0
     seeds: int = 5
     threads: int = 2
+    backend: str = "onnxruntime"         # what the shipped graph runs on (runtime/engine.py BACKENDS)
     tau: float = 0.1
     alpha: float = 0.1
     alphas: tuple[float, ...] = (0.05, 0.1, 0.2)
@@ -322,9 +323,9 @@ class Context:
 
         assert self.model_dir is not None
         if name != "model.onnx":
-            return InferenceEngine(self.model_dir / name, threads=self.cfg.threads)
+            return InferenceEngine(self.model_dir / name, threads=self.cfg.threads, backend=self.cfg.backend)
         if self._engine is None:
-            self._engine = InferenceEngine(self.model_dir / name, threads=self.cfg.threads)
+            self._engine = InferenceEngine(self.model_dir / name, threads=self.cfg.threads, backend=self.cfg.backend)
         return self._engine
 
     def head(self) -> Any:

@@ -105,7 +105,8 @@ def run_report(cfg: ReportConfig, argv: list[str] | None = None) -> dict:
     results = {"format": FORMAT, "meta": {
         "command": "a4d-edge " + " ".join(argv) if argv else None, "started_at": started,
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "wall_s": round(time.monotonic() - t0, 1),
-        "quick": cfg.quick, "seed": cfg.seed, "seeds": cfg.seeds, "threads": cfg.threads, "machine": machine(),
+        "quick": cfg.quick, "seed": cfg.seed, "seeds": cfg.seeds, "threads": cfg.threads, "backend": cfg.backend,
+        "machine": machine(),
         "dataset": dataset_meta(ctx), "run": ctx.describe(), "citation": paper.CITE}, "sections": sections}
     out = Path(cfg.out)
     atomic_write_text(out / "results.json", json.dumps(results, indent=1, default=_json_default))

@@ -146,3 +146,30 @@ def test_openvino_is_imported_only_when_chosen(toy_graph):
             "assert not [k for k in sys.modules if k.split('.')[0] in ('openvino', 'onnx', 'nncf')], 'imported'")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr[-2000:]
+
+
+@pytest.mark.parametrize("backend", PRESENT)
+def test_the_runtime_and_its_model_swaps_run_on_the_configured_backend(toy_graph, tmp_path, backend):
+    """``backend`` reaches the engine the runtime starts with and the one a model bundle gets."""
+    from a4d_edge.runtime.config import load
+    from a4d_edge.runtime.node import RuntimeNode
+
+    cfg = load(None, [f'model="{toy_graph}"', f'state_dir="{tmp_path / "state"}"', f'backend="{backend}"'])
+    node = RuntimeNode(cfg)  # no Zenoh session until start()
+    try:
+        assert node.slot.active.engine.backend == backend
+        assert node.bundles.backend == backend
+        axes, tables = toy_head()
+        ref = reference(crops(), axes, tables, 0.1)
+        assert_same_decisions(node.slot.active.engine.run(crops(), Head(axes, tables), 0.1), ref)
+    finally:
+        node.close()
+
+
+@pytest.mark.parametrize("backend", PRESENT)
+def test_eval_loads_the_graph_on_the_chosen_backend(toy_graph, backend):
+    from a4d_edge.commands.cliutil import load_engine
+
+    assert load_engine(toy_graph, threads=1, backend=backend).backend == backend
+    with pytest.raises(UserInputError, match="backend"):
+        load_engine(toy_graph, backend="tensorrt")
