@@ -134,6 +134,50 @@ def _bench(args: argparse.Namespace) -> int:
     return bench_main(args)
 
 
+def _bench_cameras(args: argparse.Namespace) -> int:
+    from .bench import main_cameras
+
+    return main_cameras(args)
+
+
+def _bench_decode(args: argparse.Namespace) -> int:
+    from .bench import main_decode
+
+    return main_decode(args)
+
+
+def _cameras_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", help="fused .onnx (default: models/default/model.onnx, else the toy test graph)")
+    p.add_argument("--cameras", default="1,2,4", help="camera counts to run, comma-separated (default 1,2,4)")
+    p.add_argument("--variants", default="per_camera,shared",
+                   help="runtime settings to compare: per_camera, shared, per_camera+reduced, shared+reduced "
+                        "(inference mode, +reduced = decode_reduced on); default per_camera,shared")
+    p.add_argument("--hz", type=float, default=30.0, help="frames per second per camera (default 30)")
+    p.add_argument("--seconds", type=float, default=10.0, help="measured seconds per run (default 10)")
+    p.add_argument("--width", type=int, default=640, help="frame width in pixels (default 640)")
+    p.add_argument("--height", type=int, default=480, help="frame height in pixels (default 480)")
+    p.add_argument("--crops", type=int, default=2, help="ROIs per frame (0 = whole frame; default 2)")
+    p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (default 0: its choice)")
+    p.add_argument("--backend", choices=["onnxruntime", "openvino"], default="onnxruntime",
+                   help="inference backend (openvino needs the extra)")
+    p.add_argument("--json", action="store_true", help="print the results as JSON too")
+    p.set_defaults(func=_bench_cameras)
+
+
+def _decode_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", help="fused .onnx (default: models/default/model.onnx, else the toy test graph)")
+    p.add_argument("--frames", type=int, default=40, help="world-like frames (default 40)")
+    p.add_argument("--width", type=int, default=1280, help="frame width (default 1280)")
+    p.add_argument("--height", type=int, default=720, help="frame height (default 720)")
+    p.add_argument("--min-side", type=int, default=200, help="shortest ROI side in pixels (default 200)")
+    p.add_argument("--images", help="object renders to paste (default build/default/data/images; else synthetic)")
+    p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (default 0: its choice)")
+    p.add_argument("--backend", choices=["onnxruntime", "openvino"], default="onnxruntime",
+                   help="inference backend (openvino needs the extra)")
+    p.add_argument("--json", action="store_true", help="print the results as JSON too")
+    p.set_defaults(func=_bench_decode)
+
+
 def _bench_faults(args: argparse.Namespace) -> int:
     from .faults import main as faults_main
 
@@ -191,9 +235,17 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
 
 
 def register_bench(bench_sub: Subparsers[argparse.ArgumentParser]) -> None:
-    """Add ``runtime`` and ``faults`` to another module's ``bench`` group."""
+    """Add ``runtime``, ``cameras``, ``decode`` and ``faults`` to another module's ``bench`` group."""
     p = bench_sub.add_parser("runtime", help="end-to-end runtime latency vs bare inference, fps, CPU, memory")
     _bench_args(p)
+    c = bench_sub.add_parser("cameras", help="N cameras at a rate against one runtime: fps, latency, stale skips, "
+                             "CPU, per inference mode",
+                             description="Starts one runtime per (camera count, variant) on loopback; every camera "
+                                         "publishes JPEG frames with ROIs at --hz for --seconds. Bounded in time.")
+    _cameras_args(c)
+    d = bench_sub.add_parser("decode", help="JPEG decode at full vs reduced scale on world-like frames: ms and "
+                             "decision flips (in process)")
+    _decode_args(d)
     f = bench_sub.add_parser("faults", help="the fault campaign against a runtime it starts (malformed and "
                              "amplifying inputs, bundle bursts, hot-swaps, kill -9, router restart), one table",
                              description="Replays the reliability campaign of docs/runtime.md against runtimes "

@@ -27,6 +27,9 @@ parse_value: Callable[[str], Any] = _config.parse_value
 read_toml: Callable[..., dict[str, Any]] = _config.read_toml
 
 NATIVE_STDERR = ("log", "inherit")
+# How camera workers reach the engine (docs/runtime.md): each runs its own engine.run, or all
+# hand their crops to one inference thread that batches the cameras' pending frames together.
+INFERENCE_MODES = ("per_camera", "shared")
 
 
 @dataclass
@@ -169,6 +172,12 @@ class RuntimeConfig:
     # "log": what C libraries write to stderr (libjpeg, libpng, OpenCV, ...) goes through the
     # runtime's logging, rate-limited, and JPEG decoder warnings refuse the frame; "inherit": raw stderr.
     native_stderr: str = "log"
+    # "per_camera": every camera worker runs the engine itself (concurrent runs share the cores);
+    # "shared": workers decode and prepare, one inference thread runs every pending frame in one batch.
+    inference: str = "per_camera"
+    # Decode a JPEG at 1/2, 1/4 or 1/8 scale (libjpeg's DCT scaling) when every box of the frame,
+    # known before decoding, still covers the model input at that scale; otherwise full size.
+    decode_reduced: bool = False
     zenoh: RuntimeZenohSettings = field(default_factory=RuntimeZenohSettings)
     limits: Limits = field(default_factory=Limits)
     output: OutputCfg = field(default_factory=OutputCfg)
@@ -184,6 +193,8 @@ class RuntimeConfig:
             check_tau(self.tau)
         if self.native_stderr not in NATIVE_STDERR:
             raise ConfigError(f"native_stderr {self.native_stderr!r}; expected one of {NATIVE_STDERR}")
+        if self.inference not in INFERENCE_MODES:
+            raise ConfigError(f"inference {self.inference!r}; expected one of {INFERENCE_MODES}")
         from .engine import BACKENDS
 
         if self.backend not in BACKENDS:

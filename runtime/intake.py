@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -37,14 +38,23 @@ class Frame:
     received_ns: int
     decode_ms: float
     source: str = "zenoh"
+    # 1 = decoded at full size; 2, 4, 8 = libjpeg decoded it at that fraction (``image`` is
+    # the reduced picture, ``full_size`` the frame's real size, which boxes and messages use).
+    scale: int = 1
+    full_size: tuple[int, int] | None = None
 
     @property
     def width(self) -> int:
-        return int(self.image.shape[1])
+        return int(self.full_size[0]) if self.full_size else int(self.image.shape[1])
 
     @property
     def height(self) -> int:
-        return int(self.image.shape[0])
+        return int(self.full_size[1]) if self.full_size else int(self.image.shape[0])
+
+    def in_image(self, box: Sequence[float]) -> list[float]:
+        """A box in frame coordinates → the same box in ``image`` coordinates (scaled down)."""
+        f = float(self.scale)
+        return [float(v) / f for v in box]
 
 
 @dataclass(frozen=True)
@@ -62,6 +72,11 @@ _MIME = {"image/jpeg": "jpeg", "image/png": "png"}
 # Zenoh encodings that declare nothing: then the magic bytes decide.
 UNDECLARED = ("", "zenoh/bytes", "application/octet-stream")
 _DECODER = {"jpeg": "libjpeg", "png": "libpng"}
+# libjpeg's DCT-domain scaling: it decodes 1/2, 1/4 or 1/8 of each side (rounded up) for a
+# fraction of the work of a full decode and then a resize.
+REDUCED_FLAGS = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+# (width, height) of the frame from its header → the scale to decode it at (1 = full)
+ScaleChooser = Callable[[int, int], int]
 
 
 def check_size(width: int, height: int, limits: FrameLimits, what: str) -> None:
@@ -114,8 +129,31 @@ def detect_encoding(zenoh_encoding: str, meta: dict[str, Any], data: bytes) -> s
                         f"({', '.join(schema.IMAGE_ENCODINGS)})")
 
 
+def _decode_jpeg_reduced(data: bytes, scale: int) -> np.ndarray:
+    """A JPEG decoded at 1/``scale`` by libjpeg; the same refusals as :func:`decode_image`."""
+    header = read_header(data, expect="jpeg")
+    if data.find(b"\xff\xd9", header.scan_offset) < 0:
+        raise InputRejected("bad_image", f"truncated JPEG ({len(data)} bytes, no end-of-image marker)")
+    if header.bit_depth > 8:
+        raise InputRejected("bad_depth", f"jpeg with {header.bit_depth}-bit samples; only 8-bit images are accepted")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), REDUCED_FLAGS[scale])
+    if img is None:
+        raise InputRejected("bad_image", f"could not decode {len(data)} bytes as jpeg")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
 def decode_payload(data: bytes, encoding: str, meta: dict[str, Any], limits: FrameLimits | None = None) -> np.ndarray:
     """Bytes of the declared ``encoding`` → RGB uint8, after the size checks; never half-decoded."""
+    return decode_payload_scaled(data, encoding, meta, limits)[0]
+
+
+def decode_payload_scaled(data: bytes, encoding: str, meta: dict[str, Any], limits: FrameLimits | None = None,
+                          choose_scale: ScaleChooser | None = None) -> tuple[np.ndarray, int]:
+    """:func:`decode_payload` → (RGB uint8, scale), optionally at a reduced scale.
+
+    ``choose_scale`` (JPEG only) is asked with the frame's size from its header; a scale of
+    2, 4 or 8 decodes the picture that much smaller (each side rounded up), 1 at full size.
+    """
     limits = limits or FrameLimits()
     if encoding in schema.RAW_ENCODINGS:
         w, h = meta.get("width"), meta.get("height")
@@ -125,17 +163,21 @@ def decode_payload(data: bytes, encoding: str, meta: dict[str, Any], limits: Fra
         if len(data) != w * h * 3:
             raise InputRejected("bad_raw_size", f"raw {encoding} {w}x{h} needs {w * h * 3} bytes, got {len(data)}")
         img = np.frombuffer(data, np.uint8).reshape(h, w, 3)
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if encoding == "bgr8" else img.copy()
+        return (cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if encoding == "bgr8" else img.copy()), 1
     if encoding not in _DECODER:
         raise InputRejected("unknown_encoding", f"encoding {encoding!r}")
     header = read_header(data, expect=encoding)  # unknown_encoding if the payload is another format
     check_size(header.width, header.height, limits, encoding.upper())
     decoder = _DECODER[encoding]
+    scale = choose_scale(header.width, header.height) if choose_scale is not None and encoding == "jpeg" else 1
+    if scale not in REDUCED_FLAGS:
+        scale = 1
     failure: InputRejected | None = None
     decoded: np.ndarray | None = None
     with native_log.decoding(decoder) as messages:
         try:
-            decoded = decode_image(data, expect=encoding)  # raises InputRejected with its own kind
+            # both raise InputRejected with its own kind
+            decoded = _decode_jpeg_reduced(data, scale) if scale > 1 else decode_image(data, expect=encoding)
         except InputRejected as e:
             failure = e
         except cv2.error as e:  # pragma: no cover - OpenCV raising instead of returning None
@@ -148,12 +190,17 @@ def decode_payload(data: bytes, encoding: str, meta: dict[str, Any], limits: Fra
         raise InputRejected("bad_image", f"corrupt JPEG ({len(data)} bytes), {decoder} warned: {messages[0]}")
     if decoded is None:  # pragma: no cover - decode_image returns an image or raises
         raise InputRejected("bad_image", f"could not decode {len(data)} bytes as {encoding}")
-    return decoded
+    return decoded, scale
 
 
 def frame_from_sample(camera: str, payload: bytes, zenoh_encoding: str, attachment: bytes | None,
-                      limits: FrameLimits | int, received_ns: int | None = None) -> Frame:
-    """One camera sample → :class:`Frame`; ``limits`` may be just the payload limit (bytes)."""
+                      limits: FrameLimits | int, received_ns: int | None = None,
+                      choose_scale: Callable[[int | None, int, int], int] | None = None) -> Frame:
+    """One camera sample → :class:`Frame`; ``limits`` may be just the payload limit (bytes).
+
+    ``choose_scale(seq, width, height)`` (optional) picks a reduced JPEG decode once the
+    frame's seq and size are known and before any pixel is decoded.
+    """
     lim = limits if isinstance(limits, FrameLimits) else FrameLimits(max_payload_bytes=int(limits))
     received_ns = time.time_ns() if received_ns is None else received_ns
     t0 = time.perf_counter()
@@ -161,10 +208,20 @@ def frame_from_sample(camera: str, payload: bytes, zenoh_encoding: str, attachme
         raise InputRejected("payload_too_large", f"{len(payload)} bytes is over the {lim.max_payload_bytes}-byte limit")
     meta = parse_attachment(attachment, lim.max_attachment_bytes)
     encoding = detect_encoding(zenoh_encoding, meta, payload)
-    image = decode_payload(payload, encoding, meta, lim)
-    return Frame(camera=camera, seq=meta.get("seq"), stamp_ns=int(meta.get("stamp_ns", received_ns)), image=image,
-                 encoding=encoding, received_ns=received_ns, decode_ms=(time.perf_counter() - t0) * 1e3)
+    seq = meta.get("seq")
+    chooser: ScaleChooser | None = None
+    if choose_scale is not None:
+        def chooser(w: int, h: int) -> int:
+            return choose_scale(seq, w, h)
+    image, scale = decode_payload_scaled(payload, encoding, meta, lim, chooser)
+    full = None
+    if scale > 1:
+        header = read_header(payload, expect="jpeg")
+        full = (int(header.width), int(header.height))
+    return Frame(camera=camera, seq=seq, stamp_ns=int(meta.get("stamp_ns", received_ns)), image=image,
+                 encoding=encoding, received_ns=received_ns, decode_ms=(time.perf_counter() - t0) * 1e3,
+                 scale=scale, full_size=full)
 
 
-__all__ = ["Frame", "FrameLimits", "UNDECLARED", "check_size", "parse_attachment", "detect_encoding",
-           "decode_payload", "frame_from_sample"]
+__all__ = ["Frame", "FrameLimits", "UNDECLARED", "REDUCED_FLAGS", "check_size", "parse_attachment", "detect_encoding",
+           "decode_payload", "decode_payload_scaled", "frame_from_sample"]

@@ -26,15 +26,16 @@ import zenoh
 from a4d_edge import schema, zenoh_config
 from a4d_edge.errors import InputRejected, RejectReason
 from a4d_edge.keys import TrustedKeys
-from a4d_edge.preprocess import prepare
+from a4d_edge.preprocess import PreprocessCfg, check_crop, clamp_box, prepare
 from a4d_edge.schema import SchemaError
 
 from . import publish as P
 from .config import CameraCfg, RuntimeConfig
 from .engine import InferenceEngine
 from .forward import UncertainForwarder
+from .infer import PreprocessChanged, SharedInference, released
 from .intake import Frame, FrameLimits, frame_from_sample
-from .rois import CameraInbox, Crop, RoiBoard, RoiItem, RoiSet, crop_boxes, parse_rois
+from .rois import CameraInbox, Crop, RoiBoard, RoiItem, RoiSet, crop_boxes, parse_rois, reduced_scale
 from .status import Stats
 from .swap import Active, ActiveSlot, BundleManager, Claim, builtin_active
 
@@ -44,6 +45,13 @@ Decoder = Callable[[zenoh.Sample], Frame]
 # a4d_edge.zenoh_config is not annotated; typed handles for this strictly checked module
 build_config: Callable[[Any], zenoh.Config] = zenoh_config.build_config
 open_session: Callable[[zenoh.Config], zenoh.Session] = zenoh_config.open_session
+
+
+# Resizes that average every source pixel: a crop decoded at 1/2–1/8 by libjpeg (which
+# averages too) then resized gives nearly the pixels of the full crop resized. Bilinear and
+# bicubic resizes sample a few pixels per output pixel, so a reduced decode changes what
+# the model sees: measured, 6 % of the default model's decisions flip (docs/performance.md).
+ANTIALIASED = ("area", "pil_bicubic", "pil_bilinear")
 
 
 def _zbytes(z: zenoh.ZBytes | None) -> bytes | None:
@@ -73,6 +81,9 @@ class RuntimeNode:
         self._requests_lock = threading.Lock()
         self._local_seq: dict[str, int] = {}
         self._ros_out: Any = None  # runtime.ros_out.RosOut when a Detection2DArray topic is configured
+        self._buffers: dict[tuple[str, int, int], np.ndarray] = {}  # crop batches by (camera, n, size), reused
+        # camera → {decode scale: frames}: how often decode_reduced decoded a frame smaller (1 = full)
+        self.decode_scales: dict[str, dict[int, int]] = {}
         self.trusted = TrustedKeys.load(cfg.trusted_keys) if cfg.trusted_keys else TrustedKeys()
         for kid in self.trusted.demo_key_ids():
             log.warning("trusting DEMO key %s (%s): its private half is public, anyone can sign bundles "
@@ -100,6 +111,9 @@ class RuntimeNode:
                                             burst=lim.uncertain_burst, dedup_window_s=lim.dedup_window_s,
                                             dedup_threshold=lim.dedup_threshold, dedup_max=lim.dedup_max,
                                             queue_size=lim.uncertain_queue)
+        self._shared: SharedInference | None = None
+        if cfg.inference == "shared":
+            self._shared = SharedInference(self.slot, on_batch=self._keep_crops)
 
     # ------------------------------------------------------------ lifecycle
 
@@ -122,6 +136,8 @@ class RuntimeNode:
                 key = ros.topic_key(cfg.ros.domain, topic.topic, topic.type)
                 log.info("ROS 2: %s (%s) on key %s as camera %s", topic.topic, topic.type, key, cam_name)
                 self._subscribe_frames(key, inbox, ros.make_decoder(cam_name, topic.type, frame_limits(cfg)))
+        if self._shared is not None:
+            self._shared.start()
         for name, inbox in self._inboxes.items():
             cam = cfg.camera(name) or CameraCfg(name)
             self._spawn(f"a4d-cam-{name}", self._camera_loop, cam, inbox)
@@ -192,6 +208,8 @@ class RuntimeNode:
         self._stop.set()
         for inbox in self._inboxes.values():
             inbox.close()
+        if self._shared is not None:
+            self._shared.close()
         self.bundles.stop()
         self.forwarder.stop()
         if self.session is not None:
@@ -319,8 +337,43 @@ class RuntimeNode:
 
     # ------------------------------------------------------------ camera workers
 
+    def _keep_crops(self, batch: np.ndarray) -> None:
+        """The last real crops, for the next swap's smoke test (a copy: the batch buffer is reused)."""
+        self._last_crops = batch[:4].copy()
+
+    def _scale_chooser(self, cam: str) -> Callable[[int | None, int, int], int]:
+        """``decode_reduced``: the decode scale of a frame, from boxes known before its pixels are.
+
+        Called on the camera's worker (the ROI board is that worker's alone), after the ROI
+        messages that arrived before the frame were parsed. The boxes the frame will be
+        served with are known when its ROI set is on the board already, or when no detector
+        has been heard on this camera (or the frame has no seq): then the fixed crop or the
+        whole frame. Otherwise its ROIs may still come, and the frame is decoded whole. Only
+        for a graph whose resize antialiases (:data:`ANTIALIASED`); others decode whole.
+        """
+        cam_cfg = self.cfg.camera(cam) or CameraCfg(cam)
+        min_side = self.cfg.limits.min_roi_side_px
+        counts = self.decode_scales.setdefault(cam, {})
+
+        def ignore(kind: str, detail: str) -> None:  # counted when the frame is served, not here
+            return None
+
+        def choose(seq: int | None, width: int, height: int) -> int:
+            board = self._boards[cam]
+            rois = board.peek(seq)
+            scale = 1
+            pcfg = self.slot.active.engine.info.preprocess
+            known = rois is not None or seq is None or not board.detector_seen
+            if known and pcfg.interpolation in ANTIALIASED:  # else the model must see a full decode's pixels
+                _, boxes = crop_boxes(rois, cam_cfg.crop, width, height, ignore, min_side)
+                scale = reduced_scale([b for b, _, _ in boxes], int(pcfg.size))
+            counts[scale] = counts.get(scale, 0) + 1
+            return scale
+        return choose
+
     def _zenoh_decoder(self, cam: str) -> Decoder:
         limits = frame_limits(self.cfg)
+        choose = self._scale_chooser(cam) if self.cfg.decode_reduced else None
 
         def decode(sample: zenoh.Sample) -> Frame:
             received = time.time_ns()
@@ -329,7 +382,7 @@ class RuntimeNode:
                 raise InputRejected("payload_too_large",
                                     f"{n} bytes is over the {limits.max_payload_bytes}-byte limit")
             return frame_from_sample(cam, sample.payload.to_bytes(), str(sample.encoding),
-                                     _zbytes(sample.attachment), limits, received)
+                                     _zbytes(sample.attachment), limits, received, choose_scale=choose)
         return decode
 
     def _read_rois(self, cam: str, items: Sequence[RoiItem]) -> list[RoiSet]:
@@ -384,6 +437,8 @@ class RuntimeNode:
 
         Counts the frame as served (``frame_out``) once its message is published, or as
         ``schema_violation``; anything raised before publishing is the caller's to count.
+        With ``inference = "shared"`` the crops go to the one inference thread and this
+        worker publishes the rows it gets back (:mod:`.infer`).
         """
         t_start = time.perf_counter() - frame.decode_ms / 1e3 if t_start is None else t_start
         cfg, name = self.cfg, cam.name
@@ -403,46 +458,97 @@ class RuntimeNode:
             self.stats.error(kind, detail, name)
 
         mode, boxes = crop_boxes(rois, cam.crop, frame.width, frame.height, bad_box, cfg.limits.min_roi_side_px)
-        with self.slot.use(name) as active:
+        base = {"decode": frame.decode_ms, "roi_wait": (t_roi - t0) * 1e3}
+        shared = self._shared
+        if shared is None:
+            with self.slot.use(name) as active:
+                t1 = time.perf_counter()
+                batch, kept = self._prepare(name, frame, active.engine.info.preprocess, boxes, bad_box)
+                t2 = time.perf_counter()
+                out: dict[str, np.ndarray] | None = None
+                if batch is not None:
+                    out = active.engine.run(batch, active.head, active.tau)
+                    self._last_crops = batch[:4].copy()
+                t3 = time.perf_counter()
+                timings = {**base, "preprocess": (t2 - t1) * 1e3, "inference": (t3 - t2) * 1e3}
+                return self._publish(cam, frame, seq, mode, kept, out, active, rois, timings, t_start)
+        pcfg = shared.active_preprocess()
+        for _ in range(3):  # a model swap between prepare and the run: prepare again (bounded)
             t1 = time.perf_counter()
-            pcfg = active.engine.info.preprocess
-            kept: list[Crop] = []
-            crops: list[np.ndarray] = []
-            for box in boxes:
-                try:
-                    crops.append(prepare(frame.image, pcfg, box[0]))
-                    kept.append(box)
-                except InputRejected as e:  # bounded work: a crop too thin to resize is skipped, counted
-                    bad_box(e.kind, e.detail)
-            boxes = kept
+            batch, kept = self._prepare(name, frame, pcfg, boxes, bad_box)
             t2 = time.perf_counter()
-            out: dict[str, np.ndarray] | None = None
-            if crops:
-                batch = np.stack(crops)
-                out = active.engine.run(batch, active.head, active.tau)
-                self._last_crops = batch[:4]
-            t3 = time.perf_counter()
-            timings = {"decode": frame.decode_ms, "roi_wait": (t_roi - t0) * 1e3, "preprocess": (t2 - t1) * 1e3,
-                       "inference": (t3 - t2) * 1e3, "total": (t3 - t_start) * 1e3}
+            if batch is None:
+                with self.slot.use(name) as active:
+                    timings = {**base, "preprocess": (t2 - t1) * 1e3, "inference": 0.0}
+                    return self._publish(cam, frame, seq, mode, kept, None, active, rois, timings, t_start)
             try:
-                msg = P.affordance_message(
-                    robot=cfg.robot, camera=name, seq=seq, stamp_ns=frame.stamp_ns, source=frame.source,
-                    active=active, task=rois.task if rois else None, rois_mode=mode,
-                    image_size=(frame.width, frame.height), crops=boxes, outputs=out, timings=timings,
-                    include_embedding=cfg.output.include_embedding)
-            except SchemaError as e:
-                self.stats.frame_failed(name, "schema_violation", f"outgoing affordance message: {e}")
-                return None
-            msg["timings_ms"]["total"] = round((time.perf_counter() - t_start) * 1e3, 4)
-            payload = json.dumps(msg).encode()
-            # counted before the put, so whoever receives the message and then asks for status sees it
-            self.stats.frame_out(name, (time.perf_counter() - t_start) * 1e3)
+                res = shared.run(name, batch, pcfg)
+            except PreprocessChanged:
+                pcfg = shared.active_preprocess()
+                continue
+            with released(res):
+                t3 = time.perf_counter()
+                timings = {**base, "preprocess": (t2 - t1) * 1e3, "inference": (t3 - t2) * 1e3}
+                return self._publish(cam, frame, seq, mode, kept, res.outputs, res.active, rois, timings, t_start)
+        raise RuntimeError("the preprocess config kept changing under three model swaps")
+
+    def _prepare(self, cam: str, frame: Frame, pcfg: PreprocessCfg, boxes: list[Crop],
+                 bad_box: Callable[[str, str], None]) -> tuple[np.ndarray | None, list[Crop]]:
+        """The frame's crops as one uint8 batch (None without any), in a buffer reused per batch size.
+
+        A frame decoded at a reduced scale is cropped with its boxes scaled down; the
+        elongation check still runs on the box's real size, so the same boxes are refused.
+        """
+        s = int(pcfg.size)
+        kept: list[Crop] = []
+        crops: list[np.ndarray] = []
+        for box in boxes:
             try:
-                self._pubs[name].put(payload, encoding=zenoh.Encoding.APPLICATION_JSON)
-            except Exception as e:  # noqa: BLE001 - the session may be closing: refused after all, counted once
-                self.stats.frame_unserved(name, "publish_failed", f"{type(e).__name__}: {e}")
-                return None
-            self._after_publish(name, frame, seq, boxes, out, active, rois, msg)
+                if frame.scale > 1:
+                    check_crop(box[0][2] - box[0][0], box[0][3] - box[0][1], pcfg)
+                    crops.append(prepare(frame.image, pcfg, frame.in_image(box[0])))
+                else:
+                    crops.append(prepare(frame.image, pcfg, box[0]))
+                kept.append(box)
+            except InputRejected as e:  # bounded work: a crop too thin to resize is skipped, counted
+                bad_box(e.kind, e.detail)
+        if not crops:
+            return None, kept
+        key = (cam, len(crops), s)
+        buf = self._buffers.get(key)
+        if buf is None:
+            if len(self._buffers) >= 64:
+                self._buffers.clear()
+            buf = self._buffers[key] = np.empty((len(crops), s, s, 3), np.uint8)
+        for i, c in enumerate(crops):
+            buf[i] = c
+        return buf, kept
+
+    def _publish(self, cam: CameraCfg, frame: Frame, seq: int, mode: str, boxes: list[Crop],
+                 out: dict[str, np.ndarray] | None, active: Active, rois: RoiSet | None, timings: dict[str, float],
+                 t_start: float) -> dict[str, Any] | None:
+        """Build, check, count and send one affordance message (then its extra outputs)."""
+        cfg, name = self.cfg, cam.name
+        timings["total"] = (time.perf_counter() - t_start) * 1e3
+        try:
+            msg = P.affordance_message(
+                robot=cfg.robot, camera=name, seq=seq, stamp_ns=frame.stamp_ns, source=frame.source,
+                active=active, task=rois.task if rois else None, rois_mode=mode,
+                image_size=(frame.width, frame.height), crops=boxes, outputs=out, timings=timings,
+                include_embedding=cfg.output.include_embedding)
+        except SchemaError as e:
+            self.stats.frame_failed(name, "schema_violation", f"outgoing affordance message: {e}")
+            return None
+        msg["timings_ms"]["total"] = round((time.perf_counter() - t_start) * 1e3, 4)
+        payload = json.dumps(msg).encode()
+        # counted before the put, so whoever receives the message and then asks for status sees it
+        self.stats.frame_out(name, (time.perf_counter() - t_start) * 1e3)
+        try:
+            self._pubs[name].put(payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+        except Exception as e:  # noqa: BLE001 - the session may be closing: refused after all, counted once
+            self.stats.frame_unserved(name, "publish_failed", f"{type(e).__name__}: {e}")
+            return None
+        self._after_publish(name, frame, seq, boxes, out, active, rois, msg)
         return msg
 
     def _after_publish(self, cam: str, frame: Frame, seq: int, boxes: list[Crop], out: dict[str, np.ndarray] | None,
@@ -469,7 +575,8 @@ class RuntimeNode:
         task = req_task if req_task is not None else (rois.task if rois else None)
         for i in chosen:
             box, oid, label = boxes[int(i)]
-            x0, y0, x1, y1 = box
+            x0, y0, x1, y1 = box if frame.scale == 1 else clamp_box(frame.in_image(box), frame.image.shape[1],
+                                                                      frame.image.shape[0])
             meta = P.uncertain_meta(robot=self.cfg.robot, camera=cam, seq=seq, stamp_ns=frame.stamp_ns, box=box,
                                     object_id=oid, detector_label=label, task=task, active=active,
                                     prob=out["prob"][i], unc=unc[i], embedding=out["embedding"][i],

@@ -158,6 +158,10 @@ class RoiBoard:
         while len(self._sets) > self.capacity:
             self._sets.popitem(last=False)
 
+    def peek(self, seq: int | None) -> RoiSet | None:
+        """The ROI set of frame ``seq`` if it is here already (left in place for :meth:`wait_for`)."""
+        return None if seq is None else self._sets.get(seq)
+
     def wait_for(self, seq: int | None, timeout_s: float,
                  more: Callable[[float], Sequence[RoiSet]] | None = None) -> RoiSet | None:
         """The ROI set of frame ``seq``; if a detector exists and it is not here yet, ``more(seconds)``
@@ -210,3 +214,23 @@ def crop_boxes(rois: RoiSet | None, fixed_crop: Sequence[float] | None, width: i
         except UserInputError as e:
             on_bad_box("bad_roi_box", f"configured crop: {e}")
     return "frame", [([0, 0, width, height], None, None)]
+
+
+REDUCED_SCALES = (8, 4, 2)  # what libjpeg can decode directly, largest first
+
+
+def reduced_scale(boxes: Sequence[Sequence[int]], size: int, scales: Sequence[int] = REDUCED_SCALES) -> int:
+    """The largest decode scale at which every box still covers a ``size`` × ``size`` model input.
+
+    Each box side shrinks by the scale, and the crop is then resized to the model input; as
+    long as its shorter side is still at least ``size`` the resize only shrinks, so the model
+    sees nearly the pixels a full decode gives. 1 (full decode) when a box is smaller, or
+    when there is no box at all.
+    """
+    if not boxes:
+        return 1
+    short = min(min(int(b[2]) - int(b[0]), int(b[3]) - int(b[1])) for b in boxes)
+    for f in scales:
+        if short >= size * f:
+            return int(f)
+    return 1
