@@ -200,7 +200,7 @@ class LoopDemo:
             "--set", f"learn.gate.min_labels={o.min_labels}", "--set", "learn_interval_s=1.0",
             "--set", f"zenoh.listen={json.dumps([ep['peer']])}",
             "--set", f"zenoh.connect={json.dumps([ep['runtime']])}",
-            "--set", "zenoh.multicast_scouting=false")
+            "--set", "zenoh.multicast_scouting=false", *self._peer_model_args())
         import sys
 
         planner = [sys.executable, str(self.planner_script), "--robot", o.robot, "--camera", o.camera,
@@ -209,6 +209,18 @@ class LoopDemo:
                    "--request-interval", "4", "--patience", "20", "--result", str(w / "planner.json")]
         return {"base": base, "ep": ep, "argv": {"camera": camera, "runtime": runtime, "peer": peer,
                                                   "planner": planner}}
+
+    def _peer_model_args(self) -> list[str]:
+        """The model's torch checkpoint for the peer, where the folder ships one: its text tower gives the
+        new affordance's zero-shot axis, the figure the learnt one is compared with."""
+        ck = self.opts.model_dir / "model.pt"
+        report = self.opts.model_dir / "export_report.json"
+        if not ck.is_file() or not report.is_file():
+            return []
+        arch = json.loads(report.read_text()).get("arch")
+        if not arch:
+            return []
+        return ["--set", f"model.arch={json.dumps(arch)}", "--set", f"model.weights={json.dumps(str(ck.resolve()))}"]
 
     # ------------------------------------------------------------ the story
 

@@ -1,7 +1,7 @@
 """``a4d-edge recipe default``: rebuild the shipped default model from nothing.
 
-world dataset → label-free pretraining world → CLIP-style pretraining (captions of object
-properties, ``a4d-edge pretrain``) → A4D fine-tuning (``a4d-edge train``) → BatchNorm
+world dataset → [optional, off by default: label-free pretraining world → CLIP-style
+pretraining on captions of object properties, ``a4d-edge pretrain``] → A4D fine-tuning (``a4d-edge train``) → BatchNorm
 folded and every weight rounded to fp16 → calibrate the base vocabulary (signed with the
 demo key) → export (fp16-stored fused graph, int8 only if it wins here) → evaluate per
 setting through the graph, few-shot curves of the held-out affordances → the fp16
@@ -42,22 +42,24 @@ class RecipeOptions:
     workers: int = 2
     seed: int = 0
     arch: str = "a4d-small-cnn"   # a ViT from scratch on ~2k crops learnt less (test_A 0.80 vs 0.85 at 600 objects)
-    # stage 1: CLIP-style pretraining (set pretrain_epochs 0 to train from random initialisation as before)
+    # stage 1: CLIP-style pretraining, off by default: measured here it did not pay (docs/evaluation.md,
+    # "Pretraining inside the world"): setting A 0.836 vs 0.863 without it, the held-out affordances
+    # still near chance from 16 labels, and 43 min instead of 16. --pretrain-epochs 24 turns it on.
     pretrain_objects: int = 600   # label-free pretraining world, on top of the dataset's train + calib objects
     pretrain_views: int = 2
     pretrain_scene_views: int = 2
     pretrain_seed_offset: int = 100  # pretraining world seed = seed + this (apart from dataset and eval seeds)
-    pretrain_epochs: int = 24
+    pretrain_epochs: int = 0
     pretrain_batch_size: int = 64
     pretrain_lr: float = 2e-3
     view_weight: float = 0.5
     # stage 2: A4D fine-tuning
-    variant: str = "frozen_vision"  # the foundation's image tower is the encoder: A4D moves only the axes
+    variant: str = "frozen_text"  # with a random text tower, frozen_text is what the shipped default was built with
     epochs: int = 15
     lr: float = 1e-3
     batch_size: int = 32
     caption_weight: float = 0.0   # keep the caption terms during fine-tuning (a4d_edge/train/trainer.py)
-    bf16: bool = True             # bfloat16 autocast in both training stages (fp32 weights; export is fp32)
+    bf16: bool = False            # bfloat16 autocast in both training stages (fp32 weights; export is fp32)
     tau: float = 0.1
     fold_batchnorm: bool = True   # graph weights stored as fp16 (see a4d_edge/train/ship.py)
     eval_scenes: int = 30         # world scenes (seed 1000, not the demo's) for the deployed-path accuracy
@@ -281,7 +283,8 @@ def build_default(opts: RecipeOptions) -> dict:
                          list(BASE_AFFORDANCES))
     _cli("export", "--train-report", str(report_path), "--bundle", str(out / "bundle.a4db"), "--trusted",
          str(out / DEMO_PUB), "--out", str(out), "--weights-fp16", "--int8", "auto", "--verify-dataset", str(data),
-         "--verify-images", "64", "--tau", str(opts.tau))
+         "--verify-images", "64", "--tau", str(opts.tau),
+         "--backends", "onnxruntime")  # robots run the base install (no openvino): choose among what they have
     shipped = ship_checkpoint(rounded, out, opts.arch)
     lap("calibrate_export_s")
     trusted = TrustedKeys.load([out / DEMO_PUB])
@@ -353,6 +356,29 @@ def load_template(name: str = "model_card.md") -> string.Template:
     return string.Template(resources.files("a4d_edge").joinpath("templates", name).read_text(encoding="utf-8"))
 
 
+def _foundation_text(o: dict, pre: dict | None, last: dict) -> str:
+    """Stage 1 of the model card: the pretraining that ran, or that none did."""
+    if not pre:
+        return (f"**No foundation stage.** Architecture `{o['arch']}` (open_clip CLIP, config "
+                f"`a4d_edge/model_configs/{o['arch']}.json`), both towers from random initialisation (seed "
+                f"{o['seed']}): nothing can be downloaded where it is built, and CLIP-style pretraining inside the "
+                "world (`--pretrain-epochs 24`) did not pay when measured here (docs/evaluation.md). The text "
+                "tower stays at its random initialisation, so zero-shot axes are uninformative; held-out "
+                "affordances are learnt from labels (below).")
+    return (f"**Foundation (CLIP-style pretraining inside the world).** Architecture `{o['arch']}` (open_clip "
+            f"CLIP, config `a4d_edge/model_configs/{o['arch']}.json`), both towers from random initialisation, "
+            "trained with symmetric InfoNCE between each image and a caption of its object's properties plus an "
+            f"image↔image InfoNCE between two views of one object (weight {o['view_weight']}), learnable logit "
+            f"scale (temperature {_f(last.get('temperature'))} at the end). Captions (`a4d_edge/world/captions.py`) "
+            "say object type, material, colour, size, height, weight and the type's visible shape parameters in "
+            "varied wording — never an affordance or antonym word of `a4d_edge/vocabulary.py`, so affordances "
+            f"held out below stay unseen. {o['pretrain_epochs']} epochs, batch {o['pretrain_batch_size']} objects "
+            f"× 2 views, lr {o['pretrain_lr']} (cosine), seed {o['seed']}, on {pre['objects']} objects / "
+            f"{pre['images']} images: " + ", ".join(f"`{s}`" for s in pre["data"]) + ". No test object of the "
+            f"dataset below is among them. At the end: zero-shot object type from a caption prompt "
+            f"{_f(last.get('type_accuracy'), 2)}, material {_f(last.get('material_accuracy'), 2)}.")
+
+
 def model_card(r: dict) -> str:
     """Fill ``a4d_edge/templates/model_card.md`` from a recipe report."""
     o, t, ex, d = r["options"], r["timings"], r["export"], r["dataset"]
@@ -421,13 +447,8 @@ def model_card(r: dict) -> str:
     fields_ = {
         "command": "a4d-edge recipe default " + " ".join(flags),
         "stage_times": stage_times, "total_min": f"{t['total_s'] / 60:.1f}",
-        "arch": o["arch"], "view_weight": o["view_weight"],
-        "pre_temperature": _f(last.get("temperature")), "pre_epochs": o["pretrain_epochs"],
-        "pre_batch": o["pretrain_batch_size"], "pre_lr": o["pretrain_lr"], "seed": o["seed"],
-        "pre_objects": pre["objects"] if pre else 0, "pre_images": pre["images"] if pre else 0,
-        "pre_sources": ", ".join(f"`{s}`" for s in pre["data"]) if pre else "none (random initialisation)",
-        "pre_type_acc": _f(last.get("type_accuracy"), 2), "pre_material_acc": _f(last.get("material_accuracy"), 2),
-        "variant": o["variant"], "epochs": o["epochs"], "lr": o["lr"], "batch_size": o["batch_size"],
+        "arch": o["arch"], "foundation_text": _foundation_text(o, pre, last),
+        "seed": o["seed"], "variant": o["variant"], "epochs": o["epochs"], "lr": o["lr"], "batch_size": o["batch_size"],
         "finetune_extra": (f", with the pretraining's caption terms kept at weight {o['caption_weight']} so the image "
                            "tower keeps the property structure new affordances are read from"
                            if o.get("caption_weight") else ""),
@@ -466,8 +487,8 @@ def register(sub) -> None:
     p = sub.add_parser("recipe", help="rebuild a shipped model from nothing")
     rs = p.add_subparsers(dest="recipe_command", metavar="NAME")
     rs.required = True
-    d = rs.add_parser("default", help="the default model in models/default (world → pretrain → train → calibrate → "
-                                      "export → evaluate)")
+    d = rs.add_parser("default", help="the default model in models/default (world → [pretrain] → train → calibrate "
+                                      "→ export → evaluate)")
     hints = typing.get_type_hints(RecipeOptions)
     for f in fields(RecipeOptions):
         _add_option(d, f.name, hints[f.name], f.default)
