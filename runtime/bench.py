@@ -184,12 +184,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
         rss, hwm = _proc_mem_mb(proc.pid)
         del sub
     finally:
-        session.close()
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        _stop_runtime(session, proc)
     res: dict[str, Any] = {
         "model": str(model), "frame": f"{width}x{height} JPEG {len(jpeg) // 1024} KB", "crops": max(crops, 1),
         "input_px": int(pcfg.size), "startup_s": round(startup_s, 2),
@@ -222,14 +217,33 @@ def format_table(r: dict[str, Any]) -> str:
         ("runtime CPU at saturation", f'{r["cpu_percent_of_one_core"]:.0f} % of one core'),
         ("runtime resident memory", f'{r["rss_mb"]:.0f} MB (peak {r["peak_rss_mb"]:.0f} MB)'),
     ]
+    return _two_columns(rows)
+
+
+def _stop_runtime(session: Any, proc: subprocess.Popen[bytes]) -> None:
+    """Close the bench's session, then the runtime process it started (killed after 10 s)."""
+    session.close()
+    proc.terminate()
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def _two_columns(rows: Sequence[tuple[str, str]]) -> str:
     w = max(len(a) for a, _ in rows)
     return "\n".join(f"{a:<{w}}  {b}" for a, b in rows)
 
 
-def main(args: argparse.Namespace) -> int:
-    model = resolve_model(args.model)
+def _existing_model(path: str | None) -> Path:
+    model = resolve_model(path)
     if not model.is_file():
         raise FileNotFoundError(f"no fused graph at {model}")
+    return model
+
+
+def main(args: argparse.Namespace) -> int:
+    model = _existing_model(args.model)
     r = run_bench(model, frames=args.frames, saturation_s=args.saturation_s, width=args.width, height=args.height,
                   crops=args.crops, threads=args.threads, backend=getattr(args, "backend", "onnxruntime"))
     print(format_table(r))
@@ -353,12 +367,7 @@ def run_cameras_once(model: Path, n_cams: int, variant: str, *, hz: float = 30.0
         rss, hwm = _proc_mem_mb(proc.pid)
         del sub
     finally:
-        session.close()
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        _stop_runtime(session, proc)
     with lock:
         lat = [(received[k] - sent[k]) * 1e3 for k in received if k in sent]
         got = {c: sum(1 for k in received if k[0] == c and k in sent) for c in cams}
@@ -414,9 +423,7 @@ def format_cameras_table(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def main_cameras(args: argparse.Namespace) -> int:
-    model = resolve_model(args.model)
-    if not model.is_file():
-        raise FileNotFoundError(f"no fused graph at {model}")
+    model = _existing_model(args.model)
     counts = [int(x) for x in str(args.cameras).split(",") if x.strip()]
     variants = [v.strip() for v in str(args.variants).split(",") if v.strip()]
     for v in variants:
@@ -541,12 +548,11 @@ def format_decode_table(r: dict[str, Any]) -> str:
         ("decision flips (state per affordance)", f'{r["decision_flips"]} / {r["decisions"]}'),
         ("max |Δη|", f'{r["max_abs_dprob"]:.4f}'),
     ]
-    w = max(len(a) for a, _ in rows)
-    return "\n".join(f"{a:<{w}}  {b}" for a, b in rows)
+    return _two_columns(rows)
 
 
 def main_decode(args: argparse.Namespace) -> int:
-    model = resolve_model(args.model)
+    model = _existing_model(args.model)
     images = Path(args.images) if args.images else WORLD_IMAGES
     r = run_decode_bench(model, frames=args.frames, width=args.width, height=args.height, images=images,
                          min_side=args.min_side, threads=args.threads, backend=args.backend)

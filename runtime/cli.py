@@ -146,6 +146,13 @@ def _bench_decode(args: argparse.Namespace) -> int:
     return main_decode(args)
 
 
+def _engine_and_json_args(p: argparse.ArgumentParser,
+                          backend_help: str = "inference backend (openvino needs the extra)") -> None:
+    p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (default 0: its choice)")
+    p.add_argument("--backend", choices=["onnxruntime", "openvino"], default="onnxruntime", help=backend_help)
+    p.add_argument("--json", action="store_true", help="print the results as JSON too")
+
+
 def _cameras_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", help="fused .onnx (default: models/default/model.onnx, else the toy test graph)")
     p.add_argument("--cameras", default="1,2,4", help="camera counts to run, comma-separated (default 1,2,4)")
@@ -157,10 +164,7 @@ def _cameras_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--width", type=int, default=640, help="frame width in pixels (default 640)")
     p.add_argument("--height", type=int, default=480, help="frame height in pixels (default 480)")
     p.add_argument("--crops", type=int, default=2, help="ROIs per frame (0 = whole frame; default 2)")
-    p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (default 0: its choice)")
-    p.add_argument("--backend", choices=["onnxruntime", "openvino"], default="onnxruntime",
-                   help="inference backend (openvino needs the extra)")
-    p.add_argument("--json", action="store_true", help="print the results as JSON too")
+    _engine_and_json_args(p)
     p.set_defaults(func=_bench_cameras)
 
 
@@ -171,10 +175,7 @@ def _decode_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--height", type=int, default=720, help="frame height (default 720)")
     p.add_argument("--min-side", type=int, default=200, help="shortest ROI side in pixels (default 200)")
     p.add_argument("--images", help="object renders to paste (default build/default/data/images; else synthetic)")
-    p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (default 0: its choice)")
-    p.add_argument("--backend", choices=["onnxruntime", "openvino"], default="onnxruntime",
-                   help="inference backend (openvino needs the extra)")
-    p.add_argument("--json", action="store_true", help="print the results as JSON too")
+    _engine_and_json_args(p)
     p.set_defaults(func=_bench_decode)
 
 
@@ -227,10 +228,7 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--width", type=int, default=640, help="frame width in pixels (default 640)")
     p.add_argument("--height", type=int, default=480, help="frame height in pixels (default 480)")
     p.add_argument("--crops", type=int, default=1, help="ROIs per frame (0 = whole frame)")
-    p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (default 0: its choice)")
-    p.add_argument("--backend", choices=["onnxruntime", "openvino"], default="onnxruntime",
-                   help="inference backend of both the runtime and the bare-inference side")
-    p.add_argument("--json", action="store_true", help="print the results as JSON too")
+    _engine_and_json_args(p, backend_help="inference backend of both the runtime and the bare-inference side")
     p.set_defaults(func=_bench)
 
 
