@@ -35,6 +35,8 @@ from .learn import (
 
 log = logging.getLogger("a4d_edge.discovery.fewshot")
 
+MIN_TEST_OBJECTS = 3  # per class among the objects not drawn, for a shot count to be measured
+
 
 def _learner_spec(spec: str) -> tuple[str, str | None]:
     """``"prototype"``, ``"prototype:lda"`` (a prototype method), or ``"text"``."""
@@ -87,6 +89,12 @@ def measure_fewshot(embeddings: np.ndarray, labels: np.ndarray, object_ids: Sequ
             test = data.subset([i for i, o in enumerate(data.object_ids) if o not in drawn])
             if train.n_pos == 0 or train.n_neg == 0 or test.n == 0:
                 notes.append(f"{n_shots} shots, seed {seed}: sample lacks a class or no test crops left")
+                continue
+            left = {c: len({o for o, y in zip(test.object_ids, test.labels, strict=True) if y == c}) for c in (0, 1)}
+            if min(left.values()) < MIN_TEST_OBJECTS:
+                # one class (nearly) used up by the draw: balanced accuracy would be read off a handful of crops
+                notes.append(f"{n_shots} shots, seed {seed}: only {left[1]} positive and {left[0]} negative "
+                             f"object(s) left to test (need {MIN_TEST_OBJECTS} of each): skipped")
                 continue
             refs = {"constant": constant_guess(test.labels)}
             if zero_shot_axes is not None and name in zero_shot_axes.names:

@@ -25,3 +25,19 @@ def test_fewshot_curve_on_synthetic_embeddings():
     assert ("zero_shot", 4) in base
     table = format_table(res)
     assert "| prototype |" in table and "constant guess" in table and "zero-shot axis" in table
+
+
+def test_a_shot_count_that_uses_up_a_class_is_skipped_not_reported():
+    """With 6 positive objects, drawing 8 positives leaves none to test: no row, a note instead."""
+    rng = np.random.default_rng(0)
+    n = 60
+    labels = np.zeros(n, dtype=np.int64)
+    labels[:6] = 1
+    emb = rng.normal(size=(n, 8)) + labels[:, None] * 2.0
+    emb /= np.linalg.norm(emb, axis=1, keepdims=True)
+    res = measure_fewshot(emb, labels, [f"o{i}" for i in range(n)], shots=(4, 16), learners=("prototype",),
+                          seeds=2, name="rare")
+    shots = {r["shots"] for r in res["results"]}
+    assert shots == {4}, res["results"]  # 4 draws 2 positives (4 left); 16 draws all 6
+    assert any("16 shots" in note and "left to test" in note for note in res["notes"])
+    assert all(b["shots"] == 4 for b in res["baselines"])  # no constant guess of 1.0 on a one-class test set
