@@ -95,7 +95,7 @@ def test_shipped_checkpoint_is_the_graphs_encoder_and_the_bundles_text_tower():
     np.testing.assert_allclose(axes.axis_neg, b.axes.axis_neg, atol=1e-5)
 
 
-@pytest.mark.skipif(not (DEFAULT / "model.pt").is_file(), reason="models/default predates the pretrained recipe")
+@pytest.mark.skipif(not (DEFAULT / "model.pt").is_file(), reason="models/default ships no model.pt")
 def test_shipped_base_bundle_is_the_base_vocabulary():
     """The demo teaches traversable through discovery: the shipped base bundle must not have it."""
     from a4d_edge import bundle as B
