@@ -96,9 +96,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
         f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\nmulticast_scouting = false\n'
         f'[limits]\nroi_wait_ms = 100.0\nuncertain_rate = 0.0\nuncertain_burst = 0\n')
     t_spawn = time.perf_counter()
-    with open(tmp / "runtime.log", "w") as logf:  # the child keeps its own copy of the descriptor
-        proc = subprocess.Popen([sys.executable, "-m", "a4d_edge.runtime", "run", "-c", str(cfg_path)],
-                                stdout=logf, stderr=subprocess.STDOUT, cwd=str(tmp))
+    proc = _spawn_runtime(cfg_path, tmp)
     session = zenoh.open(build_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{port}"])))
     received: dict[int, float] = {}
     cond = threading.Condition()
@@ -112,11 +110,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
 
     try:
         sub = session.declare_subscriber(contract.affordance_key("bench", "cam0"), on_msg)
-        deadline = time.monotonic() + 60
-        while not list(session.liveliness().get(contract.alive_key("bench"), timeout=0.5)):
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"runtime did not start:\n{(tmp / 'runtime.log').read_text()}")
-            time.sleep(0.05)
+        _wait_alive(session, proc, tmp)
         startup_s = time.perf_counter() - t_spawn
         img = _scene(width, height)
         ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
@@ -220,6 +214,22 @@ def format_table(r: dict[str, Any]) -> str:
     return _two_columns(rows)
 
 
+def _spawn_runtime(cfg_path: Path, tmp: Path) -> subprocess.Popen[bytes]:
+    """``a4d-edge run`` as its own process, logging to ``tmp/runtime.log``."""
+    with open(tmp / "runtime.log", "w") as logf:  # the child keeps its own copy of the descriptor
+        return subprocess.Popen([sys.executable, "-m", "a4d_edge.runtime", "run", "-c", str(cfg_path)],
+                                stdout=logf, stderr=subprocess.STDOUT, cwd=str(tmp))
+
+
+def _wait_alive(session: Any, proc: subprocess.Popen[bytes], tmp: Path, timeout_s: float = 60.0) -> None:
+    """Until the runtime's liveliness token shows (bounded); its log if it died or never came up."""
+    deadline = time.monotonic() + timeout_s
+    while not list(session.liveliness().get(contract.alive_key("bench"), timeout=0.5)):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"runtime did not start:\n{(tmp / 'runtime.log').read_text()}")
+        time.sleep(0.05)
+
+
 def _stop_runtime(session: Any, proc: subprocess.Popen[bytes]) -> None:
     """Close the bench's session, then the runtime process it started (killed after 10 s)."""
     session.close()
@@ -298,9 +308,7 @@ def run_cameras_once(model: Path, n_cams: int, variant: str, *, hz: float = 30.0
         + "".join(f'[[cameras]]\nname = "{c}"\n' for c in cams)
         + f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\nmulticast_scouting = false\n'
           f'[limits]\nroi_wait_ms = 100.0\nuncertain_rate = 0.0\nuncertain_burst = 0\n')
-    with open(tmp / "runtime.log", "w") as logf:
-        proc = subprocess.Popen([sys.executable, "-m", "a4d_edge.runtime", "run", "-c", str(cfg_path)],
-                                stdout=logf, stderr=subprocess.STDOUT, cwd=str(tmp))
+    proc = _spawn_runtime(cfg_path, tmp)
     session = zenoh.open(build_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{port}"])))
     lock = threading.Lock()
     received: dict[tuple[str, int], float] = {}
@@ -314,11 +322,7 @@ def run_cameras_once(model: Path, n_cams: int, variant: str, *, hz: float = 30.0
 
     try:
         sub = session.declare_subscriber(contract.affordance_key("bench", "*"), on_msg)
-        deadline = time.monotonic() + 60
-        while not list(session.liveliness().get(contract.alive_key("bench"), timeout=0.5)):
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"runtime did not start:\n{(tmp / 'runtime.log').read_text()}")
-            time.sleep(0.05)
+        _wait_alive(session, proc, tmp)
         jpegs, pubs = [], []
         boxes = _boxes(width, height, crops) if crops > 0 else None
         for i, c in enumerate(cams):
