@@ -177,6 +177,9 @@ def test_peer_learns_a_new_affordance_gates_signs_and_pushes(setup):
 
         st = _wait(settled, 20, "status, pushes and queries to agree")
         assert NEW in st["bundles"]["accepted"]
+        # learning can finish before the intake has stored the last crops (CI saw 66 of 80): every one must land
+        st = _wait(lambda: (s := _status(robot)) and s["store"]["crops"] >= len(objects) and s, 20,
+                   f"all {len(objects)} crops stored")
         assert st["store"]["crops"] == len(objects)
         # an ack from the robot is recorded per robot
         ack = {"schema": schema.ACK, "robot": "r1", "accepted": True, "bundle_id": b.bundle_id, "version": b.version,
