@@ -59,10 +59,11 @@ def _proc_mem_mb(pid: int) -> tuple[float, float]:
     return vals.get("VmRSS", 0.0), vals.get("VmHWM", 0.0)
 
 
-def _scene(w: int, h: int, seed: int = 0) -> np.ndarray:
+def textured_frame(w: int, h: int, seed: int = 0, blocks: int = 6) -> np.ndarray:
+    """A textured RGB frame (blurred noise and flat blocks): what a camera would send."""
     rng = np.random.default_rng(seed)
     img = cv2.GaussianBlur(rng.integers(0, 256, (h, w, 3), dtype=np.uint8), (0, 0), 3)
-    for _ in range(6):
+    for _ in range(blocks):
         x0, y0 = int(rng.integers(0, w - w // 4)), int(rng.integers(0, h - h // 4))
         img[y0:y0 + h // 4, x0:x0 + w // 4] = rng.integers(0, 256, 3)
     return img
@@ -112,7 +113,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
         sub = session.declare_subscriber(contract.affordance_key("bench", "cam0"), on_msg)
         _wait_alive(session, proc, tmp)
         startup_s = time.perf_counter() - t_spawn
-        img = _scene(width, height)
+        img = textured_frame(width, height)
         ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
         jpeg = buf.tobytes()
         boxes = _boxes(width, height, crops) if crops > 0 else None
@@ -326,7 +327,7 @@ def run_cameras_once(model: Path, n_cams: int, variant: str, *, hz: float = 30.0
         jpegs, pubs = [], []
         boxes = _boxes(width, height, crops) if crops > 0 else None
         for i, c in enumerate(cams):
-            img = _scene(width, height, seed=i)
+            img = textured_frame(width, height, seed=i)
             ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
             jpegs.append(buf.tobytes())
             pubs.append((session.declare_publisher(contract.image_key("bench", c)),
@@ -464,7 +465,7 @@ def world_like_frames(n: int, width: int, height: int, images: Path | None, seed
             if raw is not None:
                 obj = cv2.cvtColor(raw, cv2.COLOR_BGR2RGB)
             else:
-                obj = _scene(160, 128, seed=int(rng.integers(1 << 30)))
+                obj = textured_frame(160, 128, seed=int(rng.integers(1 << 30)))
             oh, ow = obj.shape[:2]
             side = int(rng.integers(min_side, int(min_side * 1.4)))
             f = side / min(oh, ow)

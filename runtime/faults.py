@@ -58,7 +58,7 @@ import numpy as np
 from a4d_edge import contract
 from a4d_edge.zenoh_config import ZenohSettings, free_loopback_port
 
-from .bench import resolve_model
+from .bench import resolve_model, textured_frame
 from .config import ROBOT_RETRY
 
 ROBOT, CAM = "faults", "cam0"
@@ -90,13 +90,8 @@ class Input:
 
 
 def scene(w: int = 320, h: int = 240, seed: int = 0) -> np.ndarray:
-    """A textured RGB frame (blurred noise and blocks): what a camera would send."""
-    rng = np.random.default_rng(seed)
-    img = cv2.GaussianBlur(rng.integers(0, 256, (h, w, 3), dtype=np.uint8), (0, 0), 3)
-    for _ in range(4):
-        x0, y0 = int(rng.integers(0, w - w // 4)), int(rng.integers(0, h - h // 4))
-        img[y0:y0 + h // 4, x0:x0 + w // 4] = rng.integers(0, 256, 3)
-    return img
+    """The campaign's camera frame: :func:`.bench.textured_frame` with four blocks."""
+    return textured_frame(w, h, seed, blocks=4)
 
 
 def jpeg(img: np.ndarray, quality: int = 90) -> bytes:

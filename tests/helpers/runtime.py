@@ -73,6 +73,23 @@ def start_helper(name: str, *args: object, **kw: Any) -> subprocess.Popen[str]:
 
 # ---------------------------------------------------------------- frames
 
+def ros_sdk_available() -> bool:
+    """zenoh-ros2-sdk (the ros extra's peer-side SDK) importable here."""
+    try:
+        import zenoh_ros2_sdk  # noqa: F401
+        return True
+    except ImportError:
+        return False
+
+
+def write_msg_files(msg_dir: Path, msgs: Mapping[str, str]) -> Path:
+    """The .msg definitions a ROS 2 install would have, under ``msg_dir`` (for the SDK's registry)."""
+    for rel, text in msgs.items():
+        (msg_dir / rel).parent.mkdir(parents=True, exist_ok=True)
+        (msg_dir / rel).write_text(text)
+    return msg_dir
+
+
 def scene(seq: int, w: int = 160, h: int = 120) -> np.ndarray:
     """A deterministic RGB frame per seq: background gradient + coloured blocks."""
     rng = np.random.default_rng(1000 + seq)

@@ -21,7 +21,7 @@ from a4d_edge.preprocess import prepare
 from a4d_edge.runtime import ros
 from a4d_edge.runtime.engine import InferenceEngine
 from a4d_edge.zenoh_config import ZenohSettings, build_config
-from helpers.runtime import Collector, free_port, run_helper, scene, status
+from helpers.runtime import Collector, free_port, ros_sdk_available, run_helper, scene, status, write_msg_files
 from helpers.toy import TOY_GRAPH
 
 pytestmark = pytest.mark.lean  # a runtime test: runs wherever the ros extra is installed
@@ -70,14 +70,6 @@ def _check_messages(col, engine, n_min):
         assert min(np.abs(c - emb).max() for c in cands) < 1e-6
 
 
-def _ros_sdk_available():
-    try:
-        import zenoh_ros2_sdk  # noqa: F401
-        return True
-    except ImportError:
-        return False
-
-
 def _router(port):
     return zenoh.open(build_config(ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"])))
 
@@ -100,12 +92,9 @@ def _run_with_publisher(start_runtime, publish):
         router.close()
 
 
-@pytest.mark.skipif(not _ros_sdk_available(), reason="zenoh-ros2-sdk not installed")
+@pytest.mark.skipif(not ros_sdk_available(), reason="zenoh-ros2-sdk not installed")
 def test_runtime_serves_zenoh_ros2_sdk_publisher(tmp_path, start_runtime):
-    msg_dir = tmp_path / "msgs"
-    for rel, text in MSGS.items():
-        (msg_dir / rel).parent.mkdir(parents=True, exist_ok=True)
-        (msg_dir / rel).write_text(text)
+    msg_dir = write_msg_files(tmp_path / "msgs", MSGS)
 
     def publish(router_port):
         # like an rmw_zenoh node: listen on loopback (its peers connect by greater zid), no multicast

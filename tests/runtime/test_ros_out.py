@@ -22,7 +22,7 @@ import zenoh
 from a4d_edge import contract, schema
 from a4d_edge.runtime import ros, ros_out
 from a4d_edge.zenoh_config import ZenohSettings, build_config
-from helpers.runtime import Collector, free_port, put_frame, status
+from helpers.runtime import Collector, free_port, put_frame, ros_sdk_available, status, write_msg_files
 
 pytestmark = pytest.mark.lean
 
@@ -94,20 +94,9 @@ def test_detection_array_carries_the_message_and_round_trips_through_cdr():
     assert key.startswith("0/a4d/detections/vision_msgs::msg::dds_::Detection2DArray_/RIHS01_")
 
 
-def _sdk_available():
-    try:
-        import zenoh_ros2_sdk  # noqa: F401
-        return True
-    except ImportError:
-        return False
-
-
-@pytest.mark.skipif(not _sdk_available(), reason="zenoh-ros2-sdk not installed")
+@pytest.mark.skipif(not ros_sdk_available(), reason="zenoh-ros2-sdk not installed")
 def test_zenoh_ros2_sdk_decodes_what_the_runtime_publishes(tmp_path, start_runtime):
-    msg_dir = tmp_path / "msgs"
-    for rel, text in MSGS.items():
-        (msg_dir / rel).parent.mkdir(parents=True, exist_ok=True)
-        (msg_dir / rel).write_text(text)
+    msg_dir = write_msg_files(tmp_path / "msgs", MSGS)
     script = tmp_path / "sdk_subscriber.py"
     script.write_text(SUBSCRIBER)
     router_port, port = free_port(), free_port()
