@@ -468,7 +468,7 @@ class RuntimeNode:
                 out: dict[str, np.ndarray] | None = None
                 if batch is not None:
                     out = active.engine.run(batch, active.head, active.tau)
-                    self._last_crops = batch[:4].copy()
+                    self._keep_crops(batch)
                 t3 = time.perf_counter()
                 timings = {**base, "preprocess": (t2 - t1) * 1e3, "inference": (t3 - t2) * 1e3}
                 return self._publish(cam, frame, seq, mode, kept, out, active, rois, timings, t_start)
