@@ -353,7 +353,7 @@ def _f(x, digits: int = 3) -> str:
 
 
 def load_template(name: str = "model_card.md") -> string.Template:
-    return string.Template(resources.files("a4d_edge").joinpath("templates", name).read_text(encoding="utf-8"))
+    return string.Template(resources.files("a4d_edge").joinpath("templates").joinpath(name).read_text(encoding="utf-8"))
 
 
 def _foundation_text(o: dict, pre: dict | None, last: dict) -> str:

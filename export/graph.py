@@ -2,10 +2,10 @@
 
 The encoder comes from torch as an ONNX graph with a float NCHW input and an [N, D]
 feature output; this module wraps it with preprocessing in front and the A4D head
-behind, written op by op with ``onnx.helper`` so its arithmetic follows
-``a4d_edge.method`` exactly. The head parameters are initializers that are also graph
-inputs with symbolic K and M: the graph runs on its built-in head, and a runtime can
-feed another one on every run (a hot-swap without rebuilding the session).
+behind. The head is ``export/head.py``, written in onnxscript line by line as
+``a4d_edge.method``. Its parameters are initializers that are also graph inputs with
+symbolic K and M: the graph runs on its built-in head, and a runtime can feed another
+one on every run (a hot-swap without rebuilding the session).
 """
 
 from __future__ import annotations
@@ -21,6 +21,8 @@ from a4d_edge import contract as C
 from a4d_edge.contract import HEAD_INPUTS, OUTPUTS
 from a4d_edge.method import AxisSet, CalibrationTables
 from a4d_edge.preprocess import PreprocessCfg
+
+from .head import head_nodes
 
 __all__ = ["HEAD_INPUTS", "OUTPUTS", "IMAGE", "TAU", "OPSET", "build_fused", "metadata", "onnx_fingerprint"]
 
@@ -76,103 +78,21 @@ def build_fused(
         _const("a4d/c255", 255.0),
         _const("a4d/mean", np.asarray(preprocess.mean, np.float32).reshape(1, 1, 1, 3)),
         _const("a4d/std", np.asarray(preprocess.std, np.float32).reshape(1, 1, 1, 3)),
-        _const("a4d/eps", 1e-12),
-        _const("a4d/zero", 0.0),
-        _const("a4d/one", 1.0),
-        _const("a4d/half", 0.5),
-        _const("a4d/ax1", [1], np.int64),
-        _const("a4d/ax2", [2], np.int64),
-        _const("a4d/ax0", [0], np.int64),
-        _const("a4d/i1", [1], np.int64),
-        _const("a4d/imax", [np.iinfo(np.int64).max], np.int64),
-        _const("a4d/i1s", 1, np.int64),
         _const(TAU, tau_default),
         numpy_helper.from_array(axes.axis_pos.astype(np.float32), "axis_pos"),
         numpy_helper.from_array(axes.axis_neg.astype(np.float32), "axis_neg"),
         numpy_helper.from_array(tables.x.astype(np.float32), "calib_x"),
         numpy_helper.from_array(tables.y.astype(np.float32), "calib_y"),
     ]
-    def N(op, ins, outs, **kw):  # noqa: N802 - one capital letter keeps the node listing below readable
-        return helper.make_node(op, ins, outs, name=outs[0] if outs[0].startswith("a4d/") else "a4d/" + outs[0], **kw)
+    # uint8 NHWC → the encoder's float NCHW input: /255, −mean, /std, transpose
     pre = [
-        N("Cast", [IMAGE], ["a4d/img_f"], to=TensorProto.FLOAT),
-        N("Div", ["a4d/img_f", "a4d/c255"], ["a4d/img_01"]),
-        N("Sub", ["a4d/img_01", "a4d/mean"], ["a4d/img_c"]),
-        N("Div", ["a4d/img_c", "a4d/std"], ["a4d/img_n"]),
-        N("Transpose", ["a4d/img_n"], [enc_in], perm=[0, 3, 1, 2]),
+        helper.make_node("Cast", [IMAGE], ["a4d/img_f"], name="a4d/img_f", to=TensorProto.FLOAT),
+        helper.make_node("Div", ["a4d/img_f", "a4d/c255"], ["a4d/img_01"], name="a4d/img_01"),
+        helper.make_node("Sub", ["a4d/img_01", "a4d/mean"], ["a4d/img_c"], name="a4d/img_c"),
+        helper.make_node("Div", ["a4d/img_c", "a4d/std"], ["a4d/img_n"], name="a4d/img_n"),
+        helper.make_node("Transpose", ["a4d/img_n"], [enc_in], name="a4d/to_nchw", perm=[0, 3, 1, 2]),
     ]
-    head = [
-        # embedding = z / max(‖z‖, eps)
-        N("Mul", [enc_out, enc_out], ["a4d/z2"]),
-        N("ReduceSum", ["a4d/z2", "a4d/ax1"], ["a4d/z2s"], keepdims=1),
-        N("Sqrt", ["a4d/z2s"], ["a4d/znorm"]),
-        N("Max", ["a4d/znorm", "a4d/eps"], ["a4d/znorm_c"]),
-        N("Div", [enc_out, "a4d/znorm_c"], ["embedding"]),
-        # similarities
-        N("Transpose", ["axis_pos"], ["a4d/pos_t"], perm=[1, 0]),
-        N("Transpose", ["axis_neg"], ["a4d/neg_t"], perm=[1, 0]),
-        N("MatMul", ["embedding", "a4d/pos_t"], ["sim_pos"]),
-        N("MatMul", ["embedding", "a4d/neg_t"], ["sim_neg"]),
-        # λ = (z·u − ⟨z_ā, u⟩) / ‖u‖²
-        N("Sub", ["axis_pos", "axis_neg"], ["a4d/u"]),
-        N("Mul", ["a4d/u", "a4d/u"], ["a4d/uu_e"]),
-        N("ReduceSum", ["a4d/uu_e", "a4d/ax1"], ["a4d/uu"], keepdims=0),
-        N("Mul", ["axis_neg", "a4d/u"], ["a4d/off_e"]),
-        N("ReduceSum", ["a4d/off_e", "a4d/ax1"], ["a4d/off"], keepdims=0),
-        N("Transpose", ["a4d/u"], ["a4d/u_t"], perm=[1, 0]),
-        N("MatMul", ["embedding", "a4d/u_t"], ["a4d/zu"]),
-        N("Sub", ["a4d/zu", "a4d/off"], ["a4d/zu_off"]),
-        N("Div", ["a4d/zu_off", "a4d/uu"], ["lambda"]),
-        N("Greater", ["lambda", "a4d/half"], ["label"]),
-        # r = clip(λ, 0, 1), then clip to each axis's knot range
-        N("Clip", ["lambda", "a4d/zero", "a4d/one"], ["a4d/r"]),
-        N("ReduceMin", ["calib_x"], ["a4d/x_lo_all"], axes=[1], keepdims=0),
-        N("ReduceMax", ["calib_x"], ["a4d/x_hi_all"], axes=[1], keepdims=0),
-        N("Max", ["a4d/r", "a4d/x_lo_all"], ["a4d/r_lo"]),
-        N("Min", ["a4d/r_lo", "a4d/x_hi_all"], ["a4d/rc"]),
-        # segment = #(inner knots x[:, 1:] < rc)
-        N("Slice", ["calib_x", "a4d/i1", "a4d/imax", "a4d/ax1"], ["a4d/x_inner"]),
-        N("Unsqueeze", ["a4d/x_inner", "a4d/ax0"], ["a4d/x_inner3"]),
-        N("Unsqueeze", ["a4d/rc", "a4d/ax2"], ["a4d/rc3"]),
-        N("Less", ["a4d/x_inner3", "a4d/rc3"], ["a4d/below"]),
-        N("Cast", ["a4d/below"], ["a4d/below_i"], to=TensorProto.INT64),
-        N("ReduceSum", ["a4d/below_i", "a4d/ax2"], ["a4d/seg"], keepdims=1),
-        N("Add", ["a4d/seg", "a4d/i1s"], ["a4d/seg1"]),
-        # gather the segment's ends from the tables broadcast to [N, K, M]
-        N("Shape", ["a4d/rc3"], ["a4d/shape_nk1"]),
-        N("Shape", ["calib_x"], ["a4d/shape_km"]),
-        N("Slice", ["a4d/shape_nk1", "a4d/ax0", "a4d/ax2", "a4d/ax0"], ["a4d/shape_nk"]),
-        N("Slice", ["a4d/shape_km", "a4d/i1", "a4d/ax2", "a4d/ax0"], ["a4d/shape_m"]),
-        N("Concat", ["a4d/shape_nk", "a4d/shape_m"], ["a4d/shape_nkm"], axis=0),
-        N("Unsqueeze", ["calib_x", "a4d/ax0"], ["a4d/x3"]),
-        N("Unsqueeze", ["calib_y", "a4d/ax0"], ["a4d/y3"]),
-        N("Expand", ["a4d/x3", "a4d/shape_nkm"], ["a4d/xe"]),
-        N("Expand", ["a4d/y3", "a4d/shape_nkm"], ["a4d/ye"]),
-        N("GatherElements", ["a4d/xe", "a4d/seg"], ["a4d/x_lo3"], axis=2),
-        N("GatherElements", ["a4d/xe", "a4d/seg1"], ["a4d/x_hi3"], axis=2),
-        N("GatherElements", ["a4d/ye", "a4d/seg"], ["a4d/y_lo3"], axis=2),
-        N("GatherElements", ["a4d/ye", "a4d/seg1"], ["a4d/y_hi3"], axis=2),
-        N("Squeeze", ["a4d/x_lo3", "a4d/ax2"], ["a4d/x_lo"]),
-        N("Squeeze", ["a4d/x_hi3", "a4d/ax2"], ["a4d/x_hi"]),
-        N("Squeeze", ["a4d/y_lo3", "a4d/ax2"], ["a4d/y_lo"]),
-        N("Squeeze", ["a4d/y_hi3", "a4d/ax2"], ["a4d/y_hi"]),
-        # η = slope · (rc − x_lo) + y_lo, slope 0 on zero-width (padded) segments
-        N("Sub", ["a4d/x_hi", "a4d/x_lo"], ["a4d/dx"]),
-        N("Sub", ["a4d/y_hi", "a4d/y_lo"], ["a4d/dy"]),
-        N("Greater", ["a4d/dx", "a4d/zero"], ["a4d/dx_pos"]),
-        N("Where", ["a4d/dx_pos", "a4d/dx", "a4d/one"], ["a4d/dx_safe"]),
-        N("Div", ["a4d/dy", "a4d/dx_safe"], ["a4d/slope_raw"]),
-        N("Where", ["a4d/dx_pos", "a4d/slope_raw", "a4d/zero"], ["a4d/slope"]),
-        N("Sub", ["a4d/rc", "a4d/x_lo"], ["a4d/t"]),
-        N("Mul", ["a4d/slope", "a4d/t"], ["a4d/st"]),
-        N("Add", ["a4d/st", "a4d/y_lo"], ["prob"]),
-        # uncertain ⇔ τ < η < 1 − τ
-        N("Sub", ["a4d/one", TAU], ["a4d/one_m_tau"]),
-        N("Greater", ["prob", TAU], ["a4d/above_tau"]),
-        N("Less", ["prob", "a4d/one_m_tau"], ["a4d/below_1mtau"]),
-        N("And", ["a4d/above_tau", "a4d/below_1mtau"], ["uncertain"]),
-    ]
-    nodes = pre + list(g.node) + head
+    nodes = pre + list(g.node) + head_nodes(enc_out)
     del g.node[:]
     g.node.extend(nodes)
     g.initializer.extend(inits)

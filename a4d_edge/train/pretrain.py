@@ -19,8 +19,10 @@ import json
 import logging
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -82,8 +84,8 @@ class PretrainObject:
     key: int               # stable integer id (for caption seeds)
     object_id: str
     source: str
-    spec: object           # ObjectSpec
-    facts: object          # ObjectFacts
+    spec: Any              # world.objects.ObjectSpec (the world imports pybullet: not at import time)
+    facts: Any             # world.labels.ObjectFacts
     images: list[int]      # rows of the image array
 
 
@@ -111,7 +113,7 @@ def load_objects(sources: list[str], cfg: PreprocessCfg) -> tuple[list[PretrainO
         prog = root / PROGRESS_FILE
         if not prog.is_file():
             raise FileNotFoundError(f"{prog} does not exist: pretraining reads world folders (a4d-edge world generate)")
-        by_image_dir = {}
+        by_image_dir: dict[str, list[Path]] = {}
         for p in sorted((root / "images").glob("*.png")):
             by_image_dir.setdefault(p.stem.rsplit("_", 1)[0], []).append(p)
         with open(prog) as f:
@@ -202,7 +204,7 @@ def generate_pretrain_world(out: str | Path, objects: int, views: int = 2, scene
             methods = multiprocessing.get_all_start_methods()
             ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
             pool = ctx.Pool(min(workers, len(jobs)))
-            results = pool.imap_unordered(_render_job, args, chunksize=1)
+            results: Iterator[Any] = pool.imap_unordered(_render_job, args, chunksize=1)
         else:
             results = map(_render_job, args)
         from tqdm import tqdm
@@ -331,7 +333,8 @@ def caption_terms(model, tokenizer, z_views, objects, seed: int, draw: int, focu
 
 
 def _param_groups(model, weight_decay: float):
-    decay, no_decay = [], []
+    decay: list[Any] = []
+    no_decay: list[Any] = []
     for n, p in model.named_parameters():
         if not p.requires_grad:
             continue

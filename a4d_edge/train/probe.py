@@ -126,14 +126,17 @@ def fewshot_curve(name: str, z: np.ndarray, y: np.ndarray, object_ids: Sequence[
                 continue
             axis = prototype_axis(name, z[idx], y[idx])
             a, b = _metrics(decide(project(z[test], axis)[:, 0]), y[test])
-            acc.append(a), bal.append(b)
+            acc.append(a)
+            bal.append(b)
             const = np.full(test.sum(), y[test].mean() >= 0.5)
             a, b = _metrics(const, y[test])
-            c_acc.append(a), c_bal.append(b)
+            c_acc.append(a)
+            c_bal.append(b)
             if zero_shot is not None and name in zero_shot.names:
                 k = zero_shot.names.index(name)
                 a, b = _metrics(decide(project(z[test], zero_shot)[:, k]), y[test])
-                z_acc.append(a), z_bal.append(b)
+                z_acc.append(a)
+                z_bal.append(b)
 
         def agg(v):
             return {"mean": float(np.mean(v)), "std": float(np.std(v))} if v else None

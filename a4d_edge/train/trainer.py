@@ -78,7 +78,8 @@ class ImageCache:
     """Decoded, resized crops in memory: a dataset here is small, decoding is not free."""
 
     def __init__(self, ds: Dataset, cfg):
-        self.ds, self.cfg, self._cache = ds, cfg, {}
+        self.ds, self.cfg = ds, cfg
+        self._cache: dict[str, np.ndarray] = {}
 
     def get(self, rec: Record) -> np.ndarray:
         img = self._cache.get(rec.image)
@@ -148,7 +149,7 @@ def evaluate(bb: Backbone, ds: Dataset, cache: ImageCache, axes: AxisSet, split:
     recs = [r for r in ds.split(split) if r.affordance in axes.names]
     if not recs:
         return {"n": 0}
-    first = {}
+    first: dict[str, Record] = {}
     for r in recs:
         first.setdefault(r.image, r)
     images = sorted(first)
@@ -160,7 +161,7 @@ def evaluate(bb: Backbone, ds: Dataset, cache: ImageCache, axes: AxisSet, split:
     from ..method import l2_normalize
 
     lam = project(l2_normalize(z), axes)
-    per = {}
+    per: dict[str, list[bool]] = {}
     correct = []
     for r in recs:
         k = axes.names.index(r.affordance)
@@ -286,9 +287,9 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
     for epoch in range(start_epoch, p.epochs):
         rng = np.random.default_rng([p.seed, epoch])  # order depends on seed and epoch only
         order = rng.permutation(len(images))
-        steps = range(0, len(order), p.batch_size)
+        steps = list(range(0, len(order), p.batch_size))
         if p.max_steps_per_epoch:
-            steps = list(steps)[: p.max_steps_per_epoch]
+            steps = steps[: p.max_steps_per_epoch]
         torch.manual_seed(p.seed * 1000 + epoch)
         set_train_mode(bb.model, p.variant)
         losses = []
@@ -353,7 +354,8 @@ def embed_dataset(bb: Backbone, ds: Dataset, splits=None) -> dict[str, np.ndarra
     cache = ImageCache(ds, bb.preprocess)
     images = sorted({r.image for r in recs})
     by_image = {r.image: r for r in recs}
-    z = image_embeddings(bb, np.stack([cache.get(by_image[im]) for im in images])) if images else []
+    z: np.ndarray | list[np.ndarray] = (image_embeddings(bb, np.stack([cache.get(by_image[im]) for im in images]))
+                                         if images else [])
     return dict(zip(images, z, strict=True))
 
 

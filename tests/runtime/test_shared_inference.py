@@ -276,7 +276,7 @@ def _area_graph(tmp_path: Path) -> Path:
     onnx = pytest.importorskip("onnx")  # the lean environment cannot edit graphs
     model = onnx.load(str(TOY_GRAPH))
     for p in model.metadata_props:
-        if p.key == "a4d.preprocess":
+        if p.key == contract.META_PREPROCESS:
             cfg = json.loads(p.value)
             cfg["interpolation"] = "area"
             p.value = json.dumps(cfg)

@@ -94,7 +94,8 @@ def test_mtls_serves_the_authenticated_and_refuses_everyone_else(tmp_path, peer)
             bad = tls_session(port, ca[0], **kw)
             sessions.append(bad)
             seen: list[bytes] = []
-            sub = bad.declare_subscriber("a4d/r1/affordance/**", lambda s, seen=seen: seen.append(s.payload.to_bytes()))
+            sub = bad.declare_subscriber(affordance_key("r1", "*"),
+                                         lambda s, seen=seen: seen.append(s.payload.to_bytes()))
             time.sleep(1.0)
             for seq in range(100, 105):
                 put_frame(bad, "r1", "cam0", seq, fmt="jpeg", rois=False)
