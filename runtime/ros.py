@@ -196,7 +196,8 @@ def serialize_image(rgb: np.ndarray, *, stamp_ns: int, frame_id: str = "camera",
     header = Header(stamp=Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000), frame_id=frame_id)
     if compressed:
         ok, buf = cv2.imencode(".png" if compressed == "png" else ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-        assert ok
+        if not ok:
+            raise ValueError(f"could not encode a {rgb.shape} image as {compressed}")
         msg = T[COMPRESSED](header=header, format=compressed, data=np.frombuffer(buf.tobytes(), np.uint8))
         return bytes(ts.serialize_cdr(msg, COMPRESSED))
     h, w = rgb.shape[:2]

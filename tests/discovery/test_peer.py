@@ -19,6 +19,7 @@ from dataclasses import replace as dataclasses_replace
 import cv2
 import numpy as np
 import pytest
+import tomli_w
 import zenoh
 
 from a4d_edge import bundle as B
@@ -425,20 +426,12 @@ def test_kill_9_mid_stream_loses_no_crop_the_peer_reported_stored(setup):
     """The peer's status counts committed rows; after SIGKILL and a restart every one is there."""
     tmp, cfg = setup["tmp"], setup["cfg"]
     toml = tmp / "peer.toml"
-    toml.write_text(f"""peer = "lab"
-store = "store.sqlite"
-key = "peer"
-base_bundle = "base.a4db"
-trusted_keys = ["peer.pub"]
-oracles = ["simulator"]
-status_interval_s = 0.05
-[labeling]
-propose = false
-label_uncertain = false
-[zenoh]
-listen = ["tcp/127.0.0.1:{setup['port']}"]
-multicast_scouting = false
-""")
+    toml.write_text(tomli_w.dumps({
+        "peer": "lab", "store": "store.sqlite", "key": "peer", "base_bundle": "base.a4db",
+        "trusted_keys": ["peer.pub"], "oracles": ["simulator"], "status_interval_s": 0.05,
+        "labeling": {"propose": False, "label_uncertain": False},
+        "zenoh": {"listen": [f"tcp/127.0.0.1:{setup['port']}"], "multicast_scouting": False},
+    }))
     rng = np.random.default_rng(5)
     sent: dict[str, int] = {}
     robot = _robot_session(setup["port"])
