@@ -47,7 +47,7 @@ lint: $(FULL_STAMP)
 test: lint test-full test-lean
 
 test-full: $(FULL_STAMP)
-	$(VENV)/bin/python -m pytest tests -q $(PYTEST_ARGS)
+	A4D_REQUIRE_BROWSER=1 $(VENV)/bin/python -m pytest tests -q $(PYTEST_ARGS)
 
 # Runs from a directory outside the source tree, so only the installed package is importable.
 # The tests that must hold on the robot carry the `lean` marker (pytestmark in their modules).

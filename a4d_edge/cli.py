@@ -67,13 +67,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _verbose_everywhere(parser: argparse.ArgumentParser) -> None:
-    """``-v`` after any (sub)command too; absent there, it leaves the count given before the command."""
-    from .commands.cliutil import add_verbose
+    """``-v`` after any (sub)command too (absent there, it leaves the count given before the
+    command), and every ``--help`` with the options' defaults, whoever registered the command."""
+    from .commands.cliutil import HelpFormatter, add_verbose
 
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
             for sp in action.choices.values():
                 add_verbose(sp)
+                sp.formatter_class = HelpFormatter
                 _verbose_everywhere(sp)
 
 

@@ -19,7 +19,8 @@ import shutil
 import string
 import time
 import typing
-from dataclasses import asdict, dataclass, fields
+from typing import Any
+from dataclasses import asdict, dataclass, field, fields
 from importlib import resources
 from pathlib import Path
 
@@ -32,38 +33,46 @@ CHECKPOINT = "model.pt"
 UNSEEN_PROBE = ("containable", "traversable")  # held-out affordances whose few-shot curves the card reports
 
 
+def _opt(default: Any, help: str) -> Any:  # noqa: A002 - the argparse word
+    """A recipe option: its default and its ``--help`` line, kept together as data."""
+    return field(default=default, metadata={"help": help})
+
+
 @dataclass
 class RecipeOptions:
-    out: str = "models/default"
-    work: str = "build/default"
-    objects: int = 800
-    views: int = 2
-    scene_views: int = 3          # crops cut from scene frames, as the runtime's detector boxes cut them
-    workers: int = 2
-    seed: int = 0
-    arch: str = "a4d-small-cnn"   # a ViT from scratch on ~2k crops learnt less (test_A 0.80 vs 0.85 at 600 objects)
+    out: str = _opt("models/default", "folder the shipped model is written to")
+    work: str = _opt("build/default", "working folder: world, runs, logs (resumable)")
+    objects: int = _opt(800, "world objects for the A4D dataset (train + calib + test splits)")
+    views: int = _opt(2, "fixed-distance crops per object")
+    scene_views: int = _opt(3, "crops per object cut from scene frames, as the runtime's detector boxes cut them")
+    workers: int = _opt(2, "world generation processes")
+    seed: int = _opt(0, "seed of the world, training and evaluation")
+    arch: str = _opt("a4d-small-cnn", "model architecture (a4d-edge model list); a ViT from scratch on ~2k "
+                     "crops learnt less (test_A 0.80 vs 0.85 at 600 objects)")
     # stage 1: CLIP-style pretraining, off by default: measured here it did not pay (docs/evaluation.md,
     # "Pretraining inside the world"): setting A 0.836 vs 0.863 without it, the held-out affordances
     # still near chance from 16 labels, and 43 min instead of 16. --pretrain-epochs 24 turns it on.
-    pretrain_objects: int = 600   # label-free pretraining world, on top of the dataset's train + calib objects
-    pretrain_views: int = 2
-    pretrain_scene_views: int = 2
-    pretrain_seed_offset: int = 100  # pretraining world seed = seed + this (apart from dataset and eval seeds)
-    pretrain_epochs: int = 0
-    pretrain_batch_size: int = 64
-    pretrain_lr: float = 2e-3
-    view_weight: float = 0.5
+    pretrain_objects: int = _opt(600, "label-free pretraining world, on top of the dataset's train + calib objects")
+    pretrain_views: int = _opt(2, "fixed-distance crops per pretraining object")
+    pretrain_scene_views: int = _opt(2, "scene crops per pretraining object")
+    pretrain_seed_offset: int = _opt(100, "pretraining world seed = --seed + this (apart from dataset and eval)")
+    pretrain_epochs: int = _opt(0, "CLIP-style pretraining epochs inside the world; 0 = none (docs/evaluation.md)")
+    pretrain_batch_size: int = _opt(64, "pretraining batch size")
+    pretrain_lr: float = _opt(2e-3, "pretraining learning rate")
+    view_weight: float = _opt(0.5, "pretraining: weight of the two-views-of-one-object term")
     # stage 2: A4D fine-tuning
-    variant: str = "frozen_text"  # with a random text tower, frozen_text is what the shipped default was built with
-    epochs: int = 15
-    lr: float = 1e-3
-    batch_size: int = 32
-    caption_weight: float = 0.0   # keep the caption terms during fine-tuning (a4d_edge/train/trainer.py)
-    bf16: bool = False            # bfloat16 autocast in both training stages (fp32 weights; export is fp32)
-    tau: float = 0.1
-    fold_batchnorm: bool = True   # graph weights stored as fp16 (see a4d_edge/train/ship.py)
-    eval_scenes: int = 30         # world scenes (seed 1000, not the demo's) for the deployed-path accuracy
-    fewshot_draws: int = 5
+    variant: str = _opt("frozen_text", "which tower trains: frozen_text, frozen_vision or unfrozen (the "
+                        "shipped default: frozen_text, its text tower is random)")
+    epochs: int = _opt(15, "A4D fine-tuning epochs")
+    lr: float = _opt(1e-3, "A4D fine-tuning learning rate")
+    batch_size: int = _opt(32, "A4D fine-tuning batch size (images)")
+    caption_weight: float = _opt(0.0, "keep the pretraining's caption terms during fine-tuning at this weight")
+    bf16: bool = _opt(False, "bfloat16 autocast in both training stages (fp32 weights; the export is fp32)")
+    tau: float = _opt(0.1, "uncertainty band τ of the shipped graph: uncertain ⇔ τ < η < 1 − τ")
+    fold_batchnorm: bool = _opt(True, "fold BatchNorm scales into convolutions so graph weights store as fp16 "
+                                "(a4d_edge/train/ship.py)")
+    eval_scenes: int = _opt(30, "world scenes (seed 1000, not the demo's) for the deployed-path accuracy")
+    fewshot_draws: int = _opt(5, "random label draws per shot count in the few-shot table")
 
     def __post_init__(self) -> None:
         from .errors import UserInputError
@@ -475,12 +484,12 @@ def model_card(r: dict) -> str:
 # ----------------------------------------------------------------------------- CLI
 
 
-def _add_option(parser: argparse.ArgumentParser, name: str, tp, default) -> None:
+def _add_option(parser: argparse.ArgumentParser, name: str, tp, default, help: str) -> None:  # noqa: A002
     flag = "--" + name.replace("_", "-")
     if tp is bool:
-        parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
+        parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help)
     else:
-        parser.add_argument(flag, type=tp, default=default, metavar=tp.__name__.upper())
+        parser.add_argument(flag, type=tp, default=default, metavar=tp.__name__.upper(), help=help)
 
 
 def register(sub) -> None:
@@ -491,6 +500,6 @@ def register(sub) -> None:
                                       "→ export → evaluate)")
     hints = typing.get_type_hints(RecipeOptions)
     for f in fields(RecipeOptions):
-        _add_option(d, f.name, hints[f.name], f.default)
+        _add_option(d, f.name, hints[f.name], f.default, f.metadata["help"])
     d.set_defaults(func=lambda args: (build_default(RecipeOptions(**{f.name: getattr(args, f.name)
                                                                     for f in fields(RecipeOptions)})), 0)[1])

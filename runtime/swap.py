@@ -219,6 +219,16 @@ class _Pending:
     claim: Claim
 
 
+@dataclass(frozen=True)
+class _Decision:
+    """The ack that decided a bundle's bytes: what a resender of the same bytes is told again."""
+
+    accepted: bool
+    ident: Ident
+    reason: str | None
+    detail: str
+
+
 class BundleManager:
     """Receives bundle bytes (from callbacks), decides on its own thread, installs, acks."""
 
@@ -241,7 +251,8 @@ class BundleManager:
         self._pending: list[_Pending] = []  # waiting for the swap thread, in arrival order
         self._pending_bytes = 0
         self._acks: list[tuple[Ident, RejectReason, str, str]] = []  # (ident, reason, detail, source) to publish
-        self._seen: collections.OrderedDict[str, None] = collections.OrderedDict()
+        # sha256 of recently decided bundle bytes → the ack that decided them (repeated to a resender)
+        self._decided: collections.OrderedDict[str, _Decision] = collections.OrderedDict()
         self._last_crops = last_crops
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -268,7 +279,8 @@ class BundleManager:
         except (BundleRejected, ValueError, OSError) as e:
             self.stats.error("persisted_bundle_rejected", f"{path}: {e}; serving the graph's built-in head")
             return base
-        self._remember(data)
+        self._decided[hashlib.sha256(data).hexdigest()] = _Decision(
+            True, (b.bundle_id, b.version, b.kind), None, f"active: {cand.describe()} (resumed)")
         self.slot.install(cand)
         log.info("resumed persisted %s", cand.describe())
         return cand
@@ -366,15 +378,13 @@ class BundleManager:
 
     # ------------------------------------------------------------ decision (swap thread)
 
-    def _remember(self, data: bytes) -> bool:
-        """False if these exact bytes were decided on recently (cache + queryable repeat them)."""
-        h = hashlib.sha256(data).hexdigest()
-        if h in self._seen:
-            return False
-        self._seen[h] = None
-        while len(self._seen) > 64:
-            self._seen.popitem(last=False)
-        return True
+    def _send_ack(self, digest: str, accepted: bool, ident: Ident, reason: str | None, detail: str) -> None:
+        """Publish an ack and remember it for these bytes: a resender gets the same decision."""
+        self._decided[digest] = _Decision(accepted, ident, reason, detail)
+        self._decided.move_to_end(digest)
+        while len(self._decided) > 64:
+            self._decided.popitem(last=False)
+        self._ack(accepted, *ident, reason, detail)
 
     def _verify(self, data: bytes, active_version: int | None) -> Bundle:
         info = self.slot.active.engine.info
@@ -418,49 +428,62 @@ class BundleManager:
     def _consider(self, data: bytes, source: str) -> bool:
         if len(data) > self.max_bytes:
             return self._reject(None, "malformed", f"{len(data)} bytes from {source} is over the bundle size limit")
-        if not self._remember(data):
-            log.debug("bundle from %s already decided on; ignored", source)
+        digest = hashlib.sha256(data).hexdigest()
+        earlier = self._decided.get(digest)
+        if earlier is not None:
+            # the same bytes again (a peer's cache, a second push): not decided again, but answered,
+            # so that whoever sent them learns what happened; nothing is counted twice
+            log.debug("bundle from %s already decided on; repeating the decision", source)
+            self._ack(earlier.accepted, *earlier.ident, earlier.reason, "already decided: " + earlier.detail)
             return False
         current = self.slot.active
         try:
             b = self._verify(data, active_version=current.version)
         except BundleRejected as e:
             if e.reason is RejectReason.NOT_NEWER:
-                try:  # the same bundle as the active one, repeated: not news
+                try:  # the same bundle as the active one (e.g. after a restart): not news, but acked
                     b2 = self._verify(data, active_version=None)
                     if b2.bundle_id == current.bundle_id:
+                        self._send_ack(digest, True, (b2.bundle_id, b2.version, b2.kind), None,
+                                       f"already active: {current.describe()}")
                         return False
                 except BundleRejected:
                     pass
-            return self._reject(None, e.reason, e.detail, source, claimed=read_claim(data).ident)
+            return self._reject(None, e.reason, e.detail, source, claimed=read_claim(data).ident, digest=digest)
         try:
             cand = self._candidate(b)
         except BundleRejected as e:
-            return self._reject(b, e.reason, e.detail, source)
+            return self._reject(b, e.reason, e.detail, source, digest=digest)
         except ValueError as e:
-            return self._reject(b, SMOKE_FAILED, str(e), source)
+            return self._reject(b, SMOKE_FAILED, str(e), source, digest=digest)
         try:
             smoke_test(cand, self._last_crops())
         except Exception as e:  # noqa: BLE001 - any failure of the candidate is a smoke failure
-            return self._reject(b, SMOKE_FAILED, f"{type(e).__name__}: {e}", source)
+            return self._reject(b, SMOKE_FAILED, f"{type(e).__name__}: {e}", source, digest=digest)
         if not self.slot.install(cand):
             log.warning("a frame was still in flight on the old bundle after 5 s")
         self.persist(b)
         self.stats.swap(True)
         log.info("swapped to %s%s (from %s)", cand.describe(), " [rollback]" if b.manifest.get("rollback") else "",
                  source or "?")
-        self._ack(True, b.bundle_id, b.version, b.kind, None, f"active: {cand.describe()}")
+        self._send_ack(digest, True, (b.bundle_id, b.version, b.kind), None, f"active: {cand.describe()}")
         return True
 
     def _reject(self, b: Bundle | None, reason: RejectReason | str, detail: str, source: str = "",
-                claimed: Ident = (None, None, None)) -> bool:
-        """Count, log once per reason, ack; ``claimed`` is what an unverified manifest says."""
+                claimed: Ident = (None, None, None), digest: str | None = None) -> bool:
+        """Count, log once per reason, ack; ``claimed`` is what an unverified manifest says.
+
+        With ``digest`` (the bytes were decided on, not merely queued) the decision is remembered.
+        """
         wire = RejectReason(reason).value  # a plain string from here on: counters and the wire
         self.stats.swap(False, wire)
         self.stats.log_once(f"bundle_{wire}", "rejected a bundle from %s (%s): %s; still serving %s",
                             source or "?", wire, detail, self.slot.active.describe())
         ident: Ident = (b.bundle_id, b.version, b.kind) if b else claimed
-        self._ack(False, *ident, wire, detail)
+        if digest is None:
+            self._ack(False, *ident, wire, detail)
+        else:
+            self._send_ack(digest, False, ident, wire, detail)
         return False
 
 

@@ -170,13 +170,13 @@ def _push(args: Any) -> int:
         for r in robots:
             ack = acks.by_robot.get(r)
             if ack is None:
-                if _active_id(session, r) == bid:  # identical to the active bundle: not acked again
+                if _active_id(session, r) == bid:  # an older runtime does not ack a repeated bundle
                     print(f"{r}: already active v{version}")
                     continue
                 print(f"{r}: no ack within {args.timeout:g} s")
                 failed.append(f"{r} (no ack)")
             elif ack.get("accepted"):
-                print(f"{r}: accepted v{ack.get('version')}")
+                print(f"{r}: accepted v{ack.get('version')} ({ack.get('detail')})")
             else:
                 print(f"{r}: refused ({ack.get('reason')}): {ack.get('detail')}")
                 failed.append(f"{r} ({ack.get('reason')})")

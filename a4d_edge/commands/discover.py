@@ -29,9 +29,17 @@ def register(sub) -> None:
     s = ps.add_parser("status", help="print a running peer's status (a Zenoh query)",
                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     s.add_argument("-c", "--config", default=None, help="the peer's TOML (for its name and Zenoh endpoints)")
-    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key (TOML value), e.g. --set peer='\"lab\"'")
     s.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the reply")
     s.set_defaults(func=_status)
+
+
+def register_bench(bench_sub) -> None:
+    """``bench console`` (docs/console.md); its module imports only the standard library until it runs."""
+    from ..discovery.console.bench import register_bench as console_bench
+
+    console_bench(bench_sub)
 
 
 def _discover(args) -> int:

@@ -19,12 +19,12 @@ def register(sub) -> None:
 
     w = ps.add_parser("world", help="render a label-free world (images + object specs) for pretraining")
     w.add_argument("--out", required=True, help="folder (created; an interrupted run resumes here)")
-    w.add_argument("--objects", type=int, default=400)
+    w.add_argument("--objects", type=int, default=400, help="world objects to render")
     w.add_argument("--views", type=int, default=2, help="fixed-distance crops per object")
     w.add_argument("--scene-views", type=int, default=2, help="crops cut from scene frames per object")
     w.add_argument("--seed", type=int, default=100, help="world seed (keep it apart from the datasets' seeds)")
-    w.add_argument("--workers", type=int, default=2)
-    w.add_argument("--no-progress", action="store_true")
+    w.add_argument("--workers", type=int, default=2, help="rendering processes")
+    w.add_argument("--no-progress", action="store_true", help="no progress bar (for logs)")
     w.set_defaults(func=_world)
 
     r = ps.add_parser("run", help="pretrain both towers (symmetric InfoNCE image↔caption + view↔view)")
@@ -34,9 +34,9 @@ def register(sub) -> None:
     r.add_argument("--data", action="append", default=None, metavar="DIR[:ROLE+ROLE]",
                    help="world folder, optionally only some object roles (train, calib, test, unseen, pretrain); "
                         "repeatable")
-    r.add_argument("--out", default=None)
+    r.add_argument("--out", default=None, help="run folder (checkpoints, report); overrides the config's out")
     r.add_argument("--no-resume", action="store_true", help="start again even if checkpoints exist")
-    r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar (for logs)")
     r.set_defaults(func=_run)
 
 

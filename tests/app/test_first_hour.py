@@ -147,9 +147,11 @@ def test_bundle_push_prints_each_robots_ack(tmp_path, capsys, start_runtime, pee
         out = capsys.readouterr().out
         assert "r1: accepted v2" in out, out
         assert status(session, "r1")["active"]["version"] == 2
-        # the same bundle again: identical to the active one, so not acked; push says so
-        assert cli.main(["bundle", "push", str(good), "--connect", ep, "--robot", "r1", "--timeout", "2"]) == 0
-        assert "r1: already active" in capsys.readouterr().out
+        # the same bundle again: not decided again, but acked with the decision, so push learns it at once
+        assert cli.main(["bundle", "push", str(good), "--connect", ep, "--robot", "r1", "--timeout", "10"]) == 0
+        out = capsys.readouterr().out
+        assert "r1: accepted v2 (already decided: active" in out, out
+        assert status(session, "r1")["swaps"]["accepted"] == 1  # decided once
         # an untrusted signer: refused with the reason, one line on stderr, exit 2
         bad = B.write(make_bundle(SigningKey.generate(), 3), tmp_path / "v3.a4db")
         assert cli.main(["bundle", "push", str(bad), "--connect", ep, "--timeout", "10"]) == 2

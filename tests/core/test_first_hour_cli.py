@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import socket
 import subprocess
 from pathlib import Path
@@ -180,9 +181,6 @@ def test_eval_reads_the_graph_s_built_in_head(tmp_path, capsys, shapes_dataset):
 
 # ---------------------------------------------------------------- items 6, 12: help, -v, --version, ignores
 
-OWNED = ("keys", "model", "bundle", "train", "calibrate", "eval", "demo", "export", "world", "camera", "record",
-         "run", "bench")
-
 
 def _subparsers(p: argparse.ArgumentParser, path=()):
     yield path, p
@@ -193,11 +191,17 @@ def _subparsers(p: argparse.ArgumentParser, path=()):
 
 
 def test_every_option_has_help_and_defaults_show():
+    """Every parser of every installed command, not a list: a new command is checked too."""
     parser = cli.build_parser()
-    missing = [f"{' '.join(path)} {a.option_strings[0]}" for path, sp in _subparsers(parser)
-               if path and path[0] in OWNED for a in sp._actions
+    parsers = list(_subparsers(parser))
+    assert len(parsers) > 30  # the walk reaches the nested commands (bench *, discover *, recipe default, ...)
+    missing = [f"{' '.join(path)} {a.option_strings[0]}" for path, sp in parsers for a in sp._actions
                if a.option_strings and a.help in (None, "") and not isinstance(a, argparse._HelpAction)]
     assert not missing, missing
+    hidden = [f"{' '.join(path)} {a.option_strings[0]}={a.default!r}" for path, sp in parsers for a in sp._actions
+              if a.option_strings and a.help and a.default not in (None, False, [], argparse.SUPPRESS)
+              and "default" not in sp._get_formatter()._expand_help(a)]
+    assert not hidden, hidden
 
 
 def test_help_text_shows_the_defaults(capsys):
@@ -227,8 +231,6 @@ def test_verbose_after_the_command(tmp_path, capsys):
                                                              tmp_path / "b.a4db"))]) == 0
 
 
-@pytest.mark.skipif("--version" not in cli.build_parser()._option_string_actions,
-                    reason="needs the a4d_edge/cli.py diff of issue 12 (--version)")
 def test_version(capsys):
     with pytest.raises(SystemExit) as e:
         cli.main(["--version"])
@@ -244,8 +246,14 @@ def test_demo_from_another_directory_says_what_is_missing(tmp_path, capsys, monk
 
 
 def test_the_readme_workflow_outputs_are_ignored():
-    paths = ["keys/ops", "keys/ops.pub", "data/world/dataset.json", "runs/r1/model.pt", "bundles/base.a4db",
-             "models/mine/model.onnx", "state/active.a4db"]
+    # every output the README's workflow block writes (--out …, keys new …), read from the README itself
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    block = readme.split("## Workstation workflow", 1)[1].split("```sh", 1)[1].split("```", 1)[0]
+    written = sorted(set(re.findall(r"(?:--out|keys new)\s+(\S+)", block)))
+    assert {"keys/ops", "models/mine", "reports/mine"} <= set(written), written
+    # a folder is checked through a file inside it (git matches "dir/" patterns on existing folders only)
+    paths = sorted({*(w if "." in w.rsplit("/", 1)[-1] else w + "/file" for w in written),
+                    "keys/ops", "keys/ops.pub", "state/active.a4db"})
     r = subprocess.run(["git", "check-ignore", *paths], cwd=ROOT, capture_output=True, text=True)
     assert sorted(r.stdout.split()) == sorted(paths), r.stdout
     r = subprocess.run(["git", "check-ignore", "models/default/model.onnx"], cwd=ROOT, capture_output=True, text=True)

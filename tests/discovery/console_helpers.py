@@ -1,10 +1,14 @@
-"""A running discovery peer with its console, a logged-in HTTP client and a stand-in runtime.
+"""A running discovery peer with its console, a logged-in HTTP client, and the robot side.
 
 Everything is real: a :class:`DiscoveryPeer` on Zenoh loopback with its SQLite store, the
-console's uvicorn on 127.0.0.1:0, Zenoh sessions for the robot side. Only the oracle is a
-stand-in (a hidden rule per affordance, as in ``test_peer.py``), and the runtime is a small
-subscriber that verifies each pushed bundle the way the runtime does (signature, then
-``check_against`` the version it runs) and publishes a real ``a4d.ack/v1``.
+console's uvicorn on 127.0.0.1:0, and a real ``a4d-edge run`` process on the committed toy
+graph (:func:`real_runtime`) fed real camera frames (:class:`CameraFeed`). The peer's
+bundles carry the toy graph's encoder fingerprint (``ENCODER``) and its 16-D axes, so the
+runtime verifies and takes them. Only the oracle is a stand-in (a hidden rule per
+affordance, as in ``test_peer.py``). :class:`StandInRuntime` (a subscriber that verifies
+like the runtime and acks) stays for the tests that need an ack for every push: the real
+runtime ignores bytes it has already decided on, so it cannot show a repeated push's
+``not_newer`` refusal.
 """
 
 from __future__ import annotations
@@ -39,10 +43,11 @@ from a4d_edge.keys import SigningKey, TrustedKeys
 from a4d_edge.method import AxisSet, CalibrationTables, l2_normalize
 from a4d_edge.vocabulary import BASE_AFFORDANCES
 from a4d_edge.zenoh_config import ZenohSettings, build_config, free_loopback_port
+from helpers.runtime import TOY_DIM, RuntimeProc, put_frame, toy_fingerprint, wait_for_subscribers, write_config
 from helpers.wait import wait_until
 
-DIM = 16
-ENCODER = "c" * 64
+DIM = TOY_DIM
+ENCODER = toy_fingerprint()  # the toy graph's encoder: a real runtime on it takes the peer's bundles
 TOKEN = "console-test-token-0123"
 ORACLE_KNOWS = "foldable"   # the stand-in simulator labels this one (the peer learns it → v2)
 PEOPLE_LABEL = "traversable"  # … and cannot test this one: people must
@@ -335,68 +340,82 @@ class StandInRuntime:
         self._pub.undeclare()
 
 
-class LivePublisher:
-    """A robot's camera frames and affordance messages at a few Hz, in a thread, until closed."""
+# ---------------------------------------------------------------- the real runtime and its camera
 
-    def __init__(self, session: zenoh.Session, names: list[str], robot: str = "r1", camera: str = "cam0",
-                 hz: float = 5.0, max_s: float = 60.0):
-        from helpers.runtime import encode, meta, scene
+@dataclass
+class RealRuntime:
+    proc: RuntimeProc
+    session: zenoh.Session  # connected to the runtime and the peer: the camera's and the test's side
+    robot: str
+    port: int
 
-        self._encode, self._meta, self._scene = encode, meta, scene
-        self.session, self.names, self.robot, self.camera = session, names, robot, camera
-        self.hz, self.max_s = hz, max_s
+
+@contextlib.contextmanager
+def real_runtime(rig: Rig, robot: str = "r1") -> Iterator[RealRuntime]:
+    """``a4d-edge run`` on the toy graph, connected to the rig's peer and trusting the peer's key.
+
+    It starts on the rig's base bundle (v1) the way a robot restarts on a bundle it persisted
+    earlier: resumed silently (no ack) and without the start-up bundle query, so the peer's
+    fleet table has no row for it until it acks a push, and it still runs v1 although the
+    peer already learned v2. Its uncertain crops are off (``uncertain_rate`` 0), so the label
+    queue holds the rig's known objects only (the oracle's hidden rule needs them).
+    Returns once the runtime is alive, the peer has seen it (its liveliness token comes
+    after its subscriptions, on the same link) and it subscribes to the camera's keys.
+    """
+    from a4d_edge.runtime.swap import ACTIVE_FILE
+
+    tmp = rig.tmp / f"runtime-{robot}"
+    state = tmp / "state"
+    state.mkdir(parents=True)
+    (state / ACTIVE_FILE).write_bytes((rig.tmp / "base.a4db").read_bytes())
+    port = free_loopback_port()
+    cfg = write_config(tmp, port, robot=robot, keys=[rig.tmp / "peer.pub"], state_dir=state, connect_to=rig.port,
+                       settings={"query_bundles_at_start": False,
+                                 "limits": {"uncertain_rate": 0.0, "uncertain_burst": 0}})
+    proc = RuntimeProc(cfg, tmp / "runtime.log")
+    session = None
+    try:
+        session = zenoh.open(build_config(ZenohSettings(
+            mode="peer", connect=[f"tcp/127.0.0.1:{port}", f"tcp/127.0.0.1:{rig.port}"], multicast_scouting=False)))
+        proc.wait_alive(session, robot, timeout=30)
+        proc.wait_alive(rig.peer.session, robot, timeout=15)  # the peer knows its bundle subscription
+        wait_for_subscribers(session, [contract.image_key(robot, "cam0"), contract.rois_key(robot, "cam0")])
+        yield RealRuntime(proc, session, robot, port)
+    finally:
+        if session is not None:
+            session.close()
+        proc.stop()
+
+
+class CameraFeed:
+    """A camera and its detector: :func:`helpers.runtime.put_frame` JPEG frames with ROIs at ``hz``, in a thread.
+
+    Bounded: it stops after ``max_frames`` frames or ``max_s`` seconds, or when closed.
+    """
+
+    def __init__(self, session: zenoh.Session, robot: str = "r1", camera: str = "cam0", hz: float = 5.0,
+                 max_s: float = 60.0, max_frames: int = 600):
+        self.session, self.robot, self.camera, self.hz = session, robot, camera, hz
+        self.max_s, self.max_frames = max_s, max_frames
         self.sent = 0
-        self.started = time.monotonic()
+        self.error: BaseException | None = None
         self._stop = threading.Event()
-        self._status = session.declare_queryable(contract.status_key(robot), self._on_status)
-        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t = threading.Thread(target=self._run, name="camera-feed", daemon=True)
         self._t.start()
-
-    def _on_status(self, query: Any) -> None:
-        msg = schema.validate(schema.STATUS, {
-            "schema": schema.STATUS, "robot": self.robot, "uptime_s": round(time.monotonic() - self.started, 3),
-            "active": {"id": "base", "version": 1, "kind": "axis", "names": self.names, "encoder": ENCODER, "tau": 0.1},
-            "cameras": {self.camera: {"in_hz": self.hz, "out_hz": self.hz, "frames_in": self.sent,
-                                      "frames_out": self.sent, "stale_skipped": 0, "errors": 0}},
-            "errors": {}, "latency_ms": {"p50": 8.1, "p99": 11.9, "n": self.sent},
-            "swaps": {"accepted": 0, "rejected": 0, "rejected_by_reason": {}},
-            "uncertain": {"sent": 0, "dropped": 0, "dropped_by_cause": {}}})
-        query.reply(contract.status_key(self.robot), json.dumps(msg).encode())
-
-    def message(self, seq: int) -> dict:
-        rng = np.random.default_rng(seq)
-        k = len(self.names)
-        crops = []
-        for i, box in enumerate([[8, 60, 70, 110], [90, 20, 150, 100]]):
-            if i == 0:  # an object the robot is unsure about
-                prob = rng.uniform(0, 1, k)
-                prob[0] = 0.55
-            else:  # one it is sure of: green on the Live page
-                prob = np.where(rng.random(k) < 0.4, rng.uniform(0.91, 0.98, k), rng.uniform(0.02, 0.09, k))
-                prob[0] = 0.95
-            crops.append({"box": box, "object_id": i, "detector_label": ["platform", "box"][i],
-                          "prob": [float(p) for p in prob], "label": [bool(p > 0.5) for p in prob],
-                          "uncertain": [bool(0.1 < p < 0.9) for p in prob]})
-        return schema.validate(schema.AFFORDANCE, {
-            "schema": schema.AFFORDANCE, "robot": self.robot, "camera": self.camera, "seq": seq,
-            "stamp_ns": time.time_ns(), "source": "zenoh", "bundle": {"id": "base", "version": 1, "kind": "axis"},
-            "encoder": ENCODER, "names": self.names, "tau": 0.1, "task": "drive onto the low platform",
-            "rois": "detector", "image_size": [160, 120], "crops": crops,
-            "timings_ms": {"decode": 0.4, "roi_wait": 0.1, "preprocess": 0.8, "inference": 6.5, "total": 8.1}})
 
     def _run(self) -> None:
         t0 = time.monotonic()
-        seq = 0
-        while not self._stop.is_set() and time.monotonic() - t0 < self.max_s:
-            img = self._scene(seq)
-            self.session.put(contract.image_key(self.robot, self.camera), self._encode(img, "jpeg"),
-                             encoding=zenoh.Encoding.IMAGE_JPEG, attachment=self._meta(seq, "jpeg", img))
-            self.session.put(contract.affordance_key(self.robot, self.camera), json.dumps(self.message(seq)).encode())
-            self.sent += 1
-            seq += 1
-            self._stop.wait(1.0 / self.hz)
+        try:
+            while (not self._stop.is_set() and self.sent < self.max_frames
+                   and time.monotonic() - t0 < self.max_s):
+                put_frame(self.session, self.robot, self.camera, self.sent, fmt="jpeg")
+                self.sent += 1
+                self._stop.wait(max(0.0, t0 + self.sent / self.hz - time.monotonic()))
+        except BaseException as e:  # noqa: BLE001 - reported by close(), not lost in the thread
+            self.error = e
 
     def close(self) -> None:
         self._stop.set()
-        self._t.join(timeout=5)
-        self._status.undeclare()
+        self._t.join(timeout=10)
+        if self.error is not None:
+            raise AssertionError(f"the camera feed failed: {self.error!r}")

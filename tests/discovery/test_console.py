@@ -1,5 +1,8 @@
 """The discovery console over real HTTP: a running peer (Zenoh loopback, SQLite store), its
-console on 127.0.0.1:0 (uvicorn), a cookie-keeping client, a stand-in runtime that acks.
+console on 127.0.0.1:0 (uvicorn), a cookie-keeping client; for the Live page a real
+``a4d-edge run`` on the toy graph fed camera frames, for push and rollback a stand-in that
+acks every push (the real runtime ignores bytes it has decided on, so a repeated push would
+show nothing).
 
 What must hold: writes need a login and the session's CSRF token; bad requests get a clear
 4xx and change nothing; people's answers land in the store as ``human:<who>`` with the
@@ -29,11 +32,12 @@ from console_helpers import (
     LATE_NAME,
     PEOPLE_LABEL,
     TOKEN,
+    CameraFeed,
     Client,
-    LivePublisher,
     StandInRuntime,
     crop_jpeg,
     make_base_bundle,
+    real_runtime,
     robot_session,
     running_rig,
     truth,
@@ -45,11 +49,12 @@ from a4d_edge import bundle as B
 from a4d_edge import contract
 from a4d_edge.discovery.config import DiscoveryConfig, load_discovery_config
 from a4d_edge.discovery.console.config import ConsoleCfg, is_loopback, parse_bind
-from a4d_edge.discovery.console.server import ConsoleServer
+from a4d_edge.discovery.console.server import ConsoleServer, announce
 from a4d_edge.discovery.peer import run_peer
 from a4d_edge.errors import ConfigError, UserInputError
 from a4d_edge.keys import SigningKey, TrustedKeys
 from a4d_edge.zenoh_config import ZenohSettings, free_loopback_port
+from helpers.runtime import Collector
 
 
 def _label_rows(rig) -> int:
@@ -309,34 +314,51 @@ def test_push_and_signed_rollback_go_out_through_the_peer_and_acks_come_back(tmp
 
 # ---------------------------------------------------------------- live
 
-def test_live_page_shows_the_newest_annotated_frame_only_while_watched(tmp_path):
-    with running_rig(tmp_path, learn=False) as rig:
+def test_live_page_shows_a_real_runtimes_messages_only_while_watched(tmp_path):
+    """A real ``a4d-edge run`` on the toy graph, fed camera frames: the Live page shows its messages and status."""
+    with running_rig(tmp_path, learn=False) as rig, real_runtime(rig) as rt:
         ana = rig.client("ana")
         monitor = rig.console.app.live
         assert not monitor.active  # nobody watching: no subscription to the robots' frames
-        robot = robot_session(rig.port)
-        pub = LivePublisher(robot, list(rig.peer.current.names))
+        col = Collector(rt.session, "r1")
+        feed = CameraFeed(rt.session, hz=5.0)
         try:
             assert ana.get("/live")[0] == 200
-            cams = wait(lambda: ana.json("/api/live")[1]["cameras"], 15, "the live camera")
+            cams = wait(lambda: ana.json("/api/live")[1]["cameras"], 20, "the live camera")
             (cam,) = cams
-            assert (cam["robot"], cam["camera"]) == ("r1", "cam0") and cam["has_frame"] in (True, False)
-            assert cam["objects"][0]["uncertain"] and cam["objects"][1]["likely"]
+            assert (cam["robot"], cam["camera"]) == ("r1", "cam0")
+            # the runtime's own messages: the same boxes, names and bundle as it published for that seq
+            sent = {m["seq"]: m for m in col.json_of(contract.affordance_key("r1", "cam0"))}
+            assert cam["seq"] in sent, (cam["seq"], sorted(sent)[-5:])
+            msg = sent[cam["seq"]]
+            assert [o["box"] for o in cam["objects"]] == [c["box"] for c in msg["crops"]]
+            assert cam["names"] == msg["names"] == list(rig.peer.current.names)
+            assert cam["bundle"]["version"] == 1 and cam["timings_ms"] == msg["timings_ms"]
+            for o, c in zip(cam["objects"], msg["crops"], strict=True):  # marked as the robot said
+                unsure = {n for n, u in zip(msg["names"], c["uncertain"], strict=True) if u}
+                likely = {n for n, lab, u in zip(msg["names"], c["label"], c["uncertain"], strict=True)
+                          if lab and not u}
+                assert {n for n, _ in o["uncertain"]} <= unsure and len(o["uncertain"]) == min(6, len(unsure))
+                assert {n for n, _ in o["likely"]} <= likely and len(o["likely"]) == min(6, len(likely))
             wait(lambda: ana.json("/api/live")[1]["cameras"][0]["rate_hz"] > 0, 10, "a message rate")
-            # the robot's own rates and latency, from its status queryable
-            st = wait(lambda: ana.json("/api/live")[1]["cameras"][0]["status"], 10, "the robot's status")
-            assert st["in_hz"] == 5.0 and st["latency_ms"]["p50"] == 8.1
+            # the robot's own rates and latency, from its status queryable (measured by the runtime)
+            st = wait(lambda: (s := ana.json("/api/live")[1]["cameras"][0]["status"]) and s["in_hz"] and s, 15,
+                      "the robot's status with its rates")
+            assert st["in_hz"] > 0 and st["out_hz"] > 0 and st["bundle_version"] == 1
+            assert st["latency_ms"]["n"] > 0 and 0 < st["latency_ms"]["p50"] <= st["latency_ms"]["p99"]
             status, headers, jpeg = ana.get("/live/r1/cam0.jpg")
             assert status == 200 and headers["content-type"] == "image/jpeg"
             img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
             assert img.shape[1] >= 160 and img.shape[0] >= 120
+            assert float(img.std()) > 20  # the camera's frame under the boxes, not the grey stand-in
             assert ana.get("/live/r9/cam0.jpg")[0] == 404
             assert rig.client(None).get("/live/r1/cam0.jpg")[0] == 401
             # only the newest message per camera is kept
             assert len(monitor._aff) == 1 and len(monitor._frames.get(("r1", "cam0"), ())) <= 4
         finally:
-            pub.close()
-            robot.close()
+            feed.close()
+            col.sub.undeclare()
+        assert feed.sent > 0
         wait(lambda: not monitor.active, 15, "the subscriptions to end once nobody watches")
 
 
@@ -426,6 +448,24 @@ def test_console_config_has_no_default_secret_and_binds_loopback(tmp_path, monke
     with pytest.raises(ConfigError):
         load_discovery_config(None, ['console.bind="127.0.0.1:8099"'])
     assert isinstance(DiscoveryConfig().console, ConsoleCfg)
+
+
+def test_a_console_bound_beyond_loopback_warns_at_start(caplog):
+    """What ``ConsoleServer.start`` logs for its bind (tests never bind a non-loopback address)."""
+    caplog.set_level(logging.INFO, logger="a4d_edge.discovery.console")
+    for bind, host in (("0.0.0.0:8080", "0.0.0.0"), ("[::]:8080", "::"), ("192.168.1.20:8080", "192.168.1.20")):
+        assert parse_bind(bind)[0] == host
+        caplog.clear()
+        assert announce(f"http://{host}:8080", host) is False
+        (rec,) = caplog.records
+        assert rec.levelno == logging.WARNING, bind
+        assert "NOT loopback" in rec.getMessage() and f"bound to {host}," in rec.getMessage()
+    for bind in ("8080", "127.0.0.1:8080", "[::1]:8080", "localhost:8080"):
+        host = parse_bind(bind)[0]
+        caplog.clear()
+        assert announce(f"http://{host}:8080", host) is True
+        (rec,) = caplog.records
+        assert rec.levelno == logging.INFO and "loopback only" in rec.getMessage(), bind
 
 
 def test_run_peer_serves_the_console_and_stops_it(tmp_path, caplog):

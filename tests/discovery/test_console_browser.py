@@ -3,10 +3,17 @@ and ``chromium-driver``, installed by ``make install``).
 
 A person logs in, labels ten queued crops with the keyboard alone (y / n, then u to undo
 and s to skip), sees the answers in the store and the counts move on the vocabulary page,
-pushes the learned bundle from the fleet page and sees the runtime's ack arrive there, and
-watches the Live page. The test saves the four screenshots of ``docs/console.md`` and
-reports the labelling rate and the page's latencies (printed, and written to
-``build/console_browser_timings.json``); speed is reported, not asserted.
+pushes the learned bundle from the fleet page and sees a real runtime's ack arrive there
+(``a4d-edge run`` on the toy graph, which verifies the bundle against the peer's key and
+its encoder fingerprint), and watches the Live page show that runtime's messages and
+status on real camera frames. The test takes the four screenshots of ``docs/console.md``:
+into the test's folder, and into docs/ only with ``A4D_UPDATE_DOCS=1`` (committed files
+are not rewritten by every run). It reports the labelling rate and the page's latencies
+(printed, and written to ``build/console_browser_timings.json``); speed is reported, not
+asserted.
+
+Without Chromium the test is skipped, with the reason; under ``make test``
+(``A4D_REQUIRE_BROWSER=1``) it fails instead, saying how to install it.
 """
 
 from __future__ import annotations
@@ -25,16 +32,15 @@ if os.environ.get("A4D_LEAN"):
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 DRIVER = shutil.which("chromedriver")
-pytestmark = pytest.mark.skipif(not (CHROMIUM and DRIVER), reason=(
-    "headless Chromium is not installed (Debian packages chromium and chromium-driver; make install adds them)"))
+NO_BROWSER = ("headless Chromium is not installed: install Debian's chromium and chromium-driver "
+              "(sudo apt-get install chromium chromium-driver; `make install` does it when either is missing)")
 
 from console_helpers import (
     LATE_NAME,
     PEOPLE_LABEL,
     TOKEN,
-    LivePublisher,
-    StandInRuntime,
-    robot_session,
+    CameraFeed,
+    real_runtime,
     running_rig,
     wait,
 )
@@ -45,16 +51,26 @@ from selenium.webdriver.common.by import By
 from selenium.webdriver.common.keys import Keys
 from selenium.webdriver.support.ui import WebDriverWait
 
-from a4d_edge import bundle as B
-from a4d_edge.keys import TrustedKeys
+from helpers.runtime import status
 
 ROOT = Path(__file__).resolve().parents[2]
 DOCS = ROOT / "docs"
 N_LABELS = 10
 
 
+def require_browser() -> None:
+    """Skip without Chromium, with the reason; fail under ``make test`` (A4D_REQUIRE_BROWSER=1)."""
+    if CHROMIUM and DRIVER:
+        return
+    missing = ", ".join(n for n, p in (("chromium", CHROMIUM), ("chromedriver", DRIVER)) if not p)
+    if os.environ.get("A4D_REQUIRE_BROWSER") == "1":
+        pytest.fail(f"{missing} not found, and make test requires the browser test. {NO_BROWSER}", pytrace=False)
+    pytest.skip(f"{missing} not found. {NO_BROWSER}")
+
+
 @pytest.fixture
 def browser(tmp_path):
+    require_browser()
     opts = webdriver.ChromeOptions()
     opts.binary_location = CHROMIUM
     for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
@@ -77,9 +93,19 @@ def _until(driver, js: str, timeout: float = 10.0, what: str = ""):
         raise AssertionError(f"the page never showed {what or js!r}: {type(e).__name__}") from None
 
 
-def _shot(driver, name: str) -> None:
-    if DOCS.is_dir() and os.access(DOCS, os.W_OK):
-        driver.save_screenshot(str(DOCS / f"console_{name}.png"))
+def shot_dir(tmp_path: Path) -> Path:
+    """docs/ with ``A4D_UPDATE_DOCS=1`` (to refresh the committed screenshots), else the test's folder."""
+    if os.environ.get("A4D_UPDATE_DOCS") == "1":
+        return DOCS
+    out = tmp_path / "screenshots"
+    out.mkdir(exist_ok=True)
+    return out
+
+
+def _shot(driver, out: Path, name: str) -> None:
+    path = out / f"console_{name}.png"
+    assert driver.save_screenshot(str(path)), f"no screenshot written to {path}"
+    assert path.stat().st_size > 10_000, f"{path} is nearly empty"
 
 
 SHOWN = ("const i = document.getElementById('crop');"
@@ -92,14 +118,13 @@ def _shown_after(prev: str) -> str:
 
 
 def test_a_person_labels_by_keyboard_pushes_a_bundle_and_sees_the_fleet(tmp_path, browser):
-    with running_rig(tmp_path) as rig:
+    shots = shot_dir(tmp_path)
+    # a real runtime on the toy graph that still runs v1 (restarted on its persisted bundle)
+    with running_rig(tmp_path) as rig, real_runtime(rig) as rt:
         store, v2 = rig.peer.store, rig.peer.current
-        robot = robot_session(rig.port)
-        base = B.verify(B.read(tmp_path / "base.a4db"), TrustedKeys([rig.key.public]))
-        runtime = StandInRuntime(robot, rig.key, "r1", active=base)  # joined late: still runs v1
-        runtime.sync()
-        live = LivePublisher(robot, list(v2.names))
+        assert v2.version == 2 and status(rt.session, "r1")["active"]["version"] == 1
         d = browser
+        feed = None
         try:
             # ---------------------------------------------------------------- log in
             d.get(rig.url + "/label")
@@ -110,7 +135,7 @@ def test_a_person_labels_by_keyboard_pushes_a_bundle_and_sees_the_fleet(tmp_path
 
             before = {n: sum(store.label_counts().get(n, {}).values()) for n in (PEOPLE_LABEL, LATE_NAME)}
             first = _until(d, SHOWN, what="the first crop")
-            _shot(d, "label")
+            _shot(d, shots, "label")
 
             # ---------------------------------------------------------------- ten crops, keyboard only
             keys = ActionChains(d)
@@ -160,7 +185,7 @@ def test_a_person_labels_by_keyboard_pushes_a_bundle_and_sees_the_fleet(tmp_path
                 n = sum(1 for _, a, _ in answered if a == name)
                 shown_count = int(d.find_element(By.CSS_SELECTOR, f'span.labels[data-name="{name}"]').text)
                 assert shown_count == before[name] + n, name
-            _shot(d, "vocabulary")
+            _shot(d, shots, "vocabulary")
 
             # ---------------------------------------------------------------- push v2 from the page, see the ack
             d.get(rig.url + "/bundles")
@@ -169,18 +194,31 @@ def test_a_person_labels_by_keyboard_pushes_a_bundle_and_sees_the_fleet(tmp_path
             d.find_element(By.ID, f"push-{v2.bundle_id}").click()
             _until(d, "const r = document.getElementById('robot-r1');"
                       "return r && r.textContent.includes('accepted v2') ? r.textContent : null;",
-                   timeout=15, what="robot r1's ack of v2 on the fleet page")
-            assert runtime.active["id"] == v2.bundle_id
+                   timeout=20, what="robot r1's ack of v2 on the fleet page")
+            active = status(rt.session, "r1")["active"]  # the runtime itself runs the pushed bundle
+            assert (active["id"], active["version"]) == (v2.bundle_id, 2)
+            ack = store.fleet()["r1"]["last_ack"]  # the runtime's own a4d.ack/v1, as the peer stored it
+            assert ack["accepted"] and ack["bundle_id"] == v2.bundle_id and ack["detail"].startswith("active:")
             assert "pushed bundle v2" in d.find_element(By.ID, "flash").text
-            _shot(d, "bundles")
+            _shot(d, shots, "bundles")
 
-            # ---------------------------------------------------------------- live
+            # ---------------------------------------------------------------- live: the runtime on camera frames
+            feed = CameraFeed(rt.session, hz=5.0)
             d.get(rig.url + "/live")
-            _until(d, "const f = document.getElementById('cam-r1-cam0'); const i = f && f.querySelector('img');"
-                      "return i && i.complete && i.naturalWidth > 0 && f.textContent.includes('Hz');",
-                   timeout=15, what="robot r1's annotated frame")
-            time.sleep(1.2)  # one more refresh, so the rates are filled in
-            _shot(d, "live")
+            # the frame, the runtime's bundle (v2 now), and its own rates and p50 from its status
+            caption = _until(
+                d, "const f = document.getElementById('cam-r1-cam0'); const i = f && f.querySelector('img');"
+                   "const t = f ? f.textContent : '';"
+                   "return i && i.complete && i.naturalWidth > 0 && t.includes('bundle v2')"
+                   " && /robot in \\d/.test(t) && /robot p50 \\d/.test(t) ? t : null;",
+                timeout=25, what="robot r1's annotated frame with its status figures")
+            live = json.loads(d.execute_script(
+                "return fetch('/api/live', {headers: {Accept: 'application/json'}}).then(r => r.text())"))
+            (cam,) = live["cameras"]
+            assert cam["bundle"]["id"] == v2.bundle_id and cam["names"] == list(v2.names)
+            assert cam["status"]["in_hz"] > 0 and cam["status"]["latency_ms"]["p50"] > 0, cam["status"]
+            assert cam["objects"], "the runtime's message has the detector's boxes"
+            _shot(d, shots, "live")
 
             # ---------------------------------------------------------------- what was measured
             metrics = json.loads(d.execute_script(
@@ -196,12 +234,28 @@ def test_a_person_labels_by_keyboard_pushes_a_bundle_and_sees_the_fleet(tmp_path
                 "server_label_post_ms_median": save.get("median_ms"),
                 "server_request_ms_median": metrics["latency"]["median_ms"],
                 "server_requests": metrics["latency"]["n"],
+                "live_caption": " | ".join(caption.split("\n"))[:300],
             }
             out = ROOT / "build" / "console_browser_timings.json"
             out.parent.mkdir(exist_ok=True)
             out.write_text(json.dumps(report, indent=2) + "\n")
             print("\nconsole browser timings:", json.dumps(report))
         finally:
-            live.close()
-            runtime.close()
-            robot.close()
+            if feed is not None:
+                feed.close()
+
+
+def test_a_missing_browser_skips_with_the_reason_and_fails_under_make_test(monkeypatch):
+    """``make test`` sets A4D_REQUIRE_BROWSER=1: a machine without Chromium must not pass silently."""
+    import test_console_browser as me
+
+    monkeypatch.setattr(me, "CHROMIUM", None)
+    monkeypatch.delenv("A4D_REQUIRE_BROWSER", raising=False)
+    with pytest.raises(pytest.skip.Exception, match="chromium not found.*apt-get install chromium chromium-driver"):
+        me.require_browser()
+    monkeypatch.setenv("A4D_REQUIRE_BROWSER", "1")
+    with pytest.raises(pytest.fail.Exception, match="make test requires the browser test.*apt-get install"):
+        me.require_browser()
+    monkeypatch.setattr(me, "CHROMIUM", "/usr/bin/chromium")
+    monkeypatch.setattr(me, "DRIVER", "/usr/bin/chromedriver")
+    me.require_browser()  # both there: nothing to say

@@ -88,3 +88,20 @@ def test_queue_full_and_superseded_are_acked_and_garbage_never_raises(manager):
     assert read_claim(nested).ident == (None, None, None)
     assert {a[4] for a in acks[n:]} <= {r.value for r in RejectReason}
     assert json.dumps([a[5] for a in acks[n:]])  # details are text
+
+
+def test_bytes_sent_again_after_their_decision_get_the_same_decision_again(manager):
+    """A resender (a second push, a peer's cache) always learns what happened, and nothing is decided twice."""
+    m, key, acks = manager
+    good, stale = make_bundle(key, 3), make_bundle(key, 2)
+    assert m.consider(good.pack(), "t") is True
+    assert m.consider(stale.pack(), "t") is False  # not_newer than v3
+    swaps = (m.stats.swaps_accepted, dict(m.stats.swaps_rejected))
+    assert m.consider(good.pack(), "again") is False and m.consider(stale.pack(), "again") is False
+    first, second = acks[:2], acks[2:]
+    assert len(second) == 2
+    for (acc1, id1, v1, _, r1, _), (acc2, id2, v2, _, r2, d2) in zip(first, second, strict=True):
+        assert (acc1, id1, v1, r1) == (acc2, id2, v2, r2) and d2.startswith("already decided: ")
+    assert second[0][0] is True and second[1][4] == "not_newer"
+    assert (m.stats.swaps_accepted, dict(m.stats.swaps_rejected)) == swaps  # counted once
+    assert m.slot.active.version == 3

@@ -24,6 +24,20 @@ from .config import ConsoleCfg, is_loopback, parse_bind
 log = logging.getLogger("a4d_edge.discovery.console")
 
 
+def announce(url: str, host: str) -> bool:
+    """Say at start where the console listens: INFO on loopback, a WARNING on any other address.
+
+    Its own function so that the warning can be tested without binding a non-loopback
+    address (tests stay on 127.0.0.1). Returns whether the address is loopback.
+    """
+    if is_loopback(host):
+        log.info("console on %s (loopback only: reachable from this machine)", url)
+        return True
+    log.warning("console on %s: bound to %s, NOT loopback — anyone who can reach this address can try "
+                "to log in; put it behind TLS (console.secure_cookie) or bind 127.0.0.1", url, host)
+    return False
+
+
 class ConsoleServer:
     """The console of one peer. ``start()`` serves in a daemon thread, ``stop()`` ends it (idempotent)."""
 
@@ -76,11 +90,7 @@ class ConsoleServer:
             if not self._thread.is_alive() or time.monotonic() > deadline:
                 raise UserInputError(f"console: the web server did not start on {self.url}")
             time.sleep(0.02)
-        if is_loopback(self.host):
-            log.info("console on %s (loopback only: reachable from this machine)", self.url)
-        else:
-            log.warning("console on %s: bound to %s, NOT loopback — anyone who can reach this address can try "
-                        "to log in; put it behind TLS (console.secure_cookie) or bind 127.0.0.1", self.url, self.host)
+        announce(self.url, self.host)
 
     def stop(self) -> None:
         if self._server is not None:
