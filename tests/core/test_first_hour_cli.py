@@ -110,6 +110,11 @@ def test_calibrate_refuses_a_random_encoder_and_conflicting_flags(tmp_path, caps
                                    "--out", tmp_path / "b.a4db"])
     assert "randomly initialised" in line and "--random-weights" in line
     assert not (tmp_path / "b.a4db").exists()
+    # export refuses the same way, before it writes anything
+    line = one_line_error(capsys, ["export", "--arch", "a4d-tiny", "--affordances", "movable", "--key", key,
+                                   "--out", tmp_path / "m"])
+    assert "randomly initialised" in line and "--random-weights" in line
+    assert not (tmp_path / "m" / "model.onnx").exists()
     rep = tmp_path / "run" / "train_report.json"
     rep.parent.mkdir()
     rep.write_text(json.dumps({"model": {"arch": "a4d-tiny"}, "weights": "model.pt", "prompts": []}))

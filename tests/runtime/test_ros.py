@@ -74,13 +74,15 @@ def _router(port):
     return zenoh.open(build_config(ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"])))
 
 
-def _run_with_publisher(start_runtime, publish):
+def _run_with_publisher(start_runtime, publish, settings=ROS_SETTINGS, on_session=None):
     router_port, port = free_port(), free_port()
     router = _router(router_port)
     raw, compressed = affordance_key("r1", "image_raw"), affordance_key("r1", "compressed")
     try:
-        with start_runtime(port, cameras=(), connect_to=router_port, settings=ROS_SETTINGS) as (rt, s):
+        with start_runtime(port, cameras=(), connect_to=router_port, settings=settings) as (rt, s):
             col = Collector(s, "r1")
+            if on_session is not None:
+                on_session(s)
             publish(router_port)
             ok = col.wait(lambda: len(col.of(compressed)) >= 5 and len(col.of(raw)) >= 5, 10)
             assert ok, (len(col.of(compressed)), len(col.of(raw)), status(s, "r1"), rt.log()[-2000:])
@@ -111,7 +113,20 @@ def test_runtime_serves_zenoh_ros2_sdk_publisher(tmp_path, start_runtime):
 
 
 def test_runtime_serves_own_cdr_publisher(start_runtime):
-    """Fallback independent of the SDK: rosbags' serializer + rmw_zenoh's attachment."""
+    """Fallback independent of the SDK: rosbags' serializer + rmw_zenoh's attachment.
+
+    The runtime also publishes its results as Detection2DArray; their header carries the input
+    image's own frame id (``cam_optical``), not the camera's name.
+    """
+    out_topic = "/a4d/detections"
+    settings = {**ROS_SETTINGS, "ros": {**ROS_SETTINGS["ros"], "topics": [
+        *ROS_SETTINGS["ros"]["topics"], {"topic": out_topic, "type": ros.DETECTIONS, "camera": "image_raw"}]}}
+    detections: list[bytes] = []
+    subs = []
+
+    def listen(session):
+        key = ros.topic_key(0, out_topic, ros.DETECTIONS, ros.type_hash(ros.DETECTIONS))
+        subs.append(session.declare_subscriber(key, lambda smp: detections.append(smp.payload.to_bytes())))
 
     def publish(router_port):
         pub = zenoh.open(build_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{router_port}"],
@@ -123,11 +138,15 @@ def test_runtime_serves_own_cdr_publisher(start_runtime):
                 for topic, typ, comp in (("/camera/image_raw", ros.IMAGE, None),
                                          ("/camera/compressed", ros.COMPRESSED, "png")):
                     pub.put(ros.topic_key(0, topic, typ, ros.type_hash(typ)),
-                            ros.serialize_image(scene(i), stamp_ns=now, compressed=comp),
+                            ros.serialize_image(scene(i), stamp_ns=now, compressed=comp, frame_id="cam_optical"),
                             encoding=zenoh.Encoding("application/cdr"), attachment=ros.pack_attachment(i, now))
                 time.sleep(0.1)
             time.sleep(0.3)
         finally:
             pub.close()
 
-    _run_with_publisher(start_runtime, publish)
+    _run_with_publisher(start_runtime, publish, settings, listen)
+    assert len(detections) >= 5
+    for data in detections:
+        msg = ros.typestore().deserialize_cdr(data, ros.DETECTIONS)
+        assert msg.header.frame_id == "cam_optical" and len(msg.detections) == 1

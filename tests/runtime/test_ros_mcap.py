@@ -29,7 +29,8 @@ from a4d_edge.errors import UserInputError
 from a4d_edge.preprocess import prepare
 from a4d_edge.runtime.engine import InferenceEngine
 from a4d_edge.world.camera import McapSource
-from helpers.runtime import Collector, free_port, scene
+from a4d_edge.keys import SigningKey
+from helpers.runtime import Collector, free_port, make_bundle, scene
 from helpers.toy import TOY_GRAPH
 
 pytestmark = pytest.mark.lean
@@ -125,6 +126,10 @@ def test_rosbag_replay_record_and_replay_again_give_the_same_decisions(tmp_path,
             while not probe.matching_status.matching and time.monotonic() < deadline:
                 time.sleep(0.05)  # the recorder's subscription is routed
             col = Collector(session, "r1")
+            # a bundle from a key the runtime does not trust: its refusal is an ack the recorder keeps
+            rogue = make_bundle(SigningKey.generate(), 5)
+            session.put(contract.bundle_key("rogue", "base"), rogue.pack())
+            assert col.wait(lambda: len(col.of(contract.ack_key("r1"))) >= 1, 10)
             cam = _replay(bag, "/camera/image_raw", port)
             assert cam.returncode == 0, cam.stderr[-2000:]
             out, err = rec.communicate(timeout=30)
@@ -140,6 +145,9 @@ def test_rosbag_replay_record_and_replay_again_give_the_same_decisions(tmp_path,
         images = recorded[contract.image_key("r1", "cam0")]
         assert len(affs) == N and len(images) == N and {n for n, _ in images} == {"foxglove.RawImage"}
         assert [m["stamp_ns"] for m in affs] == [T0 + i * 100_000_000 for i in range(N)]  # the bag's stamps
+        acks = recorded[contract.ack_key("r1")]
+        assert [(name, m["bundle_id"], m["accepted"], m["reason"]) for name, m in acks] == \
+            [(schema.ACK, rogue.bundle_id, False, "untrusted_key")]
         # the same decisions as the graph on the same pixels, run here
         eng = InferenceEngine(TOY_GRAPH)
         for i, m in enumerate(affs):
