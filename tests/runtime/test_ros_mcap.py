@@ -26,10 +26,10 @@ from mcap.reader import make_reader
 
 from a4d_edge import contract, method, schema
 from a4d_edge.errors import UserInputError
+from a4d_edge.keys import SigningKey
 from a4d_edge.preprocess import prepare
 from a4d_edge.runtime.engine import InferenceEngine
 from a4d_edge.world.camera import McapSource
-from a4d_edge.keys import SigningKey
 from helpers.runtime import Collector, free_port, make_bundle, scene
 from helpers.toy import TOY_GRAPH
 
