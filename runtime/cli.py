@@ -187,10 +187,11 @@ def _bench_faults(args: argparse.Namespace) -> int:
 
 def _faults_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="a short campaign (the one `make test` runs)")
-    p.add_argument("--model", help="fused .onnx (default: models/default/model.onnx, else the toy test graph)")
+    p.add_argument("--model", help="fused .onnx (default: models/default/model.onnx of the working directory or "
+                                   "of the checkout, else the toy test graph)")
     p.add_argument("--seed", type=int, default=0, help="seed of the fuzzed inputs (default 0)")
-    p.add_argument("--budget-s", type=float, default=0.0,
-                   help="stop starting new phases after this many seconds (default: 120, --quick 60)")
+    p.add_argument("--budget-s", type=float, default=None,
+                   help="stop starting new phases after this many seconds (default: 600, with --quick 60)")
     p.add_argument("--no-discovery", action="store_true", help="leave out the discovery peer phases")
     p.add_argument("--json", action="store_true", help="print the results as JSON too")
     p.set_defaults(func=_bench_faults)

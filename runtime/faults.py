@@ -21,7 +21,12 @@ Phases (each bounded in count and time; ``--quick`` is the short version ``make 
    runtime with ``native_stderr = "inherit"`` (before) and the default ``"log"`` (after);
 10. the discovery peer (``a4d-edge discover``, started as its own process): malformed
     uncertain messages (none stored) and ``kill -9`` while it writes (the store is intact
-    and holds every crop it reported). A flapping VLM server is not part of it.
+    and holds every crop it reported);
+11. a peer whose VLM oracle (:class:`FlappingVLM`, a chat-completions server of our own)
+    goes up, down (connection refused), slow (beyond the client timeout), HTTP 500, HTTP 429
+    and malformed JSON while uncertain crops flow in: per mode crops stored, labels, the
+    client's errors by kind; the peer must stay up, keep storing, and label again once the
+    server is back.
 
 Figures only: the command prints one table (``--json`` adds the raw results); the tests of
 ``tests/runtime`` assert the structural facts. Every Zenoh session is on 127.0.0.1 with
@@ -56,12 +61,16 @@ import cv2
 import numpy as np
 
 from a4d_edge import contract
+from a4d_edge.errors import UserInputError
 from a4d_edge.zenoh_config import ZenohSettings, free_loopback_port
 
-from .bench import resolve_model, textured_frame
+from .bench import DEFAULT_MODEL, TOY_MODEL, textured_frame
 from .config import ROBOT_RETRY
 
 ROBOT, CAM = "faults", "cam0"
+BUDGET_S, QUICK_BUDGET_S = 600.0, 60.0  # default --budget-s (runtime/cli.py's help says the same)
+# The checkout this module runs from (runtime/ → the repository), for the shipped default model.
+CHECKOUT = Path(__file__).resolve().parents[1]
 LOG_LINE = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} (DEBUG|INFO|WARNING|ERROR|CRITICAL) ")
 
 # --------------------------------------------------------------------------- inputs
@@ -449,16 +458,129 @@ class Camera:
         return False
 
 
+# --------------------------------------------------------------------------- a flapping VLM server
+
+VLM_CYCLE = ("up", "down", "slow", "http_500", "http_429", "malformed_json")
+
+
+class FlappingVLM:
+    """An OpenAI chat-completions server on 127.0.0.1 whose behaviour the campaign switches.
+
+    The discovery peer's VLM client (``a4d_edge.discovery.oracles.vlm``) meets what a real
+    server does when it flaps: ``up`` answers (a label for the label prompt, every base name
+    0/1 for a proposal); ``down`` closes the listening socket (connection refused); ``slow``
+    answers after ``slow_s``, beyond the client's timeout; ``http_500`` / ``http_429`` reply
+    with that status; ``malformed_json`` is HTTP 200 with a body that is not JSON. The port
+    stays the same throughout, as a restarted server's would. Standard library only.
+    """
+
+    def __init__(self, slow_s: float):
+        self.port = free_loopback_port()
+        self.slow_s = slow_s
+        self.mode = "down"
+        self.requests: dict[str, int] = {}
+        self._lock = threading.Lock()
+        self._httpd: Any = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}/v1"
+
+    def set_mode(self, mode: str) -> None:
+        if mode not in VLM_CYCLE:
+            raise ValueError(f"mode {mode!r}; expected one of {VLM_CYCLE}")
+        with self._lock:
+            self.mode = mode
+        if mode == "down":
+            self.close()
+        elif self._httpd is None:
+            self._listen()
+
+    def close(self) -> None:
+        httpd, self._httpd = self._httpd, None
+        if httpd is not None:
+            httpd.shutdown()
+            httpd.server_close()
+
+    def _reply(self, body: Mapping[str, Any]) -> tuple[int, bytes]:
+        with self._lock:
+            mode = self.mode
+            self.requests[mode] = self.requests.get(mode, 0) + 1
+        if mode == "slow":
+            time.sleep(self.slow_s)  # the client has given up by now
+        if mode == "http_500":
+            return 500, b'{"error": {"message": "internal error", "type": "server_error"}}'
+        if mode == "http_429":
+            return 429, b'{"error": {"message": "rate limited", "type": "rate_limit"}}'
+        if mode == "malformed_json":
+            return 200, b'{"id": "cmpl-1", "choices": [{"message": {"content": "{\\"label\\": 1'
+        try:
+            text = str(body["messages"][1]["content"][0]["text"])
+        except (KeyError, IndexError, TypeError):
+            text = ""
+        if text.startswith("Property:"):  # the label template's user text
+            answer: dict[str, Any] = {"main_object": "a block", "definition": "-", "evidence_for": "its shape",
+                                      "evidence_against": "none", "evidence": "synthetic", "confidence": "high",
+                                      "label": 1}
+        else:  # a proposal: every base name, 0/1
+            from a4d_edge.vocabulary import BASE_AFFORDANCES
+
+            answer = {n: 0 for n in BASE_AFFORDANCES}
+        doc = {"id": "cmpl-1", "object": "chat.completion", "model": "flap",
+               "choices": [{"index": 0, "message": {"role": "assistant", "content": json.dumps(answer)},
+                            "finish_reason": "stop"}],
+               "usage": {"prompt_tokens": 10, "completion_tokens": 5, "total_tokens": 15}}
+        return 200, json.dumps(doc).encode()
+
+    def _listen(self) -> None:
+        from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+        vlm = self
+
+        class Handler(BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def log_message(self, *args: Any) -> None:
+                pass
+
+            def do_POST(self) -> None:
+                raw = self.rfile.read(min(int(self.headers.get("Content-Length", "0") or 0), 16 << 20))
+                try:
+                    body = json.loads(raw)
+                except ValueError:
+                    body = {}
+                status, data = vlm._reply(body if isinstance(body, dict) else {})
+                with contextlib.suppress(OSError):  # the client timed out and hung up
+                    self.send_response(status)
+                    self.send_header("Content-Type", "application/json")
+                    self.send_header("Content-Length", str(len(data)))
+                    self.send_header("Connection", "close")
+                    self.end_headers()
+                    self.wfile.write(data)
+
+        class Server(ThreadingHTTPServer):
+            daemon_threads = True
+            allow_reuse_address = True  # the same port again right after ``down``
+
+            def handle_error(self, request: Any, client_address: Any) -> None:
+                pass
+
+        httpd = Server(("127.0.0.1", self.port), Handler)
+        threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True,
+                         name="faults-vlm").start()
+        self._httpd = httpd
+
+
 # --------------------------------------------------------------------------- the campaign
 
 QUICK: dict[str, Any] = {
     "bitflip": 40, "truncated": 20, "foreign": 10, "trailing": 10, "bad_bundle_rounds": 1, "burst": 40,
     "flood": 1000, "swaps": 3, "kill_rounds": 2, "router_rounds": 1, "baseline": 10, "stream_s": 2.0,
-    "peer_good": 6, "peer_kill_rounds": 1}
+    "peer_good": 6, "peer_kill_rounds": 1, "vlm_cycles": 1, "vlm_mode_s": 1.0, "vlm_crops_per_s": 6}
 FULL: dict[str, Any] = {
     "bitflip": 1000, "truncated": 300, "foreign": 150, "trailing": 50, "bad_bundle_rounds": 100, "burst": 40,
     "flood": 10000, "swaps": 20, "kill_rounds": 20, "router_rounds": 3, "baseline": 30, "stream_s": 6.7,
-    "peer_good": 20, "peer_kill_rounds": 3}
+    "peer_good": 20, "peer_kill_rounds": 3, "vlm_cycles": 2, "vlm_mode_s": 3.0, "vlm_crops_per_s": 8}
 
 
 @dataclass
@@ -466,7 +588,7 @@ class Campaign:
     model: Path
     quick: bool = False
     seed: int = 0
-    budget_s: float = 0.0
+    budget_s: float | None = None  # None or 0: BUDGET_S, or QUICK_BUDGET_S with quick
     discovery: bool = True
     log: Callable[[str], None] = lambda msg: print(msg, file=sys.stderr, flush=True)
     results: dict[str, Any] = field(default_factory=dict)
@@ -474,7 +596,7 @@ class Campaign:
     def __post_init__(self) -> None:
         self.n: dict[str, Any] = QUICK if self.quick else FULL
         self.rng = random.Random(self.seed)
-        self.budget = self.budget_s or (60.0 if self.quick else 600.0)
+        self.budget = self.budget_s or (QUICK_BUDGET_S if self.quick else BUDGET_S)
         self.work = Path(tempfile.mkdtemp(prefix="a4d-faults-"))
         self.t0 = time.monotonic()
         self.seq = 1000
@@ -574,8 +696,9 @@ class Campaign:
         self.phase("router restart", self.phase_router)
         if self.discovery:
             self.phase("discovery peer", self.phase_peer)
+            self.phase("discovery peer: flapping VLM", self.phase_peer_vlm)
         else:
-            r["peer"] = {"skipped": "--no-discovery"}
+            r["peer"] = r["peer_vlm"] = {"skipped": "--no-discovery"}
         r["total_s"] = round(time.monotonic() - self.t0, 1)
         return r
 
@@ -1062,6 +1185,144 @@ class Campaign:
             s.close()
         self.results["peer"] = res
 
+    def phase_peer_vlm(self) -> None:
+        """A peer whose oracle is a VLM server that flaps: up, down, slow, 500, 429, malformed JSON, up.
+
+        Uncertain crops flow in at a steady rate throughout. Per mode: crops stored, labels
+        stored, requests the server saw, and the client's failures by kind (the peer's
+        status). Then the server stays up: the seconds until labels are stored again.
+        """
+        if "skipped" in self.results.get("peer", {}):
+            self.results["peer_vlm"] = {"skipped": self.results["peer"]["skipped"]}
+            return
+        import zenoh
+
+        from a4d_edge import bundle as B
+
+        work = self.work / "peer-vlm"
+        work.mkdir(exist_ok=True)
+        self.key.save(work / "peer")
+        B.write(self._bundle(1, lineage="base"), work / "base.a4db")
+        timeout_s = 0.4
+        vlm = FlappingVLM(slow_s=3 * timeout_s)
+        port = free_loopback_port()
+        # 2 of the crop's 4 uncertain names labelled per crop; no proposals, no refits: the
+        # phase is about the client and the peer, not about learning
+        cfg = {"peer": "lab", "store": str(work / "store.sqlite"), "key": str(work / "peer"),
+               "base_bundle": str(work / "base.a4db"), "trusted_keys": [str(work / "peer.pub")],
+               "oracles": ["vlm"], "status_interval_s": 0.05, "refit_every": 0, "learn_interval_s": 60.0,
+               "vlm": {"base_url": vlm.url, "model": "flap", "api_key_env": "", "timeout_s": timeout_s,
+                       "max_retries": 1, "backoff_s": 0.05, "backoff_max_s": 0.2, "retry_after_max_s": 1.0,
+                       "max_concurrency": 2, "hourly_budget": 0},
+               "labeling": {"propose": False, "label_uncertain": True, "max_labels_per_crop": 2,
+                            "resolution": False},
+               "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"], "multicast_scouting": False}}
+        (work / "peer.toml").write_text(toml_text(cfg))
+        argv = [sys.executable, "-m", "a4d_edge.cli", "discover", "-c", str(work / "peer.toml")]
+        block = zenoh.CongestionControl.BLOCK
+        key = contract.uncertain_key(ROBOT, CAM)
+        s = session(port)
+        peer: Proc | None = None
+        modes = [*(VLM_CYCLE * self.n["vlm_cycles"])]
+        res: dict[str, Any] = {"modes": [], "timeout_s": timeout_s, "slow_s": vlm.slow_s,
+                               "mode_s": self.n["vlm_mode_s"], "crops_per_s": self.n["vlm_crops_per_s"]}
+        sent = 0
+
+        def snapshot() -> dict[str, Any]:
+            st = self._peer_status(s, peer, timeout=3.0) if peer is not None else None
+            if st is None:
+                return {"alive": False}
+            ora: dict[str, Any] = next(iter(st.get("oracles", {}).values()), {})
+            return {"alive": True, "crops": st["store"].get("crops", 0), "labels": st["store"].get("labels", 0),
+                    "labelled_crops": st["store"].get("labelled_crops", 0), "failures": ora.get("failures", {}),
+                    "outcomes": ora.get("outcomes", {}), "intake": st.get("intake", {})}
+
+        def send_for(seconds: float) -> int:
+            nonlocal sent
+            n, t0 = 0, time.monotonic()
+            period = 1.0 / self.n["vlm_crops_per_s"]
+            while time.monotonic() - t0 < seconds:
+                seq = 50_000 + sent
+                s.put(key, jpeg(scene(48, 40, seed=seq)), attachment=json.dumps(self._uncertain_meta(seq, self._dim))
+                      .encode(), congestion_control=block)
+                sent += 1
+                n += 1
+                time.sleep(max(0.0, t0 + n * period - time.monotonic()))
+            return n
+
+        def diff(a: Mapping[str, int], b: Mapping[str, int]) -> dict[str, int]:
+            return {k: v - a.get(k, 0) for k, v in b.items() if v > a.get(k, 0)}
+
+        try:
+            vlm.set_mode("up")
+            peer = Proc(argv, work, "peer-vlm")
+            if self._peer_status(s, peer) is None:
+                res["skipped"] = "the peer did not start: " + " | ".join(peer.stderr_lines()[-3:])[-300:]
+                return
+            before = snapshot()
+            for mode in modes:
+                vlm.set_mode(mode)
+                requests0 = vlm.requests.get(mode, 0)
+                n = send_for(self.n["vlm_mode_s"])
+                time.sleep(0.2)  # the peer's status is refreshed every 50 ms: let this mode's last errors in
+                after = snapshot()
+                if not after["alive"]:
+                    res["modes"].append({"mode": mode, "sent": n, "peer_alive": False})
+                    break
+                res["modes"].append({"mode": mode, "sent": n, "stored": after["crops"] - before["crops"],
+                                     "labels": after["labels"] - before["labels"],
+                                     "server_requests": vlm.requests.get(mode, 0) - requests0,
+                                     "client_failures": diff(before["failures"], after["failures"])})
+                before = after
+            # the server is back for good: how long until labels are stored again
+            vlm.set_mode("up")
+            t_back, labels_back = time.monotonic(), before.get("labels", 0)
+            recovered_s = None
+            while time.monotonic() - t_back < 15.0 and recovered_s is None:
+                send_for(0.25)
+                now = snapshot()
+                if not now["alive"]:
+                    break
+                if now["labels"] > labels_back:
+                    recovered_s = round(time.monotonic() - t_back, 2)
+            if recovered_s is not None:  # one more window up: crops sent now are labelled as in the first
+                first = snapshot()
+                requests0 = vlm.requests.get("up", 0)
+                n = send_for(self.n["vlm_mode_s"])
+                time.sleep(0.2)
+                last = snapshot()
+                if first["alive"] and last["alive"]:
+                    res["back"] = {"mode": "up again", "sent": n, "stored": last["crops"] - first["crops"],
+                                   "labels": last["labels"] - first["labels"],
+                                   "server_requests": vlm.requests.get("up", 0) - requests0,
+                                   "client_failures": diff(first["failures"], last["failures"])}
+            # every crop sent is stored (intake does not wait for the oracle)
+            deadline = time.monotonic() + 10.0
+            final = snapshot()
+            while final["alive"] and final["crops"] < sent and time.monotonic() < deadline:
+                time.sleep(0.1)
+                final = snapshot()
+            res.update({"sent": sent, "peer_alive": final["alive"] and peer.alive(),
+                        "recovered_s": recovered_s, "recovered": recovered_s is not None})
+            if final["alive"]:
+                res.update({"stored": final["crops"], "labels": final["labels"],
+                            "labelled_crops": final["labelled_crops"], "oracle_failures": final["failures"],
+                            "oracle_outcomes": final["outcomes"],
+                            "peer_counters": {k: v for k, v in final["intake"].items()
+                                              if k in ("stored", "labels", "oracle_unavailable",
+                                                       "label_unanswered", "label_failed", "intake_failed",
+                                                       "label_queue_full")},
+                            "stored_in_every_mode": all(m.get("stored", 0) > 0 for m in res["modes"]),
+                            "server_requests": dict(vlm.requests)})
+        finally:
+            s.close()
+            vlm.close()
+            if peer is not None:
+                res["peer_tracebacks"] = sum("Traceback" in ln for ln in peer.stderr_lines())
+                peer.stop()
+                res["peer_exit"] = peer.proc.returncode
+            self.results["peer_vlm"] = res
+
     def _peer_status(self, s: Any, peer: Proc, timeout: float = 60.0) -> dict[str, Any] | None:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -1246,6 +1507,22 @@ def format_table(r: Mapping[str, Any]) -> str:
     for i, x in enumerate(peer.get("kill9", [])):
         add(f"discovery peer: kill -9 mid-write #{i + 1}", f"{x['reported']} reported, {x['in_store']} in store, "
                                                            f"integrity {x['integrity']}, {x['lost']} lost")
+    pv = r.get("peer_vlm", {})
+    if "skipped" in pv:
+        add("discovery peer: flapping VLM", f"not run: {pv['skipped']}")
+    for x in [*pv.get("modes", []), *([pv["back"]] if "back" in pv else [])]:
+        add(f"flapping VLM: {x['mode']} ({x['sent']} crops sent)",
+            "peer DOWN" if x.get("peer_alive") is False else
+            f"{x['stored']} stored, {x['labels']} labels, {x['server_requests']} requests reached the server, "
+            f"client errors {x['client_failures'] or 'none'}")
+    if "sent" in pv:
+        recovered = (f"labels resumed {pv['recovered_s']} s after the server came back" if pv.get("recovered")
+                     else "labels did NOT resume")
+        add("flapping VLM: overall",
+            f"peer {'up' if pv.get('peer_alive') else 'DOWN'} (exit {pv.get('peer_exit')}, "
+            f"{pv.get('peer_tracebacks', 0)} tracebacks); {pv.get('stored')}/{pv['sent']} crops stored "
+            f"(in every mode: {pv.get('stored_in_every_mode')}), {pv.get('labels')} labels on "
+            f"{pv.get('labelled_crops')} crops; oracle errors {pv.get('oracle_failures')}; {recovered}")
     if r.get("failed"):
         add("phases that failed", r["failed"])
     if r.get("skipped"):
@@ -1255,11 +1532,25 @@ def format_table(r: Mapping[str, Any]) -> str:
     return "\n".join(f"{a:<{w}}  {b}" for a, b in rows)
 
 
-def run_campaign(model: Path | None = None, *, quick: bool = False, seed: int = 0, budget_s: float = 0.0,
+def default_model(model: Path | None = None) -> Path:
+    """``model`` if given (it must exist); else models/default/model.onnx of the working directory,
+    then of the checkout this module runs from, then the toy test graph in either place."""
+    if model is not None:
+        if not Path(model).is_file():
+            raise UserInputError(f"model {model} does not exist (pass --model FILE.onnx)")
+        return Path(model)
+    for rel in (DEFAULT_MODEL, TOY_MODEL):
+        for base in (Path.cwd(), CHECKOUT):
+            if (base / rel).is_file():
+                return base / rel
+    raise UserInputError(f"no --model given and no {DEFAULT_MODEL} (nor the toy graph {TOY_MODEL}) in the working "
+                         f"directory or in {CHECKOUT}: pass --model FILE.onnx")
+
+
+def run_campaign(model: Path | None = None, *, quick: bool = False, seed: int = 0, budget_s: float | None = None,
                  discovery: bool = True, log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run the campaign; its work folder (configs, logs, stores) is removed unless a phase failed."""
-    camp = Campaign(resolve_model(str(model) if model else None), quick=quick, seed=seed, budget_s=budget_s,
-                    discovery=discovery)
+    camp = Campaign(default_model(model), quick=quick, seed=seed, budget_s=budget_s, discovery=discovery)
     if log is not None:
         camp.log = log
     try:

@@ -73,8 +73,10 @@ _MIME = {"image/jpeg": "jpeg", "image/png": "png"}
 UNDECLARED = ("", "zenoh/bytes", "application/octet-stream")
 _DECODER = {"jpeg": "libjpeg", "png": "libpng"}
 # libjpeg's DCT-domain scaling: it decodes 1/2, 1/4 or 1/8 of each side (rounded up) for a
-# fraction of the work of a full decode and then a resize.
-REDUCED_FLAGS = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+# fraction of the work of a full decode and then a resize. EXIF orientation is ignored, as the
+# full decode (IMREAD_UNCHANGED) ignores it: boxes are in the header's pixel grid either way.
+REDUCED_FLAGS = {s: flag | cv2.IMREAD_IGNORE_ORIENTATION for s, flag in
+                 ((2, cv2.IMREAD_REDUCED_COLOR_2), (4, cv2.IMREAD_REDUCED_COLOR_4), (8, cv2.IMREAD_REDUCED_COLOR_8))}
 # (width, height) of the frame from its header → the scale to decode it at (1 = full)
 ScaleChooser = Callable[[int, int], int]
 

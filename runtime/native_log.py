@@ -7,9 +7,12 @@ descriptor 2 at a pipe (Python's own ``sys.stderr`` and the log handlers keep th
 stderr), and:
 
 - :meth:`NativeStderr.decoding` holds one process-wide lock around a decode and returns the
-  lines written during it: the runtime refuses a JPEG its decoder warned about;
-- a reader thread turns every other line into a log record on ``a4d_edge.runtime.native``,
-  rate-limited per source (a few per minute at WARNING, the rest at DEBUG), and counts them.
+  *decoder* lines written during it (:func:`decoder_source`: libjpeg's, libpng's and
+  OpenCV imgcodecs' own message formats): the runtime refuses a JPEG its decoder warned
+  about. fd 2 is shared by every thread, so anything else written meanwhile (onnxruntime,
+  OpenVINO, Zenoh, another library) is not the decode's and never refuses a frame;
+- every other line becomes a log record on ``a4d_edge.runtime.native``, rate-limited per
+  source (a few per minute at WARNING, the rest at DEBUG), and is counted.
 
 The write end is non-blocking: if nobody drains the pipe, C writers lose lines instead of
 stalling. Only the runtime process installs this (``native_stderr = "log"``, the default);
@@ -24,6 +27,7 @@ import fcntl
 import io
 import logging
 import os
+import re
 import select
 import sys
 import threading
@@ -36,6 +40,35 @@ log = logging.getLogger("a4d_edge.runtime.native")
 PIPE_BYTES = 1 << 20  # F_SETPIPE_SZ: room for bursts between two reads
 WARN_PER_MINUTE = 5  # per source; further lines in the same minute are DEBUG
 _F_SETPIPE_SZ = 1031  # Linux fcntl; absent elsewhere (then the default pipe size applies)
+
+# The formats the decoders OpenCV bundles print, read off their sources and checked by
+# provoking them (truncated, bit-flipped and re-marked JPEGs, PNGs with CRC and zlib errors:
+# tests/runtime/test_native_log.py). Searched anywhere in a line, not anchored: another
+# thread's unterminated write can land in front of a decoder's line, and libpng writes its
+# newline separately. libjpeg(-turbo): every JWRN_* message of jerror.h (its errors go to
+# OpenCV's error_exit, which prints nothing and makes the decode fail).
+_LIBJPEG = re.compile(r"Corrupt JPEG data: |Premature end of JPEG file|Invalid SOS parameters for sequential JPEG"
+                      r"|Warning: unknown JFIF revision number|Unknown Adobe color transform code"
+                      r"|Inconsistent progression sequence for component|Application transferred too many scanlines")
+# libpng's default handlers: "libpng warning: <chunk>: <text>", "libpng error: <text>".
+_LIBPNG = re.compile(r"libpng (?:warning|error): ")
+# OpenCV's logger, "[ WARN:0@1.234] global grfmt_png.cpp:695 readHeader ..." (older builds
+# print the source path, .../modules/imgcodecs/src/loadsave.cpp (1234)): imgcodecs files only.
+_OPENCV = re.compile(r"\[\s*(?:WARN|ERROR|FATAL)[^\]]*\].*?(?:imgcodecs|grfmt_\w+\.cpp|loadsave\.cpp|bitstrm\.cpp"
+                     r"|exif\.cpp)")
+DECODER_SOURCES = ("libjpeg", "libpng", "opencv")
+
+
+def decoder_source(line: str) -> str | None:
+    """``libjpeg``, ``libpng`` or ``opencv`` if ``line`` is in one of their message formats, else None."""
+    if _LIBJPEG.search(line):
+        return "libjpeg"
+    if _LIBPNG.search(line):
+        return "libpng"
+    if _OPENCV.search(line):
+        return "opencv"
+    return None
+
 
 _installed: NativeStderr | None = None
 _guard = threading.Lock()
@@ -148,16 +181,27 @@ class NativeStderr:
 
     @contextlib.contextmanager
     def decoding(self, source: str) -> Iterator[list[str]]:
-        """Hold the lock around a decode; the list gets the lines written while it ran."""
+        """Hold the lock around a decode; the list gets the decoder lines written while it ran.
+
+        ``source`` names the decoder for the log (``libjpeg``, ``libpng``). Decodes are
+        serialised by the lock, so a decoder-format line written meanwhile is this decode's;
+        every other line (another thread's library) is logged as ``native`` and not returned.
+        """
         lines: list[str] = []
+        other: list[str] = []
         with self._lock:
             earlier = self._read_lines()  # not ours: someone else's, before we started
             try:
                 yield lines
             finally:
-                lines.extend(self._read_lines())
-        self._emit("native", earlier)
-        self._emit(source, lines)
+                for line in self._read_lines():
+                    (lines if decoder_source(line) else other).append(line)
+        self._emit("native", earlier + other)
+        by_source: dict[str, list[str]] = {}
+        for line in lines:
+            by_source.setdefault(decoder_source(line) or source, []).append(line)
+        for src, group in by_source.items():
+            self._emit(src, group)
 
     def snapshot(self) -> dict[str, Any]:
         with self._emit_lock:
@@ -217,4 +261,4 @@ def decoding(source: str) -> Iterator[list[str]]:
         yield lines
 
 
-__all__ = ["NativeStderr", "install", "uninstall", "current", "decoding"]
+__all__ = ["NativeStderr", "DECODER_SOURCES", "decoder_source", "install", "uninstall", "current", "decoding"]

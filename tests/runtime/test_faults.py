@@ -1,8 +1,10 @@
 """``a4d-edge bench faults --quick`` as a test: the campaign's structural facts, never its timings."""
 
+import shutil
+
 import pytest
 
-from a4d_edge.runtime.faults import format_table, run_campaign
+from a4d_edge.runtime.faults import VLM_CYCLE, format_table, run_campaign
 from helpers.toy import TOY_GRAPH
 
 pytestmark = pytest.mark.lean
@@ -43,3 +45,48 @@ def test_quick_fault_campaign(capsys):
         assert peer["malformed"]["rejected"] == peer["malformed"]["sent"]
         assert peer["malformed"]["stored"] == peer["malformed"]["good_sent"]
         assert all(x["lost"] == 0 and x["integrity"] == "ok" for x in peer["kill9"])
+    vlm = r["peer_vlm"]
+    if "skipped" not in peer:  # a VLM server that flaps: the peer stays up, stores every crop, labels again
+        assert "skipped" not in vlm, vlm
+        assert [m["mode"] for m in vlm["modes"]] == list(VLM_CYCLE), vlm
+        assert vlm["peer_alive"] and vlm["peer_exit"] == 0 and vlm["peer_tracebacks"] == 0, vlm
+        assert vlm["stored"] == vlm["sent"] and vlm["stored_in_every_mode"], vlm
+        assert vlm["modes"][0]["labels"] > 0 and vlm["recovered"] and vlm["back"]["labels"] > 0, vlm
+        # every way of failing reached the client and was named
+        assert {"connection", "timeout", "http_5xx", "http_429", "bad_response"} <= set(vlm["oracle_failures"]), vlm
+        assert vlm["server_requests"].get("down", 0) == 0, vlm
+
+
+def test_budget_help_says_what_the_code_does():
+    import argparse
+
+    from a4d_edge.runtime.cli import register_bench
+    from a4d_edge.runtime.faults import BUDGET_S, QUICK_BUDGET_S, Campaign
+
+    parser = argparse.ArgumentParser()
+    register_bench(parser.add_subparsers())
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    text = " ".join(sub.choices["faults"].format_help().split())
+    assert f"default: {BUDGET_S:g}, with --quick {QUICK_BUDGET_S:g}" in text, text
+    for quick, want in ((False, BUDGET_S), (True, QUICK_BUDGET_S)):
+        camp = Campaign(TOY_GRAPH, quick=quick)
+        camp.work.rmdir()
+        assert camp.budget == want
+
+
+def test_the_checkouts_model_is_found_from_any_directory(tmp_path, monkeypatch):
+    from a4d_edge.errors import UserInputError
+    from a4d_edge.runtime import faults
+
+    checkout, elsewhere = tmp_path / "checkout", tmp_path / "elsewhere"
+    (checkout / "models" / "default").mkdir(parents=True)
+    shutil.copy(TOY_GRAPH, checkout / "models" / "default" / "model.onnx")
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    monkeypatch.setattr(faults, "CHECKOUT", checkout)  # what runtime/faults.py resolves to in a checkout
+    assert faults.default_model() == checkout / "models" / "default" / "model.onnx"
+    monkeypatch.setattr(faults, "CHECKOUT", tmp_path / "nowhere")
+    with pytest.raises(UserInputError, match="pass --model"):
+        faults.default_model()
+    with pytest.raises(UserInputError, match="does not exist"):
+        faults.default_model(tmp_path / "missing.onnx")

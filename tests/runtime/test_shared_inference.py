@@ -148,6 +148,14 @@ def test_intake_decodes_a_jpeg_at_the_chosen_scale():
     assert f.in_image([40, 8, 400, 480]) == [10.0, 2.0, 100.0, 120.0]
     png = frame_from_sample("c", encode(img, "png"), "image/png", None, 1 << 22, choose_scale=choose)
     assert png.scale == 1 and png.image.shape == img.shape  # only JPEG decodes reduced
+    # an EXIF orientation tag (6: rotate 90°) turns neither decode: boxes stay in the header's grid
+    tiff = b"MM\x00*\x00\x00\x00\x08" + b"\x00\x01" + b"\x01\x12\x00\x03\x00\x00\x00\x01\x00\x06\x00\x00" + b"\x00" * 4
+    app1 = b"Exif\x00\x00" + tiff
+    rotated = jpeg[:2] + b"\xff\xe1" + (len(app1) + 2).to_bytes(2, "big") + app1 + jpeg[2:]
+    assert cv2.imdecode(np.frombuffer(rotated, np.uint8), cv2.IMREAD_COLOR).shape[:2] == (642, 481)  # OpenCV would
+    for scale, shape in ((1, (481, 642, 3)), (4, (121, 161, 3))):
+        f = frame_from_sample("c", rotated, "image/jpeg", None, 1 << 22, choose_scale=lambda s, w, h, k=scale: k)
+        assert f.scale == scale and f.image.shape == shape
 
 
 # ---------------------------------------------------------------- two cameras through a runtime process
