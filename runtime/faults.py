@@ -1214,8 +1214,10 @@ class Campaign:
                "vlm": {"base_url": vlm.url, "model": "flap", "api_key_env": "", "timeout_s": timeout_s,
                        "max_retries": 1, "backoff_s": 0.05, "backoff_max_s": 0.2, "retry_after_max_s": 1.0,
                        "max_concurrency": 2, "hourly_budget": 0},
+               # the peer backs off an unavailable oracle (1, 2, 4 … s by default); here it probes
+               # every 0.25 s, so that each failure mode of the server reaches the client
                "labeling": {"propose": False, "label_uncertain": True, "max_labels_per_crop": 2,
-                            "resolution": False},
+                            "resolution": False, "retry_max_s": 0.25},
                "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"], "multicast_scouting": False}}
         (work / "peer.toml").write_text(toml_text(cfg))
         argv = [sys.executable, "-m", "a4d_edge.cli", "discover", "-c", str(work / "peer.toml")]

@@ -57,6 +57,8 @@ class LabelingCfg:
     max_labels_per_crop: int = 12
     queue: int = 1024
     resolution: bool = True  # publish each oracle answer back to the robot (the fallback)
+    retry_max_s: float = 30.0  # an unavailable oracle is asked again after 1, 2, 4, ... s, at most this
+    sweep_s: float = 60.0  # when idle, crops stored but never asked about (a full queue) are queued again
 
 
 @dataclass

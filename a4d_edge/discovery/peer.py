@@ -89,6 +89,9 @@ class DiscoveryPeer:
         self._stop = threading.Event()
         self._intake_q: queue.Queue[Any] = queue.Queue(maxsize=cfg.intake.queue)
         self._label_q: queue.Queue[Any] = queue.Queue(maxsize=cfg.labeling.queue)
+        # crops the oracle was unavailable for, oldest first: asked again once it answers (bounded)
+        self._deferred: collections.OrderedDict[int, None] = collections.OrderedDict()
+        self._asked: set[int] = set()  # crops whose discovery ran to an end in this run (answered or not)
         self._threads: list[threading.Thread] = []
         self._decl: list[Any] = []
         self._status: dict = {}
@@ -372,26 +375,90 @@ class DiscoveryPeer:
         return [n for n in dict.fromkeys(names) if n not in have]
 
     def _label_loop(self) -> None:
+        """Crops through the oracles, one at a time; none is lost to an oracle that is down.
+
+        A crop the oracle is unavailable for (timeout, refused connection, 5xx, 429, a broken
+        reply body) waits in ``_deferred`` and the loop backs off (1, 2, 4 … s, at most
+        ``labeling.retry_max_s``), trying the next crop — or, when idle, the oldest waiting one —
+        as a probe. The first answer puts every waiting crop back in the queue. When idle, a
+        sweep every ``labeling.sweep_s`` queues stored crops that were never asked about.
+        """
+        cfg = self.cfg.labeling
+        delay = 0.0  # the current back-off; 0 while the oracle answers
+        next_sweep = time.monotonic() + cfg.sweep_s
         while not self._stop.is_set():
-            item = self._label_q.get()
+            try:
+                item = self._label_q.get(timeout=1.0)
+            except queue.Empty:
+                item = None
             if item is _STOP:
                 break
+            if item is None:  # idle
+                if self._deferred:
+                    item = self._deferred.popitem(last=False)[0]
+                elif time.monotonic() >= next_sweep:
+                    next_sweep = time.monotonic() + cfg.sweep_s
+                    self._sweep()
+                    continue
+                else:
+                    continue
+            crop_id = int(item)
             try:
-                self.discover(int(item))
+                self.discover(crop_id)
             except OracleUnavailable as e:
                 self.count("oracle_unavailable")
-                log.warning("oracle unavailable (%s); crop %s waits for the next sweep", e, item)
-                self._stop.wait(1.0)
+                self._defer(crop_id)
+                if not delay:
+                    log.warning("oracle unavailable (%s); crops wait and are asked again when it answers", e)
+                delay = min(cfg.retry_max_s, max(1.0, 2 * delay))
+                self._stop.wait(delay)
+                continue
             except Exception:  # noqa: BLE001 - one crop never stops the peer
                 self.count("label_failed")
-                log.exception("discovery for crop %s failed", item)
+                log.exception("discovery for crop %s failed", crop_id)
+            self._asked.add(crop_id)
+            if delay:
+                delay = 0.0
+                n = self._requeue_deferred()
+                log.info("oracle answers again; %d waiting crop(s) queued again", n)
+
+    def _defer(self, crop_id: int) -> None:
+        self._deferred[crop_id] = None
+        self._deferred.move_to_end(crop_id)
+        while len(self._deferred) > self.cfg.labeling.queue:  # the oldest go; the sweep finds them later
+            self._deferred.popitem(last=False)
+            self.count("deferred_dropped")
+
+    def _requeue_deferred(self) -> int:
+        n = 0
+        while self._deferred:
+            crop_id = next(iter(self._deferred))
+            try:
+                self._label_q.put_nowait(crop_id)
+            except queue.Full:
+                break
+            del self._deferred[crop_id]
+            n += 1
+        self.count("requeued", n)
+        return n
+
+    def _sweep(self) -> None:
+        """Queue stored crops never asked about in this run (dropped by a full queue or the deferral bound)."""
+        if not self.cfg.labeling.propose:
+            return  # without proposals the store cannot tell an unasked crop from an answered one
+        room = self._label_q.maxsize - self._label_q.qsize()
+        todo = [c for c in self.store.crops_to_propose() if c not in self._asked and c not in self._deferred]
+        for crop_id in reversed(todo[:room]):  # oldest first
+            self._enqueue_label(crop_id)
+        if todo:
+            self.count("swept", min(len(todo), room))
 
     def discover(self, crop_id: int) -> list[Label]:
         """One crop through the oracles: proposal → vocabulary → labels → resolutions."""
         stored = self.store.crop(crop_id)
         crop = stored.to_oracle_crop()
         cfg = self.cfg.labeling
-        if cfg.propose:
+        if cfg.propose and not self.store.proposals(crop_id=crop_id):
             try:
                 proposal = self.oracle.propose(crop, stored.task, self.vocab.known_names())
                 self.store.add_proposal(crop_id, proposal)

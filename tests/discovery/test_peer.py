@@ -13,6 +13,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import replace as dataclasses_replace
 
@@ -402,6 +403,54 @@ def test_the_peer_with_a_vlm_oracle_stores_proposals_gated_labels_and_usage(setu
         assert req["body"]["messages"][1]["content"][1]["image_url"]["url"].startswith("data:image/jpeg;base64,")
     finally:
         peer.store.close()
+        server.close()
+
+
+def test_crops_that_arrive_while_the_vlm_is_down_are_labelled_once_it_answers(setup, monkeypatch):
+    """No crop is lost to an outage: they wait, the peer backs off, and the first answer brings them back."""
+    from helpers.chat import ChatServer, Reply, completion
+
+    server = ChatServer()
+    down = threading.Event()
+    down.set()
+
+    def route(body: dict) -> Reply:
+        if down.is_set():
+            return Reply({"error": "overloaded"}, status=503)
+        return Reply(completion({"main_object": "a box", "definition": "-", "evidence_for": "-",
+                                 "evidence_against": "-", "confidence": "high", "evidence": "-", "label": 1}))
+
+    server.route = route
+    monkeypatch.setenv("A4D_TEST_KEY", "sk-test")
+    cfg = setup["cfg"]
+    cfg.oracles = ["vlm"]
+    cfg.vlm = dataclasses_replace(cfg.vlm, base_url=server.url, model="test-vlm", api_key_env="A4D_TEST_KEY",
+                                  timeout_s=2.0, max_retries=0, backoff_s=0.01)
+    cfg.labeling.propose = False
+    cfg.labeling.resolution = False
+    cfg.labeling.retry_max_s = 0.4
+    peer = DiscoveryPeer(cfg)
+    robot = _robot_session(setup["port"])
+    try:
+        peer.start()
+        time.sleep(0.5)
+        rng = np.random.default_rng(3)
+        for i in range(12):
+            robot.put(contract.uncertain_key("r1", "cam0"), _jpeg(i),
+                      attachment=json.dumps(_meta(i, l2_normalize(rng.normal(size=DIM)), f"o{i}")).encode())
+        _wait(lambda: len(peer.store.crop_ids()) == 12, 20, "12 crops stored")
+        _wait(lambda: peer.counters["oracle_unavailable"] >= 3, 20, "the outage seen")
+        assert not peer.store.labels()
+        down.clear()
+        # every crop gets its labels, with no restart
+        _wait(lambda: {lab.crop_id for lab in peer.store.labels()} == set(peer.store.crop_ids()), 30,
+              "every crop labelled after the outage")
+        assert peer.counters["requeued"] >= 1
+        pairs = [(lab.crop_id, lab.affordance) for lab in peer.store.labels()]
+        assert len(pairs) == len(set(pairs)) and {a for _, a in pairs} >= set(BASE)  # each asked once
+    finally:
+        peer.close()
+        robot.close()
         server.close()
 
 

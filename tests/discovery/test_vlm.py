@@ -181,7 +181,6 @@ BAD_REPLIES = {
     "non_bit_base_value": (Reply(completion({**BASE_ONLY, "liftable": 0.7})), "malformed"),
     "json_array": (Reply(completion("[1, 0]")), "malformed"),
     "empty_choices": (Reply({"choices": [], "usage": {"prompt_tokens": 5, "completion_tokens": 0}}), "empty"),
-    "body_not_json": (Reply("<html>bad gateway page</html>"), "bad_response"),
 }
 
 
@@ -282,6 +281,18 @@ def test_http_500_is_retried_and_persistent_500_is_unavailable(server, key, crop
     assert oracle.stats()["failures"] == {"http_5xx": 4}
     warnings = [r for r in caplog.records if r.name == "a4d_edge.discovery.vlm" and "HTTP 500" in r.getMessage()]
     assert len(warnings) == 1  # one warning per kind per minute, however many failures
+
+
+def test_a_body_that_is_not_a_completion_is_the_servers_fault_retried_then_unavailable(server, key, crop):
+    bad = Reply("<html>bad gateway page</html>")  # HTTP 200 from a proxy: not the model's answer
+    server.reply(bad, Reply(completion(GOOD_PROPOSAL)))
+    oracle = make(server, max_retries=2)
+    assert oracle.propose(crop, None, []).usage.attempts == 2
+    server.reply(bad, Reply("[1, 2]"), bad)
+    with pytest.raises(VLMUnavailable) as info:  # the peer keeps the crop and asks again later
+        oracle.propose(crop, None, [])
+    assert info.value.kind == "bad_response" and len(server.requests) == 2 + 3
+    assert oracle.stats()["failures"] == {"bad_response": 4}
 
 
 def test_other_4xx_cannot_answer_at_once(server, key, crop):

@@ -129,7 +129,7 @@ def is_loopback_url(url: str) -> bool:
 
 
 class VLMUnavailable(OracleUnavailable):
-    """Try again later; ``kind`` says why (timeout, connection, http_429, http_5xx, budget)."""
+    """Try again later; ``kind`` says why (timeout, connection, http_429, http_5xx, bad_response, budget)."""
 
     def __init__(self, kind: str, detail: str, retry_after_s: float | None = None):
         super().__init__(f"vlm {kind}: {detail}")
@@ -668,12 +668,14 @@ class VLMOracle:
 
     def _completion(self, data: bytes) -> _Reply:
         text = data.decode("utf-8", "replace")
+        # A 200 whose body is not a chat-completions object is the server's (or a proxy's) fault,
+        # not the model's answer: transient, so the peer backs off and asks again later.
         try:
             doc = json.loads(text)
         except json.JSONDecodeError:
-            raise _BadReply("bad_response", "the server's response body is not JSON", text[:_RAW_LIMIT]) from None
+            raise _Transient("bad_response", f"the server's response body is not JSON: {text[:80]!r}") from None
         if not isinstance(doc, dict):
-            raise _BadReply("bad_response", "the server's response is not a JSON object", text[:_RAW_LIMIT])
+            raise _Transient("bad_response", "the server's response is not a JSON object")
         raw_usage = doc.get("usage")
         usage: dict[str, Any] = raw_usage if isinstance(raw_usage, dict) else {}
         tin, tout = usage.get("prompt_tokens", 0), usage.get("completion_tokens", 0)
