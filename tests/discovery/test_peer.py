@@ -357,6 +357,17 @@ def test_discover_export_writes_a_dataset_the_other_commands_read(setup, tmp_pat
     assert main(["discover", "export", "--store", str(tmp_path / "missing.sqlite"), "--out", str(out)]) == 2
 
 
+def _vlm_config(setup, monkeypatch, server, **vlm) -> DiscoveryConfig:
+    """The setup's peer config asking the local chat-completions ``server`` (no resolutions sent)."""
+    monkeypatch.setenv("A4D_TEST_KEY", "sk-test")
+    cfg = setup["cfg"]
+    cfg.oracles = ["vlm"]
+    cfg.vlm = dataclasses_replace(cfg.vlm, base_url=server.url, model="test-vlm", api_key_env="A4D_TEST_KEY",
+                                  backoff_s=0.01, **vlm)
+    cfg.labeling.resolution = False
+    return cfg
+
+
 def test_the_peer_with_a_vlm_oracle_stores_proposals_gated_labels_and_usage(setup, monkeypatch):
     """oracles = ["vlm"]: the peer's own config builds the client; the server speaks chat-completions."""
     from a4d_edge.vocabulary import BASE_AFFORDANCES
@@ -375,12 +386,7 @@ def test_the_peer_with_a_vlm_oracle_stores_proposals_gated_labels_and_usage(setu
                                  "evidence": "flat and low", "label": 1}, tokens=(700, 30)))
 
     server.route = route
-    monkeypatch.setenv("A4D_TEST_KEY", "sk-test")
-    cfg = setup["cfg"]
-    cfg.oracles = ["vlm"]
-    cfg.vlm = dataclasses_replace(cfg.vlm, base_url=server.url, model="test-vlm", api_key_env="A4D_TEST_KEY",
-                                  timeout_s=5.0, max_retries=1, backoff_s=0.01)
-    cfg.labeling.resolution = False
+    cfg = _vlm_config(setup, monkeypatch, server, timeout_s=5.0, max_retries=1)
     peer = DiscoveryPeer(cfg)
     try:
         z = objects_around(NEW, 1, seed=8)[0]
@@ -421,13 +427,8 @@ def test_crops_that_arrive_while_the_vlm_is_down_are_labelled_once_it_answers(se
                                  "evidence_against": "-", "confidence": "high", "evidence": "-", "label": 1}))
 
     server.route = route
-    monkeypatch.setenv("A4D_TEST_KEY", "sk-test")
-    cfg = setup["cfg"]
-    cfg.oracles = ["vlm"]
-    cfg.vlm = dataclasses_replace(cfg.vlm, base_url=server.url, model="test-vlm", api_key_env="A4D_TEST_KEY",
-                                  timeout_s=2.0, max_retries=0, backoff_s=0.01)
+    cfg = _vlm_config(setup, monkeypatch, server, timeout_s=2.0, max_retries=0)
     cfg.labeling.propose = False
-    cfg.labeling.resolution = False
     cfg.labeling.retry_max_s = 0.4
     peer = DiscoveryPeer(cfg)
     robot = _robot_session(setup["port"])

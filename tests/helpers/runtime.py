@@ -73,6 +73,14 @@ def start_helper(name: str, *args: object, **kw: Any) -> subprocess.Popen[str]:
 
 # ---------------------------------------------------------------- frames
 
+def run_json_script(script: str, cwd: Path, timeout: float = 180) -> tuple[Any, str]:
+    """``python -c script`` in a fresh process (its own fd 2, threads, native state) →
+    (its last stdout line as JSON, its stderr)."""
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=timeout, cwd=cwd)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout.strip().splitlines()[-1]), r.stderr
+
+
 def ros_sdk_available() -> bool:
     """zenoh-ros2-sdk (the ros extra's peer-side SDK) importable here."""
     try:

@@ -7,8 +7,6 @@ without reaching raw stderr. Timings and memory are the benchmark's; these are t
 """
 
 import json
-import subprocess
-import sys
 import time
 
 import cv2
@@ -30,7 +28,7 @@ from a4d_edge.preprocess import (
 from a4d_edge.runtime.faults import amplification_inputs, jpeg, png_of_zeros, scene
 from a4d_edge.runtime.intake import FrameLimits, frame_from_sample
 from a4d_edge.runtime.rois import crop_boxes, parse_rois
-from helpers.runtime import BLOCK, Collector, free_port, put_frame, status
+from helpers.runtime import BLOCK, Collector, free_port, put_frame, run_json_script, status
 
 pytestmark = pytest.mark.lean
 LIMITS = FrameLimits()
@@ -158,18 +156,15 @@ print(json.dumps(out))
 
 
 def test_decoder_warnings_refuse_the_frame_and_never_reach_raw_stderr(tmp_path):
-    r = subprocess.run([sys.executable, "-c", DECODE_SCRIPT], capture_output=True, text=True, timeout=120,
-                       cwd=tmp_path)
-    assert r.returncode == 0, r.stderr
-    out = json.loads(r.stdout.strip().splitlines()[-1])
+    out, stderr = run_json_script(DECODE_SCRIPT, tmp_path, timeout=120)
     assert out["truncated_eoi"][0] == "bad_image" and "libjpeg" in out["truncated_eoi"][1], out
     assert out["png_corrupt"][0] == "bad_image" and "libpng" in out["png_corrupt"][1], out
     assert out["good"][0] == "served"
     assert out["counts"]["by_source"].get("libjpeg", 0) >= 3 and out["counts"]["by_source"].get("libpng", 0) >= 3
     # every line on stderr is a log record: nothing raw from libjpeg/libpng
-    raw = [ln for ln in r.stderr.splitlines() if ln.strip() and not ln[:4].isdigit()]
+    raw = [ln for ln in stderr.splitlines() if ln.strip() and not ln[:4].isdigit()]
     assert raw == [], raw
-    assert "Corrupt JPEG data" in r.stderr  # ... but the decoder's words are in the log
+    assert "Corrupt JPEG data" in stderr  # ... but the decoder's words are in the log
 
 
 def test_runtime_refuses_the_amplification_inputs_and_keeps_answering(start_runtime):

@@ -17,6 +17,7 @@ import sys
 import pytest
 
 from a4d_edge.runtime.native_log import decoder_source
+from helpers.runtime import run_json_script
 
 pytestmark = pytest.mark.lean
 
@@ -133,10 +134,7 @@ print(json.dumps(out))
 
 
 def test_noise_from_another_thread_never_refuses_a_valid_jpeg(tmp_path):
-    r = subprocess.run([sys.executable, "-c", NOISE_SCRIPT], capture_output=True, text=True, timeout=180,
-                       cwd=tmp_path)
-    assert r.returncode == 0, r.stderr
-    out = json.loads(r.stdout.strip().splitlines()[-1])
+    out, stderr = run_json_script(NOISE_SCRIPT, tmp_path)
     # the decode's own warning is returned, the other thread's line is not
     assert len(out["direct"]) == 1 and out["direct"][0].startswith("Corrupt JPEG data"), out["direct"]
     assert out["valid"] == {"served": 200}, out
@@ -146,6 +144,6 @@ def test_noise_from_another_thread_never_refuses_a_valid_jpeg(tmp_path):
     # every noise line went through logging as "native"; the 21 decoder warnings as libjpeg
     assert by_source.get("native", 0) >= out["noise_written"] + 1, out
     assert by_source.get("libjpeg") == 21, out
-    assert "some node not assigned" in r.stderr  # ... logged, rate-limited
-    raw = [ln for ln in r.stderr.splitlines() if ln.strip() and not ln[:4].isdigit()]
+    assert "some node not assigned" in stderr  # ... logged, rate-limited
+    raw = [ln for ln in stderr.splitlines() if ln.strip() and not ln[:4].isdigit()]
     assert raw == [], raw[:5]
