@@ -39,7 +39,8 @@ class Frame:
     decode_ms: float
     source: str = "zenoh"
     # 1 = decoded at full size; 2, 4, 8 = libjpeg decoded it at that fraction (``image`` is
-    # the reduced picture, ``full_size`` the frame's real size, which boxes and messages use).
+    # the reduced picture, ``full_size`` the frame's real size, which boxes and messages use);
+    # 0 = not decoded (``image`` is empty: no box of the frame is served).
     scale: int = 1
     full_size: tuple[int, int] | None = None
 
@@ -79,6 +80,7 @@ REDUCED_FLAGS = {s: flag | cv2.IMREAD_IGNORE_ORIENTATION for s, flag in
                  ((2, cv2.IMREAD_REDUCED_COLOR_2), (4, cv2.IMREAD_REDUCED_COLOR_4), (8, cv2.IMREAD_REDUCED_COLOR_8))}
 # (width, height) of the frame from its header → the scale to decode it at (1 = full)
 ScaleChooser = Callable[[int, int], int]
+NOT_DECODED = 0  # a chooser's answer: the frame's pixels are not needed (its boxes were all refused)
 
 
 def check_size(width: int, height: int, limits: FrameLimits, what: str) -> None:
@@ -153,8 +155,10 @@ def decode_payload_scaled(data: bytes, encoding: str, meta: dict[str, Any], limi
                           choose_scale: ScaleChooser | None = None) -> tuple[np.ndarray, int]:
     """:func:`decode_payload` → (RGB uint8, scale), optionally at a reduced scale.
 
-    ``choose_scale`` (JPEG only) is asked with the frame's size from its header; a scale of
-    2, 4 or 8 decodes the picture that much smaller (each side rounded up), 1 at full size.
+    ``choose_scale`` is asked with the frame's size from its header; a scale of 2, 4 or 8
+    decodes a JPEG that much smaller (each side rounded up), 1 at full size, and
+    :data:`NOT_DECODED` (0) not at all: an empty image, for a frame none of whose boxes will
+    be served (every detector box refused), so a frame of thin ROIs costs its header only.
     """
     limits = limits or FrameLimits()
     if encoding in schema.RAW_ENCODINGS:
@@ -171,8 +175,10 @@ def decode_payload_scaled(data: bytes, encoding: str, meta: dict[str, Any], limi
     header = read_header(data, expect=encoding)  # unknown_encoding if the payload is another format
     check_size(header.width, header.height, limits, encoding.upper())
     decoder = _DECODER[encoding]
-    scale = choose_scale(header.width, header.height) if choose_scale is not None and encoding == "jpeg" else 1
-    if scale not in REDUCED_FLAGS:
+    scale = choose_scale(header.width, header.height) if choose_scale is not None else 1
+    if scale == NOT_DECODED:  # no box of the frame needs a pixel: its header was all the work
+        return np.zeros((0, 0, 3), np.uint8), NOT_DECODED
+    if scale not in REDUCED_FLAGS or encoding != "jpeg":  # only libjpeg decodes at a fraction
         scale = 1
     failure: InputRejected | None = None
     decoded: np.ndarray | None = None
@@ -217,13 +223,13 @@ def frame_from_sample(camera: str, payload: bytes, zenoh_encoding: str, attachme
             return choose_scale(seq, w, h)
     image, scale = decode_payload_scaled(payload, encoding, meta, lim, chooser)
     full = None
-    if scale > 1:
-        header = read_header(payload, expect="jpeg")
+    if scale != 1:
+        header = read_header(payload, expect=encoding)
         full = (int(header.width), int(header.height))
     return Frame(camera=camera, seq=seq, stamp_ns=int(meta.get("stamp_ns", received_ns)), image=image,
                  encoding=encoding, received_ns=received_ns, decode_ms=(time.perf_counter() - t0) * 1e3,
                  scale=scale, full_size=full)
 
 
-__all__ = ["Frame", "FrameLimits", "UNDECLARED", "REDUCED_FLAGS", "check_size", "parse_attachment", "detect_encoding",
-           "decode_payload", "decode_payload_scaled", "frame_from_sample"]
+__all__ = ["Frame", "FrameLimits", "UNDECLARED", "REDUCED_FLAGS", "NOT_DECODED", "check_size", "parse_attachment",
+           "detect_encoding", "decode_payload", "decode_payload_scaled", "frame_from_sample"]

@@ -34,7 +34,7 @@ from .config import CameraCfg, RuntimeConfig
 from .engine import InferenceEngine
 from .forward import UncertainForwarder
 from .infer import PreprocessChanged, SharedInference, released
-from .intake import Frame, FrameLimits, frame_from_sample
+from .intake import NOT_DECODED, Frame, FrameLimits, frame_from_sample
 from .rois import CameraInbox, Crop, RoiBoard, RoiItem, RoiSet, crop_boxes, parse_rois, reduced_scale
 from .status import Stats
 from .swap import Active, ActiveSlot, BundleManager, Claim, builtin_active
@@ -291,7 +291,12 @@ class RuntimeNode:
             self.stats.error("status_failed", f"{type(e).__name__}: {e}")
 
     def status(self) -> dict[str, Any]:
-        return P.status_message(robot=self.cfg.robot, active=self.slot.active, snapshot=self.stats.snapshot())
+        snap = self.stats.snapshot()
+        for cam, counts in list(self.decode_scales.items()):  # frames per decode scale (0 = not decoded)
+            entry = snap["cameras"].get(cam)
+            if entry is not None:
+                entry["decode_scales"] = {str(k): v for k, v in sorted(list(counts.items()))}
+        return P.status_message(robot=self.cfg.robot, active=self.slot.active, snapshot=snap)
 
     # ------------------------------------------------------------ bundles at start
 
@@ -342,14 +347,18 @@ class RuntimeNode:
         self._last_crops = batch[:4].copy()
 
     def _scale_chooser(self, cam: str) -> Callable[[int | None, int, int], int]:
-        """``decode_reduced``: the decode scale of a frame, from boxes known before its pixels are.
+        """The decode scale of a frame, from boxes known before its pixels are.
 
         Called on the camera's worker (the ROI board is that worker's alone), after the ROI
         messages that arrived before the frame were parsed. The boxes the frame will be
         served with are known when its ROI set is on the board already, or when no detector
         has been heard on this camera (or the frame has no seq): then the fixed crop or the
-        whole frame. Otherwise its ROIs may still come, and the frame is decoded whole. Only
-        for a graph whose resize antialiases (:data:`ANTIALIASED`); others decode whole.
+        whole frame. Otherwise its ROIs may still come, and the frame is decoded whole.
+
+        - A frame whose detector boxes are all refused (too small, outside) is not decoded at
+          all (:data:`~.intake.NOT_DECODED`): it is served with no crops for its header's cost.
+        - With ``decode_reduced``, and only for a graph whose resize antialiases
+          (:data:`ANTIALIASED`), a JPEG is decoded at the largest scale every box allows.
         """
         cam_cfg = self.cfg.camera(cam) or CameraCfg(cam)
         min_side = self.cfg.limits.min_roi_side_px
@@ -364,16 +373,20 @@ class RuntimeNode:
             scale = 1
             pcfg = self.slot.active.engine.info.preprocess
             known = rois is not None or seq is None or not board.detector_seen
-            if known and pcfg.interpolation in ANTIALIASED:  # else the model must see a full decode's pixels
+            if known:
                 _, boxes = crop_boxes(rois, cam_cfg.crop, width, height, ignore, min_side)
-                scale = reduced_scale([b for b, _, _ in boxes], int(pcfg.size))
+                if not boxes:
+                    scale = NOT_DECODED
+                elif self.cfg.decode_reduced and pcfg.interpolation in ANTIALIASED:
+                    # else the model must see a full decode's pixels
+                    scale = reduced_scale([b for b, _, _ in boxes], int(pcfg.size))
             counts[scale] = counts.get(scale, 0) + 1
             return scale
         return choose
 
     def _zenoh_decoder(self, cam: str) -> Decoder:
         limits = frame_limits(self.cfg)
-        choose = self._scale_chooser(cam) if self.cfg.decode_reduced else None
+        choose = self._scale_chooser(cam)
 
         def decode(sample: zenoh.Sample) -> Frame:
             received = time.time_ns()

@@ -199,4 +199,6 @@ def test_runtime_refuses_the_amplification_inputs_and_keeps_answering(start_runt
     big = msgs[big_seq]  # the 4096×2160 frame: served, with no crop left
     assert big["image_size"] == [4096, 2160] and big["crops"] == [] and big["rois"] == "detector"
     cam = st["cameras"]["cam0"]
+    # ... and never decoded: its ROIs were all refused before a pixel was needed; every other frame was
+    assert cam["decode_scales"] == {"0": 1, "1": cam["frames_in"] - sum(cam["frame_errors"].values()) - 1}, cam
     assert cam["frames_in"] == cam["frames_out"] + sum(cam["frame_errors"].values())
