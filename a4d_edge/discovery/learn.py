@@ -717,6 +717,9 @@ class GateConfig:
     min_gain_points: float = 0.0
     metric: str = "balanced_accuracy"
     min_held_out: int = 4
+    # held-out crops of the changed affordance needed in each class: with one positive, the
+    # balanced accuracy is that one crop's answer, a coin a candidate can win by luck
+    min_held_out_per_class: int = 2
     must_beat_constant: bool = True
 
     def __post_init__(self) -> None:
@@ -724,8 +727,9 @@ class GateConfig:
             raise ConfigError(f"gate.metric {self.metric!r}; expected one of {GATE_METRICS}")
         if not 0.0 < self.held_out_fraction < 1.0:
             raise ConfigError(f"gate.held_out_fraction must lie in (0, 1), got {self.held_out_fraction}")
-        if self.min_labels < 2 or self.min_held_out < 1 or self.max_drop_points < 0:
-            raise ConfigError("gate.min_labels ≥ 2, gate.min_held_out ≥ 1, gate.max_drop_points ≥ 0")
+        if self.min_labels < 2 or self.min_held_out < 1 or self.max_drop_points < 0 or self.min_held_out_per_class < 1:
+            raise ConfigError("gate.min_labels ≥ 2, gate.min_held_out ≥ 1, gate.min_held_out_per_class ≥ 1, "
+                              "gate.max_drop_points ≥ 0")
 
 
 @dataclass
@@ -812,6 +816,11 @@ class Gate:
                 if m == "balanced_accuracy" and (data.n_pos == 0 or data.n_pos == data.n):
                     check(a, "both_classes", False, "held-out crops have one class only: balanced accuracy "
                                                     "cannot be measured")
+                else:
+                    fewest = min(data.n_pos, data.n - data.n_pos)
+                    check(a, "per_class", fewest >= cfg.min_held_out_per_class,
+                          f"{data.n_pos} positive and {data.n - data.n_pos} negative held-out crops (needs "
+                          f"{cfg.min_held_out_per_class} of each)", value=fewest, limit=cfg.min_held_out_per_class)
                 gain = fig["delta_points"]
                 check(a, "gain", gain is not None and gain > cfg.min_gain_points,
                       f"{m} {_fmt(before[m])} → {_fmt(after[m])} ({_signed(gain)} points vs {source.split(':')[0]}; "

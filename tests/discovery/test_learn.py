@@ -210,6 +210,21 @@ def test_gate_changed_existing_affordance_must_beat_the_previous_axis(data):
     assert not res.accepted and res.figures()["per_affordance"]["new"]["before_source"] == "previous bundle"
 
 
+def test_gate_needs_held_out_crops_of_each_class(data):
+    """One held-out positive makes balanced accuracy a coin: the gate refuses to measure on it."""
+    d = data["new"]
+    tr, ho = stratified_split(d.labels, d.object_ids, 0.4, seed=0)
+    strong = PrototypeLearner().fit_axis("new", d.subset(tr))
+    t = CalibrationTables.identity(1)
+    pos = [i for i in ho if d.labels[i]]
+    neg = [i for i in ho if not d.labels[i]]
+    one_positive = {"new": d.subset(pos[:1] + neg)}
+    res = Gate().evaluate(strong, t, None, None, one_positive, "new")
+    assert not res.accepted and any("1 positive" in r and "needs 2 of each" in r for r in res.reasons), res.reasons
+    assert Gate(GateConfig(min_held_out_per_class=1)).evaluate(strong, t, None, None, one_positive, "new").accepted
+    assert Gate().evaluate(strong, t, None, None, {"new": d.subset(pos[:2] + neg)}, "new").accepted
+
+
 def test_cross_fitted_calibration_is_monotone_and_applied_by_the_reference(data):
     d = data["new"]
     tr, ho = stratified_split(d.labels, d.object_ids, 0.5, seed=0)
