@@ -116,6 +116,15 @@ def _robot_session(port: int):
 _wait = wait_until
 
 
+def _uncertain_publisher(robot):
+    """The robot's publisher of uncertain crops, once the peer's subscription has reached it
+    (a put before that is dropped by Zenoh: the robot may still be connecting)."""
+    pub = robot.declare_publisher(contract.uncertain_key("r1", "cam0"),
+                                  congestion_control=zenoh.CongestionControl.BLOCK)
+    _wait(lambda: pub.matching_status.matching, 20, "the peer's subscription routed to the robot")
+    return pub
+
+
 def _status(session, peer="lab") -> dict | None:
     for r in session.get(contract.peer_status_key(peer), timeout=1.0):
         if r.ok is not None:
@@ -136,9 +145,9 @@ def test_peer_learns_a_new_affordance_gates_signs_and_pushes(setup):
         sub_b = robot.declare_subscriber(contract.BUNDLE_KEYS, lambda s: received.append(s.payload.to_bytes()))
         sub_r = robot.declare_subscriber(contract.resolution_key("r1", "cam0"),
                                          lambda s: resolutions.append(json.loads(s.payload.to_bytes())))
-        time.sleep(0.5)
+        pub = _uncertain_publisher(robot)
         for i, (oid, z) in enumerate(objects.items()):
-            robot.put(contract.uncertain_key("r1", "cam0"), _jpeg(i), attachment=json.dumps(_meta(i, z, oid)).encode())
+            pub.put(_jpeg(i), attachment=json.dumps(_meta(i, z, oid)).encode())
             time.sleep(0.01)
         trusted = TrustedKeys([setup["key"].public])
 
@@ -211,9 +220,9 @@ def test_peer_refits_an_existing_axis_on_plenty_of_fresh_labels(setup):
     try:
         peer.start()
         sub_b = robot.declare_subscriber(contract.BUNDLE_KEYS, lambda s: received.append(s.payload.to_bytes()))
-        time.sleep(0.5)
+        pub = _uncertain_publisher(robot)
         for i, (oid, z) in enumerate(objects.items()):
-            robot.put(contract.uncertain_key("r1", "cam0"), _jpeg(i), attachment=json.dumps(_meta(i, z, oid)).encode())
+            pub.put(_jpeg(i), attachment=json.dumps(_meta(i, z, oid)).encode())
             time.sleep(0.01)
 
         def refitted():
@@ -268,10 +277,10 @@ def test_bad_uncertain_messages_are_counted_and_never_stored(setup):
     robot = _robot_session(setup["port"])
     try:
         peer.start()
-        time.sleep(0.5)
+        pub = _uncertain_publisher(robot)
         for payload, att in cases.values():
-            robot.put(contract.uncertain_key("r1", "cam0"), payload, attachment=att)
-        robot.put(contract.uncertain_key("r1", "cam0"), _jpeg(8), attachment=good)
+            pub.put(payload, attachment=att)
+        pub.put(_jpeg(8), attachment=good)
         st = _wait(lambda: (s := _status(robot)) and s["store"]["crops"] == 1 and s, 10, "the good crop")
         intake = st["intake"]
         for kind in cases:
@@ -434,12 +443,11 @@ def test_crops_that_arrive_while_the_vlm_is_down_are_labelled_once_it_answers(se
     robot = _robot_session(setup["port"])
     try:
         peer.start()
-        time.sleep(0.5)
+        pub = _uncertain_publisher(robot)
         rng = np.random.default_rng(3)
         for i in range(12):
-            robot.put(contract.uncertain_key("r1", "cam0"), _jpeg(i),
-                      attachment=json.dumps(_meta(i, l2_normalize(rng.normal(size=DIM)), f"o{i}")).encode())
-        _wait(lambda: len(peer.store.crop_ids()) == 12, 20, "12 crops stored")
+            pub.put(_jpeg(i), attachment=json.dumps(_meta(i, l2_normalize(rng.normal(size=DIM)), f"o{i}")).encode())
+        _wait(lambda: len(peer.store.crop_ids()) == 12, 20, f"12 crops stored ({dict(peer.counters)})")
         _wait(lambda: peer.counters["oracle_unavailable"] >= 3, 20, "the outage seen")
         assert not peer.store.labels()
         down.clear()
