@@ -29,20 +29,28 @@ import cv2
 import numpy as np
 
 from a4d_edge import contract
+from a4d_edge.errors import UserInputError
 from a4d_edge.zenoh_config import free_loopback_port
 
-# Relative to where the command runs (a checkout), not to the installed package.
+# Relative to a checkout: the working directory's, then the one this module runs from.
 DEFAULT_MODEL = Path("models") / "default" / "model.onnx"
 TOY_MODEL = Path("tests") / "fixtures" / "toy_fused.onnx"
+CHECKOUT = Path(__file__).resolve().parents[1]
 
 
-def resolve_model(path: str | None) -> Path:
-    if path:
-        return Path(path)
-    for candidate in (DEFAULT_MODEL, TOY_MODEL):
-        if candidate.is_file():
-            return candidate
-    raise FileNotFoundError(f"no --model given and neither {DEFAULT_MODEL} nor {TOY_MODEL} exists here")
+def resolve_model(model: str | Path | None = None) -> Path:
+    """``model`` if given (it must exist); else models/default/model.onnx of the working directory,
+    then of the checkout this module runs from, then the toy test graph in either place."""
+    if model:
+        if not Path(model).is_file():
+            raise UserInputError(f"model {model} does not exist (pass --model FILE.onnx)")
+        return Path(model)
+    for rel in (DEFAULT_MODEL, TOY_MODEL):
+        for base in (Path.cwd(), CHECKOUT):
+            if (base / rel).is_file():
+                return base / rel
+    raise UserInputError(f"no --model given and no {DEFAULT_MODEL} (nor the toy graph {TOY_MODEL}) in the working "
+                         f"directory or in {CHECKOUT}: pass --model FILE.onnx")
 
 
 def _proc_cpu_s(pid: int) -> float:
@@ -246,15 +254,8 @@ def _two_columns(rows: Sequence[tuple[str, str]]) -> str:
     return "\n".join(f"{a:<{w}}  {b}" for a, b in rows)
 
 
-def _existing_model(path: str | None) -> Path:
-    model = resolve_model(path)
-    if not model.is_file():
-        raise FileNotFoundError(f"no fused graph at {model}")
-    return model
-
-
 def main(args: argparse.Namespace) -> int:
-    model = _existing_model(args.model)
+    model = resolve_model(args.model)
     r = run_bench(model, frames=args.frames, saturation_s=args.saturation_s, width=args.width, height=args.height,
                   crops=args.crops, threads=args.threads, backend=getattr(args, "backend", "onnxruntime"))
     print(format_table(r))
@@ -428,7 +429,7 @@ def format_cameras_table(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def main_cameras(args: argparse.Namespace) -> int:
-    model = _existing_model(args.model)
+    model = resolve_model(args.model)
     counts = [int(x) for x in str(args.cameras).split(",") if x.strip()]
     variants = [v.strip() for v in str(args.variants).split(",") if v.strip()]
     for v in variants:
@@ -557,7 +558,7 @@ def format_decode_table(r: dict[str, Any]) -> str:
 
 
 def main_decode(args: argparse.Namespace) -> int:
-    model = _existing_model(args.model)
+    model = resolve_model(args.model)
     images = Path(args.images) if args.images else WORLD_IMAGES
     r = run_decode_bench(model, frames=args.frames, width=args.width, height=args.height, images=images,
                          min_side=args.min_side, threads=args.threads, backend=args.backend)

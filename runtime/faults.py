@@ -61,16 +61,13 @@ import cv2
 import numpy as np
 
 from a4d_edge import contract
-from a4d_edge.errors import UserInputError
 from a4d_edge.zenoh_config import ZenohSettings, free_loopback_port
 
-from .bench import DEFAULT_MODEL, TOY_MODEL, textured_frame
+from .bench import resolve_model, textured_frame
 from .config import ROBOT_RETRY
 
 ROBOT, CAM = "faults", "cam0"
 BUDGET_S, QUICK_BUDGET_S = 600.0, 60.0  # default --budget-s (runtime/cli.py's help says the same)
-# The checkout this module runs from (runtime/ → the repository), for the shipped default model.
-CHECKOUT = Path(__file__).resolve().parents[1]
 LOG_LINE = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} (DEBUG|INFO|WARNING|ERROR|CRITICAL) ")
 
 # --------------------------------------------------------------------------- inputs
@@ -1534,25 +1531,10 @@ def format_table(r: Mapping[str, Any]) -> str:
     return "\n".join(f"{a:<{w}}  {b}" for a, b in rows)
 
 
-def default_model(model: Path | None = None) -> Path:
-    """``model`` if given (it must exist); else models/default/model.onnx of the working directory,
-    then of the checkout this module runs from, then the toy test graph in either place."""
-    if model is not None:
-        if not Path(model).is_file():
-            raise UserInputError(f"model {model} does not exist (pass --model FILE.onnx)")
-        return Path(model)
-    for rel in (DEFAULT_MODEL, TOY_MODEL):
-        for base in (Path.cwd(), CHECKOUT):
-            if (base / rel).is_file():
-                return base / rel
-    raise UserInputError(f"no --model given and no {DEFAULT_MODEL} (nor the toy graph {TOY_MODEL}) in the working "
-                         f"directory or in {CHECKOUT}: pass --model FILE.onnx")
-
-
 def run_campaign(model: Path | None = None, *, quick: bool = False, seed: int = 0, budget_s: float | None = None,
                  discovery: bool = True, log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run the campaign; its work folder (configs, logs, stores) is removed unless a phase failed."""
-    camp = Campaign(default_model(model), quick=quick, seed=seed, budget_s=budget_s, discovery=discovery)
+    camp = Campaign(resolve_model(model), quick=quick, seed=seed, budget_s=budget_s, discovery=discovery)
     if log is not None:
         camp.log = log
     try:

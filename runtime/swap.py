@@ -279,8 +279,8 @@ class BundleManager:
         except (BundleRejected, ValueError, OSError) as e:
             self.stats.error("persisted_bundle_rejected", f"{path}: {e}; serving the graph's built-in head")
             return base
-        self._decided[hashlib.sha256(data).hexdigest()] = _Decision(
-            True, (b.bundle_id, b.version, b.kind), None, f"active: {cand.describe()} (resumed)")
+        self._remember(hashlib.sha256(data).hexdigest(),
+                       _Decision(True, (b.bundle_id, b.version, b.kind), None, f"active: {cand.describe()} (resumed)"))
         self.slot.install(cand)
         log.info("resumed persisted %s", cand.describe())
         return cand
@@ -378,12 +378,16 @@ class BundleManager:
 
     # ------------------------------------------------------------ decision (swap thread)
 
-    def _send_ack(self, digest: str, accepted: bool, ident: Ident, reason: str | None, detail: str) -> None:
-        """Publish an ack and remember it for these bytes: a resender gets the same decision."""
-        self._decided[digest] = _Decision(accepted, ident, reason, detail)
+    def _remember(self, digest: str, decision: _Decision) -> None:
+        """The decision on these bytes, for a resender; the last 64 are kept."""
+        self._decided[digest] = decision
         self._decided.move_to_end(digest)
         while len(self._decided) > 64:
             self._decided.popitem(last=False)
+
+    def _send_ack(self, digest: str, accepted: bool, ident: Ident, reason: str | None, detail: str) -> None:
+        """Publish an ack and remember it for these bytes: a resender gets the same decision."""
+        self._remember(digest, _Decision(accepted, ident, reason, detail))
         self._ack(accepted, *ident, reason, detail)
 
     def _verify(self, data: bytes, active_version: int | None) -> Bundle:

@@ -76,17 +76,17 @@ def test_budget_help_says_what_the_code_does():
 
 def test_the_checkouts_model_is_found_from_any_directory(tmp_path, monkeypatch):
     from a4d_edge.errors import UserInputError
-    from a4d_edge.runtime import faults
+    from a4d_edge.runtime import bench
 
     checkout, elsewhere = tmp_path / "checkout", tmp_path / "elsewhere"
     (checkout / "models" / "default").mkdir(parents=True)
     shutil.copy(TOY_GRAPH, checkout / "models" / "default" / "model.onnx")
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
-    monkeypatch.setattr(faults, "CHECKOUT", checkout)  # what runtime/faults.py resolves to in a checkout
-    assert faults.default_model() == checkout / "models" / "default" / "model.onnx"
-    monkeypatch.setattr(faults, "CHECKOUT", tmp_path / "nowhere")
+    monkeypatch.setattr(bench, "CHECKOUT", checkout)  # what runtime/bench.py resolves to in a checkout
+    assert bench.resolve_model() == checkout / "models" / "default" / "model.onnx"
+    monkeypatch.setattr(bench, "CHECKOUT", tmp_path / "nowhere")
     with pytest.raises(UserInputError, match="pass --model"):
-        faults.default_model()
+        bench.resolve_model()
     with pytest.raises(UserInputError, match="does not exist"):
-        faults.default_model(tmp_path / "missing.onnx")
+        bench.resolve_model(tmp_path / "missing.onnx")
