@@ -183,23 +183,24 @@ class NativeStderr:
     def decoding(self, source: str) -> Iterator[list[str]]:
         """Hold the lock around a decode; the list gets the decoder lines written while it ran.
 
-        ``source`` names the decoder for the log (``libjpeg``, ``libpng``). Decodes are
+        ``source`` is the decoder the caller runs (``libjpeg``, ``libpng``); each line is
+        logged under the decoder its own format names (:func:`decoder_source`). Decodes are
         serialised by the lock, so a decoder-format line written meanwhile is this decode's;
         every other line (another thread's library) is logged as ``native`` and not returned.
         """
         lines: list[str] = []
-        other: list[str] = []
+        by_source: dict[str, list[str]] = {}  # decoder → its lines; "native" for everyone else's
         with self._lock:
             earlier = self._read_lines()  # not ours: someone else's, before we started
             try:
                 yield lines
             finally:
                 for line in self._read_lines():
-                    (lines if decoder_source(line) else other).append(line)
-        self._emit("native", earlier + other)
-        by_source: dict[str, list[str]] = {}
-        for line in lines:
-            by_source.setdefault(decoder_source(line) or source, []).append(line)
+                    src = decoder_source(line)
+                    if src is not None:
+                        lines.append(line)
+                    by_source.setdefault(src or "native", []).append(line)
+        self._emit("native", earlier + by_source.pop("native", []))
         for src, group in by_source.items():
             self._emit(src, group)
 
