@@ -103,6 +103,9 @@ META_BUNDLE_ID = "a4d.bundle_id"
 META_EMBEDDING_DIM = "a4d.embedding_dim"
 META_TAU_DEFAULT = "a4d.tau_default"
 META_PRECISION = "a4d.precision"
+# Optional: the embedding cosine at or above which two crops are one object, measured by the export on
+# its verify set (at most ~1 % of different-object pairs reach it); absent = no embedding dedup (runtime/forward.py)
+META_DEDUP_COSINE = "a4d.dedup_cosine"
 
 # Graph input and output names: stable, documented, checked by the export tests.
 INPUT_IMAGE = "image"

@@ -263,8 +263,10 @@ UNCERTAIN_SPEC = Obj(
         "encoder": Str(max_len=128),
         "encoding": Str(enum=("jpeg",)),
     },
-    # reason: "uncertain" (the runtime was unsure) or "requested" (a planner asked for every crop of a frame)
-    optional={"detector_label": nullable(Str(max_len=256)), "reason": Str(enum=("uncertain", "requested"))},
+    # reason: "uncertain" (the runtime was unsure), "requested" (a planner asked for every crop of a frame) or
+    # "audit" (a random share of crops whose every affordance was decided: an unbiased sample, docs/runtime.md)
+    optional={"detector_label": nullable(Str(max_len=256)),
+              "reason": Str(enum=("uncertain", "requested", "audit"))},
 )
 
 ACK_SPEC = Obj(
@@ -295,7 +297,11 @@ STATUS_SPEC = Obj(
         "errors": Obj({}, extra=True),
         "latency_ms": Obj({"p50": nullable(Num(0.0)), "p99": nullable(Num(0.0)), "n": Int(lo=0)}),
         "swaps": Obj({"accepted": Int(lo=0), "rejected": Int(lo=0), "rejected_by_reason": Obj({}, extra=True)}),
-        "uncertain": Obj({"sent": Int(lo=0), "dropped": Int(lo=0), "dropped_by_cause": Obj({}, extra=True)}),
+        "uncertain": Obj({"sent": Int(lo=0), "dropped": Int(lo=0), "dropped_by_cause": Obj({}, extra=True)},
+                         # optional (older runtimes): duplicates by dedup rule, audit crops counted apart
+                         optional={"duplicate_by": Obj({}, extra=True),
+                                   "audit": Obj({"sent": Int(lo=0), "dropped": Int(lo=0),
+                                                 "dropped_by_cause": Obj({}, extra=True)})}),
     },
     optional={"requests": Obj({"received": Int(lo=0), "served_frames": Int(lo=0), "refused": Obj({}, extra=True)}),
               "cameras_configured": Arr(NAME),

@@ -103,7 +103,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
         f'backend = "{backend}"\n'
         f'query_bundles_at_start = false\n[[cameras]]\nname = "cam0"\n'
         f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\nmulticast_scouting = false\n'
-        f'[limits]\nroi_wait_ms = 100.0\nuncertain_rate = 0.0\nuncertain_burst = 0\n')
+        f'[limits]\nroi_wait_ms = 100.0\nuncertain_rate = 0.0\nuncertain_burst = 0\naudit_fraction = 0.0\n')
     t_spawn = time.perf_counter()
     proc = _spawn_runtime(cfg_path, tmp)
     session = zenoh.open(build_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{port}"])))
@@ -309,7 +309,7 @@ def run_cameras_once(model: Path, n_cams: int, variant: str, *, hz: float = 30.0
         f'query_bundles_at_start = false\n'
         + "".join(f'[[cameras]]\nname = "{c}"\n' for c in cams)
         + f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\nmulticast_scouting = false\n'
-          f'[limits]\nroi_wait_ms = 100.0\nuncertain_rate = 0.0\nuncertain_burst = 0\n')
+          f'[limits]\nroi_wait_ms = 100.0\nuncertain_rate = 0.0\nuncertain_burst = 0\naudit_fraction = 0.0\n')
     proc = _spawn_runtime(cfg_path, tmp)
     session = zenoh.open(build_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{port}"])))
     lock = threading.Lock()

@@ -61,9 +61,20 @@ class Limits:
     max_rois: int = 64
     uncertain_rate: float = 2.0  # tokens per second
     uncertain_burst: int = 5
+    # Duplicates of a crop forwarded in the last dedup_window_s: same detector object id, else same
+    # pixels, else (only with a threshold) an embedding cosine ≥ the threshold (runtime/forward.py, Dedup).
     dedup_window_s: float = 10.0
-    dedup_threshold: float = 0.97  # cosine; closer than this to a recent crop = duplicate
+    # unset: the graph's validated a4d.dedup_cosine, and no embedding rule when it has none;
+    # a cosine in (0, 1]: that threshold instead; 0: no embedding rule at all
+    dedup_threshold: float | None = None
     dedup_max: int = 256
+    # Audit crops: a random share of the crops whose every affordance is decided, forwarded with
+    # reason "audit" on their own budget (never taken from uncertain crops); 0 = none
+    audit_fraction: float = 0.02  # probability per confident crop
+    audit_rate: float = 0.5  # audit crops per second (their own token bucket) ...
+    audit_burst: int = 2  # ... with this burst
+    audit_window_s: float = 600.0  # one object (id or pixels) is audited at most once in this window
+    audit_seed: int | None = None  # seed of the audit draw (unset: random); tests fix it
     uncertain_queue: int = 16
     bundle_queue: int = 4
     roi_cache: int = 64
@@ -80,6 +91,15 @@ class Limits:
                 raise ConfigError(f"limits.{name} must be at least 1, got {getattr(self, name)}")
         if self.max_aspect_ratio < 1:
             raise ConfigError(f"limits.max_aspect_ratio must be at least 1, got {self.max_aspect_ratio}")
+        if self.dedup_threshold is not None and not 0.0 <= self.dedup_threshold <= 1.0:
+            raise ConfigError(f"limits.dedup_threshold must be a cosine in [0, 1] (0: no embedding dedup), "
+                              f"got {self.dedup_threshold}")
+        if not 0.0 <= self.audit_fraction <= 1.0:
+            raise ConfigError(f"limits.audit_fraction must lie in [0, 1], got {self.audit_fraction}")
+        for name in ("audit_rate", "audit_burst", "audit_window_s", "uncertain_rate", "uncertain_burst",
+                     "dedup_window_s"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"limits.{name} must not be negative, got {getattr(self, name)}")
 
 
 @dataclass

@@ -120,6 +120,7 @@ class InferenceEngine:
             session = self.session
             self._run = lambda feeds: list(session.run(list(OUTPUTS), feeds))
         self.info = GraphInfo.from_metadata(meta, where)
+        self.metadata: dict[str, str] = dict(meta)  # every key, the optional ones too (a4d.dedup_cosine)
         missing = {C.INPUT_IMAGE, C.INPUT_TAU, *HEAD_INPUTS} - names
         if missing:
             raise UserInputError(f"{where}: graph lacks inputs {sorted(missing)}")

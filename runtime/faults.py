@@ -354,7 +354,7 @@ class Runtime(Proc):
             "cameras": [{"name": CAM}],
             "zenoh": {"mode": "peer", "listen": [f"tcp/127.0.0.1:{port}"] if listen else [],
                       "connect": list(connect), "multicast_scouting": False},
-            "limits": {"uncertain_rate": 0.0, "uncertain_burst": 0, "roi_wait_ms": 50.0},
+            "limits": {"uncertain_rate": 0.0, "uncertain_burst": 0, "audit_fraction": 0.0, "roi_wait_ms": 50.0},
         }
         for k, v in (settings or {}).items():
             cfg[k] = {**cfg[k], **v} if isinstance(v, Mapping) and isinstance(cfg.get(k), dict) else v

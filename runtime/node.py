@@ -32,7 +32,7 @@ from a4d_edge.schema import SchemaError
 from . import publish as P
 from .config import CameraCfg, RuntimeConfig
 from .engine import InferenceEngine
-from .forward import UncertainForwarder
+from .forward import UncertainForwarder, graph_dedup_cosine
 from .infer import PreprocessChanged, SharedInference, released
 from .intake import NOT_DECODED, Frame, FrameLimits, frame_from_sample
 from .rois import CameraInbox, Crop, RoiBoard, RoiItem, RoiSet, crop_boxes, parse_rois, reduced_scale
@@ -110,7 +110,9 @@ class RuntimeNode:
         self.forwarder = UncertainForwarder(self._publish_uncertain, self.stats, rate=lim.uncertain_rate,
                                             burst=lim.uncertain_burst, dedup_window_s=lim.dedup_window_s,
                                             dedup_threshold=lim.dedup_threshold, dedup_max=lim.dedup_max,
-                                            queue_size=lim.uncertain_queue)
+                                            queue_size=lim.uncertain_queue, audit_fraction=lim.audit_fraction,
+                                            audit_rate=lim.audit_rate, audit_burst=lim.audit_burst,
+                                            audit_window_s=lim.audit_window_s, audit_seed=lim.audit_seed)
         self._shared: SharedInference | None = None
         if cfg.inference == "shared":
             self._shared = SharedInference(self.slot, on_batch=self._keep_crops)
@@ -580,18 +582,24 @@ class RuntimeNode:
                            active: Active, rois: RoiSet | None) -> None:
         unc = out["uncertain"]
         requested, req_task = self._take_request(cam)
+        audits: list[int] = []  # confident crops drawn for an audit (reason "audit")
         if requested:
             chosen = np.arange(min(len(boxes), self.cfg.limits.request_max_crops))
             self.stats.request("served")
         else:
-            chosen = np.flatnonzero(unc.any(axis=1))
+            unsure = unc.any(axis=1)
+            chosen = np.flatnonzero(unsure)
+            audits = self.forwarder.draw_audits(np.flatnonzero(~unsure))
         task = req_task if req_task is not None else (rois.task if rois else None)
-        for i in chosen:
+        cosine = graph_dedup_cosine(getattr(active.engine, "metadata", None))
+        for i, reason in [(i, "requested" if requested else "uncertain") for i in chosen] + \
+                [(i, "audit") for i in audits]:
             box, oid, label = boxes[int(i)]
             x0, y0, x1, y1 = box if frame.scale == 1 else clamp_box(frame.in_image(box), frame.image.shape[1],
                                                                       frame.image.shape[0])
             meta = P.uncertain_meta(robot=self.cfg.robot, camera=cam, seq=seq, stamp_ns=frame.stamp_ns, box=box,
                                     object_id=oid, detector_label=label, task=task, active=active,
                                     prob=out["prob"][i], unc=unc[i], embedding=out["embedding"][i],
-                                    reason="requested" if requested else "uncertain")
-            self.forwarder.offer(frame.image[y0:y1, x0:x1], out["embedding"][i], meta, requested=requested)
+                                    reason=reason)
+            self.forwarder.offer(frame.image[y0:y1, x0:x1], out["embedding"][i], meta, requested=requested,
+                                 graph_cosine=cosine)

@@ -101,6 +101,9 @@ class Stats:
         self.swaps_rejected: collections.Counter[str] = collections.Counter()
         self.uncertain_sent = 0
         self.uncertain_dropped: collections.Counter[str] = collections.Counter()
+        self.duplicate_by: collections.Counter[str] = collections.Counter()  # which dedup rule (forward.Dedup)
+        self.audit_sent = 0  # confident crops forwarded as reason "audit", counted apart
+        self.audit_dropped: collections.Counter[str] = collections.Counter()
         self.requests_received = 0
         self.requests_served = 0
         self.requests_refused: collections.Counter[str] = collections.Counter()
@@ -171,12 +174,20 @@ class Stats:
             else:
                 self.swaps_rejected[reason or "unknown"] += 1
 
-    def uncertain(self, sent: bool, cause: str | None = None) -> None:
+    def uncertain(self, sent: bool, cause: str | None = None, audit: bool = False, rule: str | None = None) -> None:
+        """A forwarded crop sent or dropped (``cause``); ``audit``: an audit crop; ``rule``: the dedup rule."""
         with self._lock:
-            if sent:
+            if audit:
+                if sent:
+                    self.audit_sent += 1
+                else:
+                    self.audit_dropped[cause or "unknown"] += 1
+            elif sent:
                 self.uncertain_sent += 1
             else:
                 self.uncertain_dropped[cause or "unknown"] += 1
+            if rule is not None and not sent and not audit:
+                self.duplicate_by[rule] += 1
 
     def latency(self) -> dict[str, Any]:
         with self._lock:
@@ -198,7 +209,10 @@ class Stats:
                 "swaps": {"accepted": self.swaps_accepted, "rejected": sum(self.swaps_rejected.values()),
                           "rejected_by_reason": dict(self.swaps_rejected)},
                 "uncertain": {"sent": self.uncertain_sent, "dropped": sum(self.uncertain_dropped.values()),
-                              "dropped_by_cause": dict(self.uncertain_dropped)},
+                              "dropped_by_cause": dict(self.uncertain_dropped),
+                              "duplicate_by": dict(self.duplicate_by),
+                              "audit": {"sent": self.audit_sent, "dropped": sum(self.audit_dropped.values()),
+                                        "dropped_by_cause": dict(self.audit_dropped)}},
                 "requests": {"received": self.requests_received, "served_frames": self.requests_served,
                              "refused": dict(self.requests_refused)},
             }

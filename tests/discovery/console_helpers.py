@@ -371,7 +371,8 @@ def real_runtime(rig: Rig, robot: str = "r1") -> Iterator[RealRuntime]:
     port = free_loopback_port()
     cfg = write_config(tmp, port, robot=robot, keys=[rig.tmp / "peer.pub"], state_dir=state, connect_to=rig.port,
                        settings={"query_bundles_at_start": False,
-                                 "limits": {"uncertain_rate": 0.0, "uncertain_burst": 0}})
+                                 "limits": {"uncertain_rate": 0.0, "uncertain_burst": 0,
+                                            "audit_fraction": 0.0}})
     proc = RuntimeProc(cfg, tmp / "runtime.log")
     session = None
     try:

@@ -19,7 +19,7 @@ def test_uncertain_forwarding_rate_dedup_and_liveliness(start_runtime):
     port = free_port()
     # τ = 0.01: nearly every crop is uncertain; 1 token/s with a burst of 3
     settings = {"tau": 0.01, "limits": {"uncertain_rate": 1.0, "uncertain_burst": 3, "dedup_threshold": 0.9999,
-                                        "dedup_window_s": 30.0}}
+                                        "dedup_window_s": 30.0, "audit_fraction": 0.0}}
     with start_runtime(port, settings=settings) as (rt, s):
         col = Collector(s, "r1")
         same = scene(0)
