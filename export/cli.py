@@ -21,6 +21,10 @@ def register(sub) -> None:
                    help="auto: keep a reduced precision only if faster here and within the flip/drift gate")
     p.add_argument("--threads", type=int, default=2, help="threads for the parity and timing runs")
     p.add_argument("--verify-images", type=int, default=32, help="images the parity check runs on")
+    p.add_argument("--dedup-objects", type=int, default=64,
+                   help="objects of --verify-dataset (all their views, up to 4) whose same-object vs "
+                        "different-object cosines set the graph's embedding-dedup threshold a4d.dedup_cosine "
+                        "(0: not measured, none stored)")
     _gate_args(p)
     p.add_argument("--weights-fp16", action="store_true",
                    help="round encoder weights to fp16 and store them so (half the file; the report counts flips)")
@@ -117,6 +121,23 @@ def _verification_images(args, cfg) -> np.ndarray:
     return np.stack([prepare(im, cfg) for im in shape_images(n, 64)])
 
 
+def _dedup_crops(args, cfg):
+    """(crops, object ids) of the verify dataset for the dedup threshold; None without one (said so)."""
+    import logging
+
+    from .dedup import object_crops
+
+    if not args.verify_dataset or args.dedup_objects <= 0:
+        if args.dedup_objects > 0:
+            logging.getLogger("a4d_edge.export").info("no --verify-dataset: no embedding-dedup threshold measured")
+        return None
+    try:
+        return object_crops(args.verify_dataset, cfg, args.dedup_objects)
+    except UserInputError as e:
+        logging.getLogger("a4d_edge.export").warning("no embedding-dedup threshold: %s", e)
+        return None
+
+
 def _calibration_images(args, cfg) -> np.ndarray | None:
     """The calib split's crops; None (static and NNCF int8 not built, said so) if there is none."""
     import logging
@@ -162,7 +183,8 @@ def _export(args) -> int:
                        calibration={"method": "identity", "note": "zero-shot axes, not calibrated"})
     version, bid = (base.version, base.bundle_id) if base else (1, "")
     report = export_fused(bb, axes, tables, opts, _verification_images(args, bb.preprocess), bundle_version=version,
-                          bundle_id=bid, calib=_calibration_images(args, bb.preprocess))
+                          bundle_id=bid, calib=_calibration_images(args, bb.preprocess),
+                          dedup_set=_dedup_crops(args, bb.preprocess))
     if base is not None:  # only once the graph exists and has passed verification
         B.write(base, Path(args.out) / "bundle.a4db")
     for k, p in report["parity"].items():
@@ -180,6 +202,12 @@ def _export(args) -> int:
               f"max |Δη| {r['max_abs_prob']:.2e}")
     print("gate (each candidate against the fp32 torch reference):")
     _print_decision(report)
+    d = report.get("dedup")
+    if d:
+        print(f"dedup on {d['crops']} crops of {d['objects']} objects: " + (
+            f"cosine {d['threshold']} (different-object pairs at or above it {d['different_pairs_merged']:.2%}, "
+            f"same-object pairs caught {d['same_pairs_caught']:.2%}) -> a4d.dedup_cosine"
+            if d["threshold"] is not None else f"no threshold stored ({d['why']})"))
     print(f"wrote {report['chosen']} -> {Path(args.out) / 'model.onnx'}"
           + (f' (run it with backend = "{report["backend"]}")' if report["backend"] != "onnxruntime" else ""))
     return 0

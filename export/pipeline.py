@@ -51,11 +51,15 @@ class ExportOptions:
 
 
 def export_fused(bb, axes: AxisSet, tables: CalibrationTables, opts: ExportOptions, images: np.ndarray,
-                 bundle_version: int = 0, bundle_id: str = "", calib: np.ndarray | None = None) -> dict:
+                 bundle_version: int = 0, bundle_id: str = "", calib: np.ndarray | None = None,
+                 dedup_set: tuple[np.ndarray, list[str]] | None = None) -> dict:
     """Export, verify and pick backend and precision; returns (and writes) the report.
 
     ``images`` (uint8 crops) prove parity; ``calib`` (uint8 crops of the dataset's ``calib``
-    split) calibrates static and NNCF int8, which are not built without it.
+    split) calibrates static and NNCF int8, which are not built without it. ``dedup_set``
+    (uint8 crops and their object ids) measures the chosen graph's same-object and
+    different-object cosines; the threshold they validate goes into its metadata
+    (``a4d.dedup_cosine``, export/dedup.py) and the figures into the report's ``dedup``.
     """
     import torch
 
@@ -117,7 +121,17 @@ def export_fused(bb, axes: AxisSet, tables: CalibrationTables, opts: ExportOptio
     limits = cand.Limits(opts.max_flip_rate, opts.max_prob_drift, opts.min_speedup)
     decision = cand.choose(cands, parity, timing, limits, opts.int8)
     chosen = next(c for c in cands if c.name == decision.chosen)
-    atomic_write_bytes(out / "model.onnx", chosen.blob)
+    dedup = None
+    if dedup_set is not None:  # on the graph that ships, batch by batch
+        from .dedup import measure, with_threshold
+
+        eng, crops = engines[decision.chosen], dedup_set[0]
+        emb = np.concatenate([eng.run(crops[i:i + 16], head, opts.tau)["embedding"] for i in range(0, len(crops), 16)])
+        dedup = measure(emb, list(dedup_set[1]))
+        log.info("dedup: %s", f"cosine {dedup['threshold']} (same-object pairs caught {dedup['same_pairs_caught']})"
+                 if dedup["threshold"] is not None else f"no threshold stored: {dedup['why']}")
+    atomic_write_bytes(out / "model.onnx", chosen.blob if dedup is None else with_threshold(chosen.blob,
+                                                                                             dedup["threshold"]))
     if chosen.graph != "fp32":  # an int8 graph ships: keep the fp32 one beside it
         atomic_write_bytes(out / "model.fp32.onnx", graphs["fp32"])
     reduced = [ln for c, ln in zip(cands, decision.lines, strict=True) if c.reduced]
@@ -136,6 +150,7 @@ def export_fused(bb, axes: AxisSet, tables: CalibrationTables, opts: ExportOptio
         "calibration_crops": 0 if calib_px is None else len(calib_px),
         "fp16_weight_rounding": rounding,
         "weights_stored_fp16": stored_fp16_fraction(onnx.load_from_string(graphs["fp32"])),
+        "dedup": dedup,
     }
     atomic_write_text(out / "export_report.json", json.dumps(report, indent=2))
     log.info("wrote %s (%s): %s", out / "model.onnx", decision.chosen, decision.why)
