@@ -179,6 +179,33 @@ def _decode_args(p: argparse.ArgumentParser) -> None:
     p.set_defaults(func=_bench_decode)
 
 
+def _bench_dedup(args: argparse.Namespace) -> int:
+    from .bench_dedup import main_dedup
+
+    return main_dedup(args)
+
+
+def _dedup_args(p: argparse.ArgumentParser) -> None:
+    from .config import Limits
+
+    lim = Limits()
+    p.add_argument("--dataset", required=True,
+                   help="dataset folder whose labels.jsonl has object ids (a4d-edge world generate)")
+    p.add_argument("--model", help="fused .onnx (default: models/default/model.onnx, else the toy test graph)")
+    p.add_argument("--window-s", type=float, default=lim.dedup_window_s,
+                   help=f"dedup window in seconds (default {lim.dedup_window_s}, limits.dedup_window_s)")
+    p.add_argument("--max", type=int, default=lim.dedup_max,
+                   help=f"crops the window holds (default {lim.dedup_max}, limits.dedup_max)")
+    p.add_argument("--interval-s", type=float, default=0.1,
+                   help="simulated seconds between two crops of the pass (default 0.1)")
+    p.add_argument("--measure-split", default="calib",
+                   help="split whose objects measure the validated cosine and are left out of the pass "
+                        "(default calib; '' = no measured rule)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the pass's object order (default 0)")
+    _engine_and_json_args(p)
+    p.set_defaults(func=_bench_dedup)
+
+
 def _bench_faults(args: argparse.Namespace) -> int:
     from .faults import main as faults_main
 
@@ -234,7 +261,7 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
 
 
 def register_bench(bench_sub: Subparsers[argparse.ArgumentParser]) -> None:
-    """Add ``runtime``, ``cameras``, ``decode`` and ``faults`` to another module's ``bench`` group."""
+    """Add ``runtime``, ``cameras``, ``decode``, ``faults`` and ``dedup`` to another module's ``bench`` group."""
     p = bench_sub.add_parser("runtime", help="end-to-end runtime latency vs bare inference, fps, CPU, memory")
     _bench_args(p)
     c = bench_sub.add_parser("cameras", help="N cameras at a rate against one runtime: fps, latency, stale skips, "
@@ -250,6 +277,12 @@ def register_bench(bench_sub: Subparsers[argparse.ArgumentParser]) -> None:
                              description="Replays the reliability campaign of docs/runtime.md against runtimes "
                                          "(and a discovery peer) it starts on loopback; bounded in count and time.")
     _faults_args(f)
+    dd = bench_sub.add_parser("dedup", help="a world pass through the forwarder's dedup with the model's embeddings: "
+                              "forwarded, duplicates, merges of different objects, old rule vs new",
+                              description="Crops of a dataset with object ids through runtime/forward.py's Dedup on a "
+                                          "simulated clock, per rule (old cosine 0.97, detector ids, pixel hash, "
+                                          "pixel hash + a cosine measured on held-out objects). In process.")
+    _dedup_args(dd)
 
 
 def register(subparsers: Subparsers[argparse.ArgumentParser]) -> None:
