@@ -206,11 +206,16 @@ def _export(args) -> int:
     if d:
         print(f"dedup on {d['crops']} crops of {d['objects']} objects: " + (
             f"cosine {d['threshold']} (different-object pairs at or above it {d['different_pairs_merged']:.2%}, "
-            f"same-object pairs caught {d['same_pairs_caught']:.2%}) -> a4d.dedup_cosine"
+            f"same-object pairs caught {d['same_pairs_caught']:.2%}; a crop merged into a window of {d['window']} "
+            f"other objects' crops: {_share(d['window_merge_rate'])}) -> a4d.dedup_cosine"
             if d["threshold"] is not None else f"no threshold stored ({d['why']})"))
     print(f"wrote {report['chosen']} -> {Path(args.out) / 'model.onnx'}"
           + (f' (run it with backend = "{report["backend"]}")' if report["backend"] != "onnxruntime" else ""))
     return 0
+
+
+def _share(x) -> str:
+    return "n/a" if x is None else f"{x:.1%}"
 
 
 def _bench(args) -> int:

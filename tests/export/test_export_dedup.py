@@ -107,3 +107,17 @@ def test_export_cli_measures_on_the_verify_dataset(tmp_path):
     assert len(set(ids)) == 3 and len(crops) == 9
     assert _dedup_crops(argparse.Namespace(verify_dataset=str(ds), dedup_objects=0), bb.preprocess) is None
     assert _dedup_crops(argparse.Namespace(verify_dataset=None, dedup_objects=64), bb.preprocess) is None
+
+
+def test_export_command_writes_the_threshold_and_says_so(tmp_path, capsys):
+    from a4d_edge.cli import main
+
+    ds = multiview_dataset(tmp_path / "ds")
+    out = tmp_path / "exp"
+    assert main(["export", "--arch", "a4d-tiny", "--seed", "2", "--random-weights", "--out", str(out),
+                 "--int8", "off", "--backends", "onnxruntime", "--verify-images", "8",
+                 "--verify-dataset", str(ds)]) == 0
+    printed = capsys.readouterr().out
+    thr = graph_dedup_cosine(InferenceEngine(out / "model.onnx").metadata)
+    assert thr is not None and f"dedup on 36 crops of 12 objects: cosine {thr}" in printed, printed
+    assert "-> a4d.dedup_cosine" in printed
