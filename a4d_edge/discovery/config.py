@@ -59,6 +59,22 @@ class LabelingCfg:
     resolution: bool = True  # publish each oracle answer back to the robot (the fallback)
     retry_max_s: float = 30.0  # an unavailable oracle is asked again after 1, 2, 4, ... s, at most this
     sweep_s: float = 60.0  # when idle, crops stored but never asked about (a full queue) are queued again
+    label_audit: bool = True  # label audited crops (random confident ones) for every axis of the bundle
+    # When the gate finds the evidence for an affordance short: stored crops with no label for it
+    # are queued (at most evidence_batch), and with request_frames > 0 the robots that sent crops
+    # lately (at most request_sources robot/camera pairs) are asked to forward every crop of that
+    # many next frames; at most once per request_interval_s per affordance.
+    evidence_batch: int = 64
+    request_frames: int = 0
+    request_sources: int = 8
+    request_interval_s: float = 30.0
+
+    def __post_init__(self) -> None:
+        if self.evidence_batch < 0 or not 0 <= self.request_frames <= 10 or self.request_sources < 0:
+            raise ConfigError("labeling.evidence_batch ≥ 0, labeling.request_frames in 0..10, "
+                              "labeling.request_sources ≥ 0")
+        if self.request_interval_s <= 0:
+            raise ConfigError("labeling.request_interval_s must be positive")
 
 
 @dataclass
@@ -80,6 +96,8 @@ class DiscoveryConfig:
     # An affordance the bundle already has is refitted (and recalibrated) from the oracles'
     # labels once it has this many new labels since its last attempt; 0 = never.
     refit_every: int = 48
+    # Refits are tried at most once per window; every axis accepted in one pass goes out as one bundle.
+    refit_window_s: float = 60.0
     learn_interval_s: float = 2.0
     status_interval_s: float = 0.5
     model: ModelCfg = field(default_factory=ModelCfg)
@@ -101,8 +119,8 @@ class DiscoveryConfig:
                               "a4d-edge label or the console, into the same store)")
         if self.tau is not None:
             check_tau(self.tau)
-        if self.batch_size < 1 or self.learn_interval_s <= 0 or self.max_crops < 1:
-            raise ConfigError("batch_size, max_crops ≥ 1 and learn_interval_s > 0")
+        if self.batch_size < 1 or self.learn_interval_s <= 0 or self.max_crops < 1 or self.refit_window_s < 0:
+            raise ConfigError("batch_size, max_crops ≥ 1, learn_interval_s > 0 and refit_window_s ≥ 0")
         for r in self.robots:
             if not r or "/" in r:
                 raise ConfigError(f"robot {r!r} must be a key segment or *")

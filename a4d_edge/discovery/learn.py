@@ -12,19 +12,17 @@ fingerprint. Two learners produce those endpoints:
   the embeddings, turned into endpoints whose λ reproduces that rule exactly (derivation
   at :func:`endpoints_for_rule`). Works for any encoder.
 
-Then :func:`fit_calibration` fits the isotonic tables (cross-fitted when labels are few)
-and the :class:`Gate` compares the candidate with the previous bundle on held-out crops.
-:func:`learn_affordance` runs it all and returns a :class:`Candidate`; the caller builds
-and signs the bundle (``a4d_edge.bundle.build``). Every λ, decision and η here comes from
+:func:`learn_affordance` fits the candidate on every labelled crop, makes out-of-sample
+evidence by k-fold cross-fitting over objects, fits the isotonic table on the pooled
+out-of-fold λ, and asks the gate (:mod:`a4d_edge.discovery.gate`) for a verdict with a
+bound; it returns a :class:`Candidate`, and the caller builds and signs the bundle
+(``a4d_edge.bundle.build``) only when it is accepted. Every λ, decision and η here comes from
 ``a4d_edge.method``. See ``docs/discovery.md``.
 """
 
 from __future__ import annotations
 
-import copy
-import dataclasses
 import logging
-import time
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -33,8 +31,24 @@ import numpy as np
 
 from a4d_edge.calibrate import fit_tables
 from a4d_edge.errors import ConfigError, UserInputError
-from a4d_edge.method import AxisSet, CalibrationTables, decide, expected_calibration_error, l2_normalize, project, score
+from a4d_edge.method import AxisSet, CalibrationTables, calibrate, decide, l2_normalize, project
 from a4d_edge.vocabulary import AffordancePrompt
+
+from .gate import (
+    ACCEPTED,
+    INSUFFICIENT,
+    GateConfig,
+    GateRecorder,
+    acting_metrics,
+    alpha_for_look,
+    best_possible_lower_bound,
+    cross_fitted_evidence,
+    object_counts,
+    object_recalls,
+    paired_lower_bound,
+    table_decides,
+)
+from .text_learner import TextFit, TextLearner, TextLearnerConfig  # noqa: F401 (TextFit: re-exported)
 
 log = logging.getLogger("a4d_edge.discovery.learn")
 
@@ -42,7 +56,6 @@ F32 = np.float32
 LEARNERS = ("text", "prototype")
 PROTOTYPE_METHODS = ("centroid_unit", "centroid", "lda", "logreg")
 THRESHOLDS = ("midpoint", "balanced")
-GATE_METRICS = ("accuracy", "balanced_accuracy")
 
 
 # ---------------------------------------------------------------- labelled data
@@ -349,6 +362,8 @@ class PrototypeLearner:
         else:
             w, t_lr = self._logreg(z, y)
         w = self._shrink(w, name, data.n)
+        if not np.linalg.norm(w) > 1e-12:  # the embeddings do not tell the classes apart at all (collapsed):
+            w = mu1 - mu0 if np.linalg.norm(mu1 - mu0) > 1e-12 else np.eye(len(mu1))[0]  # any axis; λ is constant
         if cfg.method == "logreg" and cfg.prior_strength == 0:
             t = t_lr
         else:
@@ -360,14 +375,17 @@ class PrototypeLearner:
         return LinearRule(w, float(t), float(h), 0.5 * (mu0 + mu1))
 
     def fit_axis(self, name: str, data: LabelledSet) -> AxisSet:
+        return self.fit_axis_and_rule(name, data)[0]
+
+    def fit_axis_and_rule(self, name: str, data: LabelledSet) -> tuple[AxisSet, LinearRule]:
         rule = self.fit_rule(data, name)
         if self.config.method == "centroid_unit":
             z = data.embeddings.astype(np.float64)
             y = data.labels.astype(bool)
             pos, neg = l2_normalize(z[y].mean(0)[None]), l2_normalize(z[~y].mean(0)[None])
-            return AxisSet((name,), pos, neg)
+            return AxisSet((name,), pos, neg), rule
         pos, neg = endpoints_for_rule(rule.w, rule.t, rule.h, rule.anchor)
-        return AxisSet((name,), pos[None], neg[None])
+        return AxisSet((name,), pos[None], neg[None]), rule
 
     # -- pieces
 
@@ -416,439 +434,15 @@ class PrototypeLearner:
         return best_t
 
 
-# ---------------------------------------------------------------- text learner (the paper's)
-
-@dataclass
-class TextLearnerConfig:
-    """Frozen-vision fine-tuning of the text tower on given image embeddings.
-
-    Few steps on few labels is the point: small stratified updates forget least.
-    ``temperature`` None takes T = 1/exp(logit_scale) from the model.
-    """
-
-    steps: int = 40
-    lr: float = 1e-4
-    weight_decay: float = 0.01
-    temperature: float | None = 0.07
-    replay_per_affordance: int = 8
-    batch_size: int = 0        # 0: every example in every step (the sets are tiny)
-    seed: int = 0
-    threads: int = 1
-
-    def __post_init__(self) -> None:
-        if self.steps < 1 or self.lr <= 0 or self.weight_decay < 0 or self.replay_per_affordance < 0:
-            raise ConfigError("text.steps ≥ 1, text.lr > 0, text.weight_decay ≥ 0 and "
-                              "text.replay_per_affordance ≥ 0")
-        if self.temperature is not None and self.temperature <= 0:
-            raise ConfigError(f"text.temperature must be positive, got {self.temperature}")
-        if self.batch_size < 0 or self.threads < 1:
-            raise ConfigError("text.batch_size ≥ 0 and text.threads ≥ 1")
-
-
-@dataclass
-class TextFit:
-    """A trained copy of the model (only its text tower differs), its K axes and the log."""
-
-    axes: AxisSet
-    log: dict
-    model: Any  # torch.nn.Module: adopt it (``backbone(bb)``) if the candidate is accepted
-
-    def backbone(self, bb):
-        return dataclasses.replace(bb, model=self.model)
-
-
-class TextLearner:
-    """Fine-tune ONLY the text tower (frozen-vision) with the A4D loss on image embeddings.
-
-    No image goes through the encoder: the embeddings are the robots' (same encoder), so
-    the encoder fingerprint cannot change — checked after training. The backbone passed in
-    is not modified; :attr:`TextFit.model` is a trained copy.
-    """
-
-    kind = "text"
-
-    def __init__(self, backbone, prompts: Sequence[AffordancePrompt], config: TextLearnerConfig | None = None,
-                 replay: Examples | None = None):
-        if not hasattr(backbone.model, "encode_text"):
-            raise UserInputError("the text learner needs a model with a text tower; use learner = 'prototype'")
-        names = [p.name for p in prompts]
-        if len(set(names)) != len(names):
-            raise UserInputError(f"duplicate affordance prompts: {names}")
-        self.backbone = backbone
-        self.prompts = list(prompts)
-        self.config = config or TextLearnerConfig()
-        self.replay_source = dict(replay or {})
-
-    def replay_set(self, changed: str) -> dict[str, LabelledSet]:
-        """A stratified sample of ``replay_per_affordance`` crops of every earlier affordance."""
-        n = self.config.replay_per_affordance
-        out = {}
-        for p in self.prompts:
-            src = self.replay_source.get(p.name)
-            if p.name == changed or src is None or src.n == 0 or n == 0:
-                continue
-            out[p.name] = src.subset(stratified_sample(src.labels, src.object_ids, n, self.config.seed))
-        return out
-
-    def fit(self, name: str, data: LabelledSet) -> TextFit:
-        import torch
-        import torch.nn.functional as F
-
-        from a4d_edge.backbone import Backbone, state_fingerprint
-        from a4d_edge.train.loss import a4d_loss
-        from a4d_edge.train.trainer import set_trainable
-
-        cfg = self.config
-        names = [p.name for p in self.prompts]
-        if name not in names:
-            raise UserInputError(f"no prompt for {name!r} among {names}")
-        bb = self.backbone
-        if data.dim != bb.embed_dim:
-            raise UserInputError(f"embeddings are {data.dim}-D, the model's are {bb.embed_dim}-D")
-        replay = self.replay_set(name)
-        parts = [(name, data)] + list(replay.items())
-        z = np.concatenate([d.embeddings for _, d in parts])
-        aff = np.concatenate([np.full(d.n, names.index(a)) for a, d in parts])
-        lab = np.concatenate([d.labels for _, d in parts])
-        t0 = time.monotonic()
-        prev_threads = torch.get_num_threads()
-        torch.set_num_threads(cfg.threads)
-        try:
-            torch.manual_seed(cfg.seed)
-            model = copy.deepcopy(bb.model)
-            model.eval()  # no dropout: the same text features the axes are later computed with
-            fp_before = state_fingerprint(model.visual.state_dict())
-            params = set_trainable(model, "frozen_vision")
-            skip = {id(p) for n_, p in model.named_parameters() if n_.startswith("logit_")}
-            params = [p for p in params if id(p) not in skip]
-            for p in model.parameters():
-                if id(p) in skip:
-                    p.requires_grad_(False)
-            opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-            temp = cfg.temperature
-            if temp is None:
-                temp = float(1.0 / model.logit_scale.detach().exp())
-            tok = bb.tokenizer([p.positive for p in self.prompts] + [p.negative for p in self.prompts])
-            k = len(self.prompts)
-            zt, at, lt = torch.from_numpy(z), torch.from_numpy(aff), torch.from_numpy(lab)
-            rng = np.random.default_rng(cfg.seed)
-
-            def axes_now():
-                e = F.normalize(model.encode_text(tok), dim=-1)
-                return e[:k], e[k:]
-
-            with torch.no_grad():
-                zp, zn = axes_now()
-                loss0 = float(a4d_loss(zt, zp, zn, at, lt, temp))
-            losses = []
-            for _ in range(cfg.steps):
-                if cfg.batch_size and cfg.batch_size < len(lab):
-                    idx = torch.from_numpy(np.sort(rng.choice(len(lab), cfg.batch_size, replace=False)))
-                    zb, ab, lb = zt[idx], at[idx], lt[idx]
-                else:
-                    zb, ab, lb = zt, at, lt
-                zp, zn = axes_now()
-                loss = a4d_loss(zb, zp, zn, ab, lb, temp)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                losses.append(float(loss.detach()))
-            with torch.no_grad():
-                zp, zn = axes_now()
-                loss_end = float(a4d_loss(zt, zp, zn, at, lt, temp))
-            for p in model.parameters():
-                p.requires_grad_(False)
-            fp_after = state_fingerprint(model.visual.state_dict())
-        finally:
-            torch.set_num_threads(prev_threads)
-        if fp_after != fp_before:  # cannot happen unless set_trainable changed: never ship such axes
-            raise RuntimeError("the image encoder changed during frozen-vision training")
-        before_axes = bb.axes(self.prompts)
-        trained = Backbone(model, bb.tokenizer, bb.preprocess, bb.spec, bb.embed_dim)
-        axes = trained.axes(self.prompts)
-        acc = {a: {"before": axis_metrics(before_axes, a, d)["accuracy"], "after": axis_metrics(axes, a, d)["accuracy"]}
-               for a, d in parts}
-        tlog = {"learner": "text", "variant": "frozen_vision", "changed": name, "steps": cfg.steps, "lr": cfg.lr,
-                "weight_decay": cfg.weight_decay, "temperature": temp, "seed": cfg.seed,
-                "examples": {a: {"n": d.n, "n_pos": d.n_pos} for a, d in parts},
-                "loss_start": loss0, "loss_end": loss_end, "loss": losses, "train_accuracy": acc,
-                "encoder_fingerprint": fp_after, "seconds": round(time.monotonic() - t0, 3)}
-        log.info("text learner on %s: %d examples (+%d replay), loss %.4f → %.4f in %d steps",
-                 name, data.n, len(lab) - data.n, loss0, loss_end, cfg.steps)
-        return TextFit(axes, tlog, model)
-
-    def fit_axis(self, name: str, data: LabelledSet) -> AxisSet:
-        return self.fit(name, data).axes.select([name])
-
-
 # ---------------------------------------------------------------- calibration
 
-@dataclass
-class CalibrationFit:
-    """Tables for every axis of ``names``, what was done for each, and the scores they were fitted on."""
-
-    names: tuple[str, ...]
-    tables: CalibrationTables
-    notes: dict[str, str]
-    n: dict[str, int] = field(default_factory=dict)
-    ece: dict[str, float] = field(default_factory=dict)
-
-    def provenance(self) -> dict:
-        """For ``bundle.build(calibration=...)``."""
-        return {"method": "isotonic", "fit": "held-out labelled crops of the discovery store",
-                "notes": self.notes, "n": self.n, "ece_in_sample": self.ece}
-
-
-def _row(tables: CalibrationTables, k: int) -> tuple[np.ndarray, np.ndarray]:
+def table_row(tables: CalibrationTables, k: int) -> tuple[np.ndarray, np.ndarray]:
     """One axis's knots with the padding (repeats of the last knot) removed."""
     x, y = tables.x[k], tables.y[k]
     m = len(x)
     while m > 2 and x[m - 1] == x[m - 2] and y[m - 1] == y[m - 2]:
         m -= 1
     return x[:m].copy(), y[:m].copy()
-
-
-def _scores(axes: AxisSet, name: str, z: np.ndarray) -> np.ndarray:
-    """float32 r = clip(λ, 0, 1) of one axis, from the reference."""
-    return score(project(z, axes))[:, axes.names.index(name)]
-
-
-def cross_fitted_scores(learner: AxisLearner, name: str, train: LabelledSet, held: LabelledSet,
-                        axes: AxisSet | None = None, folds: int = 2,
-                        seed: int = 0) -> tuple[np.ndarray, np.ndarray, str]:
-    """Out-of-fold r for every labelled crop of ``name``, pooled; (r, y, note).
-
-    ``folds == 2``: the folds are the training split A and the held-out split B. r on B
-    comes from the candidate (``axes``, trained on A); r on A from a second learner trained
-    on B only. ``folds > 2``: A ∪ B is cut into that many object-disjoint folds and each
-    fold is scored by a learner trained on the others. Either way every r is out-of-sample
-    for the learner that produced it; the pooled table is then applied to the candidate,
-    whose scores come from a learner trained on a similar amount of data.
-    """
-    if folds == 2:
-        if axes is None:
-            axes = learner.fit_axis(name, train)
-        r_b = _scores(axes, name, held.embeddings)
-        if held.n_pos and held.n_neg:
-            ax_b = learner.fit_axis(name, held)
-            r_a = _scores(ax_b, name, train.embeddings)
-            r = np.concatenate([r_a, r_b])
-            y = np.concatenate([train.labels, held.labels])
-            return r, y, f"cross-fitted on 2 folds (A={train.n} train, B={held.n} held-out), pooled {len(r)} scores"
-        return r_b, held.labels, f"held-out only ({held.n}; fold B has one class, no reverse fit)"
-    data = train.concat(held)
-    fold = object_folds(data.labels, data.object_ids, folds, seed)
-    rs, ys, used = [], [], 0
-    for f in range(folds):
-        tr, te = data.subset(np.flatnonzero(fold != f)), data.subset(np.flatnonzero(fold == f))
-        if te.n == 0 or tr.n_pos == 0 or tr.n_neg == 0:
-            continue
-        rs.append(_scores(learner.fit_axis(name, tr), name, te.embeddings))
-        ys.append(te.labels)
-        used += 1
-    if not rs:
-        return np.zeros(0, F32), np.zeros(0, np.int64), f"no usable fold of {folds}"
-    r, y = np.concatenate(rs), np.concatenate(ys)
-    return r, y, f"cross-fitted on {used}/{folds} object folds, pooled {len(r)} out-of-fold scores"
-
-
-def fit_calibration(axes: AxisSet, examples_by_affordance: Examples, min_samples: int = 8, folds: int = 2, *,
-                    previous: CalibrationTables | None = None, previous_names: Sequence[str] | None = None,
-                    learner: AxisLearner | None = None, train_examples: Examples | None = None,
-                    seed: int = 0) -> CalibrationFit:
-    """Isotonic tables per axis from labelled crops the axes were not trained on.
-
-    - ``examples_by_affordance``: held-out crops per affordance; r = clip(λ, 0, 1) from
-      ``a4d_edge.method`` in float32, fitted with ``a4d_edge.calibrate.fit_tables``.
-    - Cross-fitting (few labels): for affordances in ``train_examples`` with a ``learner``
-      and ``folds ≥ 2``, the table is fitted on pooled out-of-fold scores
-      (:func:`cross_fitted_scores`) instead of the held-out crops alone.
-    - An affordance with fewer than ``min_samples`` scores, or one class only, keeps its
-      row of ``previous`` (aligned by ``previous_names``), or identity if it had none.
-    """
-    prev_names = list(previous_names) if previous_names is not None else (
-        list(axes.names) if previous is not None and previous.k == axes.k else [])
-    if previous is not None and len(prev_names) != previous.k:
-        raise UserInputError(f"{previous.k} previous tables for {len(prev_names)} names")
-    knots, notes, ns, eces = [], {}, {}, {}
-    train_examples = train_examples or {}
-    for name in axes.names:
-        held = examples_by_affordance.get(name)
-        r = y = None
-        how = ""
-        if learner is not None and folds >= 2 and name in train_examples and held is not None:
-            r, y, how = cross_fitted_scores(learner, name, train_examples[name], held, axes, folds, seed)
-        elif held is not None and held.n:
-            r, y, how = _scores(axes, name, held.embeddings), held.labels, f"held-out ({held.n} crops)"
-        if r is not None and y is not None and len(r) >= min_samples and len(np.unique(y)) == 2:
-            t, tnotes = fit_tables(np.asarray(r, F32)[:, None], np.asarray(y, F32)[:, None],
-                             np.ones((len(r), 1), bool), min_samples=min_samples)
-            knots.append(_row(t, 0))
-            notes[name] = f"{tnotes[0]}; {how}"
-            ns[name] = int(len(r))
-            eces[name] = expected_calibration_error(t.apply(np.asarray(r, F32)[:, None])[:, 0], y)
-            continue
-        why = ("no labelled crops" if r is None or y is None
-               else f"{len(r)} scores, {len(np.unique(y))} class(es)")
-        if name in prev_names and previous is not None:
-            knots.append(_row(previous, prev_names.index(name)))
-            notes[name] = f"previous table kept ({why}; needs {min_samples} with both classes)"
-        else:
-            knots.append((np.array([0.0, 1.0], F32), np.array([0.0, 1.0], F32)))
-            notes[name] = f"identity ({why}; needs {min_samples} with both classes)"
-    return CalibrationFit(tuple(axes.names), CalibrationTables.from_knots(knots), notes, ns, eces)
-
-
-# ---------------------------------------------------------------- the gate
-
-@dataclass
-class GateConfig:
-    """When a candidate bundle may replace the previous one.
-
-    ``max_drop_points``: accuracy points (on ``metric``) an earlier affordance may lose;
-    ``min_gain_points``: the changed affordance must beat the previous bundle by strictly
-    more than this; ``must_beat_constant``: and beat the best constant guess (for a new
-    affordance the previous bundle cannot answer, so that guess *is* "before").
-    """
-
-    min_labels: int = 16
-    held_out_fraction: float = 0.4
-    max_drop_points: float = 2.0
-    min_gain_points: float = 0.0
-    metric: str = "balanced_accuracy"
-    min_held_out: int = 4
-    # held-out crops of the changed affordance needed in each class: with one positive, the
-    # balanced accuracy is that one crop's answer, a coin a candidate can win by luck
-    min_held_out_per_class: int = 2
-    must_beat_constant: bool = True
-
-    def __post_init__(self) -> None:
-        if self.metric not in GATE_METRICS:
-            raise ConfigError(f"gate.metric {self.metric!r}; expected one of {GATE_METRICS}")
-        if not 0.0 < self.held_out_fraction < 1.0:
-            raise ConfigError(f"gate.held_out_fraction must lie in (0, 1), got {self.held_out_fraction}")
-        if self.min_labels < 2 or self.min_held_out < 1 or self.max_drop_points < 0 or self.min_held_out_per_class < 1:
-            raise ConfigError("gate.min_labels ≥ 2, gate.min_held_out ≥ 1, gate.min_held_out_per_class ≥ 1, "
-                              "gate.max_drop_points ≥ 0")
-
-
-@dataclass
-class GateResult:
-    changed: str
-    metric: str
-    accepted: bool
-    reasons: list[str]                  # why it was rejected (empty when accepted)
-    checks: list[dict]                  # every check made, passed or not
-    per_affordance: dict[str, dict]     # figures per affordance
-    config: dict
-
-    def figures(self) -> dict:
-        """JSON-able summary (goes into the bundle manifest and the peer's status)."""
-        return {"changed": self.changed, "metric": self.metric, "accepted": self.accepted,
-                "reasons": list(self.reasons), "checks": list(self.checks),
-                "per_affordance": self.per_affordance, "config": self.config}
-
-
-def _pts(x: float | None) -> float | None:
-    return None if x is None else round(100.0 * x, 3)
-
-
-class Gate:
-    """Compare a candidate with the previous bundle on held-out crops (decisions λ > ½)."""
-
-    def __init__(self, config: GateConfig | None = None):
-        self.config = config or GateConfig()
-
-    def evaluate(self, candidate_axes: AxisSet, candidate_tables: CalibrationTables,
-                 previous_axes: AxisSet | None, previous_tables: CalibrationTables | None,
-                 held_out: Examples, changed: str, *, zero_shot_axes: AxisSet | None = None,
-                 n_labels: int | None = None) -> GateResult:
-        cfg = self.config
-        m = cfg.metric
-        if candidate_tables.k != candidate_axes.k:
-            raise UserInputError(f"{candidate_tables.k} tables for {candidate_axes.k} candidate axes")
-        reasons: list[str] = []
-        checks: list[dict] = []
-
-        def check(aff: str, kind: str, passed: bool, text: str, **kw) -> None:
-            checks.append({"affordance": aff, "check": kind, "passed": bool(passed), "detail": text, **kw})
-            if not passed:
-                reasons.append(f"{aff}: {text}")
-
-        per: dict[str, dict] = {}
-        if changed not in candidate_axes.names:
-            check(changed, "present", False, "the candidate has no axis for the changed affordance")
-        if previous_axes is not None:
-            for a in previous_axes.names:
-                if a not in candidate_axes.names:
-                    check(a, "present", False, "the candidate drops this axis")
-        if n_labels is not None:
-            check(changed, "min_labels", n_labels >= cfg.min_labels,
-                  f"{n_labels} labels (gate needs {cfg.min_labels})", value=n_labels, limit=cfg.min_labels)
-        for a in candidate_axes.names:
-            data = held_out.get(a)
-            if data is None or data.n == 0:
-                if a == changed:
-                    check(a, "held_out", False, "no held-out crops to measure on")
-                continue
-            after = axis_metrics(candidate_axes, a, data)
-            const = constant_guess(data.labels)
-            fig: dict[str, Any] = {"n": data.n, "n_pos": data.n_pos, "after": after,
-                                   "constant": const}
-            if previous_axes is not None and a in previous_axes.names:
-                before, source = axis_metrics(previous_axes, a, data), "previous bundle"
-            else:
-                before = dict(const)
-                source = (f"best constant guess (always {const['value']}): the previous bundle has no axis "
-                          f"for {a}")
-            fig["before"], fig["before_source"] = before, source
-            if zero_shot_axes is not None and a in zero_shot_axes.names:
-                fig["zero_shot"] = axis_metrics(zero_shot_axes, a, data)
-            k = candidate_axes.names.index(a)
-            prob = candidate_tables.apply(score(project(data.embeddings, candidate_axes)))[:, k]
-            fig["ece_after"] = expected_calibration_error(prob, data.labels)
-            fig["delta_points"] = (None if before[m] is None or after[m] is None
-                                   else round(100.0 * (after[m] - before[m]), 3))
-            per[a] = fig
-            if a == changed:
-                check(a, "min_held_out", data.n >= cfg.min_held_out,
-                      f"{data.n} held-out crops (needs {cfg.min_held_out})", value=data.n, limit=cfg.min_held_out)
-                if m == "balanced_accuracy" and (data.n_pos == 0 or data.n_pos == data.n):
-                    check(a, "both_classes", False, "held-out crops have one class only: balanced accuracy "
-                                                    "cannot be measured")
-                else:
-                    fewest = min(data.n_pos, data.n - data.n_pos)
-                    check(a, "per_class", fewest >= cfg.min_held_out_per_class,
-                          f"{data.n_pos} positive and {data.n - data.n_pos} negative held-out crops (needs "
-                          f"{cfg.min_held_out_per_class} of each)", value=fewest, limit=cfg.min_held_out_per_class)
-                gain = fig["delta_points"]
-                check(a, "gain", gain is not None and gain > cfg.min_gain_points,
-                      f"{m} {_fmt(before[m])} → {_fmt(after[m])} ({_signed(gain)} points vs {source.split(':')[0]}; "
-                      f"needs > {_signed(cfg.min_gain_points)})", value=gain, limit=cfg.min_gain_points)
-                if cfg.must_beat_constant and source == "previous bundle":
-                    g2 = None if after[m] is None else 100.0 * (after[m] - const[m])
-                    check(a, "beats_constant", g2 is not None and g2 > cfg.min_gain_points,
-                          f"{m} {_fmt(after[m])} vs constant guess {_fmt(const[m])}", value=_round(g2),
-                          limit=cfg.min_gain_points)
-            elif previous_axes is not None and a in previous_axes.names:
-                drop = None if fig["delta_points"] is None else -fig["delta_points"]
-                check(a, "forgetting", drop is not None and drop <= cfg.max_drop_points,
-                      f"{m} {_fmt(before[m])} → {_fmt(after[m])} (drop {_signed(drop)} points; "
-                      f"limit {cfg.max_drop_points})", value=drop, limit=cfg.max_drop_points)
-        accepted = not reasons
-        return GateResult(changed, m, accepted, reasons, checks, per, dataclasses.asdict(cfg))
-
-
-def _fmt(x: float | None) -> str:
-    return "n/a" if x is None else f"{x:.3f}"
-
-
-def _signed(x: float | None) -> str:
-    return "n/a" if x is None else f"{x:+.1f}"
-
-
-def _round(x: float | None) -> float | None:
-    return None if x is None else round(x, 3)
 
 
 # ---------------------------------------------------------------- orchestration
@@ -859,9 +453,7 @@ class LearnConfig:
 
     learner: str = "prototype"          # "text" (the paper's; needs a text tower) or "prototype" (any encoder)
     min_labels: int = 16                # labels of the new affordance before learning is tried (saturates near 16)
-    calibration_folds: int = 2          # ≥ 2: cross-fitted isotonic tables; 0/1: held-out split only
     calibration_min_samples: int = 8    # fewer scores (or one class): the axis keeps its previous table
-    recalibrate_unchanged: bool = False  # prototype learner: also refit the tables of axes it did not change
     seed: int = 0
     prototype: PrototypeConfig = field(default_factory=PrototypeConfig)
     text: TextLearnerConfig = field(default_factory=TextLearnerConfig)
@@ -870,17 +462,21 @@ class LearnConfig:
     def __post_init__(self) -> None:
         if self.learner not in LEARNERS:
             raise ConfigError(f"learn.learner {self.learner!r}; expected one of {LEARNERS}")
-        if self.min_labels < 2 or self.calibration_folds < 0 or self.calibration_min_samples < 2:
-            raise ConfigError("learn.min_labels ≥ 2, calibration_folds ≥ 0, calibration_min_samples ≥ 2")
+        if self.min_labels < 2 or self.calibration_min_samples < 2:
+            raise ConfigError("learn.min_labels ≥ 2 and learn.calibration_min_samples ≥ 2")
 
 
 @dataclass
 class Candidate:
-    """A learned update, gated; the peer builds and signs a bundle from it when ``accepted``."""
+    """A learned update and the gate's verdict on it; the peer signs a bundle only when ``accepted``.
+
+    ``verdict``: ``accepted``, ``rejected`` (a look at this affordance was spent) or
+    ``insufficient_evidence`` (nothing was tested: the labelled objects cannot show enough).
+    """
 
     name: str
     learner: str
-    accepted: bool
+    verdict: str
     reasons: list[str]
     axes: AxisSet | None = None
     tables: CalibrationTables | None = None
@@ -889,6 +485,11 @@ class Candidate:
     calibration: dict = field(default_factory=dict)
     model: Any = None   # text learner: the model with the updated text tower (adopt it on acceptance)
     log: dict = field(default_factory=dict)  # the learner's full training log (per-step losses)
+    evidence: str = ""  # one line for people: verdict, counts, figure and bound
+
+    @property
+    def accepted(self) -> bool:
+        return self.verdict == ACCEPTED
 
     def bundle_kwargs(self) -> dict:
         """Arguments for ``a4d_edge.bundle.build`` (add fingerprint, version, key, lineage)."""
@@ -916,80 +517,263 @@ def replace_axis(axes: AxisSet | None, row: AxisSet) -> AxisSet:
     return AxisSet(tuple(names), pos, neg)
 
 
+def replace_tables(names: Sequence[str], tables: CalibrationTables | None, tables_names: Sequence[str],
+                   rows: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> CalibrationTables:
+    """Tables for ``names``: ``rows`` where given, else the row of ``tables`` (by name), else identity."""
+    have = list(tables_names)
+    knots = []
+    for n in names:
+        if n in rows:
+            knots.append(rows[n])
+        elif tables is not None and n in have:
+            knots.append(table_row(tables, have.index(n)))
+        else:
+            knots.append((np.array([0.0, 1.0], F32), np.array([0.0, 1.0], F32)))
+    return CalibrationTables.from_knots(knots)
+
+
+def fit_row(lam: np.ndarray, y: np.ndarray, min_samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """One isotonic row fitted on float32 λ (``a4d_edge.calibrate.fit_tables``)."""
+    t, _ = fit_tables(np.asarray(lam, F32)[:, None], np.asarray(y, F32)[:, None], np.ones((len(lam), 1), bool),
+                      min_samples=min_samples)
+    return table_row(t, 0)
+
+
+def _eta(axes: AxisSet, tables: CalibrationTables, name: str, z: np.ndarray) -> np.ndarray:
+    """η of one axis for embeddings ``z``, through the reference (``a4d_edge.method``)."""
+    k = axes.names.index(name)
+    return calibrate(project(z, axes), tables)[:, k]
+
+
+def _axes_equal(a: AxisSet, b: AxisSet, name: str) -> bool:
+    i, j = a.names.index(name), b.names.index(name)
+    return bool(np.array_equal(a.axis_pos[i], b.axis_pos[j]) and np.array_equal(a.axis_neg[i], b.axis_neg[j]))
+
+
 def learn_affordance(name: str, examples: Examples, *, config: LearnConfig | None = None,
                      previous_axes: AxisSet | None = None, previous_tables: CalibrationTables | None = None,
                      previous_prompts: Sequence[AffordancePrompt] | None = None,
                      prompt: AffordancePrompt | None = None, backbone=None,
-                     zero_shot_axes: AxisSet | None = None, fixed_axes: Collection[str] = ()) -> Candidate:
-    """Labelled crops → split → learner → calibration → gate → :class:`Candidate`.
+                     zero_shot_axes: AxisSet | None = None, fixed_axes: Collection[str] = (),
+                     tau: float = 0.1, look: int = 1, audit: Examples | None = None) -> Candidate:
+    """Labelled crops → learner → cross-fitted evidence → calibration → gate → :class:`Candidate`.
 
-    ``examples``: every affordance's labelled crops (the store's, as arrays). The new
-    affordance's are split by object into training and held-out parts
-    (``gate.held_out_fraction``); the earlier affordances' too — their training parts feed
-    the text learner's replay, their held-out parts the gate's forgetting check.
-    ``fixed_axes`` (text learner): axes whose endpoints are carried over unchanged, e.g.
-    prototype axes in a lineage that is otherwise text-derived.
+    ``examples``: every affordance's labelled crops (the store's, as arrays); ``audit``: the
+    labelled crops the robots forwarded at random while confident (unbiased; a refit is
+    judged on them when they hold ``gate.min_objects_per_class`` objects of each class).
+    ``look``: which look at this affordance this is (the gate's level halves with each);
+    ``tau``: the τ the robots decide with. ``fixed_axes`` (text learner): axes whose
+    endpoints are carried over unchanged. See :mod:`a4d_edge.discovery.gate`.
     """
     cfg = config or LearnConfig()
-    if name not in examples:
+    g = cfg.gate
+    audit = audit or {}
+    if name not in examples and name not in audit:
         raise UserInputError(f"no labelled crops for {name!r}")
-    data = examples[name]
     prompts = _prompts(previous_axes, previous_prompts, name, prompt)
     if previous_tables is not None and previous_axes is not None and previous_tables.k != previous_axes.k:
         raise UserInputError(f"{previous_tables.k} previous tables for {previous_axes.k} previous axes")
+    refit = previous_axes is not None and name in previous_axes.names
+    own = examples.get(name)
+    aud = audit.get(name)
+    aud_counts = object_counts(aud.labels, aud.object_ids) if aud is not None and aud.n else (0, 0)
+    judge_on_audit = refit and own is not None and own.n > 0 and min(aud_counts) >= g.min_objects_per_class
+    if judge_on_audit:
+        assert own is not None and aud is not None
+        data = own
+    else:  # every labelled crop is evidence, cross-fitted
+        parts = [s for s in (own, aud) if s is not None and s.n]
+        data = parts[0] if len(parts) == 1 else parts[0].concat(parts[1])
     if previous_axes is not None and data.n and data.dim != previous_axes.dim:
         raise UserInputError(f"embeddings are {data.dim}-D, the previous bundle's axes {previous_axes.dim}-D")
+    alpha = alpha_for_look(g.alpha, max(1, look))
+    needed = 0.5 + g.margin
+    n1, n0 = object_counts(data.labels, data.object_ids)
+    rec = GateRecorder(name, g, look)
+    counts = {"crops": data.n, "positive_crops": data.n_pos, "pos_objects": n1, "neg_objects": n0,
+              "judged_on": "audited crops" if judge_on_audit else "cross-fitted labelled crops",
+              "audit_objects": list(aud_counts)}
+    rec.per[name] = {"evidence": counts, "bound_needed": needed, "alpha": alpha}
+    base_fig = {"learner": cfg.learner, "labels": {"n": data.n, "n_pos": data.n_pos}}
     short = []
-    if data.n < cfg.min_labels:
-        short.append(f"{data.n} labels, learning needs {cfg.min_labels}")
-    if data.n_pos < 2 or data.n_neg < 2:
-        short.append(f"{data.n_pos} positive and {data.n_neg} negative labels: need at least 2 of each")
+    if data.n < max(cfg.min_labels, g.min_labels):
+        short.append(f"{data.n} labels, learning needs {max(cfg.min_labels, g.min_labels)}")
+    if min(n1, n0) < g.min_objects_per_class:
+        short.append(f"{n1} objects with a positive label and {n0} with a negative one: "
+                     f"the gate needs {g.min_objects_per_class} of each")
+    elif not refit and (best := best_possible_lower_bound(n1, n0, alpha)) < needed:
+        short.append(f"even a candidate right on all {n1}+{n0} objects would have a lower bound of {best:.3f} "
+                     f"at α={alpha:.4g}; the gate needs {needed:.3f}")
     if short:
-        return Candidate(name, cfg.learner, False, short, prompts=prompts,
-                         figures={"labels": {"n": data.n, "n_pos": data.n_pos}})
-    held_frac = cfg.gate.held_out_fraction
-    train: dict[str, LabelledSet] = {}
-    held: dict[str, LabelledSet] = {}
+        for s in short:
+            rec.check(name, "evidence", False, s, pos_objects=n1, neg_objects=n0)
+        res = rec.result(INSUFFICIENT)
+        res.reasons = [f"insufficient_evidence: {name}: {s}" for s in short]
+        return Candidate(name, cfg.learner, INSUFFICIENT, res.reasons, prompts=prompts,
+                         figures={**base_fig, "gate": res.figures()}, evidence=res.evidence_line())
+
+    # -- the learner: a fit on every labelled crop is the candidate; folds give the evidence
+    others: dict[str, LabelledSet] = {}   # text learner: the other affordances' replay parts
+    held: dict[str, LabelledSet] = {}     # and their forgetting-check parts
     for a, ex in examples.items():
-        if ex.n < 2:
-            continue
-        tr, ho = stratified_split(ex.labels, ex.object_ids, held_frac, cfg.seed)
-        train[a], held[a] = ex.subset(tr), ex.subset(ho)
+        if a != name and ex.n >= 2:
+            tr, ho = stratified_split(ex.labels, ex.object_ids, g.held_out_fraction, cfg.seed)
+            others[a], held[a] = ex.subset(tr), ex.subset(ho)
     model = None
-    tlog: dict = {}
     learner: AxisLearner
     if cfg.learner == "prototype":
         learner = PrototypeLearner(cfg.prototype, zero_shot=zero_shot_axes)
-        axes = replace_axis(previous_axes, learner.fit_axis(name, train[name]))
-        rule = learner.fit_rule(train[name], name)
-        tlog = {"learner": "prototype", "method": cfg.prototype.method, "threshold": cfg.prototype.threshold,
-                "rule": {"t": rule.t, "h": rule.h, "w_norm": float(np.linalg.norm(rule.w))},
-                "examples": {name: {"n": train[name].n, "n_pos": train[name].n_pos}}}
-        recal = {name} | (set(axes.names) if cfg.recalibrate_unchanged else set())
+        row, rule = learner.fit_axis_and_rule(name, data)
+        axes = replace_axis(previous_axes, row)
+        tlog: dict = {"learner": "prototype", "method": cfg.prototype.method, "threshold": cfg.prototype.threshold,
+                      "rule": {"t": rule.t, "h": rule.h, "w_norm": float(np.linalg.norm(rule.w))},
+                      "examples": {name: {"n": data.n, "n_pos": data.n_pos}}}
     else:
         if backbone is None:
             raise UserInputError("learner 'text' needs the backbone with its text tower")
-        replay = {a: s for a, s in train.items() if a != name}
-        learner = TextLearner(backbone, prompts, cfg.text, replay=replay)
-        fit = learner.fit(name, train[name])
+        learner = TextLearner(backbone, prompts, cfg.text, replay=others)
+        fit = learner.fit(name, data)
         axes, tlog, model = fit.axes, fit.log, fit.model
         for a in fixed_axes:
             if previous_axes is not None and a in previous_axes.names and a != name:
                 axes = replace_axis(axes, previous_axes.select([a]))
-        recal = set(axes.names) - set(fixed_axes)  # every text axis moved: refit all that have held-out crops
-    cal = fit_calibration(axes, {a: held[a] for a in recal if a in held}, cfg.calibration_min_samples,
-                          cfg.calibration_folds, previous=previous_tables,
-                          previous_names=None if previous_axes is None else previous_axes.names,
-                          learner=learner, train_examples={name: train[name]}, seed=cfg.seed)
-    gate = Gate(cfg.gate).evaluate(axes, cal.tables, previous_axes, previous_tables, held, name,
-                                   zero_shot_axes=zero_shot_axes, n_labels=data.n)
-    figures = {"learner": learner.kind, "labels": {"n": data.n, "n_pos": data.n_pos},
-               "split": {a: {"train": train[a].n, "held_out": held[a].n} for a in train},
-               "gate": gate.figures(), "calibration": cal.notes, "training": _summary(tlog)}
-    log.info("candidate for %s (%s learner): %s%s", name, learner.kind, "accepted" if gate.accepted else "rejected",
-             "" if gate.accepted else " — " + "; ".join(gate.reasons))
-    return Candidate(name, learner.kind, gate.accepted, gate.reasons, axes, cal.tables, prompts, figures,
-                     cal.provenance(), model, tlog)
+
+    def fit_lambda(idx: np.ndarray, _y: np.ndarray):
+        ax = learner.fit_axis(name, data.subset(idx))
+        return lambda z: project(z, ax)[:, ax.names.index(name)]
+
+    def fit_table(lam: np.ndarray, y: np.ndarray) -> CalibrationTables:
+        return CalibrationTables.from_knots([fit_row(lam, y, cfg.calibration_min_samples)])
+
+    ev = cross_fitted_evidence(fit_lambda, fit_table, data.embeddings, data.labels, data.object_ids, g.folds,
+                               cfg.seed)
+    rows = {name: fit_row(ev.lam, ev.labels, cfg.calibration_min_samples)}
+    notes = {name: f"isotonic on λ, {ev.note}"}
+    if cfg.learner == "text":  # every text axis moved: refit the tables of those with held-out crops
+        for a in axes.names:
+            if a != name and a not in fixed_axes and a in held and held[a].n >= cfg.calibration_min_samples \
+                    and held[a].n_pos and held[a].n_neg:
+                lam_a = project(held[a].embeddings, axes)[:, axes.names.index(a)]
+                rows[a] = fit_row(lam_a, held[a].labels, cfg.calibration_min_samples)
+                notes[a] = f"isotonic on λ of {held[a].n} held-out crops"
+    prev_names = [] if previous_axes is None else list(previous_axes.names)
+    tables = replace_tables(axes.names, previous_tables, prev_names, rows)
+    k = axes.names.index(name)
+
+    # -- the verdict on the changed affordance: what robots act on, with its bound
+    ok, how = table_decides(table_row(tables, k)[1], tau)
+    rec.check(name, "never_decides", ok, how)
+    if judge_on_audit:  # a refit judged on crops the robots forwarded at random, never trained on
+        assert aud is not None
+        z_eval, y_eval, oid_eval = aud.embeddings, aud.labels, aud.object_ids
+        eta_new = _eta(axes, tables, name, z_eval)
+        rec.per[name]["evidence"]["judged_on"] = (f"{aud.n} audited crops of {aud_counts[0]}+{aud_counts[1]} "
+                                                  "objects the candidate never saw")
+    else:  # every crop judged by a learner and a table that never saw its object
+        z_eval, y_eval, oid_eval = data.embeddings[ev.index], ev.labels, ev.object_ids
+        eta_new = ev.eta
+    if ok:
+        act = acting_metrics(eta_new, y_eval, oid_eval, tau, alpha)
+        fig = rec.per[name]
+        fig.update({"n": act["n"], "n_pos": act["n_pos"], "acting": act, "evidence_note": ev.note,
+                    "after": {"balanced_accuracy": act["balanced_accuracy"], "coverage": act["coverage"]}})
+        rec.check(name, "never_decides", act["coverage"] >= g.min_coverage,
+                  f"decides {act['decided']} of {act['n']} held-out crops (coverage {act['coverage']:.2f}; "
+                  f"needs {g.min_coverage:.2f})", value=act["coverage"], limit=g.min_coverage)
+        if zero_shot_axes is not None and name in zero_shot_axes.names:
+            zs = project(z_eval, zero_shot_axes)
+            fig["zero_shot"] = object_recalls_ba(decide(zs[:, zero_shot_axes.names.index(name)]) == y_eval.astype(bool),
+                                                 y_eval, oid_eval)
+        if refit:
+            assert previous_axes is not None and previous_tables is not None
+            eta_old = _eta(previous_axes, previous_tables, name, z_eval)
+            paired = paired_lower_bound((eta_new > F32(0.5)) == y_eval.astype(bool),
+                                        (eta_old > F32(0.5)) == y_eval.astype(bool), y_eval, oid_eval, alpha,
+                                        g.bootstrap, cfg.seed)
+            fig["paired"] = paired
+            before = object_recalls_ba((eta_old > F32(0.5)) == y_eval.astype(bool), y_eval, oid_eval)
+            fig["before"], fig["before_source"] = before, "the running axis (paired, same objects)"
+            fig["delta_points"] = _pts(paired["delta"])
+            rec.check(name, "paired_gain", paired["lower"] is not None and paired["lower"] > 0,
+                      f"balanced accuracy {_signed_pts(paired['delta'])} points vs the running axis on the same "
+                      f"objects, lower bound {_signed_pts(paired['lower'])} at α={alpha:.4g} (needs > 0)",
+                      value=paired["lower"], limit=0.0)
+        else:
+            fig["before"] = {"balanced_accuracy": 0.5}
+            fig["before_source"] = "best constant guess: the running bundle has no axis for it"
+            fig["delta_points"] = _pts(None if act["balanced_accuracy"] is None else act["balanced_accuracy"] - 0.5)
+            lower = act["lower"]
+            rec.check(name, "bound", lower is not None and lower >= needed,
+                      f"balanced accuracy lower bound {_fmt(lower)} at α={alpha:.4g} over "
+                      f"{act['pos_objects']}+{act['neg_objects']} objects (needs ≥ {needed:.3f}: the constant "
+                      f"guess 0.5 + margin {g.margin})", value=lower, limit=needed)
+            rec.check(name, "point", (act["balanced_accuracy"] or 0.0) >= g.min_balanced_accuracy,
+                      f"balanced accuracy {_fmt(act['balanced_accuracy'])} (needs ≥ {g.min_balanced_accuracy})",
+                      value=act["balanced_accuracy"], limit=g.min_balanced_accuracy)
+
+    # -- nothing else may get worse: every axis the update moved, paired on its own held-out crops
+    if previous_axes is not None:
+        for a in previous_axes.names:
+            if a not in axes.names:
+                rec.check(a, "present", False, "the candidate drops this axis")
+                continue
+            if a == name:
+                continue
+            same_axis = _axes_equal(axes, previous_axes, a)
+            new_row = table_row(tables, axes.names.index(a))
+            same_table = previous_tables is not None and all(
+                np.array_equal(u, v) for u, v in zip(new_row, table_row(previous_tables, previous_axes.names.index(a)),
+                                                      strict=True))
+            if same_axis and same_table:
+                continue  # bit for bit what the robots run
+            ho = held.get(a)
+            if ho is None or not ho.n_pos or not ho.n_neg:
+                rec.check(a, "forgetting", False, "this axis moved and there are no held-out crops of both classes "
+                          "to show it did not get worse")
+                continue
+            y = ho.labels.astype(bool)
+            new_ok = (_eta(axes, tables, a, ho.embeddings) > F32(0.5)) == y
+            old_ok = (_eta(previous_axes, previous_tables or CalibrationTables.identity(previous_axes.k), a,
+                           ho.embeddings) > F32(0.5)) == y
+            p = paired_lower_bound(new_ok, old_ok, ho.labels, ho.object_ids, alpha, g.bootstrap, cfg.seed)
+            rec.per[a] = {"n": ho.n, "n_pos": ho.n_pos, "paired": p,
+                          "before": object_recalls_ba(old_ok, ho.labels, ho.object_ids),
+                          "after": object_recalls_ba(new_ok, ho.labels, ho.object_ids),
+                          "before_source": "the running axis (paired, same objects)",
+                          "delta_points": _pts(p["delta"])}
+            lim = -g.max_drop_points / 100.0
+            rec.check(a, "forgetting", p["lower"] is not None and p["lower"] >= lim,
+                      f"balanced accuracy {_signed_pts(p['delta'])} points, lower bound {_signed_pts(p['lower'])} "
+                      f"(may lose at most {g.max_drop_points} points)", value=p["lower"], limit=lim)
+    res = rec.result()
+    res.per_affordance.setdefault(name, {})["metric"] = "balanced_accuracy"
+    figures = {**base_fig, "gate": {**res.figures(), "metric": "balanced_accuracy"}, "calibration": notes,
+               "training": _summary(tlog)}
+    line = res.evidence_line()
+    log.info("candidate for %s (%s learner): %s", name, learner.kind, line)
+    calibration = {"method": "isotonic", "input": "lambda", "fit": "cross-fitted labelled crops of the discovery store",
+                   "notes": notes}
+    return Candidate(name, learner.kind, res.verdict, res.reasons, axes, tables, prompts, figures, calibration,
+                     model, tlog, evidence=line)
+
+
+def object_recalls_ba(correct: np.ndarray, labels: np.ndarray, object_ids: Sequence[str]) -> dict:
+    """Balanced accuracy by object (no bound), in the figures' shape."""
+    r = object_recalls(correct, labels, object_ids)
+    ba = None if r["pos_recall"] is None or r["neg_recall"] is None else (r["pos_recall"] + r["neg_recall"]) / 2
+    return {"balanced_accuracy": ba, **r}
+
+
+def _pts(x: float | None) -> float | None:
+    return None if x is None else round(100.0 * x, 3)
+
+
+def _fmt(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.3f}"
+
+
+def _signed_pts(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x:+.1f}"
 
 
 def _prompts(previous_axes: AxisSet | None, previous_prompts: Sequence[AffordancePrompt] | None, name: str,

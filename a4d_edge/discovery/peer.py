@@ -8,8 +8,10 @@ Threads, each with one job, so that nothing slow runs in a Zenoh callback:
 - **labeler** asks the oracles for proposals (the vocabulary grows from them) and for
   labels of the affordances being learned, and sends each answer straight back to the
   robot on ``a4d/<robot>/resolution/<cam>`` (the fallback, within seconds);
-- **learner** builds a candidate bundle once an affordance has enough labels, gates it
-  on held-out labelled crops, and signs and pushes the accepted ones;
+- **learner** builds a candidate once an affordance has enough labels and its evidence
+  has grown since the last look, asks the gate for a verdict with a bound
+  (``gate.py``), asks for more labels when the evidence is short, and signs and pushes
+  what passes — everything accepted in one pass as one bundle;
 - **status** refreshes the snapshot the status queryable answers with.
 
 State lives in the SQLite store (``store.py``): a restart resumes from it, and the
@@ -41,9 +43,10 @@ from a4d_edge.keys import SigningKey, TrustedKeys
 from a4d_edge.vocabulary import BASE_AFFORDANCES, AffordancePrompt
 
 from .config import DiscoveryConfig
-from .learn import Candidate, LabelledSet, learn_affordance
+from .gate import INSUFFICIENT, balanced_lower_bound, balanced_with_bound, z_value
+from .learn import Candidate, LabelledSet, learn_affordance, replace_axis, replace_tables, table_row
 from .oracles import Label, Oracle, OracleCannotAnswer, OracleChain, OracleUnavailable
-from .store import DiscoveryStore
+from .store import AUDIT, DiscoveryStore
 from .vocab import VocabularyMemory
 
 log = logging.getLogger("a4d_edge.discovery.peer")
@@ -83,7 +86,12 @@ class DiscoveryPeer:
         self._backbone: Any = None
         self.vocab = self._resume_vocab()
         self._batch_seen = 0
-        self._attempts: dict[str, int] = {}  # affordance → labels it had at the last learning attempt
+        # affordance → {"labels": at the last attempt, "objects": at the last look, "looks": spent since it was
+        # last accepted, "verdict", "evidence"}; looks are counted again from the store after a restart
+        self._attempts: dict[str, dict] = {}
+        self._wanted: dict[str, float] = {}  # affordances short of evidence → when more labels were last asked for
+        self._last_refit = float("-inf")  # monotonic time of the last pass that tried refits (one window, one bundle)
+        self._drift_warned: set[tuple[str, int]] = set()
         self._recent: collections.deque[dict] = collections.deque(maxlen=20)  # the last candidates, for status
         self._accepted: dict[str, dict] = {}  # affordance → {"first", "last"} accepted candidates (this run)
         self._stop = threading.Event()
@@ -466,8 +474,10 @@ class DiscoveryPeer:
             except OracleCannotAnswer as e:
                 self.count("proposal_unanswered")
                 log.debug("no proposal for crop %d: %s", crop_id, e)
-        targets = self.learning_targets()
-        if cfg.label_uncertain:
+        targets = self.learning_targets() + list(self._wanted)
+        if stored.reason == AUDIT and cfg.label_audit:  # a random confident crop: the unbiased evidence
+            targets += [n for n in stored.names if n in self.current.names]
+        elif cfg.label_uncertain:
             targets += [n for n, u in zip(stored.names, stored.uncertain, strict=True) if u and n in self.current.names]
         done = {lab.affordance for lab in self.store.labels(crop_id=crop_id)}
         labels = []
@@ -526,38 +536,84 @@ class DiscoveryPeer:
                 self.count("learn_failed")
                 log.exception("learning attempt failed")
 
-    def examples(self, names: list[str]) -> dict[str, LabelledSet]:
+    def examples(self, names: list[str], audit: bool | None = False) -> dict[str, LabelledSet]:
+        """Each name's labelled crops from the store (``audit``: only audited crops, or none of them)."""
         out = {}
         for n in names:
-            _, z, y, oids = self.store.labelled_examples(n, encoder=self.encoder)
+            _, z, y, oids = self.store.labelled_examples(n, encoder=self.encoder, audit=audit)
             if len(y):
                 out[n] = LabelledSet(z, y, oids)
         return out
 
+    def _looks_spent(self, name: str) -> int:
+        """Looks at ``name`` since it was last accepted, from the store (a restart must not reset them)."""
+        looks = 0
+        for b in sorted(self.store.bundles(lineage=self.lineage), key=lambda b: (b.created_ns, b.version)):
+            gate = (b.figures or {}).get("gate") or {}
+            if name not in ([gate.get("changed")] + list(gate.get("changed_all") or [])):
+                continue
+            looks = 0 if b.status == "accepted" else looks + int(gate.get("look", 0) > 0)
+        return looks
+
     def learn_once(self) -> list[Candidate]:
-        """Try every affordance whose labels grew enough since its last attempt; push what passes the gate."""
+        """One learning pass: each affordance whose evidence grew enough gets a look; what passes goes out together.
+
+        New affordances are looked at once they have ``learn.min_labels`` labels, again only
+        after a few more; existing axes at most once per ``refit_window_s`` and only on
+        ``refit_every`` fresh labels. After a look that spent part of the gate's error budget,
+        the next waits until the labelled objects grew by ``gate.evidence_growth``. Every
+        candidate accepted in one pass is signed into ONE bundle.
+        """
         lc = self.cfg.learn
-        names = list(dict.fromkeys([*self.current.names, *self.learning_targets()]))
+        names = list(dict.fromkeys([*self.current.names, *self.learning_targets(), *self._wanted]))
         examples = self.examples(names)
-        out = []
+        audit = self.examples(names, audit=True)
+        now = time.monotonic()
+        refits_open = bool(self.cfg.refit_every) and now - self._last_refit >= self.cfg.refit_window_s
+        tried_refit = False
+        out: list[Candidate] = []
+        accepted: list[Candidate] = []
         # new affordances first: they are what the robots are waiting for
-        order = sorted(examples, key=lambda n: n in self.current.names)
-        for name in order:
-            data = examples[name]
-            last = self._attempts.get(name)
+        for name in sorted(set(examples) | set(audit), key=lambda n: n in self.current.names):
+            sets = [s for s in (examples.get(name), audit.get(name)) if s is not None]
+            n_labels = sum(s.n for s in sets)
+            n_objects = len({o for s in sets for o in s.object_ids})
+            st = self._attempts.get(name)
+            if st is None:
+                st = self._attempts[name] = {"labels": None, "objects": 0, "looks": self._looks_spent(name),
+                                             "verdict": None, "evidence": ""}
             if name not in self.current.names:
-                step = max(4, lc.min_labels // 4)  # a rejected new axis is retried on a few more labels
-                if data.n < lc.min_labels or (last is not None and data.n < last + step):
+                step = max(4, lc.min_labels // 4)  # a candidate is looked at again on a few more labels
+                if n_labels < lc.min_labels or (st["labels"] is not None and n_labels < st["labels"] + step):
                     continue
             else:
-                every = self.cfg.refit_every
-                if not every or data.n < max(2 * lc.min_labels, (last or 0) + every):
-                    continue  # an existing axis is refitted only on plenty of fresh labels
-            self._attempts[name] = data.n
-            out.append(self._learn(name, examples))
+                if not refits_open or n_labels < max(2 * lc.min_labels, (st["labels"] or 0) + self.cfg.refit_every):
+                    continue  # an existing axis is refitted only on plenty of fresh labels, once a window
+                tried_refit = True
+            st["labels"] = n_labels
+            if st["looks"] and n_objects < st["objects"] * (1 + lc.gate.evidence_growth):
+                continue  # the evidence has not grown enough since the last look spent
+            cand = self._candidate(name, examples, audit, look=st["looks"] + 1)
+            st["verdict"], st["evidence"] = cand.verdict, cand.evidence
+            if cand.verdict == INSUFFICIENT:
+                self._ask_for_evidence(name)
+            else:
+                st["looks"] += 1
+                st["objects"] = n_objects
+                self._wanted.pop(name, None)
+            out.append(cand)
+            if cand.accepted:
+                accepted.append(cand)
+                if lc.learner == "text":
+                    break  # a text update moves every axis: one per bundle
+        if tried_refit:
+            self._last_refit = now
+        if accepted:
+            self._publish_accepted(accepted)
         return out
 
-    def _learn(self, name: str, examples: dict[str, LabelledSet]) -> Candidate:
+    def _candidate(self, name: str, examples: dict[str, LabelledSet], audit: dict[str, LabelledSet],
+                   look: int) -> Candidate:
         cur = self.current
         prompt = self.vocab.prompt(name) if name not in cur.names else None
         backbone = self.backbone() if self.cfg.learn.learner == "text" else None
@@ -571,39 +627,109 @@ class DiscoveryPeer:
                 log.debug("no zero-shot axis for %s", name, exc_info=True)
         cand = learn_affordance(name, examples, config=self.cfg.learn, previous_axes=cur.axes,
                                 previous_tables=cur.tables, previous_prompts=cur.prompts, prompt=prompt,
-                                backbone=backbone, zero_shot_axes=zero_shot)
-        version = cur.version + 1  # a rejected candidate is recorded, not given a version of its own
-        figures = _jsonable({**cand.figures, "accepted": cand.accepted, "reasons": cand.reasons})
-        entry = {"affordance": name, "version": version, "accepted": cand.accepted, "reasons": cand.reasons,
-                 "learner": cand.learner, "labels": cand.figures.get("labels"), "gate": cand.figures.get("gate")}
+                                backbone=backbone, zero_shot_axes=zero_shot, tau=self.tau, look=look, audit=audit)
+        figures = _jsonable({**cand.figures, "verdict": cand.verdict, "accepted": cand.accepted,
+                             "reasons": cand.reasons})
+        entry = {"affordance": name, "version": cur.version + 1, "verdict": cand.verdict, "accepted": cand.accepted,
+                 "reasons": cand.reasons, "learner": cand.learner, "labels": cand.figures.get("labels"),
+                 "evidence": cand.evidence, "gate": _jsonable(cand.figures.get("gate"))}
         self._recent.append(entry)
+        log.info("gate: %s", cand.evidence)
         if cand.accepted:  # the first acceptance is when the name was learned; later ones are refits
             self._accepted.setdefault(name, {"first": entry})["last"] = entry
-        if not cand.accepted or cand.axes is None:
-            self.store.add_bundle(uuid.uuid4().hex[:16], self.lineage, version,
+        elif cand.verdict != INSUFFICIENT:  # a look was spent: keep the refused candidate with its figures
+            self.store.add_bundle(uuid.uuid4().hex[:16], self.lineage, cur.version + 1,
                                   list(cand.axes.names) if cand.axes is not None else [*cur.names, name],
                                   parent_version=cur.version, status="rejected", learner=cand.learner,
                                   figures=figures)
             self.count("candidates_rejected")
-            log.info("candidate v%d for %s rejected: %s", version, name, "; ".join(cand.reasons))
-            return cand
-        kwargs = cand.bundle_kwargs()
-        kwargs["extra"] = _jsonable(kwargs.get("extra") or {})  # the learner's log may hold non-JSON values
-        kwargs["calibration"] = _jsonable(kwargs.get("calibration") or {})
-        b = bundle_mod.build(**kwargs, encoder_fingerprint=cur.fingerprint, version=version,
+        else:
+            self.count("insufficient_evidence")
+        return cand
+
+    def _publish_accepted(self, accepted: list[Candidate]) -> Bundle:
+        """Every candidate accepted in one pass, signed as ONE bundle v+1 and pushed."""
+        cur = self.current
+        if len(accepted) == 1:
+            cand = accepted[0]
+            axes, tables, prompts = cand.axes, cand.tables, cand.prompts
+            extra = {"discovery": cand.figures}
+        else:  # prototype candidates change only their own row: compose them on the running bundle
+            axes, prompts = cur.axes, list(cur.prompts)
+            rows = {}
+            for c in accepted:
+                assert c.axes is not None and c.tables is not None
+                axes = replace_axis(axes, c.axes.select([c.name]))
+                rows[c.name] = table_row(c.tables, c.axes.names.index(c.name))
+                have = {q.name for q in prompts}
+                prompts += [p for p in c.prompts if p.name == c.name and p.name not in have]
+            tables = replace_tables(axes.names, cur.tables, cur.names, rows)
+            first = accepted[0].figures.get("gate") or {}
+            per = {}
+            for c in accepted:
+                per.update((c.figures.get("gate") or {}).get("per_affordance") or {})
+            extra = {"discovery": {"gate": {**first, "changed_all": [c.name for c in accepted], "per_affordance": per},
+                                   "candidates": [c.figures for c in accepted]}}
+        assert axes is not None and tables is not None
+        calibration = {"method": "isotonic", "input": "lambda",
+                       "per_affordance": {c.name: c.calibration for c in accepted}}
+        version = cur.version + 1
+        b = bundle_mod.build(axes=axes, tables=tables, prompts=prompts, calibration=_jsonable(calibration),
+                             extra=_jsonable(extra), encoder_fingerprint=cur.fingerprint, version=version,
                              key=self.key, lineage=self.lineage, parent_version=cur.version, tau_default=self.tau)
+        figures = _jsonable({**extra["discovery"], "verdict": "accepted", "accepted": True,
+                             "evidence": [c.evidence for c in accepted]})
         self.store.add_bundle(b.bundle_id, self.lineage, b.version, b.names, parent_version=cur.version,
-                              status="accepted", learner=cand.learner, figures=figures, packed=b.pack())
-        if cand.model is not None and self._backbone is not None:
+                              status="accepted", learner=accepted[0].learner, figures=figures, packed=b.pack())
+        model = next((c.model for c in accepted if c.model is not None), None)
+        if model is not None and self._backbone is not None:
             import dataclasses
 
-            self._backbone = dataclasses.replace(self._backbone, model=cand.model)  # the text tower moved on
+            self._backbone = dataclasses.replace(self._backbone, model=model)  # the text tower moved on
         with self._bundle_lock:
             self.current = b
-        self.count("candidates_accepted")
-        log.info("accepted %s for %s; pushing", b.summary(), name)
+        for c in accepted:
+            st = self._attempts.get(c.name)
+            if st is not None:
+                st["looks"], st["objects"] = 0, 0  # a new family of looks: refits are paired against this one
+        self.count("candidates_accepted", len(accepted))
+        log.info("accepted %s for %s; pushing", b.summary(), ", ".join(c.name for c in accepted))
         self.push(b)
-        return cand
+        return b
+
+    def _ask_for_evidence(self, name: str) -> None:
+        """The gate could not decide on the labels at hand: get more labels of ``name``.
+
+        Stored crops with no label for it are queued for the oracles (most informative first),
+        and with ``labeling.request_frames`` the robots that sent crops lately are asked to
+        forward every crop of their next frames (``a4d.discovery_request/v1``), at most once per
+        ``labeling.request_interval_s`` per affordance.
+        """
+        cfg = self.cfg.labeling
+        now = time.monotonic()
+        first = name not in self._wanted
+        last = self._wanted.get(name, -1e18)
+        self._wanted[name] = last if not first and now - last < cfg.request_interval_s else now
+        if not first and now - last < cfg.request_interval_s:
+            return
+        room = max(0, self._label_q.maxsize - self._label_q.qsize())
+        queued = 0
+        for crop in self.store.crops_to_label(name, limit=min(room, cfg.evidence_batch)):
+            self._enqueue_label(crop.id)
+            queued += 1
+        self.count("evidence_crops_queued", queued)
+        if cfg.request_frames and self.session is not None:
+            for robot, camera in self.store.recent_sources(limit=cfg.request_sources):
+                msg = {"schema": schema.DISCOVERY_REQUEST, "frames": cfg.request_frames, "affordance": name,
+                       "requester": f"peer:{self.cfg.peer}", "stamp_ns": time.time_ns()}
+                try:
+                    self.session.put(contract.discovery_request_key(robot, camera),
+                                     json.dumps(schema.validate(schema.DISCOVERY_REQUEST, msg)).encode())
+                    self.count("discovery_requests_sent")
+                except Exception as e:  # noqa: BLE001 - the stored crops are still being labelled
+                    log.warning("could not ask %s/%s for frames: %s", robot, camera, e)
+        log.info("evidence for %s is short: %d stored crop(s) queued for labels%s", name, queued,
+                 f", robots asked for {cfg.request_frames} frame(s)" if cfg.request_frames else "")
 
     def push(self, b: Bundle) -> None:
         try:
@@ -656,9 +782,49 @@ class DiscoveryPeer:
             "fleet": counts.get("fleet", {}),
             "intake": intake,
             "oracles": oracle_stats,
-            "learning": {"learner": lc.learner, "targets": targets},
+            "learning": {"learner": lc.learner, "targets": targets,
+                         "gate": {n: {k: st.get(k) for k in ("looks", "verdict", "evidence")}
+                                  for n, st in self._attempts.items()},
+                         "wanted": sorted(self._wanted), "drift": self.drift()},
         }
         return schema.validate(schema.PEER_STATUS, json.loads(json.dumps(msg, default=str)))
+
+
+    def drift(self, alpha: float = 0.05) -> dict:
+        """Per axis of the running bundle: the robots' own decisions (η > ½) on audited crops vs the oracles.
+
+        Audited crops are a random sample of crops the robots were sure about, so this is an
+        unbiased check of what is deployed; a ``warning`` is raised when the upper bound of
+        its balanced accuracy falls below the figure the bundle was accepted with.
+        """
+        out: dict[str, dict] = {}
+        gate = ((self.current.manifest.get("discovery") or {}).get("gate") or {}).get("per_affordance") or {}
+        for name in self.current.names:
+            rows = [r for r in self.store.audited(name) if r[3] == self.current.version] or self.store.audited(name)
+            if not rows:
+                continue
+            y = np.array([r[1] for r in rows])
+            correct = (np.array([r[0] for r in rows], np.float32) > np.float32(0.5)) == y.astype(bool)
+            oids = [r[2] for r in rows]
+            ba = balanced_with_bound(correct, y, oids, alpha)
+            entry = {"crops": len(rows), "pos_objects": ba["pos_objects"], "neg_objects": ba["neg_objects"],
+                     "balanced_accuracy": ba["balanced_accuracy"], "lower": ba["lower"], "alpha": alpha}
+            if ba["balanced_accuracy"] is not None:
+                upper = 1.0 - balanced_lower_bound(1 - ba["pos_recall"], ba["pos_objects"], 1 - ba["neg_recall"],
+                                                   ba["neg_objects"], z_value(alpha))
+                entry["upper"] = upper
+                claimed = ((gate.get(name) or {}).get("after") or {}).get("balanced_accuracy")
+                if claimed is not None:
+                    entry["claimed"] = claimed
+                    entry["warning"] = bool(upper < claimed)
+                    key = (name, self.current.version)
+                    if entry["warning"] and key not in self._drift_warned:
+                        self._drift_warned.add(key)
+                        log.warning("drift: %s on %d audited crops is at %.3f balanced (upper bound %.3f), below the "
+                                    "%.3f bundle v%d was accepted with", name, len(rows), ba["balanced_accuracy"],
+                                    upper, claimed, self.current.version)
+            out[name] = entry
+        return out
 
 
 def _jsonable(obj: Any) -> Any:

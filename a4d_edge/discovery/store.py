@@ -185,8 +185,15 @@ MIGRATIONS: list[list[str]] = [
             ) GROUP BY oracle, hour""",
         "CREATE TABLE counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL)",
     ],
+    # 2: why the robot forwarded the crop ("uncertain", "requested", "audit"). Audited crops
+    # are a random sample of confident ones: the unbiased evidence for refits and drift.
+    [
+        "ALTER TABLE crops ADD COLUMN reason TEXT",
+        "CREATE INDEX crops_reason ON crops(reason, id)",
+    ],
 ]
 SCHEMA_VERSION = len(MIGRATIONS)
+AUDIT = "audit"  # the reason of a crop forwarded at random while the robot was sure
 
 
 class UnknownCrop(UserInputError):
@@ -223,6 +230,7 @@ class StoredCrop:
     bundle_version: int | None
     bundle_kind: str | None
     encoder: str | None
+    reason: str | None = None  # why the robot forwarded it: uncertain, requested or audit
 
     @property
     def dim(self) -> int:
@@ -310,7 +318,7 @@ class StoredBundle:
 # ---------------------------------------------------------------- the store
 
 _CROP_COLS = ("id, sha256, jpeg, embedding, dim, robot, camera, seq, stamp_ns, received_ns, object_id, "
-              "detector_label, box, task, bundle_id, bundle_version, bundle_kind, encoder")
+              "detector_label, box, task, bundle_id, bundle_version, bundle_kind, encoder, reason")
 _LABEL_COLS = ("id, crop_id, affordance, value, raw_value, confidence, oracle, evidence, details, raw, template, "
                "latency_s, tokens_in, tokens_out, cost, attempts, who, created_ns")
 # The newest label of each (crop, affordance): later answers correct earlier ones.
@@ -457,12 +465,12 @@ class DiscoveryStore:
                 return int(hit[0]), False
             cur = c.execute(
                 "INSERT INTO crops (sha256, jpeg, embedding, dim, robot, camera, seq, stamp_ns, received_ns, "
-                "object_id, detector_label, box, task, bundle_id, bundle_version, bundle_kind, encoder) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "object_id, detector_label, box, task, bundle_id, bundle_version, bundle_kind, encoder, reason) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (digest, jpeg, emb.astype("<f4").tobytes(), int(emb.shape[0]), row["robot"], row["camera"],
                  row["seq"], row["stamp_ns"], int(received_ns), row["object_id"], row["detector_label"],
                  row["box"], row["task"], row["bundle_id"], row["bundle_version"], row["bundle_kind"],
-                 row["encoder"]),
+                 row["encoder"], row["reason"]),
             )
             crop_id = int(cur.lastrowid or 0)
             c.executemany("INSERT INTO crop_scores (crop_id, idx, name, prob, uncertain) VALUES (?, ?, ?, ?, ?)",
@@ -656,20 +664,28 @@ class DiscoveryStore:
         with self._lock:
             return [_label_from_row(r) for r in self._conn.execute(sql, args)]
 
-    def labelled_examples(self, affordance: str, *, encoder: str | None = None
+    def labelled_examples(self, affordance: str, *, encoder: str | None = None, audit: bool | None = None
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
         """What a learner trains on: ``(crop_ids [N] int64, embeddings [N, D] float32, values [N] int64,
         object_ids [N] str)`` — the latest label of each crop for ``affordance``, by crop id.
 
         ``encoder`` keeps only crops embedded by that encoder fingerprint; embeddings of
         different lengths (two encoders) without it are a :class:`UserInputError`.
+        ``audit``: True keeps only audited crops (forwarded at random while the robot was
+        sure), False leaves them out, None keeps every crop.
         """
         sql = (f"SELECT c.id, c.embedding, c.dim, c.object_id, l.value FROM ({_LATEST_LABELS} AND l.affordance = ?) l "
                "JOIN crops c ON c.id = l.crop_id")
         args: list[Any] = [affordance]
+        where = []
         if encoder is not None:
-            sql += " WHERE c.encoder = ?"
+            where.append("c.encoder = ?")
             args.append(encoder)
+        if audit is not None:
+            where.append("c.reason = ?" if audit else "(c.reason IS NULL OR c.reason != ?)")
+            args.append(AUDIT)
+        if where:
+            sql += " WHERE " + " AND ".join(where)
         sql += " ORDER BY c.id"
         with self._lock:
             rows = self._conn.execute(sql, args).fetchall()
@@ -684,6 +700,27 @@ class DiscoveryStore:
         values = np.array([r[4] for r in rows], dtype=np.int64)
         objs = [f"crop{r[0]}" if r[3] is None or r[3] == "" else str(r[3]) for r in rows]
         return ids, emb, values, objs
+
+    def recent_sources(self, limit: int = 8) -> list[tuple[str, str]]:
+        """The (robot, camera) pairs of the newest crops, newest first, at most ``limit``."""
+        with self._lock:
+            rows = self._conn.execute("SELECT robot, camera, max(id) AS last FROM crops GROUP BY robot, camera "
+                                      "ORDER BY last DESC LIMIT ?", (int(limit),)).fetchall()
+        return [(str(r[0]), str(r[1])) for r in rows]
+
+    def audited(self, affordance: str) -> list[tuple[float, int, str, int | None]]:
+        """Audited crops labelled for ``affordance``: ``(robot's η, label, object id, bundle version)``.
+
+        What the robots decided on a random sample of crops they were sure about, against
+        the oracle: the drift monitor's evidence (crops whose bundle had no such axis are left out).
+        """
+        sql = (f"SELECT s.prob, l.value, c.object_id, c.id, c.bundle_version FROM ({_LATEST_LABELS} "
+               "AND l.affordance = ?) l JOIN crops c ON c.id = l.crop_id "
+               "JOIN crop_scores s ON s.crop_id = c.id AND s.name = ? WHERE c.reason = ? ORDER BY c.id")
+        with self._lock:
+            rows = self._conn.execute(sql, (affordance, affordance, AUDIT)).fetchall()
+        return [(float(r[0]), int(r[1]), f"crop{r[3]}" if r[2] is None or r[2] == "" else str(r[2]),
+                 None if r[4] is None else int(r[4])) for r in rows]
 
     def label_counts(self) -> dict[str, dict[int, int]]:
         """``{affordance: {0: n, 1: n}}`` over the latest label of each (crop, affordance)."""
@@ -1066,7 +1103,7 @@ def _crop_row(meta: dict) -> tuple[dict, list[tuple[str, float, int]]]:
             "stamp_ns": int(meta["stamp_ns"]), "object_id": meta.get("object_id"),
             "detector_label": meta.get("detector_label"), "box": json.dumps(box), "task": meta.get("task"),
             "bundle_id": bundle.get("id"), "bundle_version": bundle.get("version"), "bundle_kind": bundle.get("kind"),
-            "encoder": meta.get("encoder"),
+            "encoder": meta.get("encoder"), "reason": str(meta.get("reason") or "uncertain"),
         }
     except (KeyError, TypeError, ValueError) as e:
         raise InputRejected("bad_crop", f"uncertain metadata: {type(e).__name__}: {e}") from None
@@ -1094,7 +1131,7 @@ def _load_crops(c: sqlite3.Connection, ids: list[int]) -> list[StoredCrop]:
             received_ns=r[9], object_id=r[10], detector_label=r[11], box=tuple(json.loads(r[12])), task=r[13],
             names=tuple(s[0] for s in scores), probs=tuple(float(s[1]) for s in scores),
             uncertain=tuple(bool(s[2]) for s in scores), bundle_id=r[14], bundle_version=r[15], bundle_kind=r[16],
-            encoder=r[17]))
+            encoder=r[17], reason=r[18]))
     return out
 
 

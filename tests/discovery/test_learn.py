@@ -6,7 +6,6 @@ from learn_helpers import world
 
 from a4d_edge import bundle
 from a4d_edge.discovery.learn import (
-    Gate,
     GateConfig,
     LabelledSet,
     LearnConfig,
@@ -16,16 +15,14 @@ from a4d_edge.discovery.learn import (
     axis_metrics,
     constant_guess,
     endpoints_for_rule,
-    fit_calibration,
     labelled_sets,
     learn_affordance,
     object_folds,
-    replace_axis,
     stratified_sample,
     stratified_split,
 )
 from a4d_edge.keys import SigningKey, TrustedKeys
-from a4d_edge.method import AxisSet, CalibrationTables, decide, l2_normalize, project, score
+from a4d_edge.method import AxisSet, CalibrationTables, decide, l2_normalize, project
 
 
 @pytest.fixture(scope="module")
@@ -163,98 +160,6 @@ def _previous(data):
     return ax, CalibrationTables.identity(1)
 
 
-def test_gate_accepts_a_good_candidate_and_rejects_forgetting(data):
-    prev_axes, prev_tables = _previous(data)
-    d = data["new"]
-    tr, ho = stratified_split(d.labels, d.object_ids, 0.4, seed=0)
-    held = {"new": d.subset(ho), "old": data["old"].subset(ho)}
-    good = replace_axis(prev_axes, PrototypeLearner().fit_axis("new", d.subset(tr[:40])))
-    tables = CalibrationTables.identity(2)
-    gate = Gate(GateConfig(max_drop_points=2.0))
-    res = gate.evaluate(good, tables, prev_axes, prev_tables, held, "new")
-    assert res.accepted, res.reasons
-    f = res.figures()
-    json.dumps(f)
-    assert "constant guess" in f["per_affordance"]["new"]["before_source"]
-    assert f["per_affordance"]["new"]["before"]["balanced_accuracy"] == 0.5
-    assert f["per_affordance"]["old"]["delta_points"] == 0.0
-    # a candidate whose "old" axis got worse by more than 2 points is refused, naming it
-    rng = np.random.default_rng(0)
-    kick = l2_normalize(rng.normal(size=prev_axes.axis_pos.shape))
-    noisy = prev_axes.axis_pos + 0.35 * np.linalg.norm(prev_axes.direction) * kick
-    worse = replace_axis(good, AxisSet(("old",), noisy, prev_axes.axis_neg))
-    drop = 100 * (axis_metrics(prev_axes, "old", held["old"])["balanced_accuracy"]
-                  - axis_metrics(worse, "old", held["old"])["balanced_accuracy"])
-    assert drop > 2.0
-    res = gate.evaluate(worse, tables, prev_axes, prev_tables, held, "new")
-    assert not res.accepted
-    assert any(r.startswith("old:") and "drop" in r for r in res.reasons)
-    assert Gate(GateConfig(max_drop_points=drop + 1)).evaluate(worse, tables, prev_axes, prev_tables, held,
-                                                                "new").accepted
-    # a candidate no better than the constant guess on the new affordance is refused
-    flat = replace_axis(prev_axes, AxisSet(("new",), prev_axes.axis_pos + 0.0, prev_axes.axis_pos - 1.0))
-    res = gate.evaluate(flat, tables, prev_axes, prev_tables, held, "new")
-    assert not res.accepted and any(r.startswith("new:") for r in res.reasons)
-
-
-def test_gate_changed_existing_affordance_must_beat_the_previous_axis(data):
-    d = data["new"]
-    tr, ho = stratified_split(d.labels, d.object_ids, 0.4, seed=0)
-    held = {"new": d.subset(ho)}
-    strong = PrototypeLearner().fit_axis("new", d.subset(tr))
-    few = stratified_sample(d.labels[tr], [d.object_ids[i] for i in tr], 4, 0)
-    weak = PrototypeLearner().fit_axis("new", d.subset(tr[few]))
-    t = CalibrationTables.identity(1)
-    assert Gate().evaluate(strong, t, weak, t, held, "new").accepted
-    res = Gate().evaluate(weak, t, strong, t, held, "new")
-    assert not res.accepted and res.figures()["per_affordance"]["new"]["before_source"] == "previous bundle"
-
-
-def test_gate_needs_held_out_crops_of_each_class(data):
-    """One held-out positive makes balanced accuracy a coin: the gate refuses to measure on it."""
-    d = data["new"]
-    tr, ho = stratified_split(d.labels, d.object_ids, 0.4, seed=0)
-    strong = PrototypeLearner().fit_axis("new", d.subset(tr))
-    t = CalibrationTables.identity(1)
-    pos = [i for i in ho if d.labels[i]]
-    neg = [i for i in ho if not d.labels[i]]
-    one_positive = {"new": d.subset(pos[:1] + neg)}
-    res = Gate().evaluate(strong, t, None, None, one_positive, "new")
-    assert not res.accepted and any("1 positive" in r and "needs 2 of each" in r for r in res.reasons), res.reasons
-    assert Gate(GateConfig(min_held_out_per_class=1)).evaluate(strong, t, None, None, one_positive, "new").accepted
-    assert Gate().evaluate(strong, t, None, None, {"new": d.subset(pos[:2] + neg)}, "new").accepted
-
-
-def test_cross_fitted_calibration_is_monotone_and_applied_by_the_reference(data):
-    d = data["new"]
-    tr, ho = stratified_split(d.labels, d.object_ids, 0.5, seed=0)
-    small = d.subset(stratified_sample(d.labels, d.object_ids, 24, seed=0))
-    tr, ho = stratified_split(small.labels, small.object_ids, 0.5, seed=0)
-    train, held = small.subset(tr), small.subset(ho)
-    learner = PrototypeLearner()
-    axes = replace_axis(_previous(data)[0], learner.fit_axis("new", train))
-    prev = CalibrationTables(np.array([[0.0, 0.3, 1.0]], np.float32), np.array([[0.1, 0.2, 0.9]], np.float32))
-    for folds in (2, 3):
-        cal = fit_calibration(axes, {"new": held}, min_samples=8, folds=folds, previous=prev,
-                              previous_names=["old"], learner=learner, train_examples={"new": train})
-        assert cal.tables.k == 2
-        k = axes.names.index("new")
-        assert "cross-fitted" in cal.notes["new"] and cal.n["new"] == (small.n if folds == 2 else cal.n["new"])
-        x, y = cal.tables.x[k], cal.tables.y[k]
-        assert np.all(np.diff(x) >= 0) and np.all(np.diff(y) >= 0) and y[0] >= 0 and y[-1] <= 1
-        # "old" had no held-out crops: its previous table is kept as it was
-        assert np.array_equal(cal.tables.x[0][:3], prev.x[0]) and "previous table kept" in cal.notes["old"]
-        r = score(project(d.embeddings, axes))
-        eta = cal.tables.apply(r)[:, k]
-        order = np.argsort(r[:, k], kind="stable")
-        assert np.all(np.diff(eta[order]) >= -1e-7)
-        assert eta[d.labels == 1].mean() > eta[d.labels == 0].mean() + 0.3
-    # too few labels: a new axis gets identity, not a table fitted on three points
-    cal = fit_calibration(axes, {"new": held.subset([0, 1, 2])}, min_samples=8, folds=0)
-    assert "identity" in cal.notes["new"]
-    assert np.array_equal(cal.tables.x[1][:2], [0.0, 1.0])
-
-
 def test_learn_affordance_prototype_end_to_end_and_bundle(data, tmp_path):
     prev_axes, prev_tables = _previous(data)
     d = data["new"]
@@ -264,12 +169,18 @@ def test_learn_affordance_prototype_end_to_end_and_bundle(data, tmp_path):
     cand = learn_affordance("new", {"new": few, "old": old}, config=cfg, previous_axes=prev_axes,
                             previous_tables=prev_tables)
     assert cand.accepted, cand.reasons
+    assert cand.verdict == "accepted" and "accepted" in cand.evidence
     assert cand.axes.names == ("old", "new") and cand.tables.k == 2
     assert np.array_equal(cand.axes.axis_pos[0], prev_axes.axis_pos[0])  # the old axis is untouched
     assert [p.name for p in cand.prompts] == ["old", "new"]
     f = json.loads(json.dumps(cand.figures))
-    assert f["split"]["new"]["train"] + f["split"]["new"]["held_out"] == few.n
-    assert f["gate"]["per_affordance"]["new"]["after"]["balanced_accuracy"] > 0.7
+    ev = f["gate"]["per_affordance"]["new"]["evidence"]
+    assert ev["crops"] == few.n and ev["pos_objects"] + ev["neg_objects"] == len(set(few.object_ids))
+    act = f["gate"]["per_affordance"]["new"]["acting"]
+    assert act["balanced_accuracy"] >= act["lower"] >= 0.6  # the bound the gate needed, below the point figure
+    assert f["gate"]["per_affordance"]["new"]["after"]["balanced_accuracy"] == act["balanced_accuracy"]
+    # the table was fitted on λ (unclipped), so every robot computes η = iso(λ) the same way
+    assert cand.calibration["input"] == "lambda"
     key = SigningKey.generate("test")
     b = bundle.build(**cand.bundle_kwargs(), encoder_fingerprint="f" * 64, version=2, key=key, lineage="disc")
     trusted = TrustedKeys([key.public])
@@ -278,7 +189,7 @@ def test_learn_affordance_prototype_end_to_end_and_bundle(data, tmp_path):
     assert back.manifest["discovery"]["gate"]["accepted"] is True
     # too few labels: no learning, a reason instead
     tiny = learn_affordance("new", {"new": few.subset(np.arange(10))}, config=cfg)
-    assert not tiny.accepted and tiny.axes is None and "10 labels" in tiny.reasons[0]
+    assert tiny.verdict == "insufficient_evidence" and tiny.axes is None and "10 labels" in tiny.reasons[0]
 
 
 # ---------------------------------------------------------------- text learner (torch)
@@ -342,7 +253,8 @@ def test_learn_affordance_with_the_text_learner(tiny_backbone):
     prev_axes = bb.axes(prompts)
     new = sets["new"].subset(stratified_sample(sets["new"].labels, sets["new"].object_ids, 24, 0))
     cfg = LearnConfig(learner="text", min_labels=16, text=TextLearnerConfig(steps=25, lr=3e-3, seed=1),
-                      gate=GateConfig(max_drop_points=100.0))  # a random text tower: forgetting is not the point here
+                      gate=GateConfig(max_drop_points=100.0, min_objects_per_class=3)
+                      )  # a random text tower: forgetting is not the point here
     cand = learn_affordance("traversable", {"traversable": new, "graspable": sets["old"]}, config=cfg,
                             previous_axes=prev_axes, previous_tables=CalibrationTables.identity(1),
                             previous_prompts=prompts, backbone=bb)
@@ -351,5 +263,5 @@ def test_learn_affordance_with_the_text_learner(tiny_backbone):
     g = cand.figures["gate"]["per_affordance"]
     assert set(g) == {"graspable", "traversable"} and "after" in g["graspable"]
     assert cand.figures["training"]["encoder_fingerprint"] == bb.encoder_fingerprint()
-    assert "cross-fitted" in cand.figures["calibration"]["traversable"]
+    assert "cross-fitting" in cand.figures["calibration"]["traversable"]
     json.dumps(cand.figures)

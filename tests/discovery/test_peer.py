@@ -16,6 +16,7 @@ import sys
 import threading
 import time
 from dataclasses import replace as dataclasses_replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -170,6 +171,12 @@ def test_peer_learns_a_new_affordance_gates_signs_and_pushes(setup):
         balanced = 0.5 * (np.mean(pred[y == 1]) + np.mean(~pred[y == 0]))
         constant = max(y.mean(), 1 - y.mean())
         assert balanced > 0.7 and np.mean(pred == y) > constant, (balanced, np.mean(pred == y), constant)
+        # what robots act on (η > ½ from the pushed table) holds on those objects within the gate's bound
+        from a4d_edge.method import calibrate
+        act = b.manifest["discovery"]["gate"]["per_affordance"][NEW]["acting"]
+        eta = calibrate(project(test, b.axes), b.tables)[:, b.names.index(NEW)]
+        fresh = 0.5 * (np.mean(eta[y == 1] > 0.5) + np.mean(eta[y == 0] <= 0.5))
+        assert fresh >= act["lower"], (fresh, act)
         # the earlier axes are untouched by the prototype learner
         base = B.verify(B.read(setup["tmp"] / "base.a4db"), trusted)
         for n in BASE:
@@ -248,6 +255,89 @@ def test_peer_refits_an_existing_axis_on_plenty_of_fresh_labels(setup):
     finally:
         robot.close()
         peer.close()
+
+
+class NoiseOracle(RuleOracle):
+    """Answers the new affordance at random (labels that carry no signal); nothing else."""
+
+    def __init__(self, embeddings: dict[str, np.ndarray], seed: int):
+        super().__init__(embeddings)
+        self.rng = np.random.default_rng(seed)
+
+    def label(self, crop: Crop, affordance: str) -> Label:
+        if affordance != NEW:
+            raise OracleCannotAnswer("this oracle only answers the new affordance")
+        return Label(affordance, int(self.rng.integers(0, 2)), "high", self.name, evidence="a coin")
+
+
+def _feed(peer: DiscoveryPeer, objects: dict[str, np.ndarray], learn_every: int, offset: int = 0) -> list:
+    """Ingest and label every object's crop as the intake and labeller threads would; learn as labels arrive."""
+    cands = []
+    for i, (oid, z) in enumerate(objects.items()):
+        cid, _ = peer.ingest(contract.uncertain_key("r1", "cam0"), _jpeg(offset + i),
+                             json.dumps(_meta(offset + i, z, oid)).encode(), time.time_ns())
+        peer.discover(cid)
+        if (i + 1) % learn_every == 0:
+            cands += peer.learn_once()
+    return cands + peer.learn_once()
+
+
+def test_labels_without_signal_push_nothing_in_20_loops(setup):
+    """The issue's first claim: on labels that carry no signal, the real peer (its store, labeller, learning
+    passes and gate) pushes nothing — 20 loops, each with another order of objects and other labels."""
+    verdicts: list[str] = []
+    pushed = 0
+    # the stores live in memory-backed files when the machine has them: every label is an fsync'd commit
+    where = Path("/dev/shm") if Path("/dev/shm").is_dir() else setup["tmp"]
+    for loop in range(20):
+        cfg = dataclasses_replace(setup["cfg"], refit_every=0,
+                                  store=str(where / f"a4d-noise-{os.getpid()}-{loop}.sqlite"))
+        rng = np.random.default_rng(loop)
+        z = objects_around(NEW, 48, seed=1000 + loop)
+        objects = {f"l{loop}o{i}": z[i] for i in rng.permutation(len(z))}
+        peer = DiscoveryPeer(cfg, oracle=NoiseOracle(objects, seed=loop))
+        peer._bundle_pub = _Recorder()
+        try:
+            cands = _feed(peer, objects, learn_every=8)
+            verdicts += [c.verdict for c in cands if c.name == NEW]
+            pushed += len(peer._bundle_pub.sent)
+            assert NEW not in peer.current.names
+        finally:
+            peer.store.close()
+            for f in where.glob(f"a4d-noise-{os.getpid()}-{loop}.sqlite*"):
+                f.unlink()
+    assert pushed == 0 and "accepted" not in verdicts
+    assert set(verdicts) <= {"rejected", "insufficient_evidence"} and "rejected" in verdicts, verdicts
+
+
+def test_refits_in_one_window_go_out_as_one_bundle(setup):
+    """Both base axes are contradicted by the labels: one pass refits both, paired against the running axes,
+    and signs them into ONE bundle; the next pass inside the window tries no refit."""
+    cfg = dataclasses_replace(setup["cfg"], refit_every=16, refit_window_s=3600.0)
+    cfg.labeling.label_uncertain = True
+    rng = np.random.default_rng(5)
+    objects = {f"r{i}": z for i, z in enumerate(l2_normalize(rng.normal(size=(96, DIM))))}
+    peer = DiscoveryPeer(cfg, oracle=RuleOracle(objects))
+    peer._bundle_pub = _Recorder()
+    try:
+        cands = _feed(peer, objects, learn_every=10_000)  # one learning pass, after every label is in
+        refits = [c for c in cands if c.name in BASE]
+        assert sorted(c.name for c in refits) == sorted(BASE) and all(c.accepted for c in refits), \
+            [(c.name, c.reasons) for c in refits]
+        assert len(peer._bundle_pub.sent) == 1
+        b = B.verify(peer._bundle_pub.sent[0], TrustedKeys([setup["key"].public]))
+        # the new affordance, learned in the same pass, rides in the same bundle
+        assert b.version == 2 and set(BASE) <= set(b.manifest["discovery"]["gate"]["changed_all"])
+        for c in refits:
+            assert c.figures["gate"]["per_affordance"][c.name]["paired"]["lower"] > 0
+        assert [s.version for s in peer.store.bundles(status="accepted")].count(2) == 1
+        # more labels inside the window: no second refit bundle
+        more = {f"s{i}": z for i, z in enumerate(l2_normalize(rng.normal(size=(40, DIM))))}
+        peer.oracle.embeddings.update(more)
+        _feed(peer, more, learn_every=10_000, offset=1000)
+        assert len(peer._bundle_pub.sent) == 1
+    finally:
+        peer.store.close()
 
 
 def test_bad_uncertain_messages_are_counted_and_never_stored(setup):
@@ -330,7 +420,9 @@ def test_text_learner_updates_only_the_text_tower_and_is_gated(setup):
         if c.accepted:  # then every axis came from the updated text tower and the push went out
             b = B.verify(peer._bundle_pub.sent[-1], TrustedKeys([key.public]))
             assert NEW in b.names and b.fingerprint == fp
-            assert not np.allclose(b.axes.axis_pos[0], base.axes.axis_pos[0])
+            # the default update trains only the new prompts' own tokens: the base axes stay bit for bit
+            assert cfg.learn.text.update == "tokens"
+            assert np.array_equal(b.axes.axis_pos[:2], base.axes.axis_pos) and b.axes.k == 3
     finally:
         peer.store.close()
 
