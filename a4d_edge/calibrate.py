@@ -1,7 +1,9 @@
 """Per-axis isotonic calibration on a held-out split (sklearn; the ``train`` extra).
 
-The tables are fitted on float32 scores r exactly as the pipeline produces them, so
-the graph reproduces ``IsotonicRegression.predict`` (docs/design.md §4). The calibration split
+The tables are fitted on float32 λ exactly as the pipeline produces it — the unclipped
+projection, not r = clip(λ, 0, 1), so no mass of calibration scores ties at the clip — and
+the graph applies them to λ (``method.calibrate``, contract ``a4d.fused/v2``), reproducing
+``IsotonicRegression.predict`` (docs/design.md §2, §4). The calibration split
 must share no object and no image with the training split: we refuse otherwise.
 ``calibration = "conformal"`` also fits split-conformal sets on the same split and folds
 them into the tables (``a4d_edge/conformal.py``): same bundle, same graph, the uncertain
@@ -18,6 +20,7 @@ import numpy as np
 from .dataset import Dataset
 from .errors import UserInputError
 from .method import AxisSet, CalibrationTables, expected_calibration_error, l2_normalize, project, score
+from .method import calibrate as calibrate_lambda
 
 
 def check_disjoint(ds: Dataset, calib_split: str = "calib", train_split: str = "train") -> None:
@@ -33,12 +36,13 @@ def check_disjoint(ds: Dataset, calib_split: str = "calib", train_split: str = "
                          "calibrating on training data would make the probabilities overconfident")
 
 
-def fit_tables(r: np.ndarray, y: np.ndarray, mask: np.ndarray,
+def fit_tables(lam: np.ndarray, y: np.ndarray, mask: np.ndarray,
                min_samples: int = 4) -> tuple[CalibrationTables, list[str]]:
-    """One isotonic regression per axis; axes with too few samples (or one class) keep identity."""
+    """One isotonic regression per axis on float32 λ [N, K] (unclipped: knots may lie outside
+    [0, 1]); axes with too few samples (or one class) keep identity (η = clip(λ, 0, 1))."""
     from sklearn.isotonic import IsotonicRegression
 
-    r = np.asarray(r, np.float32)
+    r = np.asarray(lam, np.float32)
     knots, notes = [], []
     for k in range(r.shape[1]):
         m = mask[:, k]
@@ -57,12 +61,12 @@ def fit_tables(r: np.ndarray, y: np.ndarray, mask: np.ndarray,
 class CalibrationResult:
     tables: CalibrationTables
     notes: list[str]
-    ece_before: dict = field(default_factory=dict)   # split → ECE of r as a probability
+    ece_before: dict = field(default_factory=dict)   # split → ECE of r = clip(λ, 0, 1) as a probability
     ece_after: dict = field(default_factory=dict)    # split → ECE of η
     n: dict = field(default_factory=dict)
 
     def provenance(self) -> dict:
-        return {"method": "isotonic", "fit_split": "calib", "notes": self.notes,
+        return {"method": "isotonic", "fit_split": "calib", "fit_on": "lambda", "notes": self.notes,
                 "ece_before": self.ece_before, "ece_after": self.ece_after, "n": self.n}
 
 
@@ -77,8 +81,8 @@ def conformal_tables(z_by_image: dict[str, np.ndarray], ds: Dataset, axes: AxisS
 
     if not 0.0 < alpha < 1.0:
         raise UserInputError(f"--alpha must lie in (0, 1), got {alpha}")
-    r, y, mask = split_scores(z_by_image, ds, axes, "calib")
-    th = fit_thresholds(r, y, mask, axes.names, alpha)
+    lam, y, mask = split_scores(z_by_image, ds, axes, "calib")
+    th = fit_thresholds(lam, y, mask, axes.names, alpha)
     keep = [not mask[:, k].any() for k in range(axes.k)]
     tables = fold_into_tables(res.tables, th, tau, keep=keep)
     prov = {**res.provenance(), "method": "conformal", "alpha": alpha, "tau_folded": tau,
@@ -89,7 +93,8 @@ def conformal_tables(z_by_image: dict[str, np.ndarray], ds: Dataset, axes: AxisS
 
 
 def split_scores(z_by_image: dict[str, np.ndarray], ds: Dataset, axes: AxisSet, split: str):
-    """r [N, K], labels [N, K] and a mask of which (image, axis) pairs are labelled."""
+    """λ [N, K] (float32, unclipped: what tables and conformal sets are fitted on), labels [N, K]
+    and a mask of which (image, axis) pairs are labelled."""
     recs = [r for r in ds.split(split) if r.affordance in axes.names]
     images = sorted({r.image for r in recs})
     idx = {im: i for i, im in enumerate(images)}
@@ -102,21 +107,21 @@ def split_scores(z_by_image: dict[str, np.ndarray], ds: Dataset, axes: AxisSet, 
     if not images:
         return np.zeros((0, axes.k), np.float32), y, mask
     z = l2_normalize(np.stack([z_by_image[im] for im in images]))
-    return score(project(z, axes)), y, mask
+    return project(z, axes), y, mask
 
 
 def calibrate(z_by_image: dict[str, np.ndarray], ds: Dataset, axes: AxisSet,
               report_splits=("calib", "test_A", "test_C")) -> CalibrationResult:
     check_disjoint(ds)
-    r, y, mask = split_scores(z_by_image, ds, axes, "calib")
-    tables, notes = fit_tables(r, y, mask)
+    lam, y, mask = split_scores(z_by_image, ds, axes, "calib")
+    tables, notes = fit_tables(lam, y, mask)
     res = CalibrationResult(tables, notes)
     for split in report_splits:
-        rs, ys, ms = split_scores(z_by_image, ds, axes, split)
+        ls, ys, ms = split_scores(z_by_image, ds, axes, split)
         if ms.sum() == 0:
             continue
-        res.ece_before[split] = expected_calibration_error(rs[ms], ys[ms])
-        res.ece_after[split] = expected_calibration_error(tables.apply(rs)[ms], ys[ms])
+        res.ece_before[split] = expected_calibration_error(score(ls)[ms], ys[ms])
+        res.ece_after[split] = expected_calibration_error(calibrate_lambda(ls, tables)[ms], ys[ms])
         res.n[split] = int(ms.sum())
     return res
 
@@ -129,13 +134,13 @@ def reliability_diagram(z_by_image, ds: Dataset, axes: AxisSet, tables: Calibrat
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    r, y, mask = split_scores(z_by_image, ds, axes, split)
+    lam, y, mask = split_scores(z_by_image, ds, axes, split)
     if mask.sum() == 0:
-        r, y, mask = split_scores(z_by_image, ds, axes, "calib")
+        lam, y, mask = split_scores(z_by_image, ds, axes, "calib")
         split = "calib"
     fig, ax = plt.subplots(figsize=(5, 5))
     edges = np.linspace(0, 1, bins + 1)
-    for name, p in (("raw score r", r[mask]), ("calibrated η", tables.apply(r)[mask])):
+    for name, p in (("raw score r", score(lam)[mask]), ("calibrated η", calibrate_lambda(lam, tables)[mask])):
         yy = y[mask]
         idx = np.clip(np.digitize(p, edges[1:-1], right=True), 0, bins - 1)
         xs, ys = [], []

@@ -6,16 +6,17 @@ prediction promises coverage: the set of labels that conform to the calibration 
 holds the true label with probability ≥ 1 − α. A4D (CoRL 2026 preprint) names this as
 future work. Here a prediction is *uncertain* when its conformal set holds both labels.
 
-The score is the graph's own ``r = clip(λ, 0, 1)`` and the sets are label-conditional
-(Mondrian) per axis, fitted on the ``calib`` split: label 1 is in the set when
-``r ≥ lo`` and label 0 when ``r ≤ hi``, where ``lo`` and ``hi`` are order statistics of
-the calibration scores of each class. So each class is covered with probability
+The score is the graph's own λ, unclipped (as the isotonic tables, ``method.calibrate``):
+clipping to [0, 1] tied most calibration scores at 0 or 1 and made the sets conservative.
+The sets are label-conditional (Mondrian) per axis, fitted on the ``calib`` split: label 1
+is in the set when ``λ ≥ lo`` and label 0 when ``λ ≤ hi``, where ``lo`` and ``hi`` are order
+statistics of the calibration scores of each class. So each class is covered with probability
 ≥ 1 − α (labels are imbalanced: a marginal guarantee could leave the rare class
 uncovered), and the thresholds are float32 calibration scores, compared exactly.
 
 The runtime and the graph need no change: :func:`fold_into_tables` bends the isotonic
 tables so that ``τ < η < 1 − τ`` (the graph's uncertain rule, at the bundle's
-``tau_default``) holds exactly when ``lo ≤ r ≤ hi``. η stays the isotonic value wherever
+``tau_default``) holds exactly when ``lo ≤ λ ≤ hi``. η stays the isotonic value wherever
 that already agrees, and is pushed just past τ or 1 − τ where it does not. The reference
 is :func:`uncertain`; ``tests/core/test_conformal.py`` proves the folded tables, the
 graph and the runtime engine give the same decisions on every float32 boundary case.
@@ -37,7 +38,7 @@ MARGIN = F32(2e-6)  # distance of folded values from τ and 1 − τ: above floa
 
 @dataclass(frozen=True)
 class ConformalThresholds:
-    """Per-axis conformal sets: label 1 ∈ set ⇔ r ≥ lo, label 0 ∈ set ⇔ r ≤ hi (float32; ±inf = always)."""
+    """Per-axis conformal sets: label 1 ∈ set ⇔ λ ≥ lo, label 0 ∈ set ⇔ λ ≤ hi (float32; ±inf = always)."""
 
     names: tuple[str, ...]
     lo: np.ndarray
@@ -70,11 +71,11 @@ def order_statistic_index(n: int, alpha: float) -> int:
 
 
 def class_threshold(r: np.ndarray, label: int, alpha: float) -> F32:
-    """The threshold of one class from its calibration scores (float32 r of that class only).
+    """The threshold of one class from its calibration scores (float32 λ of that class only).
 
-    Label 1 conforms when r is not among the lowest: nonconformity −r, so 1 ∈ set ⇔
-    r ≥ the (n + 1 − q)-th smallest score, q = ⌈(1 − α)(n + 1)⌉. Label 0 mirrors it:
-    0 ∈ set ⇔ r ≤ the q-th smallest score. Too few scores (q > n): always in the set.
+    Label 1 conforms when λ is not among the lowest: nonconformity −λ, so 1 ∈ set ⇔
+    λ ≥ the (n + 1 − q)-th smallest score, q = ⌈(1 − α)(n + 1)⌉. Label 0 mirrors it:
+    0 ∈ set ⇔ λ ≤ the q-th smallest score. Too few scores (q > n): always in the set.
     """
     r = np.sort(np.asarray(r, F32).ravel())
     n = int(r.size)
@@ -86,8 +87,8 @@ def class_threshold(r: np.ndarray, label: int, alpha: float) -> F32:
 
 def fit_thresholds(r: np.ndarray, y: np.ndarray, mask: np.ndarray, names: Sequence[str],
                    alpha: float) -> ConformalThresholds:
-    """Mondrian split-conformal thresholds per axis from calibration scores r [N, K] (float32, as the graph
-    computes them), labels y [N, K] and which (image, axis) pairs are labelled."""
+    """Mondrian split-conformal thresholds per axis from calibration scores λ [N, K] (float32, unclipped, as
+    the graph computes them), labels y [N, K] and which (image, axis) pairs are labelled."""
     r = np.asarray(r, F32)
     y = np.asarray(y)
     mask = np.asarray(mask, bool)
@@ -163,19 +164,32 @@ def _piece(x: np.ndarray, y: np.ndarray, a: float, b: float, levels: Sequence[fl
     return np.unique(np.clip(np.asarray(pts, np.float64).astype(F32), F32(a), F32(b))).astype(np.float64)
 
 
+def _domain(x: np.ndarray, lo: float, hi: float) -> tuple[F32, F32]:
+    """The λ range the folded knots span: the table's knots and the finite thresholds, one float32
+    step beyond on each side, so a λ clamped to it still lies on the right side of ``lo`` and ``hi``."""
+    pts = [float(x[0]), float(x[-1])] + [v for v in (lo, hi) if math.isfinite(v)]
+    a = np.nextafter(F32(min(pts)), F32(-np.inf))
+    b = np.nextafter(F32(max(pts)), F32(np.inf))
+    return F32(a), F32(b)
+
+
 def fold_axis(x: np.ndarray, y: np.ndarray, lo: float, hi: float, tau: float) -> tuple[np.ndarray, np.ndarray]:
-    """Knots of one axis whose graph evaluation gives ``τ < η < 1 − τ`` ⇔ ``lo ≤ r ≤ hi`` on r ∈ [0, 1].
+    """Knots of one axis whose graph evaluation gives ``τ < η < 1 − τ`` ⇔ ``lo ≤ λ ≤ hi`` for every λ.
 
     Below the band η = min(iso, τ − m), in it clip(iso, τ + m, 1 − τ − m), above it
-    max(iso, 1 − τ) (m = :data:`MARGIN`). The graph's table lookup is left-continuous
-    at a repeated knot (r equal to the knot takes the left value), so the jump into the
-    band sits at the float32 just below ``lo`` and the jump out of it at ``hi`` itself.
+    max(iso, 1 − τ) (m = :data:`MARGIN`). The knots span :func:`_domain`, beyond which the
+    graph's clamp to the knot range keeps the side of the band. The graph's table lookup
+    is left-continuous at a repeated knot (λ equal to the knot takes the left value), so
+    the jump into the band sits at the float32 just below ``lo`` and the jump out of it
+    at ``hi`` itself.
     """
     t = F32(tau)
     u = F32(1.0) - t  # what the graph computes as 1 − τ
     cap_lo, band_lo, band_hi = float(t - MARGIN), float(t + MARGIN), float(u - MARGIN)
-    lo32 = F32(max(lo, 0.0)) if math.isfinite(lo) else F32(0.0)
-    hi32 = F32(min(hi, 1.0)) if math.isfinite(hi) else F32(1.0)
+    a32, b32 = _domain(x, lo, hi)
+    a, b = float(a32), float(b32)
+    lo32 = F32(lo) if math.isfinite(lo) else a32  # lo = −inf: label 1 is always in the set
+    hi32 = F32(hi) if math.isfinite(hi) else b32  # hi = +inf: label 0 is always in the set
     xs: list[float] = []
     ys: list[float] = []
 
@@ -183,31 +197,25 @@ def fold_axis(x: np.ndarray, y: np.ndarray, lo: float, hi: float, tau: float) ->
         xs.extend(float(v) for v in px)
         ys.extend(float(v) for v in py)
 
-    if lo32 > hi32 or hi < 0.0 or lo > 1.0:  # empty band: nothing is uncertain; switch where the sets flip
-        if hi < 0.0:
-            s = F32(-1.0)  # every r in [0, 1] is above the band
-        elif lo > 1.0:
-            s = F32(1.0)
-        else:  # r ≤ s gets the left (low) value: s ∈ [hi, lo) so that r = lo is already high
-            s = F32(min(max(0.5, float(hi32)), float(np.nextafter(lo32, F32(-np.inf)))))
-        if s >= F32(0.0):
-            px = _piece(x, y, 0.0, float(s), [cap_lo])
-            add(px, np.minimum(_iso(x, y, px), cap_lo))
-        if s < F32(1.0):
-            px = _piece(x, y, max(float(s), 0.0), 1.0, [float(u)])
-            add(px, np.maximum(_iso(x, y, px), float(u)))
+    if lo32 > hi32:  # empty band: nothing is uncertain; switch where the sets flip
+        # λ ≤ s gets the left (low) value: s ∈ [hi, lo) so that λ = lo is already high
+        s = float(min(max(F32(0.5), hi32), np.nextafter(lo32, F32(-np.inf))))
+        px = _piece(x, y, a, s, [cap_lo])
+        add(px, np.minimum(_iso(x, y, px), cap_lo))
+        px = _piece(x, y, s, b, [float(u)])
+        add(px, np.maximum(_iso(x, y, px), float(u)))
     else:
         start = float(lo32)
-        if lo32 > F32(0.0):
+        if lo32 > a32:
             below_end = float(np.nextafter(lo32, F32(-np.inf)))
-            px = _piece(x, y, 0.0, below_end, [cap_lo]) if below_end > 0.0 else np.array([0.0, below_end])
+            px = _piece(x, y, a, below_end, [cap_lo]) if below_end > a else np.array([a, below_end])
             add(px, np.minimum(_iso(x, y, px), cap_lo))
-            start = below_end  # the band's first knot repeats it: r = lo already lies past the jump
+            start = below_end  # the band's first knot repeats it: λ = lo already lies past the jump
         px = _piece(x, y, start, float(hi32), [band_lo, band_hi])
         py = np.clip(_iso(x, y, np.maximum(px, float(lo32))), band_lo, band_hi)
         add(px, py)
-        if hi32 < F32(1.0):
-            px = _piece(x, y, float(hi32), 1.0, [float(u)])
+        if hi32 < b32:
+            px = _piece(x, y, float(hi32), b, [float(u)])
             add(px, np.maximum(_iso(x, y, px), float(u)))
     kx = np.asarray(xs, F32)
     ky = np.clip(np.maximum.accumulate(np.asarray(ys, np.float64)), 0.0, 1.0).astype(F32)

@@ -92,7 +92,9 @@ def parse_robot_camera(key: str, kind: str) -> tuple[str, str]:
 
 # ---------------------------------------------------------------- fused graph (§4)
 
-GRAPH_CONTRACT = "a4d.fused/v1"
+GRAPH_CONTRACT = "a4d.fused/v2"  # η = iso(λ): the tables read the unclipped λ (method.calibrate)
+GRAPH_CONTRACT_V1 = "a4d.fused/v1"  # η = iso(clip(λ, 0, 1)); still read and served (runtime/engine.py)
+GRAPH_CONTRACTS = (GRAPH_CONTRACT_V1, GRAPH_CONTRACT)  # every contract the runtime serves
 
 META_CONTRACT = "a4d.contract"
 META_FINGERPRINT = "a4d.encoder_fingerprint"

@@ -7,7 +7,9 @@ deployed graph computes it.
 - axis ``u_a = z_a − z_ā`` from unit-norm text embeddings of the affordance and antonym;
 - projection ``λ_a(z) = ⟨z − z_ā, u_a⟩ / ‖u_a‖²`` (0 at the antonym, 1 at the affordance);
 - decision ``λ_a > ½`` (⇔ ``cos(z, z_a) > cos(z, z_ā)`` for unit-norm text embeddings);
-- score ``r_a = clip(λ_a, 0, 1)``; calibrated ``η_a = iso_a(r_a)``;
+- calibrated ``η_a = iso_a(λ_a)`` (:func:`calibrate`): the isotonic table applied to the
+  unclipped λ, fitted on λ (graph contract ``a4d.fused/v2``); the score ``r_a = clip(λ_a, 0, 1)``
+  (:func:`score`) is kept for the paper's metrics and reports only;
 - uncertain ⇔ ``τ < η_a < 1 − τ``;
 - state: ``present`` (η_a ≥ 1 − τ), ``absent`` (η_a ≤ τ), else ``uncertain`` — the one
   decision a planner should act on. The paper's label ``λ_a > ½`` is geometric and can
@@ -110,7 +112,7 @@ def decide(lam: np.ndarray) -> np.ndarray:
 
 
 def score(lam: np.ndarray) -> np.ndarray:
-    """r = clip(λ, 0, 1)."""
+    """r = clip(λ, 0, 1): the paper's score, for its metrics and reports (η is calibrated on λ itself)."""
     return np.clip(np.asarray(lam, dtype=F32), F32(0.0), F32(1.0))
 
 
@@ -198,11 +200,11 @@ class CalibrationTables:
 
     @classmethod
     def identity(cls, k: int) -> CalibrationTables:
-        """η = r: what an axis has before it is calibrated."""
+        """η = clip(λ, 0, 1) = r: what an axis has before it is calibrated."""
         return cls(np.tile(np.array([[0.0, 1.0]], F32), (k, 1)), np.tile(np.array([[0.0, 1.0]], F32), (k, 1)))
 
     def apply(self, r: np.ndarray) -> np.ndarray:
-        """η = iso(r), r of shape [N, K]; float32 operations in the graph's order."""
+        """η = iso(r), r of shape [N, K] (λ: see :func:`calibrate`); float32 operations in the graph's order."""
         r = np.asarray(r, dtype=F32)
         if r.ndim != 2 or r.shape[1] != self.k:
             raise ValueError(f"scores must be [N, {self.k}], got {r.shape}")
@@ -219,6 +221,18 @@ class CalibrationTables:
         slope = np.where(dx > 0, (y_hi - y_lo) / safe_dx, F32(0.0)).astype(F32)
         eta: np.ndarray = (slope * (rc - x_lo) + y_lo).astype(F32)
         return eta
+
+
+def calibrate(lam: npt.ArrayLike, tables: CalibrationTables) -> np.ndarray:
+    """η = iso(λ), λ of shape [N, K]: each axis's table applied to the unclipped λ (no clip to [0, 1]).
+
+    The tables are fitted on float32 λ (``a4d_edge.calibrate.fit_tables``), so their knots
+    may lie outside [0, 1]; :meth:`CalibrationTables.apply` clamps to each axis's knot range.
+    A table fitted on r = clip(λ, 0, 1) (every bundle made before graph contract
+    ``a4d.fused/v2``) has its knots inside [0, 1], so for it ``calibrate(λ) ==
+    apply(score(λ))`` bit for bit: clamping λ to [x_0, x_last] ⊂ [0, 1] is clip-then-clamp.
+    """
+    return tables.apply(np.asarray(lam, dtype=F32))
 
 
 @dataclass(frozen=True)
@@ -244,7 +258,7 @@ def predict(z: np.ndarray, axes: AxisSet, tables: CalibrationTables, tau: float)
     z = l2_normalize(z)
     sp, sn = similarities(z, axes)
     lam = project(z, axes)
-    prob = tables.apply(score(lam))
+    prob = calibrate(lam, tables)
     return Prediction(z, sp, sn, lam, prob, decide(lam), uncertain(prob, tau))
 
 

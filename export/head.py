@@ -1,11 +1,12 @@
 """The A4D head as ONNX, written in onnxscript so that it reads like ``a4d_edge.method``.
 
 One line here is one line of the numpy reference (``docs/design.md`` §2, §4): normalise,
-project onto each axis, decide by λ > ½, clip and calibrate with the padded isotonic
-tables (segment = number of inner knots below r, then linear interpolation, slope 0 on a
-zero-width segment), and flag η inside (τ, 1 − τ). :func:`head_nodes` turns the script
-into plain nodes with the contract's value names, for :func:`export.graph.build_fused` to
-place behind the encoder. The parity tests hold it to ``method.predict``.
+project onto each axis, decide by λ > ½, calibrate the unclipped λ with the padded isotonic
+tables (``method.calibrate``: clamp to the knot range, segment = number of inner knots below
+λ, then linear interpolation, slope 0 on a zero-width segment), and flag η inside (τ, 1 − τ).
+Contract ``a4d.fused/v2``; a v1 graph clipped λ to [0, 1] first (runtime/engine.py serves
+both). :func:`head_nodes` turns the script into plain nodes with the contract's value names,
+for :func:`export.graph.build_fused` to place behind the encoder. The parity tests hold it to ``method.predict``.
 
 No ``from __future__ import annotations`` here: onnxscript reads the annotations as types.
 """
@@ -36,9 +37,8 @@ def a4d_head(z: Features, axis_pos: Axes, axis_neg: Axes, calib_x: Knots, calib_
     offset = op.ReduceSum(axis_neg * u, [1], keepdims=0)
     lam = (op.MatMul(embedding, op.Transpose(u, perm=[1, 0])) - offset) / op.ReduceSum(u * u, [1], keepdims=0)
     label = lam > 0.5
-    # r = clip(λ, 0, 1), clipped again to each axis's knot range
-    r = op.Clip(lam, 0.0, 1.0)
-    rc = op.Min(op.Max(r, op.ReduceMin(calib_x, axes=[1], keepdims=0)), op.ReduceMax(calib_x, axes=[1], keepdims=0))
+    # η = iso(λ) on the unclipped λ (contract a4d.fused/v2): λ clamped to each axis's knot range
+    rc = op.Min(op.Max(lam, op.ReduceMin(calib_x, axes=[1], keepdims=0)), op.ReduceMax(calib_x, axes=[1], keepdims=0))
     # segment = #(inner knots x[:, 1:] < rc), as [N, K, 1]
     inner = calib_x[:, 1:]
     seg = op.ReduceSum(op.Cast(op.Less(op.Unsqueeze(inner, [0]), op.Unsqueeze(rc, [2])), to=INT64), [2], keepdims=1)

@@ -12,6 +12,10 @@ f32, because bf16 there moved λ by 3e-3 on the default model, on top of the enc
 drift. int8 graphs (QDQ from NNCF or onnxruntime's quantiser) run their int8 kernels at
 either setting.
 
+Both graph contracts run here unchanged (``a4d.fused/v2``, and v1, which clips λ before its
+tables): the v1 rule, η = ``method.calibrate`` of the graph's ``lambda`` whenever a head is
+fed, is applied by ``InferenceEngine.run`` after this backend's run, as after onnxruntime's.
+
 Nothing here is imported by the lean runtime unless ``backend = "openvino"``: openvino and
 onnx are imported inside the functions that need them.
 """

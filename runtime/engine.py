@@ -2,6 +2,13 @@
 
 A hot-swap of an axis bundle replaces the :class:`Head` this engine feeds; the session
 itself is only built again when the encoder changes (a model bundle).
+
+Graph contracts: ``a4d.fused/v2`` computes η = iso(λ) (``method.calibrate``) itself. An
+``a4d.fused/v1`` graph clips λ to [0, 1] before its tables, which is exact only for tables
+fitted on the clipped r; so for a v1 graph fed a head, ``run`` recomputes ``prob`` from the
+graph's own ``lambda`` with ``method.calibrate`` and ``uncertain`` from that η (a few µs).
+A v1 graph's built-in tables were fitted on r (knots in [0, 1]), where both rules agree bit
+for bit, so its built-in head is served as the graph computes it.
 """
 
 from __future__ import annotations
@@ -17,10 +24,10 @@ import onnxruntime as ort
 from a4d_edge import contract as C
 from a4d_edge.contract import HEAD_INPUTS, OUTPUTS
 from a4d_edge.errors import UserInputError
-from a4d_edge.method import AxisSet, CalibrationTables, check_tau
+from a4d_edge.method import AxisSet, CalibrationTables, calibrate, check_tau, uncertain
 from a4d_edge.preprocess import PreprocessCfg
 
-CONTRACT = C.GRAPH_CONTRACT
+CONTRACT = C.GRAPH_CONTRACT  # what export writes; GraphInfo reads every one of C.GRAPH_CONTRACTS
 BACKENDS = ("onnxruntime", "openvino")
 
 
@@ -58,12 +65,19 @@ class GraphInfo:
     embedding_dim: int
     tau_default: float
     precision: str
+    contract: str = CONTRACT
+
+    @property
+    def clips_lambda(self) -> bool:
+        """A v1 graph: its ``prob`` is iso(clip(λ, 0, 1)), recomputed from ``lambda`` when a head is fed."""
+        return self.contract == C.GRAPH_CONTRACT_V1
 
     @classmethod
     def from_metadata(cls, meta: dict[str, str], where: str) -> GraphInfo:
-        if meta.get(C.META_CONTRACT) != CONTRACT:
-            raise UserInputError(f"{where}: not an a4d fused graph (contract {meta.get(C.META_CONTRACT)!r}, "
-                             f"expected {CONTRACT!r})")
+        contract = meta.get(C.META_CONTRACT)
+        if contract not in C.GRAPH_CONTRACTS:
+            raise UserInputError(f"{where}: not an a4d fused graph (contract {contract!r}, "
+                             f"expected one of {', '.join(C.GRAPH_CONTRACTS)})")
         try:
             return cls(
                 fingerprint=meta[C.META_FINGERPRINT],
@@ -74,6 +88,7 @@ class GraphInfo:
                 embedding_dim=int(meta[C.META_EMBEDDING_DIM]),
                 tau_default=float(meta[C.META_TAU_DEFAULT]),
                 precision=meta.get(C.META_PRECISION, "fp32"),
+                contract=str(contract),
             )
         except (KeyError, ValueError) as e:
             raise UserInputError(f"{where}: graph metadata is incomplete or malformed ({e})") from None
@@ -146,4 +161,9 @@ class InferenceEngine:
         if head is not None:
             self.check_head(head)
             feeds.update(head.feeds())
-        return dict(zip(OUTPUTS, self._run(feeds), strict=True))
+        out = dict(zip(OUTPUTS, self._run(feeds), strict=True))
+        if head is not None and self.info.clips_lambda:
+            # a v1 graph clipped λ before the tables: η = iso(λ) from the graph's λ, as method.predict
+            out["prob"] = calibrate(out["lambda"], head.tables)
+            out["uncertain"] = uncertain(out["prob"], self.info.tau_default if tau is None else tau)
+        return out

@@ -1,12 +1,13 @@
 """Section 7: conformal calibration (beyond the paper, which names it as future work).
 
-Label-conditional split-conformal sets per affordance are fitted on ``calib`` scores
-(``a4d_edge/conformal.py``); a prediction is uncertain when its set holds both labels.
-Measured on the test splits: the empirical coverage against the promised 1 − α, with the
-95 % interval split conformal allows for these sample sizes (the calibration draw makes
-each class's coverage Beta-distributed, the test draw binomial on top: a beta-binomial
-per affordance and class, pooled by simulation), the plain binomial interval, the fraction
-deferred, and isotonic deferral at the same fraction. Setting A (seen classes) is
+Label-conditional split-conformal sets per affordance are fitted on ``calib`` scores, the
+unclipped λ (``a4d_edge/conformal.py``; no ties at a clip, so the sets are not conservative);
+a prediction is uncertain when its set holds both labels. Measured on the test splits: the
+empirical coverage against the promised 1 − α, with the 95 % interval split conformal allows
+for these sample sizes (the calibration draw makes each class's coverage Beta-distributed,
+the test draw binomial on top: a beta-binomial per affordance and class, pooled by
+simulation), the plain binomial interval, the fraction deferred, and isotonic deferral at
+the same fraction. Setting A (seen classes) is
 exchangeable with ``calib``; setting C (unseen classes) is not, so its coverage is not
 guaranteed and is shown to see what happens. The same sets folded into the graph's
 tables are checked to give the same uncertain flags on every test row.
@@ -19,22 +20,24 @@ from typing import Any
 import numpy as np
 
 from .. import conformal as cf
+from ..method import calibrate
 from ..method import uncertain as iso_uncertain
 from .context import Context
 from .metrics import Predictions, binomial_interval, clopper_pearson, confidence
+from .models import CALIBRATION_FIT
 from .uncertainty import model_under_test
 
 SPLITS = {"A": ("test_A",), "C": ("test_C",)}
 
 
 def _matrix(p: Predictions, names: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rows as one [N, K] matrix per record (one labelled axis per row): r, y, mask."""
+    """Rows as one [N, K] matrix per record (one labelled axis per row): λ, y, mask."""
     k = np.array([names.index(a) for a in p.affordance], np.int64)
     n = len(p)
     r = np.zeros((n, len(names)), np.float32)
     y = np.zeros((n, len(names)), np.int64)
     mask = np.zeros((n, len(names)), bool)
-    r[np.arange(n), k] = p.r
+    r[np.arange(n), k] = p.lam
     y[np.arange(n), k] = p.y
     mask[np.arange(n), k] = True
     return r, y, mask
@@ -103,7 +106,11 @@ def compute(ctx: Context) -> dict:
     tau = ctx.cfg.tau
     alphas = sorted(set(ctx.cfg.alphas) | {ctx.cfg.alpha})
     levels: dict[str, dict] = {}
-    ties = {"at_0": float(np.mean(cal.r == 0)), "at_1": float(np.mean(cal.r == 1))} if len(cal) else {}
+    # scores that share their value with another calib score of the same axis (what breaks exact coverage),
+    # and where r = clip(λ, 0, 1) would have put them (the score before contract a4d.fused/v2)
+    tied = sum(len(v) - len(np.unique(v)) for v in (cal.lam[cal.affordance == a] for a in names))
+    ties = {"tied": tied / len(cal), "r_at_0": float(np.mean(cal.r == 0)),
+            "r_at_1": float(np.mean(cal.r == 1))} if len(cal) else {}
     proof: dict[str, Any] = {}
     for a in alphas:
         th = cf.fit_thresholds(r_cal, y_cal, m_cal, names, a)
@@ -122,15 +129,16 @@ def compute(ctx: Context) -> dict:
             r, _, _ = _matrix(p, names)
             k = np.array([names.index(x) for x in p.affordance], np.int64)
             rows = np.arange(len(p))
-            graph_rule = iso_uncertain(folded.apply(r), tau)[rows, k]
+            graph_rule = iso_uncertain(calibrate(r, folded), tau)[rows, k]
             reference = cf.uncertain(r, th)[rows, k]
             proof = {"rows": len(p), "mismatches": int(np.sum(graph_rule != reference)), "tau": tau, "alpha": a}
-    return {"source": source, "alpha": ctx.cfg.alpha, "alphas": alphas, "levels": levels, "calib_n": len(cal),
+    return {"source": source, "score": CALIBRATION_FIT, "alpha": ctx.cfg.alpha, "alphas": alphas, "levels": levels,
+            "calib_n": len(cal),
             "ties": ties, "fold_check": proof, "affordances": names}
 
 
 def run(ctx: Context) -> dict:
     inputs = {"data": ctx.dataset_key, "model": ctx.model_files_key(), "arch": ctx.arch, "init": ctx.init_key,
               "params": ctx.train_params(ctx.variant), "tau": ctx.cfg.tau, "alphas": sorted(ctx.cfg.alphas),
-              "alpha": ctx.cfg.alpha}
+              "alpha": ctx.cfg.alpha, "score": CALIBRATION_FIT}
     return ctx.cached("conformal", inputs, lambda: compute(ctx))

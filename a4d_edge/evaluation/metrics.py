@@ -15,7 +15,16 @@ import numpy as np
 
 from ..dataset import Record
 from ..evaluate import clustered_se
-from ..method import AxisSet, CalibrationTables, decide, expected_calibration_error, l2_normalize, project, score
+from ..method import (
+    AxisSet,
+    CalibrationTables,
+    calibrate,
+    decide,
+    expected_calibration_error,
+    l2_normalize,
+    project,
+    score,
+)
 
 F32 = np.float32
 
@@ -63,11 +72,11 @@ class Predictions:
         return self.select(m)
 
     def with_tables(self, names: Sequence[str], tables: CalibrationTables) -> Predictions:
-        """η from per-axis tables (float32, as the graph applies them)."""
+        """η = iso(λ) from per-axis tables (``method.calibrate``, float32, as the graph applies them)."""
         k = np.array([list(names).index(a) for a in self.affordance], np.int64)
-        r = np.zeros((len(self), len(names)), F32)
-        r[np.arange(len(self)), k] = self.r
-        eta = tables.apply(r)[np.arange(len(self)), k] if len(self) else np.zeros(0, F32)
+        lam = np.zeros((len(self), len(names)), F32)
+        lam[np.arange(len(self)), k] = self.lam
+        eta = calibrate(lam, tables)[np.arange(len(self)), k] if len(self) else np.zeros(0, F32)
         return Predictions(self.split, self.affordance, self.object_id, self.object_class, self.image, self.y,
                            self.lam, eta.astype(F32))
 

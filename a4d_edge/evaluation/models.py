@@ -21,6 +21,8 @@ from .context import Context, TrainedModel
 from .metrics import Predictions, from_embeddings, from_graph_outputs
 
 TEST_SPLITS = ("test_A", "test_B", "test_C", "test_D")
+#: how tables and conformal sets are fitted; part of the cache key of every section that fits them
+CALIBRATION_FIT = "lambda"  # unclipped λ (graph contract a4d.fused/v2); before: r = clip(λ, 0, 1)
 LETTER = {"test_A": "A", "test_B": "B", "test_C": "C", "test_D": "D"}
 
 
@@ -43,12 +45,13 @@ def torch_predictions(ctx: Context, model: TrainedModel | None, names: Sequence[
 
 
 def fit_isotonic(pred: Predictions, names: Sequence[str], split: str = "calib") -> tuple[CalibrationTables, dict]:
-    """Per-axis isotonic tables on ``split`` rows (identity where an axis has too few), and notes."""
+    """Per-axis isotonic tables fitted on the ``split`` rows' λ (identity where an axis has too few), and notes."""
     cal = pred.where([split])
     knots, notes = [], {}
     for n in names:
         m = cal.affordance == n
-        t, note = fit_tables(cal.r[m][:, None], cal.y[m][:, None].astype(np.float32), np.ones((int(m.sum()), 1), bool))
+        t, note = fit_tables(cal.lam[m][:, None], cal.y[m][:, None].astype(np.float32),
+                             np.ones((int(m.sum()), 1), bool))
         x, y = t.x[0], t.y[0]
         knots.append((x, y))
         notes[n] = note[0]

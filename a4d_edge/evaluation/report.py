@@ -369,8 +369,13 @@ def _uncertainty(s: dict, cite: str) -> list[str]:
 
 
 def _conformal(s: dict, cite: str) -> list[str]:
-    out = [f"Label-conditional split conformal per affordance on the {s['calib_n']} `calib` scores r "
-           f"(ties: {pct(s['ties'].get('at_0'))} at r = 0, {pct(s['ties'].get('at_1'))} at r = 1). Uncertain ⇔ the "
+    t = s.get("ties", {})
+    if s.get("score") == "lambda":
+        scores = (f"scores λ, unclipped ({pct(t.get('tied'))} tied with another score of their affordance; "
+                  f"r = clip(λ, 0, 1) would have tied {pct(t.get('r_at_0'))} at 0 and {pct(t.get('r_at_1'))} at 1)")
+    else:  # a report from before contract a4d.fused/v2
+        scores = f"scores r (ties: {pct(t.get('at_0'))} at r = 0, {pct(t.get('at_1'))} at r = 1)"
+    out = [f"Label-conditional split conformal per affordance on the {s['calib_n']} `calib` {scores}. Uncertain ⇔ the "
            "set holds both labels. Interval: where split conformal puts the empirical coverage for these sample "
            "sizes (95 %, beta-binomial per affordance and class); A is exchangeable with `calib`, C (unseen classes) "
            f"is not. Model: {s['source']}.", "",

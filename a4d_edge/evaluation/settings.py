@@ -18,7 +18,7 @@ from ..preprocess import load_image, prepare
 from . import paper
 from .context import VARIANTS, Context, seen_lists
 from .metrics import Predictions, decision_summary
-from .models import TEST_SPLITS, calibrated, graph_predictions, torch_predictions
+from .models import CALIBRATION_FIT, TEST_SPLITS, calibrated, graph_predictions, torch_predictions
 
 
 def _summaries(pred: Predictions, tau: float) -> dict:
@@ -110,5 +110,5 @@ def compute(ctx: Context) -> dict:
 def run(ctx: Context) -> dict:
     inputs = {"data": ctx.dataset_key, "arch": ctx.arch, "init": ctx.init_key, "model": ctx.model_files_key(),
               "params": {v: ctx.train_params(v) for v in VARIANTS}, "tau": ctx.cfg.tau,
-              "latency_repeats": ctx.cfg.latency_repeats}
+              "latency_repeats": ctx.cfg.latency_repeats, "calibration_fit": CALIBRATION_FIT}
     return ctx.cached("settings", inputs, lambda: compute(ctx))

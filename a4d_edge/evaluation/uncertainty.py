@@ -29,7 +29,7 @@ from .metrics import (
     risk_coverage,
     tau_sweep,
 )
-from .models import calibrated, graph_predictions, torch_predictions
+from .models import CALIBRATION_FIT, calibrated, graph_predictions, torch_predictions
 
 SPLITS = {"A": ("test_A",), "C": ("test_C",), "A+C": ("test_A", "test_C")}
 FRACTIONS = tuple(round(0.02 * i, 2) for i in range(26))
@@ -109,5 +109,6 @@ def compute(ctx: Context) -> dict:
 
 def run(ctx: Context) -> dict:
     inputs = {"data": ctx.dataset_key, "model": ctx.model_files_key(), "arch": ctx.arch, "init": ctx.init_key,
-              "params": ctx.train_params(ctx.variant), "tau": ctx.cfg.tau, "oracle_checks": ctx.cfg.oracle_checks}
+              "params": ctx.train_params(ctx.variant), "tau": ctx.cfg.tau, "oracle_checks": ctx.cfg.oracle_checks,
+              "calibration_fit": CALIBRATION_FIT}
     return ctx.cached("uncertainty", inputs, lambda: compute(ctx))

@@ -25,6 +25,24 @@ def test_isotonic_tables_reduce_ece_on_miscalibrated_scores():
     assert all("isotonic" in n for n in notes)
 
 
+def test_tables_are_fitted_on_unclipped_lambda_as_sklearn_fits_it():
+    """No clip before the fit: knots reach beyond [0, 1] and η = method.calibrate(λ) is sklearn's predict on λ."""
+    from sklearn.isotonic import IsotonicRegression
+
+    from a4d_edge.method import calibrate as calibrate_lambda
+    from a4d_edge.method import score
+
+    rng = np.random.default_rng(2)
+    lam = rng.normal(0.5, 0.7, (1500, 1)).astype(np.float32)
+    y = (rng.uniform(0, 1, lam.shape) < 1 / (1 + np.exp(-4 * (lam - 0.5)))).astype(np.float32)
+    tables, _ = fit_tables(lam, y, np.ones(lam.shape, bool))
+    assert tables.x.min() < 0 and tables.x.max() > 1
+    assert np.mean(score(lam) == 0) + np.mean(score(lam) == 1) > 0.2, "r would tie many scores at the clip"
+    iso = IsotonicRegression(out_of_bounds="clip", y_min=0.0, y_max=1.0).fit(lam[:, 0], y[:, 0])
+    grid = np.concatenate([lam[:, 0], np.linspace(-5, 6, 2001, dtype=np.float32)])[:, None]
+    assert np.max(np.abs(calibrate_lambda(grid, tables)[:, 0] - iso.predict(grid[:, 0]))) <= 1e-6
+
+
 def test_refuses_a_calibration_split_that_overlaps_training(shapes_dataset, tmp_path):
     ds_dir = tmp_path / "ds"
     shutil.copytree(shapes_dataset, ds_dir)

@@ -38,7 +38,8 @@ def test_key_expressions_are_the_documented_ones():
 
 
 def test_graph_names_are_pinned():
-    assert C.GRAPH_CONTRACT == "a4d.fused/v1"
+    assert C.GRAPH_CONTRACT == "a4d.fused/v2"
+    assert C.GRAPH_CONTRACTS == ("a4d.fused/v1", "a4d.fused/v2")
     assert (C.INPUT_IMAGE, C.INPUT_TAU, *C.HEAD_INPUTS) == ("image", "tau", "axis_pos", "axis_neg", "calib_x",
                                                            "calib_y")
     assert C.OUTPUTS == ("embedding", "sim_pos", "sim_neg", "lambda", "prob", "label", "uncertain")

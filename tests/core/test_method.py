@@ -103,3 +103,79 @@ def test_ece_is_zero_for_perfect_calibration_and_positive_otherwise():
     p = np.array([0.0, 0.0, 1.0, 1.0])
     assert m.expected_calibration_error(p, [0, 0, 1, 1]) == 0.0
     assert m.expected_calibration_error(p, [1, 1, 0, 0]) == 1.0
+
+
+# ---------------------------------------------------------------- η = iso(λ) (contract a4d.fused/v2)
+
+def _wild_lambda(rng, n, k):
+    """λ in every regime: inside [0, 1], just outside, far outside, exactly 0 and 1, and ±1e30."""
+    lam = np.concatenate([rng.uniform(-0.2, 1.2, (n, k)), rng.normal(0.5, 5.0, (n, k)),
+                          rng.uniform(-1e6, 1e6, (n // 4 + 1, k))]).astype(np.float32)
+    lam[:4] = np.array([0.0, 1.0, -1e30, 1e30], np.float32)[:, None]
+    lam[4:6] = np.array([np.nextafter(np.float32(0), np.float32(-1)), np.nextafter(np.float32(1), np.float32(2))],
+                        np.float32)[:, None]
+    return lam
+
+
+def _tables_fitted_on_r(rng, k):
+    """Old tables: sklearn on r = clip(λ, 0, 1) with ties at the clip, as every bundle before v2 was made."""
+    pytest.importorskip("sklearn")
+    from sklearn.isotonic import IsotonicRegression
+
+    knots = []
+    for _ in range(k):
+        r = m.score(rng.normal(0.5, 0.6, int(rng.integers(5, 400))).astype(np.float32))
+        y = (rng.uniform(0, 1, r.size) < r).astype(np.float32)
+        iso = IsotonicRegression(out_of_bounds="clip", y_min=0.0, y_max=1.0).fit(r, y)
+        knots.append((iso.X_thresholds_, iso.y_thresholds_))
+    return m.CalibrationTables.from_knots(knots)
+
+
+def _shipped_tables():
+    from pathlib import Path
+
+    from a4d_edge import bundle as B
+    from a4d_edge.keys import TrustedKeys
+
+    root = Path(__file__).resolve().parents[2] / "models" / "default"
+    if not (root / "bundle.a4db").is_file():
+        pytest.skip("no shipped default bundle")
+    return B.verify(B.read(root / "bundle.a4db"), TrustedKeys.load([root / "demo_key.pub"])).tables
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_old_tables_give_the_same_eta_on_lambda_as_on_the_clipped_score(seed):
+    """Knots inside [0, 1] ⇒ clamping λ to [x_0, x_last] is clip-then-clamp: bit for bit, every λ."""
+    rng = np.random.default_rng(seed)
+    tables = m.CalibrationTables.identity(3) if seed == 0 else _tables_fitted_on_r(rng, 5)
+    assert tables.x.min() >= 0 and tables.x.max() <= 1
+    lam = _wild_lambda(rng, 400, tables.k)
+    np.testing.assert_array_equal(m.calibrate(lam, tables), tables.apply(m.score(lam)))
+
+
+def test_the_shipped_bundle_gives_the_same_eta_on_lambda_as_on_the_clipped_score():
+    tables = _shipped_tables()
+    assert tables.x.min() >= 0 and tables.x.max() <= 1, "fitted on r before contract v2"
+    lam = _wild_lambda(np.random.default_rng(0), 2000, tables.k)
+    np.testing.assert_array_equal(m.calibrate(lam, tables), tables.apply(m.score(lam)))
+
+
+def test_tables_fitted_on_lambda_differ_from_the_clip_only_outside_it():
+    """What v2 changes: a table with knots beyond [0, 1] reads λ there; inside [0, 1] nothing moves."""
+    tables = m.CalibrationTables.from_knots([(np.array([-0.5, 0.2, 0.8, 1.6]), np.array([0.0, 0.1, 0.9, 1.0]))])
+    lam = _wild_lambda(np.random.default_rng(1), 500, 1)
+    new, old = m.calibrate(lam, tables), tables.apply(m.score(lam))
+    inside = (lam >= 0) & (lam <= 1)
+    np.testing.assert_array_equal(new[inside], old[inside])
+    assert (new[lam < 0] < old[lam < 0]).any() and (new[lam > 1] > old[lam > 1]).any()
+    assert new[lam <= -0.5].max() == 0.0 and new[lam >= 1.6].min() == 1.0
+
+
+def test_predict_calibrates_lambda():
+    rng = np.random.default_rng(4)
+    axes = random_axes(rng, 3, 16)
+    tables = m.CalibrationTables.from_knots([(np.array([-2.0, 0.5, 3.0]), np.array([0.0, 0.5, 1.0]))] * 3)
+    z = rng.normal(size=(64, 16)) * 3
+    ref = m.predict(z, axes, tables, 0.1)
+    np.testing.assert_array_equal(ref.prob, m.calibrate(ref.lam, tables))
+    np.testing.assert_array_equal(ref.uncertain, m.uncertain(ref.prob, 0.1))

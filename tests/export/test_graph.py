@@ -22,13 +22,14 @@ def toy_features(images, cfg, enc):
     return sess.run(None, {"pixels": normalize(images, cfg)})[0]
 
 
-def random_head(rng, k, knots=7):
+def random_head(rng, k, knots=7, lo=-1.0, hi=2.0):
+    """Random axes and tables; knots in [lo, hi] (tables fitted on λ reach beyond [0, 1])."""
     axes = m.AxisSet.from_text_embeddings([f"a{i}" for i in range(k)], rng.normal(size=(k, DIM)),
                                           rng.normal(size=(k, DIM)))
     tabs = []
     for _ in range(k):
         nk = int(rng.integers(1, knots + 1))
-        x = np.sort(rng.uniform(0, 1, nk)).astype(np.float32)
+        x = np.sort(rng.uniform(lo, hi, nk)).astype(np.float32)
         x = np.unique(x)
         y = np.sort(rng.uniform(0, 1, len(x))).astype(np.float32)
         tabs.append((x, y))
@@ -58,6 +59,7 @@ def test_contract_names_and_metadata(fused):
     dims = {i.name: [d.dim_param or d.dim_value for d in i.type.tensor_type.shape.dim] for i in model.graph.input}
     assert dims["axis_pos"] == ["K", DIM] and dims["calib_x"] == ["K", "M"] and dims["image"] == ["N", SIZE, SIZE, 3]
     meta = metadata(model)
+    assert meta["a4d.contract"] == "a4d.fused/v2"
     assert meta["a4d.encoder_fingerprint"] == onnx_fingerprint(enc)
     assert meta["a4d.bundle_version"] == "3"
     eng = InferenceEngine(path)
@@ -69,8 +71,8 @@ def _check_against_reference(out, feats, axes, tables, tau):
     np.testing.assert_allclose(out["embedding"], ref.embedding, atol=1e-6)
     np.testing.assert_allclose(out["lambda"], ref.lam, atol=1e-5)
     np.testing.assert_allclose(out["sim_pos"], ref.sim_pos, atol=1e-6)
-    # η from the graph equals the reference applied to the graph's own λ exactly
-    np.testing.assert_array_equal(out["prob"], tables.apply(m.score(out["lambda"])))
+    # η from the graph equals the reference applied to the graph's own λ exactly: iso(λ), no clip
+    np.testing.assert_array_equal(out["prob"], m.calibrate(out["lambda"], tables))
     np.testing.assert_allclose(out["prob"], ref.prob, atol=1e-4)
     np.testing.assert_array_equal(out["label"], m.decide(out["lambda"]))
     np.testing.assert_array_equal(out["uncertain"], m.uncertain(out["prob"], tau))
@@ -107,3 +109,22 @@ def test_engine_refuses_wrong_inputs(fused):
     wrong = m.AxisSet.from_text_embeddings(["x"], rng.normal(size=(1, DIM + 1)), rng.normal(size=(1, DIM + 1)))
     with pytest.raises(ValueError, match="-D"):
         eng.run(np.zeros((1, SIZE, SIZE, 3), np.uint8), Head(wrong, m.CalibrationTables.identity(1)))
+
+
+def test_the_graph_calibrates_lambda_outside_zero_one(fused):
+    """Contract v2: λ beyond [0, 1] reaches tables whose knots lie beyond it (a clip would give other η)."""
+    path, enc, cfg, _, _ = fused
+    rng = np.random.default_rng(11)
+    base = rng.normal(size=(4, DIM))  # close antonym and affordance embeddings: small ‖u‖ spreads λ widely
+    axes = m.AxisSet.from_text_embeddings([f"a{i}" for i in range(4)], base + 0.15 * rng.normal(size=(4, DIM)),
+                                          base + 0.15 * rng.normal(size=(4, DIM)))
+    lam_range = [-1.5, -0.4, 0.1, 0.5, 0.9, 1.4, 2.5]
+    tables = m.CalibrationTables.from_knots([(np.array(lam_range[1:-1]), np.array([0.0, 0.2, 0.5, 0.8, 1.0]))] * 4)
+    images = rng.integers(0, 256, (64, SIZE, SIZE, 3), dtype=np.uint8)
+    out = InferenceEngine(path).run(images, Head(axes, tables), tau=0.1)
+    _check_against_reference(out, toy_features(images, cfg, enc), axes, tables, 0.1)
+    lam = out["lambda"]
+    outside = (lam < 0) | (lam > 1)
+    assert outside.any(), "the toy features must put some λ outside [0, 1]"
+    clipped = tables.apply(m.score(lam))
+    assert np.any(out["prob"][outside] != clipped[outside]), "the graph must not clip λ before its tables"
