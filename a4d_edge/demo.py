@@ -198,6 +198,9 @@ class LoopDemo:
             "--set", "simulator.min_objects=4", "--set", "simulator.max_objects=6",
             "--set", f"learn.learner={json.dumps(o.learner)}", "--set", f"learn.min_labels={o.min_labels}",
             "--set", f"learn.gate.min_labels={o.min_labels}", "--set", "learn_interval_s=1.0",
+            # the story is the new affordance: base axes are not refitted, and when the gate finds the
+            # evidence short the peer asks the robot to forward whole frames for more labels
+            "--set", "refit_every=0", "--set", "labeling.request_frames=2", "--set", "labeling.request_interval_s=10",
             "--set", f"zenoh.listen={json.dumps([ep['peer']])}",
             "--set", f"zenoh.connect={json.dumps([ep['runtime']])}",
             "--set", "zenoh.multicast_scouting=false", *self._peer_model_args())
@@ -362,14 +365,7 @@ class LoopDemo:
             if ident in self._seen_candidates:
                 continue
             self._seen_candidates.add(ident)
-            g = (c.get("gate") or {}).get("per_affordance", {}).get(c["affordance"])
-            verdict = "accepted" if c["accepted"] else "rejected: " + "; ".join(c["reasons"])[:160]
-            if g:
-                self.say(f"  candidate v{c['version']} ({c['learner']}) for '{c['affordance']}', gate on {g['n']} "
-                         f"held-out crops: balanced accuracy {g['before']['balanced_accuracy']:.2f} "
-                         f"({g['before_source'].split(':')[0]}) → {g['after']['balanced_accuracy']:.2f}: {verdict}")
-            else:
-                self.say(f"  candidate v{c['version']} for '{c['affordance']}': {verdict}")
+            self.say(f"  gate ({c['learner']} learner): {c.get('evidence') or c.get('verdict')}"[:400])
         return text
 
     # ------------------------------------------------------------ the summary
@@ -390,6 +386,9 @@ class LoopDemo:
         pick_truth = None
         if pick and isinstance(pick.get("object_id"), str):
             pick_truth = _physics_label(pick["object_id"], o)
+        verdicts = [{"version": c["version"], "verdict": c.get("verdict"), "evidence": c.get("evidence"),
+                     "labels": c.get("labels")} for c in (peer or {}).get("bundles", {}).get("recent", [])
+                    if c.get("affordance") == o.affordance]
         summary = {
             "synthetic": True,
             "task": o.task, "affordance": o.affordance,
@@ -405,6 +404,8 @@ class LoopDemo:
             "versions_published": self.story.versions,
             "candidate": accepted,
             "gate": gate,
+            "verdicts": verdicts,
+            "base_unchanged": self._base_unchanged(base),
             "candidates": (peer or {}).get("bundles", {}).get("recent"),
             "planner": planner,
             "pick_is_physically_right": pick_truth,
@@ -413,6 +414,31 @@ class LoopDemo:
         }
         self._print_summary(summary)
         return summary
+
+    def _base_unchanged(self, base: B.Bundle) -> bool | None:
+        """Whether every bundle the peer accepted kept the base axes and tables bit for bit."""
+        path = self.work / "discovery.sqlite"
+        if not path.is_file():
+            return None
+        from .discovery.store import DiscoveryStore
+
+        trusted = TrustedKeys([SigningKey.load(self.opts.model_dir / DEMO_KEY).public])
+        store = DiscoveryStore(path)
+        try:
+            for row in store.bundles(status="accepted", with_packed=True):
+                if row.packed is None or row.version <= base.version:
+                    continue
+                b = B.verify(row.packed, trusted)
+                for n in base.names:
+                    i, j = base.names.index(n), b.names.index(n)
+                    if not (np.array_equal(base.axes.axis_pos[i], b.axes.axis_pos[j])
+                            and np.array_equal(base.axes.axis_neg[i], b.axes.axis_neg[j])
+                            and np.array_equal(base.tables.x[i], b.tables.x[j])
+                            and np.array_equal(base.tables.y[i], b.tables.y[j])):
+                        return False
+        finally:
+            store.close()
+        return True
 
     def _print_summary(self, s: dict) -> None:
         if self.opts.quiet:
@@ -425,22 +451,26 @@ class LoopDemo:
         acks = ", ".join(f"v{x['version']} {'accepted' if x['accepted'] else 'refused: ' + str(x['reason'])}"
                          for x in s["acks"])
         print(f"bundles: {acks}; versions in affordance messages: {s['versions_published']}")
+        print(f"base axes unchanged in every pushed bundle: {s['base_unchanged']}")
+        for v in s["verdicts"]:
+            print(f"gate verdict: {v['evidence'] or v['verdict']}"[:600])
         g = s["gate"]
         if g:
             c = s["candidate"]
+            f = g["per_affordance"][a]
+            act = f.get("acting") or {}
             print(f"'{a}' learned as bundle v{c['version']} ({c['learner']} learner, {c['labels']['n']} labels, "
-                  f"{c['labels']['n_pos']} positive); accuracy on held-out world objects at that point "
-                  f"(decision λ > ½ vs physics; gate metric {g['metric']}):")
-            for name, f in g["per_affordance"].items():
-                zs = f.get("zero_shot")
-                zs_text = f", zero-shot axis {zs['accuracy']:.2f}/{zs['balanced_accuracy']:.2f}" if zs else ""
-                tag = "NEW " if name == a else "    "
-                print(f"  {tag}{name:12s} n={f['n']:3d}  before {f['before']['accuracy']:.2f}/"
-                      f"{f['before']['balanced_accuracy']:.2f} ({f['before_source'].split(':')[0]}) → after "
-                      f"{f['after']['accuracy']:.2f}/{f['after']['balanced_accuracy']:.2f}{zs_text}"
-                      "  (accuracy/balanced)")
+                  f"{c['labels']['n_pos']} positive): out-of-sample balanced accuracy of η > ½ "
+                  f"{act.get('balanced_accuracy', 0):.2f}, lower bound {act.get('lower', 0):.2f} over "
+                  f"{act.get('pos_objects')}+{act.get('neg_objects')} objects, coverage {act.get('coverage', 0):.2f}")
+            zs = f.get("zero_shot")
+            if zs and zs.get("balanced_accuracy") is not None:
+                print(f"  the zero-shot text axis on the same crops: {zs['balanced_accuracy']:.2f} balanced")
         else:
-            print(f"no bundle with '{a}' was accepted within the demo's time")
+            last = s["verdicts"][-1]["verdict"] if s["verdicts"] else "no candidate"
+            print(f"no bundle with '{a}' was pushed: the gate could not stand behind an axis ({last}). On the "
+                  "shipped default model the embedding barely separates this affordance (docs/discovery.md); "
+                  f"the robot acted on the oracles' fallback answers instead ({s['resolutions']} sent)")
         p = s["planner"].get("pick") if s["planner"] else None
         if p:
             verdicts = {True: "physically right", False: "physically WRONG", None: "not checked"}

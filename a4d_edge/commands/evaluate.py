@@ -27,6 +27,44 @@ def register(sub) -> None:
     p.set_defaults(func=_eval)
     sub_eval = p.add_subparsers(dest="eval_command", metavar="SUBCOMMAND")
     _register_report(sub_eval)
+    _register_loops(sub_eval)
+
+
+def _register_loops(sub) -> None:
+    r = add_parser(sub, "loops", help="the real discovery peer learning a new affordance on a labelled world, "
+                                      "each push scored on objects it never labelled (verdicts and bounds)")
+    r.add_argument("--dataset", required=True, help="an a4d.dataset/v1 folder labelled for --affordance")
+    r.add_argument("--model", required=True, help="the robots' fused graph (.onnx)")
+    r.add_argument("--bundle", required=True, help="the robots' starting axis bundle (without --affordance)")
+    r.add_argument("--trusted", action="append", required=True, metavar="KEY.pub",
+                   help="a key the bundle verifies against (repeatable)")
+    r.add_argument("--affordance", default="traversable", help="the new affordance the peer learns")
+    r.add_argument("--loops", type=int, default=10, help="loops, each with another order of objects")
+    r.add_argument("--labelled-fraction", type=float, default=0.5,
+                   help="share of the objects the peer may see; the rest are never labelled")
+    r.add_argument("--max-objects", type=int, default=0, help="at most this many objects reach the peer (0: all)")
+    r.add_argument("--learn-every", type=int, default=4, help="objects between the peer's learning passes")
+    r.add_argument("--seed", type=int, default=0, help="seed of the first loop's order (loop i: seed + i)")
+    r.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
+    r.add_argument("--tau", type=float, default=None, help="τ (default: the bundle's)")
+    r.add_argument("--json", default=None, help="write every verdict and push as JSON too")
+    r.set_defaults(func=_loops)
+
+
+def _loops(args) -> int:
+    import json
+
+    from ..evaluation.loops import LoopsOptions, format_loops, run_loops
+
+    opts = LoopsOptions(dataset=args.dataset, model=args.model, bundle=args.bundle, trusted=args.trusted,
+                        affordance=args.affordance, loops=args.loops, labelled_fraction=args.labelled_fraction,
+                        max_objects=args.max_objects, learn_every=args.learn_every, seed=args.seed,
+                        threads=args.threads, tau=args.tau)
+    res = run_loops(opts)
+    print(format_loops(res))
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=2, default=str))
+    return 0
 
 
 def _register_report(sub) -> None:

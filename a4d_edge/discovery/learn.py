@@ -724,8 +724,15 @@ def learn_affordance(name: str, examples: Examples, *, config: LearnConfig | Non
             same_table = previous_tables is not None and all(
                 np.array_equal(u, v) for u, v in zip(new_row, table_row(previous_tables, previous_axes.names.index(a)),
                                                       strict=True))
-            if same_axis and same_table:
-                continue  # bit for bit what the robots run
+            if same_axis and same_table:  # bit for bit what the robots run: its figure, nothing to check
+                ex = examples.get(a)
+                if ex is not None and ex.n:
+                    fig_a = object_recalls_ba(
+                        (_eta(axes, tables, a, ex.embeddings) > F32(0.5)) == ex.labels.astype(bool), ex.labels,
+                        ex.object_ids)
+                    rec.per[a] = {"n": ex.n, "n_pos": ex.n_pos, "before": fig_a, "after": fig_a, "delta_points": 0.0,
+                                  "before_source": "the running axis (unchanged, bit for bit)"}
+                continue
             ho = held.get(a)
             if ho is None or not ho.n_pos or not ho.n_neg:
                 rec.check(a, "forgetting", False, "this axis moved and there are no held-out crops of both classes "
