@@ -10,7 +10,6 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from helpers.toy import TOY_GRAPH, toy_head
 
 from a4d_edge import bundle as B
 from a4d_edge.dataset import Record, append_records, write_meta
@@ -18,6 +17,7 @@ from a4d_edge.keys import SigningKey
 from a4d_edge.method import l2_normalize
 from a4d_edge.preprocess import load_image, prepare
 from a4d_edge.runtime.engine import InferenceEngine
+from helpers.toy import TOY_GRAPH, toy_head
 
 pytest.importorskip("sklearn")
 
