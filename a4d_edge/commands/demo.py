@@ -35,4 +35,7 @@ def _demo(args) -> int:
                                rate=args.rate, frames_to_save=args.frames, task=args.task,
                                affordance=args.affordance, learner=args.learner, min_labels=args.min_labels,
                                seed=args.seed, work=Path(args.work).resolve() if args.work else None))
-    return 0 if (res["planner"] or {}).get("pick") else 1
+    # The loop ran when crops reached the peer and the gate gave its verdicts. Whether it stood behind an
+    # axis (and the planner could pick) is the demo's result, said in the summary — not a failure.
+    ran = bool(res.get("crops_stored")) and bool(res.get("verdicts")) and res.get("base_unchanged") is not False
+    return 0 if ran else 1

@@ -672,44 +672,45 @@ def learn_affordance(name: str, examples: Examples, *, config: LearnConfig | Non
     else:  # every crop judged by a learner and a table that never saw its object
         z_eval, y_eval, oid_eval = data.embeddings[ev.index], ev.labels, ev.object_ids
         eta_new = ev.eta
-    if ok:
-        act = acting_metrics(eta_new, y_eval, oid_eval, tau, alpha)
-        fig = rec.per[name]
-        fig.update({"n": act["n"], "n_pos": act["n_pos"], "acting": act, "evidence_note": ev.note,
-                    "after": {"balanced_accuracy": act["balanced_accuracy"], "coverage": act["coverage"]}})
+    # the figures are measured even for a table that cannot decide: a person reads why it failed
+    act = acting_metrics(eta_new, y_eval, oid_eval, tau, alpha)
+    fig = rec.per[name]
+    fig.update({"n": act["n"], "n_pos": act["n_pos"], "acting": act, "evidence_note": ev.note,
+                "after": {"balanced_accuracy": act["balanced_accuracy"], "coverage": act["coverage"]}})
+    if ok:  # a table that cannot decide has failed this already
         rec.check(name, "never_decides", act["coverage"] >= g.min_coverage,
                   f"decides {act['decided']} of {act['n']} held-out crops (coverage {act['coverage']:.2f}; "
                   f"needs {g.min_coverage:.2f})", value=act["coverage"], limit=g.min_coverage)
-        if zero_shot_axes is not None and name in zero_shot_axes.names:
-            zs = project(z_eval, zero_shot_axes)
-            fig["zero_shot"] = object_recalls_ba(decide(zs[:, zero_shot_axes.names.index(name)]) == y_eval.astype(bool),
-                                                 y_eval, oid_eval)
-        if refit:
-            assert previous_axes is not None and previous_tables is not None
-            eta_old = _eta(previous_axes, previous_tables, name, z_eval)
-            paired = paired_lower_bound((eta_new > F32(0.5)) == y_eval.astype(bool),
-                                        (eta_old > F32(0.5)) == y_eval.astype(bool), y_eval, oid_eval, alpha,
-                                        g.bootstrap, cfg.seed)
-            fig["paired"] = paired
-            before = object_recalls_ba((eta_old > F32(0.5)) == y_eval.astype(bool), y_eval, oid_eval)
-            fig["before"], fig["before_source"] = before, "the running axis (paired, same objects)"
-            fig["delta_points"] = _pts(paired["delta"])
-            rec.check(name, "paired_gain", paired["lower"] is not None and paired["lower"] > 0,
-                      f"balanced accuracy {_signed_pts(paired['delta'])} points vs the running axis on the same "
-                      f"objects, lower bound {_signed_pts(paired['lower'])} at α={alpha:.4g} (needs > 0)",
-                      value=paired["lower"], limit=0.0)
-        else:
-            fig["before"] = {"balanced_accuracy": 0.5}
-            fig["before_source"] = "best constant guess: the running bundle has no axis for it"
-            fig["delta_points"] = _pts(None if act["balanced_accuracy"] is None else act["balanced_accuracy"] - 0.5)
-            lower = act["lower"]
-            rec.check(name, "bound", lower is not None and lower >= needed,
-                      f"balanced accuracy lower bound {_fmt(lower)} at α={alpha:.4g} over "
-                      f"{act['pos_objects']}+{act['neg_objects']} objects (needs ≥ {needed:.3f}: the constant "
-                      f"guess 0.5 + margin {g.margin})", value=lower, limit=needed)
-            rec.check(name, "point", (act["balanced_accuracy"] or 0.0) >= g.min_balanced_accuracy,
-                      f"balanced accuracy {_fmt(act['balanced_accuracy'])} (needs ≥ {g.min_balanced_accuracy})",
-                      value=act["balanced_accuracy"], limit=g.min_balanced_accuracy)
+    if zero_shot_axes is not None and name in zero_shot_axes.names:
+        zs = project(z_eval, zero_shot_axes)
+        fig["zero_shot"] = object_recalls_ba(decide(zs[:, zero_shot_axes.names.index(name)]) == y_eval.astype(bool),
+                                             y_eval, oid_eval)
+    if refit:
+        assert previous_axes is not None and previous_tables is not None
+        eta_old = _eta(previous_axes, previous_tables, name, z_eval)
+        paired = paired_lower_bound((eta_new > F32(0.5)) == y_eval.astype(bool),
+                                    (eta_old > F32(0.5)) == y_eval.astype(bool), y_eval, oid_eval, alpha,
+                                    g.bootstrap, cfg.seed)
+        fig["paired"] = paired
+        before = object_recalls_ba((eta_old > F32(0.5)) == y_eval.astype(bool), y_eval, oid_eval)
+        fig["before"], fig["before_source"] = before, "the running axis (paired, same objects)"
+        fig["delta_points"] = _pts(paired["delta"])
+        rec.check(name, "paired_gain", paired["lower"] is not None and paired["lower"] > 0,
+                  f"balanced accuracy {_signed_pts(paired['delta'])} points vs the running axis on the same "
+                  f"objects, lower bound {_signed_pts(paired['lower'])} at α={alpha:.4g} (needs > 0)",
+                  value=paired["lower"], limit=0.0)
+    else:
+        fig["before"] = {"balanced_accuracy": 0.5}
+        fig["before_source"] = "best constant guess: the running bundle has no axis for it"
+        fig["delta_points"] = _pts(None if act["balanced_accuracy"] is None else act["balanced_accuracy"] - 0.5)
+        lower = act["lower"]
+        rec.check(name, "bound", lower is not None and lower >= needed,
+                  f"balanced accuracy lower bound {_fmt(lower)} at α={alpha:.4g} over "
+                  f"{act['pos_objects']}+{act['neg_objects']} objects (needs ≥ {needed:.3f}: the constant "
+                  f"guess 0.5 + margin {g.margin})", value=lower, limit=needed)
+        rec.check(name, "point", (act["balanced_accuracy"] or 0.0) >= g.min_balanced_accuracy,
+                  f"balanced accuracy {_fmt(act['balanced_accuracy'])} (needs ≥ {g.min_balanced_accuracy})",
+                  value=act["balanced_accuracy"], limit=g.min_balanced_accuracy)
 
     # -- nothing else may get worse: every axis the update moved, paired on its own held-out crops
     if previous_axes is not None:

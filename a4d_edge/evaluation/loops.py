@@ -211,8 +211,8 @@ def format_loops(res: dict) -> str:
     lines = [f"## discovery loops: {res['affordance']} ({'synthetic world' if res['synthetic'] else 'dataset'}, "
              f"τ = {res['tau']})", "",
              "| loop | verdicts (I insufficient, R rejected, A accepted) | push | labels | gate balanced | "
-             "gate lower bound | never-labelled balanced (objects) | coverage there |",
-             "|---|---|---|---|---|---|---|---|"]
+             "gate lower bound | never-labelled balanced (objects) | coverage there | last refusal |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in res["loops"]:
         seq = " ".join(short.get(v["verdict"], "?") for v in r["verdicts"]) or "—"
         if r["pushes"]:
@@ -220,12 +220,13 @@ def format_loops(res: dict) -> str:
             nl = p["never_labelled"]
             lines.append(f"| {r['loop']} | {seq} | v{p['version']} | {p['labels']['n']} ({p['labels']['n_pos']}+) | "
                          f"{p['gate_balanced']:.3f} | {p['gate_lower']:.3f} | {nl['balanced_accuracy']:.3f} "
-                         f"({nl['pos_objects']}+{nl['neg_objects']}) | {p['never_labelled_coverage']:.2f} |")
+                         f"({nl['pos_objects']}+{nl['neg_objects']}) | {p['never_labelled_coverage']:.2f} | — |")
         else:
             last = r["verdicts"][-1] if r["verdicts"] else {}
             lab = (last.get("labels") or {}).get("n", "—")
+            codes = ", ".join(sorted({str(x).split(":", 1)[0] for x in last.get("reasons") or []})) or "—"
             lines.append(f"| {r['loop']} | {seq} | none | {lab} | "
-                         f"{_f(last.get('gate_balanced'))} | {_f(last.get('gate_lower'))} | — | — |")
+                         f"{_f(last.get('gate_balanced'))} | {_f(last.get('gate_lower'))} | — | — | {codes} |")
     pushed = [r for r in res["loops"] if r["pushes"]]
     held = [r for r in pushed
             if r["pushes"][0]["never_labelled"]["balanced_accuracy"] >= r["pushes"][0]["gate_lower"]]
