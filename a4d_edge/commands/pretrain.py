@@ -1,7 +1,9 @@
 """``a4d-edge pretrain``: the CLIP-style foundation stage (world images ↔ property captions).
 
 ``pretrain world`` renders a label-free world (images + specs); ``pretrain run`` trains
-both towers contrastively on world folders. See ``a4d_edge/train/pretrain.py``.
+both towers contrastively on world folders (``a4d_edge/train/pretrain.py``);
+``pretrain foundation`` trains the image tower on object properties and multi-view
+SupCon (``a4d_edge/train/foundation.py``, issue 18).
 """
 
 from __future__ import annotations
@@ -39,6 +41,19 @@ def register(sub) -> None:
     r.add_argument("--no-progress", action="store_true", help="no progress bar (for logs)")
     r.set_defaults(func=_run)
 
+    f = ps.add_parser("foundation", help="train the image tower on what objects are: type/material/size/shape "
+                                         "heads + multi-view SupCon, on `world render` folders")
+    f.add_argument("--config", default=None, help="TOML with data/out keys and [model], [foundation] tables")
+    f.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key, e.g. --set foundation.epochs=4 --set model.arch='a4d-cnn-128'")
+    f.add_argument("--data", action="append", default=None, metavar="DIR",
+                   help="world folder (a4d-edge world render); repeatable")
+    f.add_argument("--out", default=None, help="run folder (checkpoints, report); overrides the config's out")
+    f.add_argument("--no-resume", action="store_true", help="start again even if a checkpoint exists")
+    f.add_argument("--no-progress", action="store_true", help="no progress bar (for logs)")
+    f.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    f.set_defaults(func=_foundation)
+
 
 def _world(args) -> int:
     from ..errors import UserInputError
@@ -68,4 +83,29 @@ def _run(args) -> int:
     report = pretrain(cfg, resume=not args.no_resume, progress=not args.no_progress)
     last = report["history"][-1] if report["history"] else {}
     print(json.dumps({"weights": report["weights"], "objects": report["objects"], "last_epoch": last}, indent=2))
+    return 0
+
+
+def _foundation(args) -> int:
+    import dataclasses
+
+    from ..config import load_config
+    from ..errors import UserInputError
+    from ..train.foundation import FoundationConfig, train_foundation
+
+    overrides = list(args.overrides)
+    if args.data:
+        overrides.append(f"data={json.dumps(list(args.data))}")
+    if args.out is not None:
+        overrides.append(f"out={json.dumps(args.out)}")
+    cfg = load_config(FoundationConfig, args.config, overrides)
+    if args.print_config:
+        print(json.dumps(dataclasses.asdict(cfg), indent=2))
+        return 0
+    if not cfg.data:
+        raise UserInputError("no data: pass --data DIR (repeatable) or set data in the config")
+    report = train_foundation(cfg, resume=not args.no_resume, progress=not args.no_progress)
+    last = report["history"][-1] if report["history"] else {}
+    print(json.dumps({"weights": report.get("weights"), "steps": report.get("steps", report.get("total_steps")),
+                      "last_epoch": last}, indent=2))
     return 0

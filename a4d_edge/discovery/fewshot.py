@@ -160,3 +160,152 @@ def format_table(result: dict) -> str:
                      if (ref, s) in base else "—" for s in shots]
             lines.append(f"| {title} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- the foundation probe (issue 18)
+
+PROBE_SHOTS: tuple[int, ...] = (4, 8, 16, 32)
+
+
+def model_embedder(model: str, arch: str | None = None, threads: int = 2):
+    """``(embed, preprocess, description)`` for a fused graph (``.onnx``) or a torch checkpoint.
+
+    ``embed`` maps uint8 ``[B, S, S, 3]`` to embeddings. A checkpoint written by
+    ``a4d-edge pretrain foundation`` names its architecture; any other one needs ``arch``.
+    """
+    from pathlib import Path
+
+    path = Path(model)
+    if not path.is_file():
+        raise UserInputError(f"model {model} does not exist")
+    if path.suffix == ".onnx":
+        from a4d_edge.runtime.engine import InferenceEngine
+
+        eng = InferenceEngine(str(path), threads=threads)
+        return (lambda x: eng.run(x)["embedding"]), eng.info.preprocess, {"kind": "onnx"}
+    import torch
+
+    from a4d_edge.backbone import ModelSpec, load_backbone
+    from a4d_edge.train.trainer import image_embeddings
+
+    torch.set_num_threads(threads)
+    if arch is None:
+        try:
+            obj = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:
+            raise UserInputError(f"{path}: not a torch checkpoint ({type(e).__name__})") from None
+        arch = (obj.get("config", {}).get("model", {}) or {}).get("arch") if isinstance(obj, dict) else None
+        step = obj.get("step") if isinstance(obj, dict) else None
+        del obj
+        if arch is None:
+            raise UserInputError(f"{path}: the checkpoint does not name its architecture; pass --arch")
+    else:
+        step = None
+    bb = load_backbone(ModelSpec(arch=arch, weights=str(path)))
+    return (lambda x: image_embeddings(bb, x)), bb.preprocess, {"kind": "torch", "arch": arch, "step": step}
+
+
+def type_probe(z: np.ndarray, types: Sequence[str], object_ids: Sequence[str], seed: int = 0) -> dict:
+    """Object type from a linear probe: objects split in halves, fit on one, scored on the other, both ways.
+
+    Logistic regression on standardised unit embeddings; accuracy per crop of the
+    scoring half; a type must be in both halves to count.
+    """
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    oid = np.asarray(object_ids)
+    types = np.asarray(types)
+    objs = sorted(set(oid))
+    half = set(np.asarray(objs)[np.random.default_rng(seed).permutation(len(objs))[: len(objs) // 2]])
+    in_a = np.array([o in half for o in oid])
+    accs, n_test = [], 0
+    for fit, score in ((in_a, ~in_a), (~in_a, in_a)):
+        keep = score & np.isin(types, types[fit])
+        if len(set(types[fit])) < 2 or not keep.any():
+            continue
+        clf = make_pipeline(StandardScaler(), LogisticRegression(max_iter=3000, C=0.5))
+        clf.fit(z[fit], types[fit])
+        accs.append(float((clf.predict(z[keep]) == types[keep]).mean()))
+        n_test += int(keep.sum())
+    return {"accuracy": float(np.mean(accs)) if accs else None, "n_crops": n_test,
+            "n_objects": len(objs), "n_types": len(set(types))}
+
+
+def probe_world(world, models: Sequence[str], affordances: Sequence[str] | None = None,
+                shots: Sequence[int] = PROBE_SHOTS, draws: int = 20, seed: int = 0, arch: str | None = None,
+                threads: int = 2) -> dict:
+    """The foundation probe on a labelled world folder (``a4d-edge world generate``), per model.
+
+    - ``type_seen``: object type of the world's seen-class objects (types a foundation
+      trained on, objects it never saw), linear probe over object halves
+      (:func:`type_probe`); ``type_all``: the same over every object.
+    - ``fewshot``: prototype axis from ``n`` labelled objects (half positive, one crop
+      each; :func:`a4d_edge.train.probe.fewshot_curve`), balanced accuracy on every crop of
+      the objects not drawn, ``draws`` draws per ``n``; default affordances: the world's
+      unseen ones (held out of every training).
+    """
+    import json
+    from pathlib import Path
+
+    from a4d_edge.train.probe import embed_crops, fewshot_curve, world_crops
+
+    root = Path(world)
+    meta_path = root / "dataset.json"
+    if not meta_path.is_file() or not (root / "progress.jsonl").is_file():
+        raise UserInputError(f"{root}: not a labelled world folder (a4d-edge world generate)")
+    meta = json.loads(meta_path.read_text())
+    names = list(affordances or meta.get("unseen_affordances") or [])
+    if not names:
+        raise UserInputError(f"{root}: name the affordances to probe (--affordance)")
+    try:
+        crops = world_crops(root, None, names)
+    except ValueError as e:
+        raise UserInputError(str(e)) from None
+    if crops.n < 8:
+        raise UserInputError(f"{root}: {crops.n} crops; the probe needs a world of some objects")
+    unseen = set(meta.get("unseen_classes", []))
+    seen_rows = np.array([t not in unseen for t in crops.object_types])
+    out: dict = {"world": str(root), "synthetic": bool(meta.get("synthetic")), "crops": crops.n,
+                 "objects": len(set(crops.object_ids)), "seen_class_crops": int(seen_rows.sum()),
+                 "unseen_classes": sorted(unseen), "affordances": names, "shots": list(shots), "draws": draws,
+                 "models": []}
+    for m in models:
+        t0 = time.monotonic()
+        embed, pp, desc = model_embedder(m, arch, threads)
+        z = embed_crops(crops, embed, int(pp.size), pp)
+        t_embed = time.monotonic() - t0
+        ids = np.asarray(crops.object_ids)
+        types = np.asarray(crops.object_types)
+        res = {"model": str(m), **desc, "embed_s": round(t_embed, 1),
+               "type_seen": type_probe(z[seen_rows], types[seen_rows], ids[seen_rows], seed),
+               "type_all": type_probe(z, types, ids, seed),
+               "fewshot": {n: fewshot_curve(n, z, crops.labels[n], crops.object_ids, shots, draws, seed)
+                           for n in names}}
+        res["seconds"] = round(time.monotonic() - t0, 1)
+        log.info("probe %s: type (seen classes) %s, %.0f s", m, res["type_seen"]["accuracy"], res["seconds"])
+        out["models"].append(res)
+    return out
+
+
+def format_probe(result: dict) -> str:
+    """Markdown: type accuracy and few-shot balanced accuracy (mean ± std over draws) per model."""
+    names, shots = result["affordances"], result["shots"]
+
+    def f(v):
+        return "—" if v is None else f"{v:.3f}"
+
+    head = ["model", "type (seen classes)", "type (all)"] + [f"{n} @{s}" for n in names for s in shots]
+    lines = [f"Probe on {result['world']} ({result['objects']} objects, {result['crops']} crops; few-shot: "
+             f"{result['draws']} object-level draws per label count, balanced accuracy on the objects not drawn)",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in result["models"]:
+        cells = [r["model"], f(r["type_seen"]["accuracy"]), f(r["type_all"]["accuracy"])]
+        for n in names:
+            by = {row["shots"]: row for row in r["fewshot"][n]["rows"]}
+            for s in shots:
+                b = by.get(s, {}).get("balanced_accuracy")
+                cells.append("—" if b is None else f"{b['mean']:.3f}±{b['std']:.3f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -158,24 +158,39 @@ def _render_job(args):
 
 
 def generate_pretrain_world(out: str | Path, objects: int, views: int = 2, scene_views: int = 2, seed: int = 100,
-                            workers: int = 2, progress: bool = True) -> dict:
-    """Images of ``objects`` world objects (every type, in turn) with their specs, and no labels.
+                            workers: int = 2, progress: bool = True,
+                            exclude_classes: tuple[str, ...] | None = None) -> dict:
+    """Images of ``objects`` world objects (every seen type, in turn) with their specs, and no labels.
 
     Why not ``world generate``: pretraining never reads a label, and the physics
     experiments cost about as much as the renders. Same layout (``images/``,
     ``progress.jsonl`` with role ``pretrain``), same per-object seeding, resumable the
     same way: images first, then the object's marker line.
+
+    ``exclude_classes`` (default: the world's unseen classes,
+    ``world.generate.DEFAULT_UNSEEN_CLASSES``) never appear: a foundation that has seen
+    them would make every unseen-class measurement downstream a seen one.
     """
     import multiprocessing
     import os
 
     from ..fsutil import atomic_write_bytes, atomic_write_text
-    from ..world.generate import PROGRESS_FILE, GenerateConfig, plan_objects, prepare_assets
+    from ..world.generate import PROGRESS_FILE, GenerateConfig, _worker_ignores_signals, plan_objects, prepare_assets
 
     out = Path(out)
     (out / "images").mkdir(parents=True, exist_ok=True)
+    from ..world.catalogue import type_names
+    from ..world.generate import DEFAULT_UNSEEN_CLASSES
+
+    excluded = tuple(DEFAULT_UNSEEN_CLASSES if exclude_classes is None else exclude_classes)
+    unknown = [t for t in excluded if t not in type_names()]
+    if unknown:
+        raise UserInputError(f"unknown object type(s) to exclude {unknown}; known: {', '.join(type_names())}")
+    kept = tuple(t for t in type_names() if t not in excluded)
+    if not kept:
+        raise UserInputError("every object type is excluded: nothing to render")
     cfg = GenerateConfig(out=out, objects=objects, views=views, scene_views=scene_views, seed=seed, workers=workers,
-                         unseen_classes=(), unseen_affordances=())
+                         types=kept, unseen_classes=(), unseen_affordances=())
     ident = {"seed": seed, "views": views, "scene_views": scene_views, "types": list(cfg.types)}
     meta = out / PRETRAIN_WORLD_FILE
     if meta.is_file() and json.loads(meta.read_text()).get("generator") != ident:
@@ -203,7 +218,7 @@ def generate_pretrain_world(out: str | Path, objects: int, views: int = 2, scene
         if workers > 1 and len(jobs) > 1:
             methods = multiprocessing.get_all_start_methods()
             ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-            pool = ctx.Pool(min(workers, len(jobs)))
+            pool = ctx.Pool(min(workers, len(jobs)), initializer=_worker_ignores_signals)
             results: Iterator[Any] = pool.imap_unordered(_render_job, args, chunksize=1)
         else:
             results = map(_render_job, args)

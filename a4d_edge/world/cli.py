@@ -57,6 +57,22 @@ def register(subparsers) -> None:
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.set_defaults(func=_cmd_generate)
 
+    r = add_parser(wsub, "render", help="render-only foundation data: many views per object with its spec, "
+                                         "no physics labels (resumable, multiprocess)")
+    r.add_argument("--out", required=True, help="folder (created; an interrupted run resumes here, --objects may grow)")
+    r.add_argument("--objects", type=int, default=10000, help="objects to sample and render")
+    r.add_argument("--views", type=int, default=4, help="fixed-distance crops per object")
+    r.add_argument("--scene-views", type=int, default=1,
+                   help="crops per object cut from scene frames, as the runtime's detector boxes cut them")
+    r.add_argument("--workers", type=int, default=2, help="rendering processes")
+    r.add_argument("--seed", type=int, default=7100,
+                   help="world seed (keep it apart from the seeds of labelled worlds you measure on)")
+    r.add_argument("--exclude-classes", type=_csv, default=None, metavar="T1,T2",
+                   help="object types never rendered (default: the world's unseen classes "
+                        "teddy,bin,ramp,lid_box,capsule)")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.set_defaults(func=_cmd_render)
+
     c = add_parser(wsub, "camera", help="publish rendered multi-object scenes + ROIs over zenoh")
     _add_zenoh_args(c)
     c.add_argument("--seed", type=int, default=0, help="scene seed")
@@ -125,6 +141,22 @@ def _cmd_generate(args) -> int:
     print("SYNTHETIC affordance world — positive rate per object type × affordance")
     print(format_balance_table(meta["label_balance"], meta["affordances"]))
     print(f"{meta['objects_done']} objects; timing {meta['timing']}; dataset at {config.out}")
+    return 0
+
+
+def _cmd_render(args) -> int:
+    import json
+
+    from ..errors import UserInputError
+    from ..train.pretrain import generate_pretrain_world
+    from .camera import _stop_on_sigterm
+
+    if args.objects < 2 or args.views < 1 or args.scene_views < 0 or args.workers < 1:
+        raise UserInputError("--objects ≥ 2, --views ≥ 1, --scene-views ≥ 0 and --workers ≥ 1 are needed")
+    with _stop_on_sigterm():  # SIGTERM behaves like Ctrl-C: finished objects are kept, the rest resumes later
+        info = generate_pretrain_world(args.out, args.objects, args.views, args.scene_views, args.seed, args.workers,
+                                       progress=not args.no_progress, exclude_classes=args.exclude_classes)
+    print(json.dumps(info, indent=2))
     return 0
 
 
