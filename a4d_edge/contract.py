@@ -11,6 +11,7 @@ imports nothing but the standard library (and the lean error types), so the robo
 from __future__ import annotations
 
 import math
+import re
 
 from .errors import UserInputError
 
@@ -82,12 +83,34 @@ ALL_ACKS = f"{ROOT}/*/runtime/ack"
 ALL_RUNTIMES_ALIVE = f"{ROOT}/*/runtime/alive"
 
 
+# A robot or camera name, i.e. one key segment taken from the network: letters, digits, _ . -, at most 64,
+# starting with a letter, digit or _ (so no "..", no quotes, HTML, spaces or wildcards). One pattern for
+# every name the peer and the console read off a Zenoh key.
+SEGMENT_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
+
+
+def is_segment(name: object) -> bool:
+    """Whether ``name`` is a robot or camera name (:data:`SEGMENT_RE`, and no ``..``)."""
+    return isinstance(name, str) and SEGMENT_RE.fullmatch(name) is not None and ".." not in name
+
+
 def parse_robot_camera(key: str, kind: str) -> tuple[str, str]:
-    """``a4d/<robot>/<kind>/<cam>`` → (robot, cam); ValueError for any other shape."""
+    """``a4d/<robot>/<kind>/<cam>`` → (robot, cam); ValueError for any other shape or a name off the pattern."""
     parts = str(key).split("/")
     if len(parts) != 4 or parts[0] != ROOT or parts[2] != kind or not parts[1] or not parts[3]:
         raise ValueError(f"key {key!r} is not {ROOT}/<robot>/{kind}/<cam>")
+    for what, name in (("robot", parts[1]), ("camera", parts[3])):
+        if not is_segment(name):
+            raise ValueError(f"key {key[:200]!r}: {what} name {name[:80]!r} is not [A-Za-z0-9_][A-Za-z0-9_.-]{{0,63}}")
     return parts[1], parts[3]
+
+
+def parse_ack_robot(key: str) -> str:
+    """``a4d/<robot>/runtime/ack`` → robot; ValueError for any other shape or a name off the pattern."""
+    parts = str(key).split("/")
+    if len(parts) != 4 or parts[0] != ROOT or parts[2:] != ["runtime", "ack"] or not is_segment(parts[1]):
+        raise ValueError(f"key {key[:200]!r} is not {ROOT}/<robot>/runtime/ack with a robot name of the pattern")
+    return parts[1]
 
 
 # ---------------------------------------------------------------- fused graph (§4)
@@ -125,7 +148,10 @@ def check_tau(tau: object) -> float:
     """τ must lie in the open interval (0, 0.5): uncertain ⇔ τ < η < 1 − τ."""
     if isinstance(tau, (bool, str, bytes)) or not hasattr(tau, "__float__"):
         raise UserInputError(f"tau must lie in ({TAU_LOW}, {TAU_HIGH}), got {tau!r}")
-    t = float(tau)
+    try:
+        t = float(tau)
+    except OverflowError:  # an int beyond any float (10**400)
+        raise UserInputError(f"tau must lie in ({TAU_LOW}, {TAU_HIGH}), got an integer beyond any float") from None
     if not (math.isfinite(t) and TAU_LOW < t < TAU_HIGH):
         raise UserInputError(f"tau must lie in ({TAU_LOW}, {TAU_HIGH}), got {tau!r}")
     return t

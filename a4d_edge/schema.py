@@ -33,6 +33,8 @@ PEER_STATUS = contract.SCHEMA_PEER_STATUS
 
 RAW_ENCODINGS = ("rgb8", "bgr8")
 SEQ_MAX = (1 << 63) - 1  # frame and ROI seq: a non-negative int64, as rmw_zenoh's sequence numbers
+INT64_MIN = -(1 << 63)  # every integer from outside fits SQLite's (and numpy's) 64-bit integers
+SIDE_MAX = (1 << 16) - 1  # image sides and box coordinates: the JPEG frame header's 16 bits
 IMAGE_ENCODINGS = ("jpeg", "png", *RAW_ENCODINGS)
 
 
@@ -46,6 +48,23 @@ class SchemaError(UserInputError):
 
 
 # ---------------------------------------------------------------- spec building blocks
+
+def _finite(v: int | float) -> bool:
+    """``math.isfinite`` that answers False for an int too large for a float (10**400), instead of raising."""
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
+def _short(v: Any) -> str:
+    """``repr(v)`` cut to 40 characters (a 400-digit integer is named, not printed)."""
+    try:
+        r = repr(v)
+    except ValueError:  # an int over Python's digit limit for str()
+        return f"an integer of about {int(v).bit_length() * 0.30103:.0f} digits"
+    return r if len(r) <= 40 else r[:37] + "..."
+
 
 class Spec:
     def check(self, v: Any, path: str) -> None:  # pragma: no cover - abstract
@@ -63,8 +82,8 @@ class Tau(Spec):
     """τ in the open interval of :func:`a4d_edge.contract.check_tau`."""
 
     def check(self, v: Any, path: str) -> None:
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise SchemaError(path, f"expected a number, got {v!r}")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not _finite(v):
+            raise SchemaError(path, f"expected a finite number, got {_short(v)}")
         try:
             contract.check_tau(v)
         except ValueError as e:
@@ -91,10 +110,10 @@ class Num(Spec):
     hi: float | None = None
 
     def check(self, v: Any, path: str) -> None:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise SchemaError(path, f"expected a finite number, got {v!r}")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not _finite(v):
+            raise SchemaError(path, f"expected a finite number, got {_short(v)}")
         if (self.lo is not None and v < self.lo) or (self.hi is not None and v > self.hi):
-            raise SchemaError(path, f"expected a number in [{self.lo}, {self.hi}], got {v!r}")
+            raise SchemaError(path, f"expected a number in [{self.lo}, {self.hi}], got {_short(v)}")
 
 
 @dataclass
@@ -106,7 +125,7 @@ class Int(Spec):
         if isinstance(v, bool) or not isinstance(v, int):
             raise SchemaError(path, f"expected an integer, got {v!r}")
         if (self.lo is not None and v < self.lo) or (self.hi is not None and v > self.hi):
-            raise SchemaError(path, f"expected an integer in [{self.lo}, {self.hi}], got {v!r}")
+            raise SchemaError(path, f"expected an integer in [{self.lo}, {self.hi}], got {_short(v)}")
 
 
 @dataclass
@@ -205,11 +224,12 @@ def nullable(spec: Spec) -> Spec:
 # ---------------------------------------------------------------- the messages
 
 NAME = Str(min_len=1, max_len=64)
-OBJECT_ID = nullable(OneOf((Int(), Str(max_len=256))))
+U63 = Int(lo=0, hi=SEQ_MAX)  # seq, stamp_ns, versions, ids: non-negative 63-bit integers
+OBJECT_ID = nullable(OneOf((Int(lo=INT64_MIN, hi=SEQ_MAX), Str(max_len=256))))
 BOX = Arr(Num(), min_items=4, max_items=4)
-INT_BOX = Arr(Int(lo=0), min_items=4, max_items=4)
+INT_BOX = Arr(Int(lo=0, hi=SIDE_MAX), min_items=4, max_items=4)
 PROB = Num(0.0, 1.0)
-BUNDLE_REF = Obj({"id": Str(max_len=128), "version": Int(lo=0), "kind": Str(enum=("builtin", "axis", "model"))})
+BUNDLE_REF = Obj({"id": Str(max_len=128), "version": U63, "kind": Str(enum=("builtin", "axis", "model"))})
 
 CROP = Obj(
     required={
@@ -230,8 +250,8 @@ AFFORDANCE_SPEC = Obj(
         "schema": Str(enum=(AFFORDANCE,)),
         "robot": NAME,
         "camera": NAME,
-        "seq": Int(lo=0),
-        "stamp_ns": Int(lo=0),
+        "seq": U63,
+        "stamp_ns": U63,
         "source": Str(enum=("zenoh", "ros")),
         "bundle": BUNDLE_REF,
         "encoder": Str(max_len=128),
@@ -239,7 +259,7 @@ AFFORDANCE_SPEC = Obj(
         "tau": Tau(),
         "task": nullable(Str(max_len=4096)),
         "rois": Str(enum=("detector", "crop", "frame")),
-        "image_size": Arr(Int(lo=1), min_items=2, max_items=2),
+        "image_size": Arr(Int(lo=1, hi=SIDE_MAX), min_items=2, max_items=2),
         "crops": Arr(CROP, max_items=4096),
         "timings_ms": Obj({k: Num(0.0) for k in ("decode", "roi_wait", "preprocess", "inference", "total")}),
     },
@@ -250,8 +270,8 @@ UNCERTAIN_SPEC = Obj(
         "schema": Str(enum=(UNCERTAIN,)),
         "robot": NAME,
         "camera": NAME,
-        "seq": Int(lo=0),
-        "stamp_ns": Int(lo=0),
+        "seq": U63,
+        "stamp_ns": U63,
         "object_id": OBJECT_ID,
         "box": INT_BOX,
         "task": nullable(Str(max_len=4096)),
@@ -275,12 +295,12 @@ ACK_SPEC = Obj(
         "robot": NAME,
         "accepted": Bool(),
         "bundle_id": nullable(Str(max_len=128)),
-        "version": nullable(Int()),
+        "version": nullable(Int(lo=INT64_MIN, hi=SEQ_MAX)),
         "kind": nullable(Str(max_len=16)),
         "reason": nullable(Str(max_len=64)),
         "detail": Str(max_len=4096),
         "active": BUNDLE_REF,
-        "stamp_ns": Int(lo=0),
+        "stamp_ns": U63,
     },
 )
 
@@ -311,14 +331,14 @@ STATUS_SPEC = Obj(
 
 IMAGE_META_SPEC = Obj(
     required={},
-    optional={"seq": Int(lo=0, hi=SEQ_MAX), "stamp_ns": Int(lo=0), "encoding": Str(enum=IMAGE_ENCODINGS),
+    optional={"seq": Int(lo=0, hi=SEQ_MAX), "stamp_ns": U63, "encoding": Str(enum=IMAGE_ENCODINGS),
               "width": Int(lo=1, hi=1 << 16), "height": Int(lo=1, hi=1 << 16)},
     extra=True,
 )
 
 ROIS_SPEC = Obj(
     required={"seq": Int(lo=0, hi=SEQ_MAX), "boxes": Arr(BOX, max_items=1024)},
-    optional={"stamp_ns": Int(lo=0), "object_ids": Arr(OBJECT_ID), "labels": Arr(nullable(Str(max_len=256))),
+    optional={"stamp_ns": U63, "object_ids": Arr(OBJECT_ID), "labels": Arr(nullable(Str(max_len=256))),
               "task": nullable(Str(max_len=4096))},
     extra=True,
 )
@@ -328,15 +348,15 @@ RESOLUTION_SPEC = Obj(
         "schema": Str(enum=(RESOLUTION,)),
         "robot": NAME,
         "camera": NAME,
-        "seq": Int(lo=0),
+        "seq": U63,
         "object_id": OBJECT_ID,
         "affordance": NAME,
         "label": Bool(),
         "confidence": Str(enum=("high", "medium", "low")),
         "source": Str(min_len=1, max_len=128),  # the oracle: simulator, vlm:<model>, human:<who>
-        "stamp_ns": Int(lo=0),
+        "stamp_ns": U63,
     },
-    optional={"crop_id": Int(lo=0), "evidence": Str(max_len=4096), "peer": NAME, "box": INT_BOX,
+    optional={"crop_id": U63, "evidence": Str(max_len=4096), "peer": NAME, "box": INT_BOX,
               "task": nullable(Str(max_len=4096))},
 )
 
@@ -346,7 +366,7 @@ DISCOVERY_REQUEST_SPEC = Obj(
         "frames": Int(lo=1, hi=10),  # forward every crop of this many next frames
     },
     optional={"task": nullable(Str(max_len=4096)), "affordance": nullable(NAME), "requester": Str(max_len=128),
-              "stamp_ns": Int(lo=0)},
+              "stamp_ns": U63},
 )
 
 PEER_STATUS_SPEC = Obj(
@@ -372,7 +392,7 @@ MANIFEST_SPEC = Obj(
         "kind": Str(enum=("axis", "model")),
         "bundle_id": Str(min_len=1, max_len=128),
         "lineage": Str(min_len=1, max_len=64),
-        "version": Int(lo=1),
+        "version": Int(lo=1, hi=SEQ_MAX),
         "rollback": Bool(),
         "encoder_fingerprint": Str(min_len=1, max_len=128),
         "embedding_dim": Int(lo=1, hi=1 << 16),
@@ -384,7 +404,7 @@ MANIFEST_SPEC = Obj(
         "key_id": Str(min_len=1, max_len=128),
         "files": Map(Str(enum=BUNDLE_FILE_NAMES), Obj({"sha256": Str(min_len=64, max_len=64), "size": Int(lo=0)})),
     },
-    optional={"parent_version": nullable(Int(lo=0))},
+    optional={"parent_version": nullable(U63)},
     extra=True,  # build(extra=...) may add provenance fields; the signature covers them all
 )
 MANIFEST = "a4d.bundle_manifest/v1"

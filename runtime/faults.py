@@ -132,6 +132,21 @@ def png_of_zeros(width: int, height: int, rows: int | None = None) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
 
 
+def jpeg_declaring(width: int, height: int) -> bytes:
+    """A JPEG bomb: a 16×16 picture's scan (then EOI) under a frame header declaring ``width``×``height``.
+
+    ~600 bytes; libjpeg would "decode" it whole, filling the missing scan with grey: 20000² is
+    a 1.2 GB picture (issue 19). Sides up to 65535 (the SOF field's 16 bits).
+    """
+    data = bytearray(jpeg(np.full((16, 16, 3), 128, np.uint8)))
+    pos = data.find(b"\xff\xc0")
+    if pos < 0:  # pragma: no cover - OpenCV writes baseline JPEGs
+        raise RuntimeError("no baseline frame header in OpenCV's JPEG")
+    data[pos + 5:pos + 7] = int(height).to_bytes(2, "big")
+    data[pos + 7:pos + 9] = int(width).to_bytes(2, "big")
+    return bytes(data)
+
+
 @functools.lru_cache(maxsize=1)
 def _amplification_inputs() -> tuple[Input, ...]:
     thin = jpeg(np.zeros((2, 65500, 3), np.uint8))

@@ -7,7 +7,9 @@ declared format is decoded (the attachment's ``encoding``, else the sample's Zen
 encoding, else the magic bytes when nothing was declared); anything else is
 ``unknown_encoding``, whatever OpenCV could make of it. A JPEG its decoder warned about
 (corrupt or truncated data that libjpeg would fill in with grey) is ``bad_image``: the
-warning is read through :mod:`.native_log` when the process captured its stderr.
+warning is read through :mod:`.native_log` when the process captured its stderr. The
+JPEG/PNG decode is :func:`a4d_edge.bounded_decode.decode_bounded`, the same code the
+discovery peer's intake uses; this module adds raw frames, attachments and encodings.
 """
 
 from __future__ import annotations
@@ -22,8 +24,9 @@ import cv2
 import numpy as np
 
 from a4d_edge import schema
+from a4d_edge.bounded_decode import NOT_DECODED, REDUCED_FLAGS, ImageLimits, check_size, decode_bounded
 from a4d_edge.errors import InputRejected
-from a4d_edge.preprocess import decode_image, read_header, sniff
+from a4d_edge.preprocess import read_header, sniff
 
 from . import native_log
 
@@ -58,41 +61,13 @@ class Frame:
         return [float(v) / f for v in box]
 
 
-@dataclass(frozen=True)
-class FrameLimits:
-    """What one frame may cost; the defaults mirror ``runtime.config.Limits``."""
-
-    max_payload_bytes: int = 8 << 20
-    max_pixels: int = 4096 * 2304  # 9.4 Mpx: DCI 4K (4096×2160) fits
-    max_side: int = 8192
-    max_aspect: float = 16.0
-    max_attachment_bytes: int = 64 << 10
-
-
+# The bounded decode itself is shared with the discovery peer and the console (a4d_edge/bounded_decode.py).
+FrameLimits = ImageLimits  # what one frame may cost; the defaults mirror ``runtime.config.Limits``
 _MIME = {"image/jpeg": "jpeg", "image/png": "png"}
 # Zenoh encodings that declare nothing: then the magic bytes decide.
 UNDECLARED = ("", "zenoh/bytes", "application/octet-stream")
-_DECODER = {"jpeg": "libjpeg", "png": "libpng"}
-# libjpeg's DCT-domain scaling: it decodes 1/2, 1/4 or 1/8 of each side (rounded up) for a
-# fraction of the work of a full decode and then a resize. EXIF orientation is ignored, as the
-# full decode (IMREAD_UNCHANGED) ignores it: boxes are in the header's pixel grid either way.
-REDUCED_FLAGS = {s: flag | cv2.IMREAD_IGNORE_ORIENTATION for s, flag in
-                 ((2, cv2.IMREAD_REDUCED_COLOR_2), (4, cv2.IMREAD_REDUCED_COLOR_4), (8, cv2.IMREAD_REDUCED_COLOR_8))}
 # (width, height) of the frame from its header → the scale to decode it at (1 = full)
 ScaleChooser = Callable[[int, int], int]
-NOT_DECODED = 0  # a chooser's answer: the frame's pixels are not needed (its boxes were all refused)
-
-
-def check_size(width: int, height: int, limits: FrameLimits, what: str) -> None:
-    """Refuse a frame by its declared size: ``too_many_pixels``, ``bad_aspect_ratio``, ``side_too_long``."""
-    if width * height > limits.max_pixels:
-        raise InputRejected("too_many_pixels", f"{what} of {width}x{height} = {width * height} pixels is over "
-                            f"the limit of {limits.max_pixels}")
-    if max(width, height) > limits.max_aspect * min(width, height):
-        raise InputRejected("bad_aspect_ratio", f"{what} of {width}x{height} has an aspect ratio over "
-                            f"{limits.max_aspect:g}:1")
-    if max(width, height) > limits.max_side:
-        raise InputRejected("side_too_long", f"{what} of {width}x{height} has a side over {limits.max_side} px")
 
 
 def parse_attachment(raw: bytes | None, max_bytes: int = FrameLimits.max_attachment_bytes) -> dict[str, Any]:
@@ -133,19 +108,6 @@ def detect_encoding(zenoh_encoding: str, meta: dict[str, Any], data: bytes) -> s
                         f"({', '.join(schema.IMAGE_ENCODINGS)})")
 
 
-def _decode_jpeg_reduced(data: bytes, scale: int) -> np.ndarray:
-    """A JPEG decoded at 1/``scale`` by libjpeg; the same refusals as :func:`decode_image`."""
-    header = read_header(data, expect="jpeg")
-    if data.find(b"\xff\xd9", header.scan_offset) < 0:
-        raise InputRejected("bad_image", f"truncated JPEG ({len(data)} bytes, no end-of-image marker)")
-    if header.bit_depth > 8:
-        raise InputRejected("bad_depth", f"jpeg with {header.bit_depth}-bit samples; only 8-bit images are accepted")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), REDUCED_FLAGS[scale])
-    if img is None:
-        raise InputRejected("bad_image", f"could not decode {len(data)} bytes as jpeg")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
 def decode_payload(data: bytes, encoding: str, meta: dict[str, Any], limits: FrameLimits | None = None) -> np.ndarray:
     """Bytes of the declared ``encoding`` → RGB uint8, after the size checks; never half-decoded."""
     return decode_payload_scaled(data, encoding, meta, limits)[0]
@@ -170,34 +132,7 @@ def decode_payload_scaled(data: bytes, encoding: str, meta: dict[str, Any], limi
             raise InputRejected("bad_raw_size", f"raw {encoding} {w}x{h} needs {w * h * 3} bytes, got {len(data)}")
         img = np.frombuffer(data, np.uint8).reshape(h, w, 3)
         return (cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if encoding == "bgr8" else img.copy()), 1
-    if encoding not in _DECODER:
-        raise InputRejected("unknown_encoding", f"encoding {encoding!r}")
-    header = read_header(data, expect=encoding)  # unknown_encoding if the payload is another format
-    check_size(header.width, header.height, limits, encoding.upper())
-    decoder = _DECODER[encoding]
-    scale = choose_scale(header.width, header.height) if choose_scale is not None else 1
-    if scale == NOT_DECODED:  # no box of the frame needs a pixel: its header was all the work
-        return np.zeros((0, 0, 3), np.uint8), NOT_DECODED
-    if scale not in REDUCED_FLAGS or encoding != "jpeg":  # only libjpeg decodes at a fraction
-        scale = 1
-    failure: InputRejected | None = None
-    decoded: np.ndarray | None = None
-    with native_log.decoding(decoder) as messages:
-        try:
-            # both raise InputRejected with its own kind
-            decoded = _decode_jpeg_reduced(data, scale) if scale > 1 else decode_image(data, expect=encoding)
-        except InputRejected as e:
-            failure = e
-        except cv2.error as e:  # pragma: no cover - OpenCV raising instead of returning None
-            failure = InputRejected("bad_image", f"OpenCV: {e}")
-    if failure is not None:
-        said = f" ({decoder}: {messages[0]})" if messages else ""
-        raise InputRejected(failure.kind, failure.detail + said)
-    if encoding == "jpeg" and messages:
-        # libjpeg warns and fills in what is missing: a corrupt or truncated frame, not a picture
-        raise InputRejected("bad_image", f"corrupt JPEG ({len(data)} bytes), {decoder} warned: {messages[0]}")
-    if decoded is None:  # pragma: no cover - decode_image returns an image or raises
-        raise InputRejected("bad_image", f"could not decode {len(data)} bytes as {encoding}")
+    decoded, scale, _ = decode_bounded(data, encoding, limits, choose_scale, capture=native_log.decoding)
     return decoded, scale
 
 

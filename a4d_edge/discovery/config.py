@@ -48,6 +48,19 @@ class IntakeCfg:
     max_payload_bytes: int = 4 << 20
     max_attachment_bytes: int = 1 << 20
     min_side_px: int = 4  # crops smaller than this are refused (nothing to learn from)
+    # Checked from the JPEG header before a pixel is decoded (a4d_edge.bounded_decode): rejected_too_large.
+    max_pixels: int = 4096 * 2304
+    max_side: int = 8192
+    max_aspect_ratio: float = 32.0  # the runtime never forwards a crop more elongated (crop_too_elongated)
+    # acks waiting for the intake worker, in their own queue: a flood of acks never crowds out crops
+    ack_queue: int = 64
+
+    def __post_init__(self) -> None:
+        for name in ("queue", "max_payload_bytes", "max_attachment_bytes", "max_pixels", "max_side", "ack_queue"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"intake.{name} must be at least 1, got {getattr(self, name)}")
+        if self.max_aspect_ratio < 1:
+            raise ConfigError(f"intake.max_aspect_ratio must be at least 1, got {self.max_aspect_ratio}")
 
 
 @dataclass

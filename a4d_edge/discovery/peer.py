@@ -52,6 +52,7 @@ from .vocab import VocabularyMemory
 log = logging.getLogger("a4d_edge.discovery.peer")
 
 _STOP = object()
+ACK_MAX_BYTES = 64 << 10  # an a4d.ack/v1 message is well under 8 KiB; larger ones are refused unread
 
 
 @dataclass
@@ -96,6 +97,8 @@ class DiscoveryPeer:
         self._accepted: dict[str, dict] = {}  # affordance → {"first", "last"} accepted candidates (this run)
         self._stop = threading.Event()
         self._intake_q: queue.Queue[Any] = queue.Queue(maxsize=cfg.intake.queue)
+        self._ack_q: queue.Queue[Any] = queue.Queue(maxsize=cfg.intake.ack_queue)  # acks never crowd out crops
+        self._pushed: dict[str, int] = {}  # bundle id → version of bundles this peer served (acks must name one)
         self._label_q: queue.Queue[Any] = queue.Queue(maxsize=cfg.labeling.queue)
         # crops the oracle was unavailable for, oldest first: asked again once it answers (bounded)
         self._deferred: collections.OrderedDict[int, None] = collections.OrderedDict()
@@ -225,8 +228,8 @@ class DiscoveryPeer:
         self._decl.append(s.declare_queryable(contract.peer_status_key(self.cfg.peer), self._on_status_query))
         self._res_pubs: dict[str, Any] = {}
         self._refresh_status()
-        for name, fn in (("intake", self._intake_loop), ("labeler", self._label_loop),
-                         ("learner", self._learn_loop), ("status", self._status_loop)):
+        for name, fn in (("intake", self._intake_loop), ("acks", lambda: self._intake_loop(self._ack_q)),
+                         ("labeler", self._label_loop), ("learner", self._learn_loop), ("status", self._status_loop)):
             t = threading.Thread(target=fn, name=f"a4d-discovery-{name}", daemon=True)
             t.start()
             self._threads.append(t)
@@ -239,7 +242,7 @@ class DiscoveryPeer:
 
     def close(self) -> None:
         self._stop.set()
-        for q in (self._intake_q, self._label_q):
+        for q in (self._intake_q, self._ack_q, self._label_q):
             with contextlib.suppress(queue.Full):  # a full queue's worker sees the stop event instead
                 q.put_nowait(_STOP)
         for t in self._threads:
@@ -265,14 +268,19 @@ class DiscoveryPeer:
     # ------------------------------------------------------------ callbacks (copy and queue only)
 
     def _queue_sample(self, kind: str, sample: Any) -> None:
+        """Copy the sample into its kind's own bounded queue (acks and crops never crowd each other out)."""
+        q, full = (self._ack_q, "ack_queue_full") if kind == "ack" else (self._intake_q, "intake_queue_full")
         try:
+            if kind == "ack" and len(sample.payload) > ACK_MAX_BYTES:  # not even copied out of Zenoh
+                self.count("rejected_ack_too_large")
+                return
             att = sample.attachment
             item = _Sample(kind, str(sample.key_expr), sample.payload.to_bytes(),
                            None if att is None else att.to_bytes(), time.time_ns())
-            self._intake_q.put_nowait(item)
+            q.put_nowait(item)
             self.count(f"{kind}_received")
         except queue.Full:
-            self.count("intake_queue_full")
+            self.count(full)
         except Exception:  # noqa: BLE001 - never let a callback raise
             self.count("callback_failed")
 
@@ -300,9 +308,11 @@ class DiscoveryPeer:
 
     # ------------------------------------------------------------ intake
 
-    def _intake_loop(self) -> None:
+    def _intake_loop(self, q: queue.Queue[Any] | None = None) -> None:
+        """Drain one intake queue (crops by default; the ack thread drains ``_ack_q``)."""
+        q = self._intake_q if q is None else q
         while not self._stop.is_set():
-            item = self._intake_q.get()
+            item = q.get()
             if item is _STOP:
                 break
             try:
@@ -311,7 +321,7 @@ class DiscoveryPeer:
                     if new:
                         self._enqueue_label(crop_id)
                 else:
-                    self._ingest_ack(item.payload)
+                    self._ingest_ack(item.key, item.payload)
             except InputRejected as e:
                 self.count(f"rejected_{e.kind}")
                 log.debug("skipped a %s message: %s", item.kind, e)
@@ -340,17 +350,11 @@ class DiscoveryPeer:
             raise InputRejected("wrong_encoder", f"crop embedded by encoder {meta['encoder'][:16]}, this peer "
                                 f"learns for {self.encoder[:16]}")
         emb = np.asarray(meta["embedding"], dtype=np.float32)
-        if emb.shape != (self.dim,) or not np.isfinite(emb).all():
+        if emb.shape != (self.dim,):
             raise InputRejected("wrong_dim", f"embedding of {emb.size} values, the encoder gives {self.dim}")
-        if payload[:3] != b"\xff\xd8\xff":
-            raise InputRejected("bad_jpeg", f"{len(payload)} bytes that are not a JPEG")
-        import cv2
-
-        img = cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_COLOR)
-        if img is None or b"\xff\xd9" not in payload[-64:]:
-            raise InputRejected("bad_jpeg", f"{len(payload)} bytes do not decode as a whole JPEG")
-        if min(img.shape[:2]) < lim.min_side_px:
-            raise InputRejected("too_small", f"crop of {img.shape[1]}x{img.shape[0]} px")
+        if not np.isfinite(emb).all() or not np.any(emb):  # 1e300 is inf in float32; zeros have no direction
+            raise InputRejected("bad_embedding", "embedding is all zeros or not finite in float32")
+        self._check_crop_image(payload)
         crop_id, new = self.store.add_crop(payload, meta, emb, received_ns)
         self.count("stored" if new else "duplicate")
         if new:
@@ -358,11 +362,74 @@ class DiscoveryPeer:
                       meta.get("reason", "uncertain"))
         return crop_id, new
 
-    def _ingest_ack(self, payload: bytes) -> None:
+    def _check_crop_image(self, payload: bytes) -> None:
+        """The crop is a whole JPEG within the size limits: the runtime's bounded decode, header first.
+
+        An image bomb (a few hundred bytes declaring 20000×20000) is ``too_large`` from its
+        header, before a pixel is allocated; another format, a truncated or undecodable JPEG
+        is ``bad_jpeg``; a side under ``intake.min_side_px`` is ``too_small`` (header too).
+        """
+        from a4d_edge.bounded_decode import SIZE_KINDS, ImageLimits, decode_bounded
+
+        lim = self.cfg.intake
+        limits = ImageLimits(max_payload_bytes=lim.max_payload_bytes, max_pixels=lim.max_pixels,
+                             max_side=lim.max_side, max_aspect=lim.max_aspect_ratio)
+        small: list[tuple[int, int]] = []
+
+        def no_decode_if_small(w: int, h: int) -> int:
+            if min(w, h) < lim.min_side_px:
+                small.append((w, h))
+                return 0  # bounded_decode.NOT_DECODED
+            return 1
+
+        try:
+            decode_bounded(payload, "jpeg", limits, choose_scale=no_decode_if_small)
+        except InputRejected as e:
+            if e.kind in SIZE_KINDS or e.kind == "payload_too_large":
+                raise InputRejected("too_large", f"{e.kind}: {e.detail}") from None
+            raise InputRejected("bad_jpeg", f"{e.kind}: {e.detail}") from None
+        if small:
+            raise InputRejected("too_small", f"crop of {small[0][0]}x{small[0][1]} px")
+
+    def _served(self, bundle_id: str, version: int | None) -> bool:
+        """Whether this peer served bundle ``bundle_id`` at ``version`` (accepted, or accepted then rolled back)."""
+        if self._pushed.get(bundle_id) == version:
+            return True
+        b = self.store.bundle_meta(bundle_id)
+        if b is None or b.version != version or not (b.status == "accepted" or "rolled_back" in b.figures):
+            return False
+        self._pushed[bundle_id] = b.version
+        return True
+
+    def _ingest_ack(self, key: str, payload: bytes) -> None:
+        """Store one ack, bound to the key it came on and to bundles this peer served.
+
+        The ack's ``robot`` must be its key's robot (``key_mismatch``), and both the bundle it
+        decided and the one it says it runs must be bundles this peer served, at their version
+        (``unknown_bundle``): a forged ack cannot make the fleet show a robot running a v999
+        that does not exist. An ack about another sender's bundle is refused the same way.
+        """
+        try:
+            robot = contract.parse_ack_robot(key)
+        except ValueError as e:
+            raise InputRejected("bad_key", str(e)) from None
         try:
             ack = json.loads(payload)
-        except (ValueError, UnicodeDecodeError):
+        except (ValueError, UnicodeDecodeError, RecursionError):
             raise InputRejected("bad_ack", f"ack of {len(payload)} bytes is not JSON") from None
+        try:
+            schema.validate(schema.ACK, ack)
+        except schema.SchemaError as e:
+            raise InputRejected("bad_ack", str(e)) from None
+        if ack["robot"] != robot:
+            raise InputRejected("key_mismatch", f"ack says robot {ack['robot'][:64]!r}, its key {key[:200]!r}")
+        active = ack["active"]
+        if ack["bundle_id"] is not None and not self._served(ack["bundle_id"], ack["version"]):
+            raise InputRejected("unknown_bundle", f"ack from {robot} decides bundle {ack['bundle_id'][:32]!r} "
+                                f"v{ack['version']}, which this peer never served")
+        if active["kind"] != "builtin" and not self._served(active["id"], active["version"]):
+            raise InputRejected("unknown_bundle", f"ack from {robot} says it runs {active['id'][:32]!r} "
+                                f"v{active['version']}, which this peer never served")
         self.store.add_ack(ack)
         self.count("acks")
         log.info("robot %s %s bundle v%s%s", ack.get("robot"), "accepted" if ack.get("accepted") else "refused",

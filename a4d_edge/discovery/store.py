@@ -899,6 +899,11 @@ class DiscoveryStore:
         got = self._bundles("WHERE bundle_id = ?", [bundle_id], with_packed=True)
         return got[0] if got else None
 
+    def bundle_meta(self, bundle_id: str) -> StoredBundle | None:
+        """One bundle without its packed bytes (a cheap lookup)."""
+        got = self._bundles("WHERE bundle_id = ?", [bundle_id], with_packed=False)
+        return got[0] if got else None
+
     def bundles(self, status: str | None = None, *, lineage: str | None = None,
                 with_packed: bool = False) -> list[StoredBundle]:
         """Bundles by lineage and version; packed bytes only with ``with_packed``."""

@@ -1,0 +1,223 @@
+"""The discovery peer under attack (issue 19): bounded intake, acks bound to their key, bounded numbers.
+
+Real peers (the ``a4d-edge discover`` process, or :class:`DiscoveryPeer` started on Zenoh),
+real Zenoh on loopback (explicit tcp/127.0.0.1 endpoints, no multicast scouting). Every wait
+is bounded and waits for a condition.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import test_peer
+import tomli_w
+import zenoh
+from test_peer import DIM, RuleOracle, _jpeg, _meta, _robot_session, _status, _uncertain_publisher
+
+from a4d_edge import contract, schema
+from a4d_edge.discovery.peer import DiscoveryPeer
+from a4d_edge.errors import InputRejected
+from a4d_edge.method import l2_normalize
+from a4d_edge.runtime import faults
+from helpers.wait import wait_until
+
+KEY = contract.uncertain_key("r1", "cam0")
+setup = pytest.fixture(test_peer.setup.__wrapped__, name="setup")  # the same peer config, keys and base bundle
+
+
+def _peer_toml(setup, **extra) -> Path:
+    tmp = setup["tmp"]
+    toml = tmp / "peer.toml"
+    toml.write_text(tomli_w.dumps({
+        "peer": "lab", "store": "store.sqlite", "key": "peer", "base_bundle": "base.a4db",
+        "trusted_keys": ["peer.pub"], "oracles": ["simulator"], "status_interval_s": 0.05,
+        "labeling": {"propose": False, "label_uncertain": False},
+        "zenoh": {"listen": [f"tcp/127.0.0.1:{setup['port']}"], "multicast_scouting": False}, **extra,
+    }))
+    return toml
+
+
+def _start_peer_process(setup, name: str = "peer") -> subprocess.Popen:
+    toml = _peer_toml(setup)
+    log = open(setup["tmp"] / f"{name}.log", "w")  # noqa: SIM115 - closed with the process
+    return subprocess.Popen([sys.executable, "-m", "a4d_edge.cli", "discover", "-c", str(toml)], cwd=setup["tmp"],
+                            stdout=subprocess.DEVNULL, stderr=log)
+
+
+def _mem_kb(pid: int) -> dict[str, int]:
+    out = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        k, _, v = line.partition(":")
+        if k in ("VmRSS", "VmHWM"):
+            out[k] = int(v.split()[0])
+    return out
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    proc.terminate()
+    try:
+        proc.wait(15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(10)
+
+
+# ---------------------------------------------------------------- 1. image bombs at intake
+
+def test_jpeg_bombs_are_refused_as_too_large_from_their_header(setup):
+    """The 20000² and 65500² bombs (633 bytes each) never reach a decoder: rejected_too_large, peak RSS flat."""
+    proc = _start_peer_process(setup)
+    robot = _robot_session(setup["port"])
+    try:
+        wait_until(lambda: _status(robot), 60, "the peer process to answer its status")
+        pub = _uncertain_publisher(robot)
+        z = l2_normalize(np.ones(DIM))
+        pub.put(_jpeg(0), attachment=json.dumps(_meta(0, z, "warm")).encode())  # warm the decode path up
+        wait_until(lambda: (s := _status(robot)) and s["store"]["crops"] == 1, 20, "the warm-up crop stored")
+        Path(f"/proc/{proc.pid}/clear_refs").write_text("5")  # peak RSS := current RSS
+        before = _mem_kb(proc.pid)
+        bombs = [faults.jpeg_declaring(20000, 20000), faults.jpeg_declaring(65500, 65500),
+                 faults.jpeg_declaring(30000, 30000)]
+        assert all(len(b) < 1000 for b in bombs)
+        for i, bomb in enumerate(bombs):
+            pub.put(bomb, attachment=json.dumps(_meta(10 + i, z, f"bomb{i}")).encode())
+        pub.put(_jpeg(1), attachment=json.dumps(_meta(20, z, "after")).encode())
+        st = wait_until(lambda: (s := _status(robot)) and s["store"]["crops"] == 2
+                        and s["intake"].get("rejected_too_large", 0) == len(bombs) and s, 20,
+                        "the bombs refused and the next crop stored")
+        after = _mem_kb(proc.pid)
+        grew_mb = (after["VmHWM"] - before["VmHWM"]) / 1024
+        print(f"peer peak RSS {before['VmHWM'] / 1024:.1f} -> {after['VmHWM'] / 1024:.1f} MB "
+              f"(+{grew_mb:.1f} MB) over {len(bombs)} bombs")
+        assert grew_mb <= 20, (before, after)  # a decoded 20000² bomb alone is 1200 MB
+        assert st["intake"].get("intake_failed", 0) == 0
+    finally:
+        robot.close()
+        _stop(proc)
+
+
+# ---------------------------------------------------------------- 4. acks bound to their key, their own queue
+
+def _ack(robot: str, bundle_id: str | None, version: int | None, accepted: bool = True, active=None) -> bytes:
+    active = active or {"id": bundle_id, "version": version, "kind": "axis"}
+    return json.dumps({"schema": schema.ACK, "robot": robot, "accepted": accepted, "bundle_id": bundle_id,
+                       "version": version, "kind": "axis", "reason": None if accepted else "not_newer",
+                       "detail": "ok", "active": active, "stamp_ns": time.time_ns()}).encode()
+
+
+def test_forged_acks_are_refused_and_the_fleet_is_unchanged(setup):
+    peer = DiscoveryPeer(setup["cfg"], oracle=RuleOracle({}))
+    base = peer.current
+    robot = _robot_session(setup["port"])
+    try:
+        peer.start()
+        wait_until(lambda: _status(robot), 20, "the peer's status")
+        # r2's identity on r1's key; a bundle this peer never made; the real base bundle on the right key
+        robot.put(contract.ack_key("r1"), _ack("r2", base.bundle_id, base.version))
+        robot.put(contract.ack_key("r2"), _ack("r2", "f" * 16, 999))
+        robot.put(contract.ack_key("r2"), _ack("r2", base.bundle_id, base.version, accepted=False,
+                                                active={"id": "f" * 16, "version": 999, "kind": "axis"}))
+        robot.put(contract.ack_key("r2"), _ack("r2", base.bundle_id, base.version + 1))  # wrong version
+        robot.put(contract.ack_key("r1"), _ack("r1", base.bundle_id, base.version))
+        st = wait_until(lambda: (s := _status(robot)) and s["fleet"].get("r1")
+                        and s["intake"].get("rejected_unknown_bundle", 0) == 3 and s, 20, "the acks decided")
+        assert st["intake"]["rejected_key_mismatch"] == 1
+        assert set(st["fleet"]) == {"r1"} and st["fleet"]["r1"]["version"] == base.version
+        assert peer.store.fleet().keys() == {"r1"}
+    finally:
+        robot.close()
+        peer.close()
+
+
+def test_an_ack_flood_leaves_crop_intake_alone(setup):
+    cfg = setup["cfg"]
+    cfg.labeling.propose = False
+    cfg.labeling.label_uncertain = False
+    peer = DiscoveryPeer(cfg, oracle=RuleOracle({}))
+    robot = _robot_session(setup["port"])
+    try:
+        peer.start()
+        wait_until(lambda: _status(robot), 20, "the peer's status")
+        pub = _uncertain_publisher(robot)
+        acks = robot.declare_publisher(contract.ack_key("r1"), congestion_control=zenoh.CongestionControl.BLOCK)
+        forged = _ack("r1", "f" * 16, 999)
+        n_crops = 40
+        rng = np.random.default_rng(3)
+        for i in range(2000):
+            acks.put(forged)
+            if i % 50 == 0:
+                pub.put(_jpeg(100 + i), attachment=json.dumps(_meta(i, l2_normalize(rng.normal(size=DIM)),
+                                                                    f"o{i}")).encode())
+        st = wait_until(lambda: (s := _status(robot)) and s["store"]["crops"] == n_crops and s, 30,
+                        f"all {n_crops} crops stored")
+        intake = st["intake"]
+        assert intake.get("intake_queue_full", 0) == 0, intake
+        decided = intake.get("rejected_unknown_bundle", 0) + intake.get("ack_queue_full", 0)
+        assert intake.get("ack_received", 0) + intake.get("ack_queue_full", 0) == 2000, intake
+        assert decided <= 2000 and peer.store.fleet() == {}
+    finally:
+        robot.close()
+        peer.close()
+
+
+# ---------------------------------------------------------------- 6. numbers from outside, 11. names from keys
+
+HUGE = 10 ** 30
+
+
+@pytest.mark.parametrize("field", ["seq", "stamp_ns", "object_id", "bundle.version", "box", "probs", "embedding"])
+def test_out_of_range_numbers_in_uncertain_messages_are_bad_attachments(setup, field):
+    cfg = setup["cfg"]
+    peer = DiscoveryPeer(cfg, oracle=RuleOracle({}))
+    try:
+        meta = _meta(1, l2_normalize(np.ones(DIM)), "o1")
+        if field == "bundle.version":
+            meta["bundle"]["version"] = HUGE
+        elif field == "box":
+            meta["box"] = [0, 0, 48, HUGE]
+        elif field == "probs":
+            meta["probs"] = [10 ** 400] + meta["probs"][1:]
+        elif field == "embedding":
+            meta["embedding"] = [10 ** 400] + meta["embedding"][1:]
+        else:
+            meta[field] = HUGE
+        with pytest.raises(InputRejected) as e:
+            peer.ingest(KEY, _jpeg(1), json.dumps(meta).encode(), time.time_ns())
+        assert e.value.kind == "bad_attachment", e.value
+        # 1e400 in JSON is a float infinity: refused too
+        raw = json.dumps(_meta(2, l2_normalize(np.ones(DIM)), "o2")).replace('"seq": 2', '"seq": 1e400')
+        with pytest.raises(InputRejected) as e:
+            peer.ingest(KEY, _jpeg(2), raw.encode(), time.time_ns())
+        assert e.value.kind == "bad_attachment"
+        assert peer.store.counts()["crops"] == 0
+    finally:
+        peer.store.close()
+
+
+def test_names_off_the_key_pattern_and_zero_embeddings_are_refused(setup):
+    peer = DiscoveryPeer(setup["cfg"], oracle=RuleOracle({}))
+    try:
+        z = l2_normalize(np.ones(DIM))
+        for robot in ("..", "<b>r1</b>", "r 1", "r'1", "a" * 65, ".hidden"):
+            meta = _meta(1, z, "o1", robot=robot)
+            with pytest.raises(InputRejected) as e:
+                peer.ingest(f"a4d/{robot}/uncertain/cam0", _jpeg(1), json.dumps(meta).encode(), time.time_ns())
+            assert e.value.kind == "bad_key", (robot, e.value)
+        with pytest.raises(InputRejected) as e:
+            peer.ingest(KEY, _jpeg(1), json.dumps(_meta(1, np.zeros(DIM), "o1")).encode(), time.time_ns())
+        assert e.value.kind == "bad_embedding"
+        huge = json.dumps(_meta(1, np.full(DIM, 1e300), "o1")).encode()  # finite in JSON, inf in float32
+        with pytest.raises(InputRejected) as e:
+            peer.ingest(KEY, _jpeg(1), huge, time.time_ns())
+        assert e.value.kind == "bad_embedding"
+        crop_id, new = peer.ingest(contract.uncertain_key("r1.lab-2_x", "cam0"), _jpeg(2),
+                                   json.dumps(_meta(2, z, "o2", robot="r1.lab-2_x")).encode(), time.time_ns())
+        assert new and peer.store.counts()["crops"] == 1
+    finally:
+        peer.store.close()
