@@ -189,3 +189,13 @@ def test_probe_command_on_a_world(world, tmp_path, capsys):
     assert "containable @8" in capsys.readouterr().out
     assert main(["probe", "--world", str(tmp_path / "nowhere"), "--baseline", "tests/fixtures/toy_fused.onnx"]) == 2
     assert main(["probe", "--world", str(labelled), "--baseline", "none"]) == 2
+
+
+@pytest.mark.parametrize("arch,size,max_mb", [("a4d-cnn-128", 128, 11), ("a4d-cnn14-128", 128, 18)])
+def test_foundation_architectures_are_data_within_the_budget(arch, size, max_mb):
+    bb = load_backbone(ModelSpec(arch=arch))
+    assert bb.preprocess.size == size
+    fp16_mb = 2 * sum(p.numel() for p in bb.model.visual.parameters()) / 1e6
+    assert fp16_mb < max_mb <= 25  # the image tower the graph carries, fp16
+    with torch.no_grad():
+        assert bb.model.encode_image(torch.zeros(1, 3, size, size)).shape == (1, 256)
