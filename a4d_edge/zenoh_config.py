@@ -182,6 +182,80 @@ def open_session(conf):
         raise ConfigError(f"zenoh could not start ({describe(conf)}): {_zenoh_message(e)}") from None
 
 
+# ---------------------------------------------------------------- client sessions
+#
+# A command that only talks to running processes (`discover status`, `bundle push`,
+# `record`, `echo`, `hz`, `top`) must never listen: the peer's or runtime's own settings
+# name its listen port, which is taken while it runs ("Address already in use"). And it
+# must not be a peer that listens nowhere: such a peer reaches anyone but the endpoints it
+# connects to only through gossip, after `zenoh.open` has returned, so a query sent at
+# once finds no queryable (or never finds it when the other side's turn to connect is
+# to a peer with no locator). A *client* session routes everything through the one peer or
+# router it connects to, and `open` returns once that side's declarations have arrived.
+
+_WILDCARD_HOSTS = {"0.0.0.0": "127.0.0.1", "[::]": "[::1]", "::": "[::1]"}
+
+
+def _endpoint_list(raw: Any, mode: str) -> list[str]:
+    """A Zenoh ``*/endpoints`` value (a list, or a per-mode table) as a list."""
+    if isinstance(raw, dict):
+        raw = raw.get(mode) or []
+    return [str(e) for e in raw] if isinstance(raw, list) else []
+
+
+def _dialable(endpoint: str) -> str | None:
+    """A listen endpoint as another process on this host dials it (wildcard host → loopback); None for port 0."""
+    proto, sep, rest = endpoint.partition("/")
+    if not sep:
+        return None
+    addr, _, meta = rest.partition("#")  # Zenoh endpoint metadata/config after '?' or '#'
+    addr, q, query = addr.partition("?")
+    host, _, port = addr.rpartition(":")
+    if port == "0":
+        return None
+    host = _WILDCARD_HOSTS.get(host, host)
+    return f"{proto}/{host}:{port}" + (q + query if q else "") + ("#" + meta if meta else "")
+
+
+def reach_endpoints(s: ZenohSettings) -> list[str]:
+    """Where a process configured with ``s`` can be reached from this host: every endpoint it
+    listens on (a wildcard host as loopback), then every endpoint it connects to (a router, or
+    a peer, which routes for its clients). Read from the built config, so a ``config_file`` counts."""
+    conf = build_config(s)
+    mode = json.loads(conf.get_json("mode") or '"peer"') or "peer"
+    listen = _endpoint_list(json.loads(conf.get_json("listen/endpoints") or "[]"), mode)
+    connect = _endpoint_list(json.loads(conf.get_json("connect/endpoints") or "[]"), mode)
+    out: list[str] = []
+    for ep in [*(d for d in map(_dialable, listen) if d), *connect]:
+        if ep not in out:
+            out.append(ep)
+    return out
+
+
+def client_settings(connect: list[str], like: ZenohSettings | None = None) -> ZenohSettings:
+    """A session that never listens: Zenoh client mode on ``connect`` (tried in order, the first
+    that answers carries everything), multicast scouting off; ``like``'s config file, TLS paths
+    and extra keys are kept (certificates, access control), its mode and endpoints are not."""
+    base = like or ZenohSettings()
+    extra = {k: v for k, v in base.extra.items() if not k.startswith(("listen", "connect", "mode"))}
+    return ZenohSettings(mode="client", listen=[], connect=list(connect), multicast_scouting=False,
+                         gossip=False, config_file=base.config_file, extra=extra, tls=base.tls)
+
+
+def open_client(connect: list[str], like: ZenohSettings | None = None, what: str = "a running runtime or peer"):
+    """:func:`client_settings` opened; nothing answering on ``connect`` is one clear :class:`ConfigError`."""
+    import zenoh
+
+    if not connect:
+        raise ConfigError(f"no Zenoh endpoint to reach {what} at: give --connect ENDPOINT")
+    conf = build_config(client_settings(connect, like))
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as e:
+        raise ConfigError(f"could not reach {what} at {', '.join(connect)} (is it running?): "
+                          f"{_zenoh_message(e)}") from None
+
+
 def describe(conf) -> str:
     """The settings that decide who can reach whom, as Zenoh will use them."""
     parts = []

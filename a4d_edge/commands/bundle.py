@@ -11,7 +11,7 @@ import threading
 import time
 from typing import Any
 
-from .cliutil import add_endpoint_args, add_parser, endpoints, open_zenoh, wait_for_match
+from .cliutil import add_connect_args, add_parser, connect_endpoints, open_zenoh, wait_for_match
 
 
 def _add_trusted(p: Any, what: str) -> None:
@@ -45,7 +45,7 @@ def register(sub: Any) -> None:
     u.add_argument("--robot", action="append", default=[], metavar="NAME",
                    help="wait for this robot's ack (repeatable; default: every runtime alive now)")
     u.add_argument("--timeout", type=float, default=15.0, help="seconds to wait for the acks")
-    add_endpoint_args(u)
+    add_connect_args(u, "a robot's runtime")
     u.set_defaults(func=_push)
 
 
@@ -149,13 +149,13 @@ def _push(args: Any) -> int:
     manifest = json.loads(files[bundle.MANIFEST])
     bid, version, lineage = str(manifest["bundle_id"]), manifest.get("version"), str(manifest.get("lineage", "base"))
     data = bundle.pack(files)
-    connect, listen = endpoints(args)
-    session = open_zenoh(connect, listen)
+    connect = connect_endpoints(args)
+    session = open_zenoh(connect, "a runtime")
     try:
         robots = sorted(set(args.robot)) or alive_robots(session)
         if not robots:
             raise UserInputError(f"no runtime is alive (no {contract.ALL_RUNTIMES_ALIVE} token reachable via "
-                                 f"connect {connect} listen {listen}); start one or name it with --robot")
+                                 f"{', '.join(connect)}); start one or name it with --robot")
         acks = _Acks(bid)
         subs = [session.declare_subscriber(contract.ack_key(r), acks.on_sample) for r in robots]
         key = contract.bundle_key(args.peer, lineage)

@@ -61,18 +61,29 @@ def add_endpoint_args(p: argparse.ArgumentParser) -> None:
 
 def endpoints(args: argparse.Namespace) -> tuple[list[str], list[str]]:
     """(connect, listen) from :func:`add_endpoint_args`, with the default applied."""
-    connect, listen = list(args.connect or []), list(args.listen or [])
+    connect, listen = list(args.connect or []), list(getattr(args, "listen", None) or [])
     if not connect and not listen:
         connect = [DEFAULT_ENDPOINT]
     return connect, listen
 
 
-def open_zenoh(connect: list[str], listen: list[str]) -> Any:
-    """A peer session on explicit endpoints, multicast off; a port in use is one clear error."""
-    from ..zenoh_config import ZenohSettings, build_config, open_session
+def add_connect_args(p: argparse.ArgumentParser, what: str = "the runtime") -> None:
+    """``--connect`` only, for commands that talk to running processes (they never listen)."""
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help=f"Zenoh endpoint of {what} or a router (repeatable, tried in order; this command "
+                        f"never listens); without it: {DEFAULT_ENDPOINT}, where `a4d-edge run` listens by default")
 
-    return open_session(build_config(ZenohSettings(mode="peer", connect=connect, listen=listen,
-                                                   multicast_scouting=False)))
+
+def connect_endpoints(args: argparse.Namespace) -> list[str]:
+    """``--connect`` from :func:`add_connect_args`, with the default applied."""
+    return list(args.connect or []) or [DEFAULT_ENDPOINT]
+
+
+def open_zenoh(connect: list[str], what: str = "a running runtime or peer") -> Any:
+    """A client session on ``connect`` that never listens (:func:`a4d_edge.zenoh_config.open_client`)."""
+    from ..zenoh_config import open_client
+
+    return open_client(connect, what=what)
 
 
 def wait_for_match(publisher: Any, timeout_s: float) -> bool:

@@ -31,6 +31,9 @@ def register(sub) -> None:
     s.add_argument("-c", "--config", default=None, help="the peer's TOML (for its name and Zenoh endpoints)")
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key (TOML value), e.g. --set peer='\"lab\"'")
+    s.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="reach the peer here instead (repeatable, tried in order); default: the config's "
+                        "listen endpoints, then its connect endpoints (this command never listens)")
     s.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the reply")
     s.set_defaults(func=_status)
 
@@ -82,10 +85,12 @@ def _status(args) -> int:
     from .. import contract
     from ..discovery.config import load_discovery_config
     from ..errors import UserInputError
-    from ..zenoh_config import build_config, open_session
+    from ..zenoh_config import open_client, reach_endpoints
 
     cfg = load_discovery_config(args.config, args.set)
-    with open_session(build_config(cfg.zenoh)) as session:
+    # a client session: the peer's own listen port is taken while it runs (docs/discovery.md)
+    connect = list(args.connect) or reach_endpoints(cfg.zenoh)
+    with open_client(connect, like=cfg.zenoh, what=f"discovery peer {cfg.peer!r}") as session:
         for reply in session.get(contract.peer_status_key(cfg.peer), timeout=args.timeout):
             if reply.ok is not None:
                 print(json.dumps(json.loads(reply.ok.payload.to_bytes()), indent=2))

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .cliutil import add_endpoint_args, add_parser, endpoints, open_zenoh
+from .cliutil import add_connect_args, add_parser, connect_endpoints, open_zenoh
 
 log = logging.getLogger("a4d_edge.record")
 
@@ -34,13 +34,12 @@ def register(sub: Any) -> None:
     p.add_argument("--out", required=True, help="the .mcap file to write (an existing file is refused)")
     p.add_argument("--robot", default="robot", help="robot name in the key expressions (the runtime's default)")
     p.add_argument("--images", action="store_true",
-                   help="also record camera frames and detector ROIs (peers do not relay: give --listen too, so "
-                        "the camera connects here, or go through a router)")
+                   help="also record camera frames and detector ROIs (the runtime relays them to this client)")
     p.add_argument("--duration", type=float, default=0.0,
                    help="stop after this many seconds (default 0: until Ctrl-C)")
     p.add_argument("--max-messages", type=int, default=0,
                    help="stop after this many affordance messages (default 0: no limit)")
-    add_endpoint_args(p)
+    add_connect_args(p)
     p.set_defaults(func=_record)
 
 
@@ -220,8 +219,7 @@ def _record(args: argparse.Namespace) -> int:
         import mcap  # noqa: F401
     except ImportError:
         raise UserInputError("recording MCAP needs the mcap package: pip install 'a4d-edge[ros]'") from None
-    connect, listen = endpoints(args)
-    session = open_zenoh(connect, listen)
+    session = open_zenoh(connect_endpoints(args), "a runtime")
     rec = Recorder(out, args.robot, args.images)
     rec.max_affordance = max(0, args.max_messages)
     stop = threading.Event()

@@ -161,5 +161,6 @@ def test_bundle_push_prints_each_robots_ack(tmp_path, capsys, start_runtime, pee
         assert len(err) == 1 and "not accepted by 1 of 1" in err[0]
     # nobody alive: one line, exit 2
     assert cli.main(["bundle", "push", str(good), "--connect", ep, "--timeout", "1"]) == 2
-    assert "no runtime is alive" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "could not reach a runtime at tcp/127.0.0.1:" in err and "(is it running?)" in err, err
     assert json.loads(B.read(good)[B.MANIFEST])["version"] == 2

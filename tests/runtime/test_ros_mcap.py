@@ -114,10 +114,9 @@ def test_rosbag_replay_record_and_replay_again_give_the_same_decisions(tmp_path,
     port = free_port()
     key = contract.affordance_key("r1", "cam0")
     with start_runtime(port) as (rt, session):
-        # peers do not relay: the recorder listens too, so the camera (told by gossip) connects to it directly
+        # the recorder is a Zenoh client of the runtime (it never listens): the runtime relays the camera's frames
         rec = subprocess.Popen(_a4d("record", "--out", run, "--robot", "r1", "--images", "--max-messages", N,
-                                    "--duration", 60, "--connect", f"tcp/127.0.0.1:{port}",
-                                    "--listen", f"tcp/127.0.0.1:{free_port()}"),
+                                    "--duration", 60, "--connect", f"tcp/127.0.0.1:{port}"),
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             assert rec.stdout.readline().startswith("recording"), rec.stderr.read()
