@@ -22,7 +22,6 @@ import hashlib
 import io
 import json
 import os
-import shutil
 import struct
 import time
 import uuid
@@ -34,7 +33,7 @@ import numpy as np
 
 from . import contract, schema
 from .errors import BundleRejected, RejectReason
-from .fsutil import atomic_write_bytes
+from .fsutil import atomic_write_bytes, staged_dir
 from .keys import SigningKey, TrustedKeys
 from .method import AxisSet, CalibrationTables, check_tau
 from .vocabulary import AffordancePrompt
@@ -264,21 +263,12 @@ def write(files: dict[str, bytes] | Bundle, path: str | os.PathLike[str]) -> Pat
     if path.suffix == ".a4db":
         atomic_write_bytes(path, pack(files))
         return path
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    for name, data in files.items():
-        with open(tmp / name, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-    old = path.with_name(f".{path.name}.old{os.getpid()}")
-    if path.exists():
-        os.replace(path, old)
-    os.replace(tmp, path)
-    if old.exists():
-        shutil.rmtree(old)
+    with staged_dir(path) as tmp:  # an interrupted write leaves nothing behind
+        for name, data in files.items():
+            with open(tmp / name, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
     return path
 
 

@@ -32,3 +32,66 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode())
+
+
+# ---------------------------------------------------------------- signed artefacts: no silent replace
+
+def refuse_existing(path: str | os.PathLike, force: bool, what: str) -> None:
+    """An existing output (a file, or a folder that is not empty) is refused unless ``force``: one line, exit 2.
+
+    Signed bundles and model folders are never replaced silently: two bundles with the same
+    version and different contents make a robot that took the first refuse the second.
+    """
+    from .errors import UserInputError
+
+    p = Path(path)
+    if force or not p.exists() or (p.is_dir() and not any(p.iterdir())):
+        return
+    raise UserInputError(f"{p} exists: refusing to replace {what} (pass --force to replace it)")
+
+
+def replace_dir(tmp: str | os.PathLike, path: str | os.PathLike) -> None:
+    """Put the finished folder ``tmp`` at ``path``: the old one (if any) moved aside, then removed."""
+    import shutil
+
+    tmp, path = Path(tmp), Path(path)
+    old = path.with_name(f".{path.name}.old{os.getpid()}")
+    if path.exists():
+        os.replace(path, old)
+    os.replace(tmp, path)
+    if old.exists():
+        shutil.rmtree(old) if old.is_dir() else old.unlink()
+    try:
+        dfd = os.open(path.parent, os.O_DIRECTORY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:
+        pass
+
+
+class staged_dir:  # noqa: N801 - used as a context manager, like a function
+    """``with staged_dir(out) as tmp:`` write everything into ``tmp`` (a hidden sibling of ``out``);
+    on success it becomes ``out`` by rename, on any exception (Ctrl-C included) it is removed and
+    ``out`` is left as it was: an interrupted write leaves nothing."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self.tmp = self.path.with_name(f".{self.path.name}.tmp{os.getpid()}")
+
+    def __enter__(self) -> Path:
+        import shutil
+
+        if self.tmp.exists():
+            shutil.rmtree(self.tmp)
+        self.tmp.mkdir(parents=True)
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        import shutil
+
+        if exc_type is None:
+            replace_dir(self.tmp, self.path)
+        elif self.tmp.exists():
+            shutil.rmtree(self.tmp, ignore_errors=True)

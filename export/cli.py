@@ -16,7 +16,9 @@ def register(sub) -> None:
     p = add_parser(sub, "export", help="fuse encoder + axes + calibration into one ONNX graph and prove parity")
     add_model_args(p)
     _head_args(p)
-    p.add_argument("--out", required=True, help="output directory (model.onnx, export_report.json, bundle.a4db)")
+    p.add_argument("--out", required=True, help="output directory (model.onnx, export_report.json, bundle.a4db), "
+                                                "written as a whole; an existing non-empty one needs --force")
+    p.add_argument("--force", action="store_true", help="replace an existing --out folder (as a whole, by rename)")
     p.add_argument("--int8", choices=["auto", "off", "force"], default="auto",
                    help="auto: keep a reduced precision only if faster here and within the flip/drift gate")
     p.add_argument("--threads", type=int, default=2, help="threads for the parity and timing runs")
@@ -166,13 +168,23 @@ def _print_decision(rep: dict) -> None:
 
 
 def _export(args) -> int:
+    from a4d_edge.fsutil import refuse_existing, staged_dir
+
+    refuse_existing(args.out, args.force, "a model folder")  # before any slow work
+    bb, axes, tables, prompts, head = _backbone_and_head(args)
+    with staged_dir(args.out) as tmp:  # written aside, renamed into place at the end: Ctrl-C leaves nothing
+        report = _export_into(args, tmp, bb, axes, tables, prompts, head)
+    _print_export(args, report)
+    return 0
+
+
+def _export_into(args, tmp: Path, bb, axes, tables, prompts, head) -> dict:
     from a4d_edge import bundle as B
     from a4d_edge.keys import SigningKey
 
     from .pipeline import ExportOptions, export_fused
 
-    bb, axes, tables, prompts, head = _backbone_and_head(args)
-    opts = ExportOptions(out=args.out, int8=args.int8, tau=args.tau, verify_images=args.verify_images,
+    opts = ExportOptions(out=str(tmp), int8=args.int8, tau=args.tau, verify_images=args.verify_images,
                          threads=args.threads, max_flip_rate=args.max_flip_rate, max_prob_drift=args.max_prob_drift,
                          weights_fp16=args.weights_fp16, backends=tuple(args.backends),
                          reparameterize=not args.no_reparameterize)
@@ -186,7 +198,11 @@ def _export(args) -> int:
                           bundle_id=bid, calib=_calibration_images(args, bb.preprocess),
                           dedup_set=_dedup_crops(args, bb.preprocess))
     if base is not None:  # only once the graph exists and has passed verification
-        B.write(base, Path(args.out) / "bundle.a4db")
+        B.write(base, tmp / "bundle.a4db")
+    return report
+
+
+def _print_export(args, report: dict) -> None:
     for k, p in report["parity"].items():
         print(f"parity {k:>4}: max|Δ| embedding {p['max_abs_embedding']:.2e}  λ {p['max_abs_lambda']:.2e}  "
               f"η {p['max_abs_prob']:.2e}  decision flips {p['decision_flips']}/{p['decisions']}  "
@@ -211,7 +227,6 @@ def _export(args) -> int:
             if d["threshold"] is not None else f"no threshold stored ({d['why']})"))
     print(f"wrote {report['chosen']} -> {Path(args.out) / 'model.onnx'}"
           + (f' (run it with backend = "{report["backend"]}")' if report["backend"] != "onnxruntime" else ""))
-    return 0
 
 
 def _share(x) -> str:

@@ -37,7 +37,9 @@ def register(sub: Any) -> None:
     r.add_argument("bundle", help="the older bundle to return to")
     r.add_argument("--key", required=True, help="private signing key")
     _add_trusted(r, "a key the older bundle must verify against")
-    r.add_argument("--out", required=True, help="where the rollback bundle goes (.a4db file or folder)")
+    r.add_argument("--out", required=True,
+                   help="where the rollback bundle goes (.a4db file or folder); an existing one needs --force")
+    r.add_argument("--force", action="store_true", help="replace an existing --out bundle")
     r.set_defaults(func=_rollback)
     u = add_parser(bs, "push", help="send a bundle to running robots and wait for each robot's ack")
     u.add_argument("bundle", help="a signed .a4db file or bundle folder")
@@ -70,8 +72,10 @@ def _verify(args: Any) -> int:
 
 def _rollback(args: Any) -> int:
     from .. import bundle
+    from ..fsutil import refuse_existing
     from ..keys import SigningKey, TrustedKeys
 
+    refuse_existing(args.out, args.force, "a signed bundle")
     old = bundle.verify(bundle.read(args.bundle), TrustedKeys.load(args.trusted))
     key = SigningKey.load(args.key)
     rb = bundle.build(old.axes, old.tables, prompts=old.prompts, encoder_fingerprint=old.fingerprint,

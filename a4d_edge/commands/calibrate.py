@@ -19,9 +19,13 @@ def register(sub) -> None:
                    help="train_report.json: takes model, weights and prompts from it (the model flags may only "
                         "repeat what it says; --weights overrides its weights)")
     p.add_argument("--key", required=True, help="private signing key (a4d-edge keys new)")
-    p.add_argument("--out", required=True, help="bundle path (.a4db file or directory)")
-    p.add_argument("--version", type=int, default=1,
-                   help="the bundle's version; a robot accepts only a version above its active one")
+    p.add_argument("--out", required=True, help="bundle path (.a4db file or directory); an existing one is "
+                                                "refused unless --force")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing --out bundle (of the same lineage: this one takes its version + 1)")
+    p.add_argument("--version", type=int, default=None,
+                   help="the bundle's version; a robot accepts only a version above its active one (default: 1, "
+                        "or the replaced --out bundle's version + 1 when it has the same lineage)")
     p.add_argument("--lineage", default="base",
                    help="the bundle's lineage (its key: a4d/discovery/<peer>/bundle/<lineage>)")
     p.add_argument("--tau", type=float, default=0.1, help="default uncertainty band τ carried by the bundle")
@@ -89,6 +93,34 @@ def backbone_and_prompts(args, names, what: str = "sign a bundle"):
     return bb, prompts
 
 
+def next_version(out: str | Path, force: bool, lineage: str, asked: int | None) -> int:
+    """The version of a bundle about to be written at ``out``: an existing bundle there is refused
+    without ``force``; replacing one of the same lineage takes its version + 1 (a robot that took it
+    refuses a second bundle with its version as not_newer), and an explicit version must be above it."""
+    import logging
+
+    from .. import bundle
+    from ..errors import BundleRejected
+    from ..fsutil import refuse_existing
+
+    refuse_existing(out, force, "a signed bundle")
+    if not Path(out).exists():
+        return asked or 1
+    try:
+        manifest = json.loads(bundle.read(out)[bundle.MANIFEST])
+        old_version, old_lineage = int(manifest["version"]), str(manifest.get("lineage", "base"))
+    except (BundleRejected, KeyError, ValueError, TypeError) as e:
+        logging.getLogger("a4d_edge.calibrate").warning("replacing %s, which is not a readable bundle (%s)", out, e)
+        return asked or 1
+    if old_lineage != lineage:
+        return asked or 1
+    if asked is not None and asked <= old_version:
+        raise UserInputError(f"--version {asked} is not above v{old_version} of lineage {lineage!r} at {out}: a robot "
+                             f"that took that bundle would refuse this one (not_newer); leave --version out to "
+                             f"get v{old_version + 1}")
+    return asked or old_version + 1
+
+
 def _calibrate(args) -> int:
     from .. import bundle
     from ..calibrate import calibrate, reliability_diagram
@@ -96,6 +128,7 @@ def _calibrate(args) -> int:
     from ..keys import SigningKey
     from ..train.trainer import embed_dataset
 
+    version = next_version(args.out, args.force, args.lineage, args.version)  # before any slow work
     key = SigningKey.load(args.key)
     ds = load_dataset(args.dataset)
     bb, prompts = backbone_and_prompts(args, ds.affordances)
@@ -108,7 +141,7 @@ def _calibrate(args) -> int:
 
         tables, prov = conformal_tables(z, ds, axes, res, args.alpha, args.tau)
     b = bundle.build(axes, tables, prompts=prompts, encoder_fingerprint=bb.encoder_fingerprint(),
-                     version=args.version, key=key, lineage=args.lineage, tau_default=args.tau,
+                     version=version, key=key, lineage=args.lineage, tau_default=args.tau,
                      calibration={**prov, "dataset": str(args.dataset),
                                   "synthetic": bool(ds.meta.get("synthetic"))})
     out = bundle.write(b, args.out)
