@@ -156,7 +156,8 @@ def _resolve_paths(data: dict, base: Path) -> dict:
             data[key] = fix(data[key])
     if isinstance(data.get("trusted_keys"), list):
         data["trusted_keys"] = [fix(p) for p in data["trusted_keys"]]
-    for table, keys in (("model", ("weights", "model_config")), ("simulator", ("dataset",))):
+    for table, keys in (("model", ("weights", "model_config")), ("simulator", ("dataset",)),
+                        ("console", ("tls_cert", "tls_key"))):
         if isinstance(data.get(table), dict):
             data[table] = {k: (fix(v) if k in keys else v) for k, v in data[table].items()}
     if isinstance(data.get("zenoh"), dict):

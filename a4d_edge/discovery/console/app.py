@@ -5,8 +5,11 @@ Why each safety choice (``docs/console.md``):
 - every page and API call but ``/login`` and ``/static`` needs a login (crops are camera
   images of someone's workplace); the secret is compared in constant time and a wrong
   one costs the caller half a second, not the server;
-- the session is a signed cookie (SameSite=Strict, HttpOnly) keyed by a random secret
-  made at start, so a restart logs everyone out and no secret is ever written down;
+- the session cookie is an opaque random id (SameSite=Strict, HttpOnly, Secure behind TLS);
+  who is logged in and the CSRF token stay on the server (``guard.ServerSessions``), so a
+  restart logs everyone out and the browser holds nothing readable;
+- wrong secrets spend a per-client and an overall failure budget (``guard.LoginGuard``:
+  back-off, then 429 with Retry-After); bodies are limited by the bytes read, chunked too;
 - every POST carries the session's CSRF token (form field ``csrf`` or header
   ``X-CSRF-Token``) and, when the browser sends one, an ``Origin`` naming this host;
 - the event loop never touches the store: each store call runs in a small bounded
@@ -34,19 +37,19 @@ import anyio
 import anyio.to_thread
 from jinja2 import Environment, PackageLoader, select_autoescape
 from starlette.applications import Starlette
-from starlette.middleware import Middleware
-from starlette.middleware.sessions import SessionMiddleware
 from starlette.requests import Request
 from starlette.responses import HTMLResponse, JSONResponse, RedirectResponse, Response
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
 from a4d_edge.errors import BundleRejected, UserInputError
+from a4d_edge.schema import SEQ_MAX
 
 from ..human import check_who
 from ..store import UnknownCrop
 from .backend import Conflict, ConsoleBackend, NotFound, NotInVocabulary, PushFailed
 from .config import ConsoleCfg
+from .guard import BodyLimit, BodyTooLarge, InFlight, LoginGuard, ServerSessions, client_key
 from .live import LiveMonitor
 
 log = logging.getLogger("a4d_edge.discovery.console")
@@ -170,12 +173,16 @@ class ConsoleApp:
             Route("/api/metrics", self.api_metrics),
             Mount("/static", StaticFiles(packages=[("a4d_edge.discovery.console", "static")]), name="static"),
         ]
-        handlers: dict[Any, Callable] = {HTTPProblem: self._problem, UserInputError: self._problem}
-        app = Starlette(routes=routes, exception_handlers=handlers, middleware=[
-            Middleware(SessionMiddleware, secret_key=secrets.token_urlsafe(48), session_cookie=COOKIE,
-                       max_age=cfg.session_max_age_s, same_site="strict", https_only=cfg.secure_cookie),
-        ])
-        self.latency = _Latency(_SecurityHeaders(app))
+        handlers: dict[Any, Callable] = {HTTPProblem: self._problem, UserInputError: self._problem,
+                                         BodyTooLarge: self._problem}
+        app = Starlette(routes=routes, exception_handlers=handlers)
+        self.login_guard = LoginGuard(free=cfg.login_free_failures, backoff_max_s=cfg.login_backoff_max_s,
+                                      per_minute=cfg.login_failures_per_minute)
+        self.sessions = ServerSessions(app, cookie=COOKIE, max_age_s=cfg.session_max_age_s,
+                                       secure=cfg.secure_cookie or cfg.tls)
+        self.body_limit = BodyLimit(self.sessions, MAX_BODY)
+        self.in_flight = InFlight(self.body_limit, cfg.max_connections)
+        self.latency = _Latency(_SecurityHeaders(self.in_flight))
         self.asgi = self.latency
 
     # ------------------------------------------------------------ plumbing
@@ -187,6 +194,9 @@ class ConsoleApp:
     def _problem(self, request: Request, exc: Exception) -> Response:
         if isinstance(exc, HTTPProblem):
             status, kind, detail = exc.status, exc.kind, exc.detail
+        elif isinstance(exc, BodyTooLarge):  # the socket still holds the rest: answered, then closed
+            return JSONResponse({"error": "too_large", "detail": str(exc)}, status_code=413,
+                                headers={"Connection": "close"})
         else:
             status, kind = next((s, k) for t, s, k in _STATUS if isinstance(exc, t))
             detail = str(exc)
@@ -196,10 +206,11 @@ class ConsoleApp:
             return JSONResponse({"error": kind, "detail": detail}, status_code=status)
         return self._render(request, "error.html", {"status": status, "kind": kind, "detail": detail}, status)
 
-    def _render(self, request: Request, name: str, ctx: dict, status: int = 200) -> HTMLResponse:
+    def _render(self, request: Request, name: str, ctx: dict, status: int = 200,
+                headers: dict[str, str] | None = None) -> HTMLResponse:
         ctx = {"who": request.session.get("who"), "csrf": _csrf(request), "page": name.split(".")[0],
                "flash": request.session.pop("flash", None), **ctx}
-        return HTMLResponse(self.env.get_template(name).render(**ctx), status_code=status)
+        return HTMLResponse(self.env.get_template(name).render(**ctx), status_code=status, headers=headers)
 
     def _who(self, request: Request) -> str:
         who = request.session.get("who")
@@ -218,8 +229,6 @@ class ConsoleApp:
         origin = request.headers.get("origin")
         if origin and urlsplit(origin).netloc != request.headers.get("host"):
             raise HTTPProblem(403, "bad_origin", f"cross-origin request from {origin} refused")
-        if int(request.headers.get("content-length") or 0) > MAX_BODY:
-            raise HTTPProblem(413, "too_large", f"request body over {MAX_BODY} bytes")
         if form:
             async with request.form(max_files=0, max_fields=32) as f:
                 fields = {k: v for k, v in f.items() if isinstance(v, str)}
@@ -257,13 +266,23 @@ class ConsoleApp:
         if not token or not expected or not hmac.compare_digest(token, expected):
             raise HTTPProblem(403, "bad_csrf", "missing or wrong CSRF token: reload the login page")
         name = fields.get("who", "").strip()
+        client = client_key(request.client.host if request.client else None)
+        wait = self.login_guard.retry_after(client)
+        if wait > 0:  # the budget is spent: not even checked
+            self.login_guard.refused()
+            retry = LoginGuard.header(wait)
+            return self._render(request, "login.html", {"next": nxt, "name": name,
+                                                        "error": f"too many failed logins: try again in {retry} s"},
+                                429, headers={"Retry-After": retry})
         given = sha256(fields.get("secret", "").encode()).digest()
-        if not hmac.compare_digest(given, self._secret_digest):
+        if not hmac.compare_digest(given, self._secret_digest):  # constant time
+            held = self.login_guard.failed(client)
             await asyncio.sleep(LOGIN_FAIL_DELAY_S)
-            log.warning("console: failed login as %r from %s", name[:64],
-                        request.client.host if request.client else "?")
+            log.warning("console: failed login as %r from %s%s", name[:64], client,
+                        f" (next attempt checked in {held:g} s)" if held else "")
             return self._render(request, "login.html", {"next": nxt, "error": "wrong token or password",
                                                         "name": name}, 401)
+        self.login_guard.succeeded(client)
         try:
             who = check_who(name)
         except UserInputError as e:
@@ -309,7 +328,10 @@ class ConsoleApp:
 
     async def crop_jpeg(self, request: Request) -> Response:
         self._who(request)
-        data = await self.store(self.backend.crop_jpeg, request.path_params["crop_id"])
+        crop_id = request.path_params["crop_id"]
+        if not 0 <= crop_id <= SEQ_MAX:  # no such row can exist (SQLite integers are 64-bit)
+            raise HTTPProblem(404, "unknown_crop", "no such crop")
+        data = await self.store(self.backend.crop_jpeg, crop_id)
         # a crop id is never reused (AUTOINCREMENT), so its bytes never change
         return Response(data, media_type="image/jpeg", headers={"Cache-Control": "private, max-age=86400"})
 
@@ -401,7 +423,11 @@ class ConsoleApp:
 
     async def api_metrics(self, request: Request) -> Response:
         self._who(request)
-        return _json({"latency": self.latency.summary(), "live": dict(self.live.counters)})
+        return _json({"latency": self.latency.summary(), "live": dict(self.live.counters),
+                      "guard": {"login": dict(self.login_guard.counts), "sessions": len(self.sessions),
+                                "body_refused": self.body_limit.refused,
+                                "body_max_read_at_refusal": self.body_limit.max_read_at_refusal,
+                                "in_flight_refused": self.in_flight.refused}})
 
 
 class _SecurityHeaders:

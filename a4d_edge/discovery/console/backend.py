@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import threading
 import time
 from collections.abc import Iterable, Sequence
@@ -22,6 +23,7 @@ import numpy as np
 from a4d_edge import bundle as bundle_mod
 from a4d_edge.errors import UserInputError
 from a4d_edge.method import predict
+from a4d_edge.schema import SEQ_MAX
 from a4d_edge.vocabulary import BASE_AFFORDANCES, antonym_of, check_name
 
 from ..human import LABEL_STATUSES, check_who
@@ -247,9 +249,12 @@ class ConsoleBackend:
         think_s = 0.0
         if think_ms is not None:
             try:
-                think_s = max(0.0, min(float(think_ms) / 1e3, 86400.0))
-            except (TypeError, ValueError):
-                raise UserInputError(f"think_ms must be a number, got {think_ms!r}") from None
+                think_s = float(think_ms) / 1e3
+            except (TypeError, ValueError, OverflowError):  # OverflowError: 10**400
+                raise UserInputError(f"think_ms must be a number, got {_short(think_ms)}") from None
+            if not math.isfinite(think_s):
+                raise UserInputError(f"think_ms must be a finite number, got {_short(think_ms)}")
+            think_s = max(0.0, min(think_s, 86400.0))
         label = Label(affordance=name, value=v, confidence="high", oracle=f"human:{who}",
                       evidence=f"{who} answered {'yes' if v else 'no'} in the console", raw_value=v,
                       details={"answer": "y" if v else "n", "source": "console"}, raw="y" if v else "n",
@@ -587,12 +592,24 @@ def _mem_rename(mem: Any, name: str, new: str, entry: VocabEntry) -> list[str]:
 # ---------------------------------------------------------------- request values
 
 def _int(v: Any, what: str) -> int:
+    """An id from a request: an integer in 0..2**63-1 (what SQLite can hold), else 400."""
     if isinstance(v, bool):
         raise UserInputError(f"{what} must be an integer, got {v!r}")
     try:
-        return int(v)
-    except (TypeError, ValueError):
-        raise UserInputError(f"{what} must be an integer, got {v!r}") from None
+        n = int(v)
+    except (TypeError, ValueError, OverflowError):  # OverflowError: 1e400 arrives as float inf
+        raise UserInputError(f"{what} must be an integer, got {_short(v)}") from None
+    if not 0 <= n <= SEQ_MAX:
+        raise UserInputError(f"{what} must lie in 0..{SEQ_MAX}, got {_short(n)}")
+    return n
+
+
+def _short(v: Any) -> str:
+    try:
+        r = repr(v)
+    except ValueError:  # an int beyond Python's str() digit limit
+        return "a huge integer"
+    return r if len(r) <= 40 else r[:37] + "..."
 
 
 def _value(v: Any) -> int:

@@ -27,11 +27,25 @@ class ConsoleCfg:
     live_idle_s: float = 30.0  # the Live page's subscriptions end this long after its last viewer
     live_max_cameras: int = 64  # newest message per robot/camera, at most this many cameras kept
     status_poll_s: float = 2.0  # robots' status queries while someone watches the Live page
-    max_connections: int = 256  # uvicorn answers 503 beyond this
+    max_connections: int = 256  # requests in progress (headers received) before 503; see header_timeout_s
+    # A connection that has not sent its whole request head within header_timeout_s, or its body within
+    # body_timeout_s more, is closed (slowloris); such sockets never count against max_connections.
+    header_timeout_s: float = 10.0
+    body_timeout_s: float = 30.0
+    # HTTPS served by the console itself (both PEM files), else bind loopback or run behind a TLS proxy
+    # (secure_cookie = true): any other bind is refused at start.
+    tls_cert: str = ""
+    tls_key: str = ""
+    # Failed logins: per client address (IPv6 by /64) the first login_free_failures are only slowed down,
+    # then the client waits 1, 2, 4 … s (at most login_backoff_max_s) and is answered 429 + Retry-After
+    # meanwhile; beyond login_failures_per_minute failures overall, every client that failed waits too.
+    login_free_failures: int = 3
+    login_backoff_max_s: float = 300.0
+    login_failures_per_minute: int = 30
 
     def __post_init__(self) -> None:
         if self.bind:
-            parse_bind(self.bind)  # raises ConfigError
+            host, _ = parse_bind(self.bind)  # raises ConfigError
             if self.token and self.password_env:
                 raise ConfigError("console: set console.token or console.password_env, not both")
             if not self.token and not self.password_env:
@@ -43,6 +57,27 @@ class ConsoleCfg:
             raise ConfigError("console: session_max_age_s ≥ 60, store_threads ≥ 1, live_max_cameras ≥ 1")
         if self.live_idle_s <= 0 or self.status_poll_s <= 0 or self.max_connections < 8:
             raise ConfigError("console: live_idle_s, status_poll_s > 0 and max_connections ≥ 8")
+        if self.header_timeout_s <= 0 or self.body_timeout_s <= 0:
+            raise ConfigError("console: header_timeout_s and body_timeout_s must be positive")
+        if bool(self.tls_cert) != bool(self.tls_key):
+            raise ConfigError("console: set both console.tls_cert and console.tls_key (PEM files), or neither")
+        if self.login_free_failures < 0 or self.login_backoff_max_s < 1 or self.login_failures_per_minute < 1:
+            raise ConfigError("console: login_free_failures ≥ 0, login_backoff_max_s ≥ 1, "
+                              "login_failures_per_minute ≥ 1")
+        if self.bind:
+            self.check_exposure(host)  # before anything starts: one line, exit 2
+
+    @property
+    def tls(self) -> bool:
+        """The console serves HTTPS itself."""
+        return bool(self.tls_cert and self.tls_key)
+
+    def check_exposure(self, host: str) -> None:
+        """A bind other than loopback needs TLS here (tls_cert/tls_key) or an explicit secure_cookie (a TLS proxy)."""
+        if not is_loopback(host) and not self.tls and not self.secure_cookie:
+            raise ConfigError(f"console.bind {self.bind}: not loopback and no TLS — the login secret and session "
+                              "cookie would cross the network in clear; set console.tls_cert and console.tls_key, "
+                              "or console.secure_cookie = true behind a TLS proxy, or bind 127.0.0.1")
 
     @property
     def enabled(self) -> bool:

@@ -5,7 +5,14 @@ never delay it — a slow browser stalls one connection on the console's loop, a
 tabs queue for the console's few store threads, and neither holds anything the peer's
 intake, labeler or publisher wait for (the store's lock is held for one short
 transaction at a time). The socket is bound in :class:`ConsoleServer`'s constructor, so a
-port in use or a bad address fails before the peer starts.
+port in use, a bad address or a non-loopback bind without TLS fails before the peer starts.
+
+Slow clients: uvicorn has no timeout on a request head, so a socket that sends half a
+request line and stops would be held (and counted) for ever. :func:`timed_protocol` closes a
+connection whose request head has not arrived ``header_timeout_s`` after it opened (or after
+its last response), or whose body has not arrived ``body_timeout_s`` later; the limit on
+requests in progress is counted by the app (``guard.InFlight``) over requests whose head
+arrived, so such sockets never take a real request's place.
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ import logging
 import socket
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 from a4d_edge.errors import ConfigError, UserInputError
@@ -22,6 +30,55 @@ from a4d_edge.errors import ConfigError, UserInputError
 from .config import ConsoleCfg, is_loopback, parse_bind
 
 log = logging.getLogger("a4d_edge.discovery.console")
+
+
+SLOW_CLOSED: dict[str, int] = {"header": 0, "body": 0}  # connections closed for a slow head / body (this process)
+
+
+def timed_protocol(header_timeout_s: float, body_timeout_s: float) -> type:
+    """uvicorn's h11 protocol with a deadline on each request's head and body (see the module doc)."""
+    import h11
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    class TimedH11Protocol(H11Protocol):
+        _deadline: Any = None
+
+        def _arm(self) -> None:
+            if self._deadline is not None:
+                self._deadline.cancel()
+            self._deadline = self.loop.call_later(header_timeout_s, self._check, "header")
+
+        def _check(self, what: str) -> None:
+            self._deadline = None
+            if self.transport.is_closing():
+                return
+            state = self.conn.their_state
+            if what == "header" and state is h11.SEND_BODY:  # the head came in time: now the body's turn
+                self._deadline = self.loop.call_later(body_timeout_s, self._check, "body")
+                return
+            if state in (h11.IDLE, h11.SEND_BODY):  # still not sent what it had to: dropped
+                SLOW_CLOSED[what] += 1
+                if self.cycle is not None and not self.cycle.response_complete:
+                    self.cycle.disconnected = True
+                    self.cycle.message_event.set()
+                self.transport.close()
+
+        def connection_made(self, transport: Any) -> None:
+            super().connection_made(transport)
+            self._arm()
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            if not self.transport.is_closing():
+                self._arm()  # the next request on this connection gets its own deadline
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            if self._deadline is not None:
+                self._deadline.cancel()
+                self._deadline = None
+            super().connection_lost(exc)
+
+    return TimedH11Protocol
 
 
 def announce(url: str, host: str) -> bool:
@@ -34,7 +91,7 @@ def announce(url: str, host: str) -> bool:
         log.info("console on %s (loopback only: reachable from this machine)", url)
         return True
     log.warning("console on %s: bound to %s, NOT loopback — anyone who can reach this address can try "
-                "to log in; put it behind TLS (console.secure_cookie) or bind 127.0.0.1", url, host)
+                "to log in (failed logins are budgeted; docs/console.md)", url, host)
     return False
 
 
@@ -53,6 +110,10 @@ class ConsoleServer:
             raise ConfigError("console.bind is empty: no console to serve")
         self.cfg = cfg
         self.host, port = parse_bind(cfg.bind)
+        cfg.check_exposure(self.host)  # ConfigError: not loopback and no TLS
+        for what, path in (("tls_cert", cfg.tls_cert), ("tls_key", cfg.tls_key)):
+            if path and not Path(path).is_file():
+                raise ConfigError(f"console.{what}: {path} does not exist")
         secret = cfg.secret()  # ConfigError when missing: never a default
         self.app = ConsoleApp(peer, cfg, secret)
         family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
@@ -72,14 +133,16 @@ class ConsoleServer:
     @property
     def url(self) -> str:
         host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"http://{host}:{self.port}"
+        return f"{'https' if self.cfg.tls else 'http'}://{host}:{self.port}"
 
     def start(self, timeout_s: float = 10.0) -> None:
         import uvicorn
 
+        # no limit_concurrency: uvicorn would count half-open sockets; guard.InFlight counts requests instead
         config = uvicorn.Config(self.app.asgi, log_level="warning", access_log=False, lifespan="off",
-                                ws="none", timeout_keep_alive=5, timeout_graceful_shutdown=2,
-                                limit_concurrency=self.cfg.max_connections, server_header=False)
+                                ws="none", timeout_keep_alive=5, timeout_graceful_shutdown=2, server_header=False,
+                                http=timed_protocol(self.cfg.header_timeout_s, self.cfg.body_timeout_s),
+                                ssl_certfile=self.cfg.tls_cert or None, ssl_keyfile=self.cfg.tls_key or None)
         self._server = uvicorn.Server(config)
         self.app.live.start()
         self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [self._sock]},
