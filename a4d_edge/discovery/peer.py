@@ -111,6 +111,11 @@ class DiscoveryPeer:
         self.session: Any = None
         log.info("peer %s: store %s, serving %s; oracles %s; learner %s (min %d labels)", cfg.peer, cfg.store,
                  self.current.summary(), cfg.oracles, cfg.learn.learner, cfg.learn.min_labels)
+        if cfg.learn.learner == "text":  # what the text learner would break, said at start (docs/discovery.md)
+            from .text_learner import startup_warnings
+
+            for w in startup_warnings(cfg.learn.text, self.backbone(), self.current.axes, self.current.prompts):
+                log.warning("text learner: %s", w)
 
     # ------------------------------------------------------------ state at start
 

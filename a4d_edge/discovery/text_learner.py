@@ -306,6 +306,37 @@ class TextLearner:
         return self.fit(name, data).axes.select([name])
 
 
+# ---------------------------------------------------------------- start-up check
+
+def startup_warnings(config: TextLearnerConfig, backbone=None, axes: AxisSet | None = None,
+                     prompts: Sequence[AffordancePrompt] | None = None) -> list[str]:
+    """What the peer says at start when ``learner = "text"`` (each line a WARNING).
+
+    - ``update = "full"`` without an anchor: not recommended — measured on the shipped default
+      (``docs/discovery.md``), its worst base axis lost 14–25 balanced-accuracy points on average
+      over draws, up to 37;
+    - measured here: axes of the running bundle that are not this text tower's axes of their
+      prompts (a prototype axis, another tower). Every text candidate recomputes all axes from
+      the prompts, so each would replace them and the gate would judge the loss.
+    """
+    out = []
+    if config.update == "full" and config.anchor <= 0:
+        out.append("learn.text.update = 'full' with no anchor is not recommended for this model: every base axis "
+                   "moves with the shared text tower (on the shipped default the worst base axis lost 14-25 "
+                   "balanced-accuracy points on average, up to 37; docs/discovery.md), so the gate refuses its "
+                   "candidates. Use update = 'tokens' (the default: base axes stay bit for bit) or anchor ≥ 100")
+    if backbone is not None and axes is not None and prompts is not None and len(prompts) == axes.k:
+        mine = backbone.axes(list(prompts))
+        moved = [n for i, n in enumerate(axes.names)
+                 if not (np.allclose(mine.axis_pos[i], axes.axis_pos[i], atol=1e-4)
+                         and np.allclose(mine.axis_neg[i], axes.axis_neg[i], atol=1e-4))]
+        if moved:
+            out.append(f"the running bundle's axes {moved} are not the text tower's axes of their prompts: every "
+                       "text candidate recomputes them from the prompts (replacing them); the learner 'prototype' "
+                       "keeps them")
+    return out
+
+
 # ---------------------------------------------------------------- measuring forgetting
 
 def parse_variant(spec: str, base: TextLearnerConfig | None = None) -> TextLearnerConfig:

@@ -174,3 +174,22 @@ def test_measure_forgetting_reports_every_variant_against_the_same_objects(tiny_
     with pytest.raises(UserInputError, match="among the base prompts"):
         measure_forgetting(sets, bb, _prompts(["graspable", "traversable"]), AffordancePrompt.default("traversable"),
                            variants, shots=(8,), draws=1)
+
+
+@pytest.mark.torch
+def test_startup_warnings_say_what_the_text_learner_would_break(tiny_backbone):
+    from a4d_edge.discovery.learn import replace_axis
+    from a4d_edge.discovery.text_learner import startup_warnings
+    from a4d_edge.method import AxisSet
+
+    bb = tiny_backbone()
+    prompts = _prompts(["graspable", "movable"])
+    axes = bb.axes(prompts)
+    assert startup_warnings(TextLearnerConfig(), bb, axes, prompts) == []
+    assert startup_warnings(TextLearnerConfig(update="full", anchor=100.0), bb, axes, prompts) == []
+    [w] = startup_warnings(TextLearnerConfig(update="full"), bb, axes, prompts)
+    assert "not recommended" in w and "update = 'tokens'" in w
+    rng = np.random.default_rng(0)
+    proto = AxisSet(("movable",), rng.normal(size=(1, bb.embed_dim)), rng.normal(size=(1, bb.embed_dim)))
+    [w] = startup_warnings(TextLearnerConfig(), bb, replace_axis(axes, proto), prompts)
+    assert "['movable']" in w and "prototype" in w
