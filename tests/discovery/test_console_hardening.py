@@ -16,6 +16,7 @@ import socket
 import ssl
 import subprocess
 import sys
+import time
 from pathlib import Path
 from urllib.parse import urlencode
 
@@ -325,3 +326,62 @@ def test_the_console_serves_https_itself_with_a_secure_cookie(tmp_path):
         assert status == 303 and "secure" in headers["set-cookie"].lower()
         with pytest.raises(ssl.SSLError):  # a client that does not trust the CA gets no session
             login_attempt(rig.console.port, TOKEN, tls=ssl.create_default_context())
+
+
+# ---------------------------------------------------------------- 7. the Live page trusts no size
+
+def _affordance(seq: int, size: list[int], box: list[int]) -> bytes:
+    from a4d_edge import schema
+
+    return json.dumps({"schema": schema.AFFORDANCE, "robot": "r1", "camera": "cam0", "seq": seq,
+                       "stamp_ns": time.time_ns(), "source": "zenoh",
+                       "bundle": {"id": "b", "version": 1, "kind": "axis"}, "encoder": "e", "names": ["movable"],
+                       "tau": 0.1, "task": None, "rois": "detector", "image_size": size,
+                       "crops": [{"box": box, "object_id": None, "prob": [0.5], "label": [False],
+                                  "uncertain": [True], "state": ["uncertain"]}],
+                       "timings_ms": {k: 1.0 for k in ("decode", "roi_wait", "preprocess", "inference", "total")}}
+                      ).encode()
+
+
+def test_the_live_page_draws_declared_sizes_without_allocating_them(tmp_path):
+    import cv2
+    import numpy as np
+    from console_helpers import robot_session
+
+    from a4d_edge import contract
+
+    with running_rig(tmp_path, learn=False) as rig:
+        ana = rig.client("ana")
+        monitor = rig.console.app.live
+        robot = robot_session(rig.port)
+        try:
+            assert ana.get("/live")[0] == 200
+            wait(lambda: monitor.active, 10, "the live subscriptions")
+            key = contract.affordance_key("r1", "cam0")
+            cases = (([20000, 20000], [0, 0, 20000, 20000], True), ([65535, 65535], [10, 10, 65535, 65535], True),
+                     ([1, 65535], [0, 0, 1, 65535], True),
+                     ([1, 1000000], [0, 0, 1, 2], False),  # a side beyond 65,535: not a valid message
+                     ([640, 480], [0, 0, 2 ** 40, 10], False))  # a box beyond it: the same
+            for seq, (size, box, ok) in enumerate(cases, 1):
+                rss0 = _rss_mb()
+                payload = _affordance(seq, size, box)
+
+                def arrived(p: bytes = payload) -> bool:  # put again until the console's subscriber has it
+                    got = monitor._aff.get(("r1", "cam0"))
+                    if got is not None and got.payload == p:
+                        return True
+                    robot.put(key, p)
+                    return False
+
+                wait(arrived, 10, f"the message {size} at the console")
+                status, _, body = ana.get("/live/r1/cam0.jpg")
+                if ok:
+                    assert status == 200
+                    img = cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_COLOR)
+                    assert img.shape[1] <= 960 and img.shape[0] <= 1440, (size, img.shape)
+                else:
+                    assert status in (200, 404)  # the last good message's frame, or none: never 500
+                print(f"live {size} box {box}: HTTP {status}, RSS {rss0:.0f} -> {_rss_mb():.0f} MB")
+                assert _rss_mb() - rss0 < 100  # a 20000² canvas is 1200 MB
+        finally:
+            robot.close()

@@ -33,6 +33,7 @@ FRAMES_KEPT = 4  # per camera, so the frame an affordance message was computed o
 ARRIVALS_KEPT = 64
 MAX_PAYLOAD = 16 << 20
 DISPLAY_WIDTH = 960
+MAX_DISPLAY_HEIGHT = 1440  # a tall frame (or a declared 1×65535) is drawn at most this high
 
 
 @dataclass
@@ -49,7 +50,8 @@ def _robot_cam(key: str, keyfn: Callable[[str, str], str]) -> tuple[str, str] | 
     if len(parts) < 4:
         return None
     robot, cam = parts[1], parts[3]
-    return (robot, cam) if robot and cam and keyfn(robot, cam) == key else None
+    ok = contract.is_segment(robot) and contract.is_segment(cam) and keyfn(robot, cam) == key
+    return (robot, cam) if ok else None
 
 
 class LiveMonitor:
@@ -188,7 +190,7 @@ class LiveMonitor:
             return got[1]
         try:
             msg: dict | None = schema.validate(schema.AFFORDANCE, json.loads(m.payload))
-        except (ValueError, UnicodeDecodeError):
+        except (ValueError, UnicodeDecodeError, RecursionError):
             self.counters["bad_affordance"] += 1
             msg = None
         self._parsed[rc] = (m.received_ns, msg)
@@ -258,10 +260,18 @@ class LiveMonitor:
         return jpeg
 
 
+def _display_size(w: int, h: int) -> tuple[int, int]:
+    """The drawn size of a w×h picture: DISPLAY_WIDTH wide when wider, at least 480 wide, at most
+    MAX_DISPLAY_HEIGHT high — computed, so nothing of the declared size is allocated."""
+    s = DISPLAY_WIDTH / w if w > DISPLAY_WIDTH else max(1.0, 480 / w)
+    s = min(s, MAX_DISPLAY_HEIGHT / h)
+    return max(1, round(w * s)), max(1, round(h * s))
+
+
 def _frame_seq(f: _Msg) -> int | None:
     try:
         return int(json.loads(f.attachment or b"{}").get("seq"))
-    except (ValueError, TypeError, AttributeError):
+    except (ValueError, TypeError, AttributeError, OverflowError, RecursionError):
         return None
 
 
@@ -278,17 +288,20 @@ def _draw(msg: dict, frame: _Msg | None) -> bytes:
             img = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
         except Exception:  # noqa: BLE001 - a bad frame: draw the boxes on grey instead
             img = None
+    w, h = max(w, 1), max(h, 1)  # the schema bounds them to 1..65535: never a canvas of that size
     if img is None:
-        img = np.full((max(h, 1), max(w, 1), 3), 48, np.uint8)
-    sx, sy = img.shape[1] / max(w, 1), img.shape[0] / max(h, 1)
-    scale = min(1.0, DISPLAY_WIDTH / img.shape[1]) if img.shape[1] > DISPLAY_WIDTH else max(1.0, 480 / img.shape[1])
-    if scale != 1.0:
-        img = cv2.resize(img, (round(img.shape[1] * scale), round(img.shape[0] * scale)),
-                         interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
-        sx, sy = sx * scale, sy * scale
+        dw, dh = _display_size(w, h)
+        img = np.full((dh, dw, 3), 48, np.uint8)
+    else:
+        dw, dh = _display_size(img.shape[1], img.shape[0])
+        if (dw, dh) != (img.shape[1], img.shape[0]):
+            img = cv2.resize(img, (dw, dh), interpolation=cv2.INTER_AREA if dw < img.shape[1] else cv2.INTER_LINEAR)
+    sx, sy = dw / w, dh / h  # message coordinates → display pixels
     names = msg["names"]
     for c in msg["crops"]:
-        x0, y0, x1, y1 = (int(round(v * s)) for v, s in zip(c["box"], (sx, sy, sx, sy), strict=True))
+        # clamped to the picture: a box far outside it (the schema allows up to 65535) is drawn at its edge
+        x0, y0, x1, y1 = (min(max(int(round(v * s)), -1), lim) for v, s, lim in
+                          zip(c["box"], (sx, sy, sx, sy), (dw, dh, dw, dh), strict=True))
         rows = list(zip(names, c["prob"], c["label"], c["uncertain"], strict=True))
         likely = [(n, p) for n, p, lab, unc in rows if lab and not unc]
         unsure = [(n, p) for n, p, unc in zip(names, c["prob"], c["uncertain"], strict=True) if unc]
