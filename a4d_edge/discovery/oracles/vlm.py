@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import base64
 import collections
+import contextlib
 import email.utils
 import http.client
 import ipaddress
@@ -32,6 +33,7 @@ import logging
 import math
 import os
 import random
+import socket
 import threading
 import time
 import urllib.error
@@ -72,7 +74,9 @@ class VLMConfig:
     base_url: str = "https://api.openai.com/v1"
     model: str = ""
     api_key_env: str = "OPENAI_API_KEY"
-    timeout_s: float = 60.0  # per socket operation (connect, each read)
+    timeout_s: float = 60.0  # per HTTP request in all: connect, send, headers and the whole body
+    max_response_bytes: int = 4 << 20  # a reply body larger than this is cut off and unusable (too_large)
+    max_tokens_per_request: int = 1_000_000  # usage figures are clamped to 0..this (a server cannot spend budget)
     max_retries: int = 3
     backoff_s: float = 1.0  # first backoff; doubles per retry, jittered, capped by backoff_max_s
     backoff_max_s: float = 30.0
@@ -102,6 +106,8 @@ class VLMConfig:
             ("hourly_budget", self.hourly_budget >= 0),
             ("hourly_token_budget", self.hourly_token_budget >= 0),
             ("max_tokens", self.max_tokens >= 1),
+            ("max_response_bytes", self.max_response_bytes >= 1024),
+            ("max_tokens_per_request", self.max_tokens_per_request >= 1),
             ("price_in_per_mtok", self.price_in_per_mtok >= 0),
             ("price_out_per_mtok", self.price_out_per_mtok >= 0),
         ]
@@ -305,6 +311,68 @@ def parse_retry_after(headers: Mapping[str, str] | Any) -> float | None:
 # ----------------------------------------------------------------------------- plumbing
 
 
+class _Deadline:
+    """The whole of one HTTP request within ``timeout_s``: at the deadline its socket is shut down.
+
+    urllib's timeout is per socket operation, so a server dripping a byte every second holds
+    a request as long as it likes; this timer ends it (the read then fails and ``fired`` says why).
+    """
+
+    def __init__(self, seconds: float):
+        self.at = time.monotonic() + seconds
+        self.fired = False
+        self._timer: threading.Timer | None = None
+        self._lock = threading.Lock()
+        self._done = False
+
+    def remaining(self) -> float:
+        return max(0.001, self.at - time.monotonic())
+
+    def arm(self, sock: Any) -> None:
+        def fire() -> None:
+            with self._lock:
+                if self._done:
+                    return
+                self.fired = True
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
+
+        with self._lock:
+            if self._done:
+                return
+            self._timer = threading.Timer(self.remaining(), fire)
+            self._timer.daemon = True
+            self._timer.start()
+
+    def cancel(self) -> None:
+        with self._lock:
+            self._done = True
+            if self._timer is not None:
+                self._timer.cancel()
+
+
+def _deadline_connection(base: type, deadline: _Deadline) -> Callable[..., Any]:
+    class Conn(base):
+        def connect(self) -> None:
+            super().connect()
+            deadline.arm(self.sock)
+
+    return Conn
+
+
+class _DeadlineHTTPHandler(urllib.request.HTTPHandler):
+    def http_open(self, req: Any) -> Any:
+        return self.do_open(_deadline_connection(http.client.HTTPConnection, req.a4d_deadline), req)
+
+
+class _DeadlineHTTPSHandler(urllib.request.HTTPSHandler):
+    def https_open(self, req: Any) -> Any:
+        kw: dict[str, Any] = {"context": getattr(self, "_context", None)}
+        if hasattr(self, "_check_hostname"):  # Python < 3.12
+            kw["check_hostname"] = self._check_hostname
+        return self.do_open(_deadline_connection(http.client.HTTPSConnection, req.a4d_deadline), req, **kw)
+
+
 class _NoRedirect(urllib.request.HTTPRedirectHandler):
     """A redirect would resend the key elsewhere and turn the POST into a GET: refuse it."""
 
@@ -402,6 +470,7 @@ class _Stats:
     in_flight: int = 0
     max_in_flight: int = 0
     dropped_extras: int = 0
+    usage_clamped: int = 0  # usage figures outside 0..max_tokens_per_request, clamped
     failures: collections.Counter = field(default_factory=collections.Counter)
     outcomes: collections.Counter = field(default_factory=collections.Counter)
     latencies: collections.deque = field(default_factory=lambda: collections.deque(maxlen=2048))
@@ -442,7 +511,7 @@ class VLMOracle:
         else:
             log.info("no API key (%s unset): sending no Authorization header to the local server %s",
                      cfg.api_key_env or "api_key_env empty", cfg.base_url)
-        handlers: list[urllib.request.BaseHandler] = [_NoRedirect()]
+        handlers: list[urllib.request.BaseHandler] = [_NoRedirect(), _DeadlineHTTPHandler(), _DeadlineHTTPSHandler()]
         if cfg.is_local:
             handlers.append(urllib.request.ProxyHandler({}))  # never send loopback traffic through a proxy
         self._opener = urllib.request.build_opener(*handlers)
@@ -498,6 +567,7 @@ class VLMOracle:
             out = {"oracle": self.name, "requests": s.requests, "answers": s.answers, "retries": s.retries,
                    "failures": dict(s.failures), "outcomes": dict(s.outcomes), "tokens_in": s.tokens_in,
                    "tokens_out": s.tokens_out, "cost": s.cost, "dropped_extras": s.dropped_extras,
+                   "usage_clamped": s.usage_clamped,
                    "latency_p50_s": _percentile(lat, 0.50), "latency_p95_s": _percentile(lat, 0.95),
                    "in_flight": s.in_flight, "max_in_flight": s.max_in_flight}
         out["budget"] = self._budget.snapshot()
@@ -621,29 +691,46 @@ class VLMOracle:
     def _exchange(self, body: bytes) -> _Reply:
         """One HTTP request under the concurrency limit; classifies every failure."""
         req = urllib.request.Request(self._url, data=body, headers=self._headers, method="POST")
+        deadline = _Deadline(self.cfg.timeout_s)  # counted from here, not per socket read
+        req.a4d_deadline = deadline  # type: ignore[attr-defined]
+        cap = self.cfg.max_response_bytes
         with self._slots:
             with self._lock:
                 self._stats.requests += 1
                 self._stats.in_flight += 1
                 self._stats.max_in_flight = max(self._stats.max_in_flight, self._stats.in_flight)
             t0 = time.monotonic()
+            timed_out = _Transient("timeout", f"no complete answer within {self.cfg.timeout_s} s")
             try:
-                with self._opener.open(req, timeout=self.cfg.timeout_s) as resp:
-                    data = resp.read()
+                with self._opener.open(req, timeout=deadline.remaining()) as resp:
+                    data = resp.read(cap + 1)
+                if deadline.fired:
+                    raise timed_out
             except urllib.error.HTTPError as e:
                 self._record_latency(time.monotonic() - t0)
                 self._http_error(e)
             except TimeoutError:
-                raise _Transient("timeout", f"no answer within {self.cfg.timeout_s} s") from None
+                raise timed_out from None
             except urllib.error.URLError as e:
-                if isinstance(e.reason, TimeoutError):
-                    raise _Transient("timeout", f"no answer within {self.cfg.timeout_s} s") from None
+                if isinstance(e.reason, TimeoutError) or deadline.fired:
+                    raise timed_out from None
                 raise _Transient("connection", f"cannot reach {self._url}: {e.reason}") from None
             except (http.client.HTTPException, OSError) as e:
+                if deadline.fired:
+                    raise timed_out from None
                 raise _Transient("connection", f"connection to {self._url} failed: {e!r}") from None
+            except (ValueError, AttributeError):  # an SSL socket shut down under a read (the deadline)
+                if deadline.fired:
+                    raise timed_out from None
+                raise
             finally:
+                deadline.cancel()
                 with self._lock:
                     self._stats.in_flight -= 1
+        if len(data) > cap:
+            self._record_latency(time.monotonic() - t0)
+            raise _BadReply("too_large", f"the reply is over vlm.max_response_bytes ({cap} bytes); not read further",
+                            None)
         self._record_latency(time.monotonic() - t0)
         return self._completion(data)
 
@@ -653,7 +740,7 @@ class VLMOracle:
 
     def _http_error(self, e: urllib.error.HTTPError) -> None:
         try:
-            text = e.read().decode("utf-8", "replace")[:_RAW_LIMIT]
+            text = e.read(_RAW_LIMIT).decode("utf-8", "replace")
         except (OSError, http.client.HTTPException):
             text = ""
         finally:
@@ -678,9 +765,7 @@ class VLMOracle:
             raise _Transient("bad_response", "the server's response is not a JSON object")
         raw_usage = doc.get("usage")
         usage: dict[str, Any] = raw_usage if isinstance(raw_usage, dict) else {}
-        tin, tout = usage.get("prompt_tokens", 0), usage.get("completion_tokens", 0)
-        tin = tin if isinstance(tin, int) and not isinstance(tin, bool) else 0
-        tout = tout if isinstance(tout, int) and not isinstance(tout, bool) else 0
+        tin, tout = self._tokens(usage.get("prompt_tokens", 0)), self._tokens(usage.get("completion_tokens", 0))
         with self._lock:
             self._stats.tokens_in += tin
             self._stats.tokens_out += tout
@@ -691,6 +776,21 @@ class VLMOracle:
         except _BadReply as e:
             e.tokens = (tin, tout)
             raise
+
+    def _tokens(self, v: Any) -> int:
+        """A usage figure from the server, clamped to 0..max_tokens_per_request (counted when clamped).
+
+        The server's word is not trusted: negative figures would refill the hourly token budget,
+        and 10**30 would overflow the store's 64-bit column and leave the call uncounted.
+        """
+        if isinstance(v, bool) or not isinstance(v, int):
+            return 0
+        top = self.cfg.max_tokens_per_request
+        if 0 <= v <= top:
+            return v
+        with self._lock:
+            self._stats.usage_clamped += 1
+        return 0 if v < 0 else top
 
     def _message(self, doc: dict[str, Any], text: str, tin: int, tout: int) -> _Reply:
         choices = doc.get("choices")
