@@ -649,8 +649,10 @@ def learn_affordance(name: str, examples: Examples, *, config: LearnConfig | Non
                                cfg.seed)
     rows = {name: fit_row(ev.lam, ev.labels, cfg.calibration_min_samples)}
     notes = {name: f"isotonic on λ, {ev.note}"}
-    if cfg.learner == "text":  # every text axis moved: refit the tables of those with held-out crops
+    if cfg.learner == "text":  # refit the tables of the text axes that moved (held-out crops of both classes)
         for a in axes.names:
+            if previous_axes is not None and a in previous_axes.names and _axes_equal(axes, previous_axes, a):
+                continue  # bit for bit the running axis (the tokens update leaves other prompts alone): keep its table
             if a != name and a not in fixed_axes and a in held and held[a].n >= cfg.calibration_min_samples \
                     and held[a].n_pos and held[a].n_neg:
                 lam_a = project(held[a].embeddings, axes)[:, axes.names.index(a)]

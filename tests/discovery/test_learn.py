@@ -265,3 +265,9 @@ def test_learn_affordance_with_the_text_learner(tiny_backbone):
     assert cand.figures["training"]["encoder_fingerprint"] == bb.encoder_fingerprint()
     assert "cross-fitting" in cand.figures["calibration"]["traversable"]
     json.dumps(cand.figures)
+    # the tokens update leaves graspable bit for bit: its table is kept and no forgetting check can fail
+    assert cfg.text.update == "tokens"
+    np.testing.assert_array_equal(cand.axes.axis_pos[0], prev_axes.axis_pos[0])
+    assert "graspable" not in cand.figures["calibration"]
+    assert g["graspable"]["before_source"].startswith("the running axis (unchanged")
+    assert not any(r.startswith("forgetting") for r in cand.reasons), cand.reasons
