@@ -64,6 +64,37 @@ def predicted_interval(th: cf.ConformalThresholds, p: Predictions, names: list[s
     return float(np.percentile(frac, 2.5)), float(np.percentile(frac, 97.5))
 
 
+def _coverage(th: cf.ConformalThresholds, p: Predictions, names: list[str]) -> float:
+    r, y, _ = _matrix(p, names)
+    k = np.array([names.index(a) for a in p.affordance], np.int64)
+    return float(np.mean(cf.covered(r, y, th)[np.arange(len(p)), k]))
+
+
+def resplit_interval(cal: Predictions, test: Predictions, names: list[str], alpha: float, draws: int = 400,
+                     seed: int = 0) -> tuple[float, float]:
+    """95 % range of the pooled coverage when ``cal``'s and ``test``'s objects are re-split at random.
+
+    A world object gives several crops (views), whose scores move together; the beta-binomial
+    interval treats every crop as an independent draw. Re-splitting by object — as many objects
+    to calibration as ``cal`` has, the rest to test — draws from the split-conformal coverage
+    under exchangeability of *objects*, which is what the data has (A's objects and ``calib``'s
+    come from the same seen classes). The observed split is one such draw.
+    """
+    rng = np.random.default_rng(seed)
+    pool = Predictions(*(np.concatenate([getattr(cal, f), getattr(test, f)]) for f in
+                         ("split", "affordance", "object_id", "object_class", "image", "y", "lam")))
+    objects = np.unique(pool.object_id.astype(str))
+    n_cal = len(np.unique(cal.object_id.astype(str)))
+    oid = pool.object_id.astype(str)
+    cover = np.zeros(draws)
+    for i in range(draws):
+        in_cal = np.isin(oid, rng.permutation(objects)[:n_cal])
+        c = pool.select(in_cal)
+        r, y, mk = _matrix(c, names)
+        cover[i] = _coverage(cf.fit_thresholds(r, y, mk, names, alpha), pool.select(~in_cal), names)
+    return float(np.percentile(cover, 2.5)), float(np.percentile(cover, 97.5))
+
+
 def evaluate_level(th: cf.ConformalThresholds, p: Predictions, names: list[str], tau: float) -> dict[str, Any]:
     r, y, mask = _matrix(p, names)
     k = np.array([names.index(a) for a in p.affordance], np.int64)
@@ -118,7 +149,10 @@ def compute(ctx: Context) -> dict:
         for s, splits in SPLITS.items():
             p = pred.where(splits)
             if len(p):
-                levels[str(a)]["splits"][s] = evaluate_level(th, p, names, tau)
+                v = levels[str(a)]["splits"][s] = evaluate_level(th, p, names, tau)
+                if s == "A" and len(cal):  # exchangeable with calib by object: the by-object interval too
+                    ri = resplit_interval(cal, p, names, a)
+                    v["resplit_interval"], v["within_resplit"] = ri, bool(ri[0] <= v["coverage"] <= ri[1])
         if a == ctx.cfg.alpha:
             # the runtime's form: the same sets folded into the isotonic tables; same flags on every test row?
             from .models import fit_isotonic
@@ -140,5 +174,5 @@ def compute(ctx: Context) -> dict:
 def run(ctx: Context) -> dict:
     inputs = {"data": ctx.dataset_key, "model": ctx.model_files_key(), "arch": ctx.arch, "init": ctx.init_key,
               "params": ctx.train_params(ctx.variant), "tau": ctx.cfg.tau, "alphas": sorted(ctx.cfg.alphas),
-              "alpha": ctx.cfg.alpha, "score": CALIBRATION_FIT}
+              "alpha": ctx.cfg.alpha, "score": CALIBRATION_FIT, "intervals": "beta-binomial, re-split by object"}
     return ctx.cached("conformal", inputs, lambda: compute(ctx))

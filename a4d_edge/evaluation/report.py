@@ -377,17 +377,22 @@ def _conformal(s: dict, cite: str) -> list[str]:
         scores = f"scores r (ties: {pct(t.get('at_0'))} at r = 0, {pct(t.get('at_1'))} at r = 1)"
     out = [f"Label-conditional split conformal per affordance on the {s['calib_n']} `calib` {scores}. Uncertain ⇔ the "
            "set holds both labels. Interval: where split conformal puts the empirical coverage for these sample "
-           "sizes (95 %, beta-binomial per affordance and class); A is exchangeable with `calib`, C (unseen classes) "
+           "sizes (95 %, beta-binomial per affordance and class, every crop an independent draw); by object: the "
+           "95 % range over random re-splits of `calib` and A by object (an object's views move together); "
+           "A is exchangeable with `calib`, C (unseen classes) "
            f"is not. Model: {s['source']}.", "",
-           "| α | setting | n | coverage (1 − α) | 95 % interval allowed | within | per class (0 / 1) | "
-           "deferred | empty sets | "
-           "accuracy kept | isotonic, same fraction: accuracy kept |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+           "| α | setting | n | coverage (1 − α) | 95 % interval allowed | within | by object: interval, within | "
+           "per class (0 / 1) | deferred | empty sets | "
+           "accuracy kept | isotonic, same fraction: accuracy kept |", "|---" * 12 + "|"]
     for a in s["alphas"]:
         for k, v in s["levels"][str(a)]["splits"].items():
             pi = v["predicted_interval"]
             pc = v["per_class"]
+            ri = v.get("resplit_interval")
+            by_object = f"{f3(ri[0])}–{f3(ri[1])}, {'yes' if v['within_resplit'] else 'no'}" if ri else "—"
             out.append(f"| {a} | {k} | {v['n']} | {f3(v['coverage'])} ({f3(v['target'])}) | {f3(pi[0])}–{f3(pi[1])} | "
-                       f"{'yes' if v['within'] else 'no'} | {f3(pc['0']['coverage'])} / {f3(pc['1']['coverage'])} | "
+                       f"{'yes' if v['within'] else 'no'} | {by_object} | "
+                       f"{f3(pc['0']['coverage'])} / {f3(pc['1']['coverage'])} | "
                        f"{f3(v['deferred'])} | {f3(v['empty'])} | {f3(v['accuracy_kept'])} | "
                        f"{f3(v['isotonic_matched']['accuracy_kept'])} |")
     fc = s.get("fold_check") or {}
@@ -397,6 +402,10 @@ def _conformal(s: dict, cite: str) -> list[str]:
                 f"the sets folded into the isotonic tables give the graph's rule τ < η < 1 − τ; on the "
                 f"{fc['rows']} test "
                 f"rows it disagrees with the conformal reference on **{fc['mismatches']}**."]
+    rr = s.get("rerun")
+    if rr:
+        out += ["", f"This section was recomputed on its own ({rr['at']}, `{rr['command']}`; {rr['why']}); the other "
+                "sections are from the run in the header."]
     out += ["", f"{cite} leaves conformal calibration to future work; this section has no paper figure."]
     return out
 
