@@ -15,14 +15,15 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import shutil
 import string
 import time
 import typing
-from typing import Any
 from dataclasses import asdict, dataclass, field, fields
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 log = logging.getLogger(__name__)
 
@@ -290,10 +291,16 @@ def build_default(opts: RecipeOptions) -> dict:
     report_path.write_text(json.dumps(report, indent=2))
     cal = calibrate_base(data, report_path, key, out / "bundle.a4db", opts.tau, out / "reliability.png",
                          list(BASE_AFFORDANCES))
+    # export writes a whole folder (renamed into place); the model folder already holds the bundle and keys,
+    # so the graph is exported into the work folder and its files moved beside them
+    exported = work / "export"
     _cli("export", "--train-report", str(report_path), "--bundle", str(out / "bundle.a4db"), "--trusted",
-         str(out / DEMO_PUB), "--out", str(out), "--weights-fp16", "--int8", "auto", "--verify-dataset", str(data),
-         "--verify-images", "64", "--tau", str(opts.tau),
+         str(out / DEMO_PUB), "--out", str(exported), "--force", "--weights-fp16", "--int8", "auto",
+         "--verify-dataset", str(data), "--verify-images", "64", "--tau", str(opts.tau),
          "--backends", "onnxruntime")  # robots run the base install (no openvino): choose among what they have
+    for f in sorted(exported.iterdir()):
+        if f.name != "bundle.a4db":  # the calibrated bundle in the model folder is the one shipped
+            os.replace(f, out / f.name)
     shipped = ship_checkpoint(rounded, out, opts.arch)
     lap("calibrate_export_s")
     trusted = TrustedKeys.load([out / DEMO_PUB])
