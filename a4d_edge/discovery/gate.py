@@ -293,7 +293,7 @@ def cross_fitted_evidence(fit_lambda: Callable[[np.ndarray, np.ndarray], Callabl
         if te.any() and len(np.unique(labels[tr])) == 2:
             eta[te] = fit_table(lam[tr], labels[tr]).apply(lam[te][:, None])[:, 0]
     keep = np.flatnonzero(used)
-    return Evidence(lam[keep], eta[keep], labels[keep], [str(object_ids[i]) for i in keep], keep, k,
+    return Evidence(lam[keep], eta[keep], labels[keep], [str(object_ids[int(i)]) for i in keep], keep, k,
                     f"{k}-fold cross-fitting by object over {len(set(object_ids))} objects "
                     f"({n_pos} with a positive crop, {n_neg} with a negative one), {len(keep)} crops")
 

@@ -728,27 +728,27 @@ def learn_affordance(name: str, examples: Examples, *, config: LearnConfig | Non
                 np.array_equal(u, v) for u, v in zip(new_row, table_row(previous_tables, previous_axes.names.index(a)),
                                                       strict=True))
             if same_axis and same_table:  # bit for bit what the robots run: its figure, nothing to check
-                ex = examples.get(a)
-                if ex is not None and ex.n:
+                ex_a = examples.get(a)
+                if ex_a is not None and ex_a.n:
                     fig_a = object_recalls_ba(
-                        (_eta(axes, tables, a, ex.embeddings) > F32(0.5)) == ex.labels.astype(bool), ex.labels,
-                        ex.object_ids)
-                    rec.per[a] = {"n": ex.n, "n_pos": ex.n_pos, "before": fig_a, "after": fig_a, "delta_points": 0.0,
-                                  "before_source": "the running axis (unchanged, bit for bit)"}
+                        (_eta(axes, tables, a, ex_a.embeddings) > F32(0.5)) == ex_a.labels.astype(bool), ex_a.labels,
+                        ex_a.object_ids)
+                    rec.per[a] = {"n": ex_a.n, "n_pos": ex_a.n_pos, "before": fig_a, "after": fig_a,
+                                  "delta_points": 0.0, "before_source": "the running axis (unchanged, bit for bit)"}
                 continue
-            ho = held.get(a)
-            if ho is None or not ho.n_pos or not ho.n_neg:
+            held_a = held.get(a)
+            if held_a is None or not held_a.n_pos or not held_a.n_neg:
                 rec.check(a, "forgetting", False, "this axis moved and there are no held-out crops of both classes "
                           "to show it did not get worse")
                 continue
-            y = ho.labels.astype(bool)
-            new_ok = (_eta(axes, tables, a, ho.embeddings) > F32(0.5)) == y
+            y_a = held_a.labels.astype(bool)
+            new_ok = (_eta(axes, tables, a, held_a.embeddings) > F32(0.5)) == y_a
             old_ok = (_eta(previous_axes, previous_tables or CalibrationTables.identity(previous_axes.k), a,
-                           ho.embeddings) > F32(0.5)) == y
-            p = paired_lower_bound(new_ok, old_ok, ho.labels, ho.object_ids, alpha, g.bootstrap, cfg.seed)
-            rec.per[a] = {"n": ho.n, "n_pos": ho.n_pos, "paired": p,
-                          "before": object_recalls_ba(old_ok, ho.labels, ho.object_ids),
-                          "after": object_recalls_ba(new_ok, ho.labels, ho.object_ids),
+                           held_a.embeddings) > F32(0.5)) == y_a
+            p = paired_lower_bound(new_ok, old_ok, held_a.labels, held_a.object_ids, alpha, g.bootstrap, cfg.seed)
+            rec.per[a] = {"n": held_a.n, "n_pos": held_a.n_pos, "paired": p,
+                          "before": object_recalls_ba(old_ok, held_a.labels, held_a.object_ids),
+                          "after": object_recalls_ba(new_ok, held_a.labels, held_a.object_ids),
                           "before_source": "the running axis (paired, same objects)",
                           "delta_points": _pts(p["delta"])}
             lim = -g.max_drop_points / 100.0

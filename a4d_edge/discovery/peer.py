@@ -737,7 +737,7 @@ class DiscoveryPeer:
                 prompts += [p for p in c.prompts if p.name == c.name and p.name not in have]
             tables = replace_tables(axes.names, cur.tables, cur.names, rows)
             first = accepted[0].figures.get("gate") or {}
-            per = {}
+            per: dict[str, Any] = {}
             for c in accepted:
                 per.update((c.figures.get("gate") or {}).get("per_affordance") or {})
             extra = {"discovery": {"gate": {**first, "changed_all": [c.name for c in accepted], "per_affordance": per},

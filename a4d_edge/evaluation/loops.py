@@ -126,8 +126,12 @@ def run_loops(opts: LoopsOptions, progress: bool = True) -> dict:
     emb = _embed(ds, all_images, engine)
     log.info("embedded %d crops of %d objects in %.1f s", len(all_images), len(objects), time.monotonic() - t0)
     tau = opts.tau if opts.tau is not None else base.tau_default
-    jpeg = {im: cv2.imencode(".jpg", cv2.imread(str(ds.root / im)), [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
-            for im in all_images}
+    jpeg = {}
+    for im in all_images:
+        img = cv2.imread(str(ds.root / im))
+        if img is None:
+            raise UserInputError(f"{ds.root / im}: not an image OpenCV can read")
+        jpeg[im] = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
     pred_base = predict(emb, base.axes, base.tables, tau)
     results: list[dict[str, Any]] = []
     from tqdm import tqdm
