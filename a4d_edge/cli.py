@@ -30,6 +30,7 @@ SUBCOMMAND_MODULES = [
     "a4d_edge.world.cli",
     "a4d_edge.runtime.cli",
     "a4d_edge.commands.monitor",
+    "a4d_edge.commands.protocol",
     "a4d_edge.commands.label",
     "a4d_edge.commands.discover",
     "a4d_edge.commands.fewshot",

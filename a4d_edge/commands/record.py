@@ -46,38 +46,10 @@ def register(sub: Any) -> None:
 # ---------------------------------------------------------------- JSON Schema from a4d_edge.schema
 
 def json_schema(spec: Any) -> dict[str, Any]:
-    """One of :mod:`a4d_edge.schema`'s specs as JSON Schema (what MCAP's ``jsonschema`` encoding wants)."""
-    from .. import schema as S
+    """A spec of :mod:`a4d_edge.schema` as JSON Schema (the one converter: :func:`a4d_edge.protocol.json_schema`)."""
+    from ..protocol import json_schema as convert
 
-    if isinstance(spec, S.Obj):
-        out: dict[str, Any] = {"type": "object",
-                               "properties": {k: json_schema(v) for k, v in {**spec.required, **spec.optional}.items()},
-                               "required": list(spec.required)}
-        if not spec.extra:
-            out["additionalProperties"] = False
-        return out
-    if isinstance(spec, S.Map):
-        return {"type": "object", "additionalProperties": json_schema(spec.values)}
-    if isinstance(spec, S.Arr):
-        return {"type": "array", "items": json_schema(spec.items), "minItems": spec.min_items}
-    if isinstance(spec, S.OneOf):
-        return {"anyOf": [json_schema(o) for o in spec.options]}
-    if isinstance(spec, S.Tau):
-        return {"type": "number", "exclusiveMinimum": 0.0, "exclusiveMaximum": 0.5}
-    if isinstance(spec, (S.Num, S.Int)):
-        out = {"type": "number" if isinstance(spec, S.Num) else "integer"}
-        if spec.lo is not None:
-            out["minimum"] = spec.lo
-        if spec.hi is not None:
-            out["maximum"] = spec.hi
-        return out
-    if isinstance(spec, S.Str):
-        return {"type": "string", **({"enum": list(spec.enum)} if spec.enum else {})}
-    if isinstance(spec, S.Bool):
-        return {"type": "boolean"}
-    if isinstance(spec, S.Null):
-        return {"type": "null"}
-    return {}
+    return convert(spec)
 
 
 _TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
