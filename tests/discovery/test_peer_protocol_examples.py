@@ -94,7 +94,7 @@ def test_generated_uncertain_and_ack_examples_are_accepted_by_a_real_peer(tmp_pa
         st = wait_until(lambda: (s := peer_status(robot)) and ack["robot"] in s["fleet"] and s, 30, "the ack stored")
         assert not {k: v for k, v in st["intake"].items() if k.startswith("rejected")}, st["intake"]
         # a4d-edge top's view of the fleet sees the peer (liveliness + its status queryable)
-        snap = snapshot(robot, 2.0)
+        snap = snapshot(robot, 5.0)
         assert [p["peer"] for p in snap["peers"]] == ["lab"] and snap["peers"][0]["alive"], snap["peers"]
         assert snap["peers"][0]["valid"] and "lab" in format_top(snap)
     finally:

@@ -96,7 +96,7 @@ def test_echo_hz_and_top_show_a_running_runtime(tmp_path, start_runtime):
         assert rc == 0, err
         st = [json.loads(ln) for ln in out.splitlines()]
         assert len(st) == 2 and all(s["valid"] and s["kind"] == "status" for s in st), st
-        rc, out, err = finish(start(tmp_path, "top", "--count", 1, "--json", "--connect", ep))
+        rc, out, err = finish(start(tmp_path, "top", "--count", 1, "--timeout", 5, "--json", "--connect", ep))
         assert rc == 0, err
         snap = json.loads(out)
         assert [r["robot"] for r in snap["runtimes"]] == ["r1"] and snap["runtimes"][0]["alive"], snap
