@@ -23,11 +23,15 @@ def register(sub) -> None:
                                                 "refused unless --force")
     p.add_argument("--force", action="store_true",
                    help="replace an existing --out bundle (of the same lineage: this one takes its version + 1)")
+    p.add_argument("--parent", default=None, metavar="BUNDLE",
+                   help="the bundle this calibration follows (e.g. the one the robots run, at another path): "
+                        "this one takes its lineage and its version + 1")
     p.add_argument("--version", type=int, default=None,
                    help="the bundle's version; a robot accepts only a version above its active one (default: 1, "
-                        "or the replaced --out bundle's version + 1 when it has the same lineage)")
-    p.add_argument("--lineage", default="base",
-                   help="the bundle's lineage (its key: a4d/discovery/<peer>/bundle/<lineage>)")
+                        "or the --parent's / the replaced --out bundle's version + 1 in the same lineage)")
+    p.add_argument("--lineage", default=None,
+                   help="the bundle's lineage (its key: a4d/discovery/<peer>/bundle/<lineage>); default: the "
+                        "--parent's, else the replaced --out bundle's, else base")
     p.add_argument("--tau", type=float, default=0.1, help="default uncertainty band τ carried by the bundle")
     p.add_argument("--plot", default=None, help="reliability diagram PNG (default: next to the bundle)")
     p.add_argument("--calibration", choices=["isotonic", "conformal"], default="isotonic",
@@ -93,32 +97,50 @@ def backbone_and_prompts(args, names, what: str = "sign a bundle"):
     return bb, prompts
 
 
-def next_version(out: str | Path, force: bool, lineage: str, asked: int | None) -> int:
-    """The version of a bundle about to be written at ``out``: an existing bundle there is refused
-    without ``force``; replacing one of the same lineage takes its version + 1 (a robot that took it
-    refuses a second bundle with its version as not_newer), and an explicit version must be above it."""
+def _version_and_lineage(path: str | Path) -> tuple[int, str]:
+    from .. import bundle
+
+    manifest = json.loads(bundle.read(path)[bundle.MANIFEST])
+    return int(manifest["version"]), str(manifest.get("lineage", "base"))
+
+
+def next_version(out: str | Path, force: bool, lineage: str | None, asked: int | None,
+                 parent: str | Path | None = None) -> tuple[int, str, int | None]:
+    """(version, lineage, parent version) of a bundle about to be written at ``out``.
+
+    An existing bundle there is refused without ``force``. The bundle it follows — ``parent``, else
+    the one it replaces — fixes the lineage (unless given) and, in the same lineage, the version:
+    its version + 1 (a robot that took it refuses a second bundle with its version as not_newer);
+    an explicit version must be above it."""
     import logging
 
-    from .. import bundle
     from ..errors import BundleRejected
     from ..fsutil import refuse_existing
 
     refuse_existing(out, force, "a signed bundle")
-    if not Path(out).exists():
-        return asked or 1
-    try:
-        manifest = json.loads(bundle.read(out)[bundle.MANIFEST])
-        old_version, old_lineage = int(manifest["version"]), str(manifest.get("lineage", "base"))
-    except (BundleRejected, KeyError, ValueError, TypeError) as e:
-        logging.getLogger("a4d_edge.calibrate").warning("replacing %s, which is not a readable bundle (%s)", out, e)
-        return asked or 1
-    if old_lineage != lineage:
-        return asked or 1
+    ref, where = None, None
+    if parent is not None:
+        try:
+            ref, where = _version_and_lineage(parent), parent
+        except (KeyError, ValueError, TypeError) as e:
+            raise UserInputError(f"--parent {parent}: not a readable bundle ({e})") from None
+        if lineage is not None and lineage != ref[1]:
+            raise UserInputError(f"--parent {parent} is lineage {ref[1]!r}, --lineage says {lineage!r}")
+    elif Path(out).exists():
+        try:
+            ref, where = _version_and_lineage(out), out
+        except (BundleRejected, KeyError, ValueError, TypeError) as e:
+            logging.getLogger("a4d_edge.calibrate").warning("replacing %s, which is not a readable bundle (%s)",
+                                                            out, e)
+    lin = lineage or (ref[1] if ref else "base")
+    if ref is None or ref[1] != lin:
+        return asked or 1, lin, None
+    old_version = ref[0]
     if asked is not None and asked <= old_version:
-        raise UserInputError(f"--version {asked} is not above v{old_version} of lineage {lineage!r} at {out}: a robot "
+        raise UserInputError(f"--version {asked} is not above v{old_version} of lineage {lin!r} at {where}: a robot "
                              f"that took that bundle would refuse this one (not_newer); leave --version out to "
                              f"get v{old_version + 1}")
-    return asked or old_version + 1
+    return asked or old_version + 1, lin, old_version
 
 
 def _calibrate(args) -> int:
@@ -128,7 +150,8 @@ def _calibrate(args) -> int:
     from ..keys import SigningKey
     from ..train.trainer import embed_dataset
 
-    version = next_version(args.out, args.force, args.lineage, args.version)  # before any slow work
+    version, lineage, parent_version = next_version(args.out, args.force, args.lineage, args.version,
+                                                    args.parent)  # before any slow work
     key = SigningKey.load(args.key)
     ds = load_dataset(args.dataset)
     bb, prompts = backbone_and_prompts(args, ds.affordances)
@@ -141,7 +164,8 @@ def _calibrate(args) -> int:
 
         tables, prov = conformal_tables(z, ds, axes, res, args.alpha, args.tau)
     b = bundle.build(axes, tables, prompts=prompts, encoder_fingerprint=bb.encoder_fingerprint(),
-                     version=version, key=key, lineage=args.lineage, tau_default=args.tau,
+                     version=version, key=key, lineage=lineage, parent_version=parent_version,
+                     tau_default=args.tau,
                      calibration={**prov, "dataset": str(args.dataset),
                                   "synthetic": bool(ds.meta.get("synthetic"))})
     out = bundle.write(b, args.out)

@@ -53,6 +53,15 @@ def test_calibrate_refuses_an_existing_bundle_and_a_forced_one_takes_the_next_ve
     assert main([*cal, "--force"]) == 0
     second = manifest(out)
     assert second["version"] == 2 and second["lineage"] == "base" and second["bundle_id"] != first["bundle_id"]
+    assert second["parent_version"] == 1
+    # at another path, following the bundle the robots run: its lineage, its version + 1
+    follow = tmp_path / "bundles" / "next.a4db"
+    assert main([*cal[:-1], str(follow), "--parent", str(out)]) == 0
+    m = manifest(follow)
+    assert (m["version"], m["lineage"], m["parent_version"]) == (3, "base", 2)
+    capsys.readouterr()
+    assert main([*cal[:-1], str(tmp_path / "x.a4db"), "--parent", str(out), "--lineage", "other"]) == 2
+    assert "is lineage 'base'" in one_error_line(capsys)
     capsys.readouterr()
     # an explicit version that a robot running v2 would refuse is refused here, before any work
     assert main([*cal, "--force", "--version", "2"]) == 2
