@@ -221,3 +221,103 @@ def test_names_off_the_key_pattern_and_zero_embeddings_are_refused(setup):
         assert new and peer.store.counts()["crops"] == 1
     finally:
         peer.store.close()
+
+
+# ---------------------------------------------------------------- 12. kill -9 during a push, then restart
+
+def test_after_kill_9_during_a_push_the_restarted_peer_answers_and_stores_new_crops(setup, monkeypatch):
+    """The peer process learns from a VLM stand-in and pushes; it is killed the moment its push reaches the
+    robot, and restarted on the same port. The robot session that stayed open (with the runtime's
+    connect/retry, as real robots have) gets the status answered again, the restarted peer serves the pushed
+    bundle and stores the crops sent after the restart. (Issue 19's probe waited 3 s with Zenoh's default
+    connect/retry — 1 s, ×2, at most 4 s — so its session retried at 1, 3, 7 s whatever the peer did.)"""
+    import base64
+    import os
+    import signal
+
+    from test_peer import BASE, NEW, objects_around, truth
+
+    from a4d_edge import bundle as B
+    from a4d_edge.keys import TrustedKeys
+    from a4d_edge.runtime.config import ROBOT_RETRY
+    from a4d_edge.vocabulary import BASE_AFFORDANCES
+    from a4d_edge.zenoh_config import ZenohSettings, build_config
+    from helpers.chat import ChatServer, Reply, completion
+
+    objects = objects_around(NEW, 300, seed=1)
+    by_jpeg: dict[str, np.ndarray] = {}
+    chat = ChatServer()
+
+    def route(body: dict) -> Reply:  # a VLM that answers by the hidden rule of the crop's object
+        z = by_jpeg.get(body["messages"][1]["content"][1]["image_url"]["url"].split(",", 1)[1])
+        text = body["messages"][1]["content"][0]["text"]
+        if z is None:
+            return Reply({"error": "unknown crop"}, status=400)
+        if text.startswith("Task:"):
+            return Reply(completion({**{n: 0 for n in BASE_AFFORDANCES}, **{n: truth(z, n) for n in (*BASE, NEW)}}))
+        name = text.splitlines()[0].split(": ", 1)[1]
+        return Reply(completion({"main_object": "x", "definition": "-", "evidence_for": "-", "evidence_against": "-",
+                                 "confidence": "high", "evidence": "-", "label": truth(z, name)}))
+
+    chat.route = route
+    monkeypatch.setenv("A4D_TEST_KEY", "sk-test")
+    toml = setup["tmp"] / "peer.toml"
+    toml.write_text(tomli_w.dumps({
+        "peer": "lab", "store": "store.sqlite", "key": "peer", "base_bundle": "base.a4db",
+        "trusted_keys": ["peer.pub"], "oracles": ["vlm"], "status_interval_s": 0.05, "learn_interval_s": 0.2,
+        "refit_every": 0, "learn": {"min_labels": 16}, "labeling": {"resolution": False},
+        "vlm": {"base_url": chat.url, "model": "m", "api_key_env": "A4D_TEST_KEY", "timeout_s": 5.0,
+                "max_retries": 0},
+        "zenoh": {"listen": [f"tcp/127.0.0.1:{setup['port']}"], "multicast_scouting": False}}))
+
+    def start(i: int) -> subprocess.Popen:
+        log = open(setup["tmp"] / f"peer{i}.log", "w")  # noqa: SIM115 - the process holds it
+        return subprocess.Popen([sys.executable, "-m", "a4d_edge.cli", "discover", "-c", str(toml)],
+                                cwd=setup["tmp"], stdout=subprocess.DEVNULL, stderr=log)
+
+    robot = zenoh.open(build_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{setup['port']}"],
+                                                  multicast_scouting=False,
+                                                  extra={"connect/retry": json.dumps(ROBOT_RETRY)})))
+    pushed: list[bytes] = []
+    sub = robot.declare_subscriber(contract.BUNDLE_KEYS, lambda s: pushed.append(s.payload.to_bytes()))
+    seq = iter(range(len(objects)))
+
+    def put() -> None:
+        i = next(seq)
+        jpeg = _jpeg(7000 + i)
+        by_jpeg[base64.b64encode(jpeg).decode()] = objects[i]
+        robot.put(KEY, jpeg, attachment=json.dumps(_meta(i, objects[i], f"o{i}")).encode())
+
+    proc = start(0)
+    try:
+        wait_until(lambda: _status(robot), 60, "the peer process to answer")
+
+        def push_seen() -> bool:
+            if not pushed:
+                put()  # crops keep coming while the peer learns
+            return bool(pushed)
+
+        wait_until(push_seen, 120, "a learned bundle pushed to the robot", interval=0.05)
+        os.kill(proc.pid, signal.SIGKILL)  # the moment the push reached the robot
+        proc.wait(10)
+        version = B.verify(pushed[-1], TrustedKeys([setup["key"].public])).version
+        t_kill = time.monotonic()
+        proc = start(1)
+        st = wait_until(lambda: _status(robot), 60, "the restarted peer's status, on the session that stayed open")
+        answered_s = time.monotonic() - t_kill
+        before = st["store"]["crops"]
+        assert st["bundles"]["current"]["version"] == version  # it resumed from the bundle it was pushing
+        for _ in range(10):
+            put()
+        st = wait_until(lambda: (s := _status(robot)) and s["store"]["crops"] >= before + 10 and s, 30,
+                        "10 crops sent after the restart stored")
+        print(f"killed right after pushing v{version}; the restarted peer answered its status "
+              f"{answered_s:.2f} s after the restart began; 10 new crops stored ({st['store']['crops']} in all)")
+        replies = [r.ok.payload.to_bytes() for r in robot.get(contract.bundle_key("lab", "base"), timeout=5.0)
+                   if r.ok is not None]
+        assert replies and B.verify(replies[0], TrustedKeys([setup["key"].public])).version == version
+    finally:
+        sub.undeclare()
+        robot.close()
+        _stop(proc)
+        chat.close()
