@@ -1169,6 +1169,7 @@ class Campaign:
                                                                   if k.startswith("rejected_")),
                                 "stored": (st or {}).get("store", {}).get("crops", 0), "good_sent": self.n["peer_good"],
                                 "by_kind": {k: v for k, v in intake.items() if k.startswith("rejected_")}}
+            res["attacks"] = self._peer_attacks(s, peer, key, dim)
             peer.kill9()
             # kill -9 while it writes: every crop it reported stored is in an intact store
             rounds = []
@@ -1336,6 +1337,94 @@ class Campaign:
                 peer.stop()
                 res["peer_exit"] = peer.proc.returncode
             self.results["peer_vlm"] = res
+
+    def _peer_attacks(self, s: Any, peer: Proc, key: str, dim: int) -> dict[str, Any]:
+        """Issue 19's inputs against the running peer: JPEG bombs, forged acks, an ack flood, 10**30 numbers."""
+        import zenoh
+
+        block = zenoh.CongestionControl.BLOCK
+        out: dict[str, Any] = {}
+        seeds = iter(range(50_000, 60_000))
+
+        def good() -> tuple[bytes, bytes]:
+            i = next(seeds)
+            return jpeg(scene(48, 40, seed=i)), json.dumps(self._uncertain_meta(i, dim)).encode()
+
+        def settle(pred: Callable[[dict[str, Any]], bool], timeout: float = 20.0) -> dict[str, Any]:
+            deadline = time.monotonic() + timeout
+            st: dict[str, Any] = {}
+            while time.monotonic() < deadline:
+                st = self._peer_status(s, peer, timeout=2.0) or {}
+                if st and pred(st):
+                    break
+                time.sleep(0.05)
+            return st
+
+        def count(st: dict[str, Any], k: str) -> int:
+            return int(st.get("intake", {}).get(k, 0))
+
+        st0 = settle(lambda st: True)
+        crops0 = st0.get("store", {}).get("crops", 0)
+        # JPEG bombs: 629 bytes each, declaring 20000² and 65500² pixels (a decoded 20000² is 1.2 GB)
+        hwm_ok = _reset_hwm(peer.pid)
+        hwm0 = _mem_mb(peer.pid)[1]
+        t0 = time.monotonic()
+        meta = json.dumps(self._uncertain_meta(next(seeds), dim)).encode()
+        for side in (20000, 65500):
+            s.put(key, jpeg_declaring(side, side), attachment=meta, congestion_control=block)
+        jp, at = good()
+        s.put(key, jp, attachment=at, congestion_control=block)
+        st = settle(lambda st: st["store"]["crops"] >= crops0 + 1
+                    and count(st, "rejected_too_large") >= count(st0, "rejected_too_large") + 2)
+        out["bombs"] = {"sent": 2, "rejected_too_large": count(st, "rejected_too_large")
+                        - count(st0, "rejected_too_large"),
+                        "good_crop_stored_after_s": round(time.monotonic() - t0, 3),
+                        "peak_rss_delta_mb": round(_mem_mb(peer.pid)[1] - hwm0, 1) if hwm_ok else None}
+        # forged acks: another robot's name on this robot's key, and a bundle this peer never made
+        def ack(robot: str, bundle_id: str, version: int) -> bytes:
+            return json.dumps({"schema": contract.SCHEMA_ACK, "robot": robot, "accepted": True, "bundle_id": bundle_id,
+                               "version": version, "kind": "axis", "reason": None, "detail": "forged",
+                               "active": {"id": bundle_id, "version": version, "kind": "axis"},
+                               "stamp_ns": time.time_ns()}).encode()
+
+        st0 = settle(lambda st: True)
+        s.put(contract.ack_key(ROBOT), ack("other", "f" * 16, 999), congestion_control=block)
+        s.put(contract.ack_key(ROBOT), ack(ROBOT, "f" * 16, 999), congestion_control=block)
+        st = settle(lambda st: count(st, "rejected_key_mismatch") > count(st0, "rejected_key_mismatch")
+                    and count(st, "rejected_unknown_bundle") > count(st0, "rejected_unknown_bundle"))
+        out["forged_acks"] = {"sent": 2, "refused": sum(count(st, k) - count(st0, k) for k in
+                                                        ("rejected_key_mismatch", "rejected_unknown_bundle")),
+                              "fleet_unchanged": st.get("fleet") == st0.get("fleet")}
+        # an ack flood with crops among it: crops keep their own queue
+        st0 = st
+        crops0 = st0.get("store", {}).get("crops", 0)
+        flood, crops = 2000, 20
+        for i in range(flood):
+            s.put(contract.ack_key(ROBOT), ack(ROBOT, "f" * 16, 999))
+            if i % (flood // crops) == 0:
+                jp, at = good()
+                s.put(key, jp, attachment=at, congestion_control=block)
+        st = settle(lambda st: st["store"]["crops"] >= crops0 + crops)
+        out["ack_flood"] = {"acks": flood, "crops_sent": crops,
+                            "crops_stored": st.get("store", {}).get("crops", 0) - crops0,
+                            "intake_queue_full": count(st, "intake_queue_full") - count(st0, "intake_queue_full"),
+                            "ack_queue_full": count(st, "ack_queue_full") - count(st0, "ack_queue_full")}
+        # numbers beyond 63 bits: named refusals, not a failed insert
+        st0 = st
+        huge = 10 ** 30
+        for name in ("seq", "stamp_ns", "object_id", "bundle"):
+            jp, at = good()
+            m = json.loads(at)
+            if name == "bundle":
+                m["bundle"]["version"] = huge
+            else:
+                m[name] = huge
+            s.put(key, jp, attachment=json.dumps(m).encode(), congestion_control=block)
+        st = settle(lambda st: count(st, "rejected_bad_attachment") >= count(st0, "rejected_bad_attachment") + 4)
+        out["huge_numbers"] = {"sent": 4, "rejected_bad_attachment": count(st, "rejected_bad_attachment")
+                               - count(st0, "rejected_bad_attachment"),
+                               "intake_failed": count(st, "intake_failed") - count(st0, "intake_failed")}
+        return out
 
     def _peer_status(self, s: Any, peer: Proc, timeout: float = 60.0) -> dict[str, Any] | None:
         deadline = time.monotonic() + timeout
@@ -1518,6 +1607,26 @@ def format_table(r: Mapping[str, Any]) -> str:
         x = peer["malformed"]
         add("discovery peer: malformed uncertain", f"{x['rejected']}/{x['sent']} refused, "
                                                    f"{x['stored']} stored of {x['good_sent']} good")
+    att = peer.get("attacks", {})
+    if "bombs" in att:
+        x = att["bombs"]
+        add("discovery peer: JPEG bombs (20000², 65500²)",
+            f"{x['rejected_too_large']}/{x['sent']} rejected_too_large, peak RSS +{x['peak_rss_delta_mb']} MB, "
+            f"next crop stored {x['good_crop_stored_after_s']} s after the first bomb was sent")
+    if "forged_acks" in att:
+        x = att["forged_acks"]
+        add("discovery peer: forged acks", f"{x['refused']}/{x['sent']} refused, fleet unchanged: "
+                                           f"{x['fleet_unchanged']}")
+    if "ack_flood" in att:
+        x = att["ack_flood"]
+        add(f"discovery peer: flood of {x['acks']} acks", f"{x['crops_stored']}/{x['crops_sent']} crops among them "
+                                                           f"stored, crop queue full {x['intake_queue_full']}, "
+                                                           f"ack queue full {x['ack_queue_full']}")
+    if "huge_numbers" in att:
+        x = att["huge_numbers"]
+        add("discovery peer: 10^30 in seq/stamp/object/version", f"{x['rejected_bad_attachment']}/{x['sent']} "
+                                                                 f"rejected_bad_attachment, {x['intake_failed']} "
+                                                                 "intake_failed")
     for i, x in enumerate(peer.get("kill9", [])):
         add(f"discovery peer: kill -9 mid-write #{i + 1}", f"{x['reported']} reported, {x['in_store']} in store, "
                                                            f"integrity {x['integrity']}, {x['lost']} lost")

@@ -45,6 +45,12 @@ def test_quick_fault_campaign(capsys):
         assert peer["malformed"]["rejected"] == peer["malformed"]["sent"]
         assert peer["malformed"]["stored"] == peer["malformed"]["good_sent"]
         assert all(x["lost"] == 0 and x["integrity"] == "ok" for x in peer["kill9"])
+        att = peer["attacks"]  # issue 19: bombs, forged acks, an ack flood, 10**30 numbers
+        assert att["bombs"]["rejected_too_large"] == att["bombs"]["sent"] == 2
+        assert att["forged_acks"]["refused"] == 2 and att["forged_acks"]["fleet_unchanged"]
+        assert att["ack_flood"]["crops_stored"] == att["ack_flood"]["crops_sent"]
+        assert att["ack_flood"]["intake_queue_full"] == 0
+        assert att["huge_numbers"]["rejected_bad_attachment"] == 4 and att["huge_numbers"]["intake_failed"] == 0
     vlm = r["peer_vlm"]
     if "skipped" not in peer:  # a VLM server that flaps: the peer stays up, stores every crop, labels again
         assert "skipped" not in vlm, vlm
