@@ -87,6 +87,7 @@ ALL_RUNTIMES_ALIVE = f"{ROOT}/*/runtime/alive"
 # starting with a letter, digit or _ (so no "..", no quotes, HTML, spaces or wildcards). One pattern for
 # every name the peer and the console read off a Zenoh key.
 SEGMENT_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
+SEGMENT_RULE = "1-64 of A-Z a-z 0-9 _ . -, not starting with . or -, no '..'"
 
 
 def is_segment(name: object) -> bool:
@@ -101,7 +102,7 @@ def parse_robot_camera(key: str, kind: str) -> tuple[str, str]:
         raise ValueError(f"key {key!r} is not {ROOT}/<robot>/{kind}/<cam>")
     for what, name in (("robot", parts[1]), ("camera", parts[3])):
         if not is_segment(name):
-            raise ValueError(f"key {key[:200]!r}: {what} name {name[:80]!r} is not [A-Za-z0-9_][A-Za-z0-9_.-]{{0,63}}")
+            raise ValueError(f"key {key[:200]!r}: {what} name {name[:80]!r} is not a key segment ({SEGMENT_RULE})")
     return parts[1], parts[3]
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from a4d_edge import config as _config
-from a4d_edge.contract import check_tau
+from a4d_edge.contract import SEGMENT_RULE, check_tau, is_segment
 from a4d_edge.errors import ConfigError
 from a4d_edge.zenoh_config import TlsSettings, ZenohSettings
 from a4d_edge.zenoh_config import resolve_paths as resolve_zenoh_paths
@@ -39,8 +39,8 @@ class CameraCfg:
     crop: list[float] | None = None
 
     def __post_init__(self) -> None:
-        if not self.name or "/" in self.name or "*" in self.name:
-            raise ConfigError(f"camera name {self.name!r} must be a non-empty key segment")
+        if not is_segment(self.name):  # the one pattern for names in keys (the peer refuses others)
+            raise ConfigError(f"camera name {self.name!r} must be a key segment: {SEGMENT_RULE}")
         if self.crop is not None and (len(self.crop) != 4 or not (self.crop[2] > self.crop[0]
                                                                     and self.crop[3] > self.crop[1])):
             raise ConfigError(f"camera {self.name}: crop must be [x0, y0, x1, y1] with x1 > x0, y1 > y0")
@@ -204,8 +204,8 @@ class RuntimeConfig:
     ros: RosCfg = field(default_factory=RosCfg)
 
     def __post_init__(self) -> None:
-        if not self.robot or "/" in self.robot or "*" in self.robot:
-            raise ConfigError(f"robot {self.robot!r} must be a non-empty key segment")
+        if not is_segment(self.robot):
+            raise ConfigError(f"robot {self.robot!r} must be a key segment: {SEGMENT_RULE}")
         names = [c.name for c in self.cameras]
         if len(set(names)) != len(names):
             raise ConfigError(f"duplicate camera names {names}")
