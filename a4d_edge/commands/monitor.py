@@ -22,22 +22,24 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from a4d_edge import contract as C
+
 from .cliutil import add_connect_args, add_parser, connect_endpoints, open_zenoh
 
 # KEY shorthands: a kind name instead of a key expression, filled with --robot / --camera / --peer.
-SHORTHANDS = {
-    "affordance": "a4d/{robot}/affordance/{camera}",
-    "uncertain": "a4d/{robot}/uncertain/{camera}",
-    "resolution": "a4d/{robot}/resolution/{camera}",
-    "ack": "a4d/{robot}/runtime/ack",
-    "status": "a4d/{robot}/runtime/status",
-    "image": "a4d/{robot}/camera/{camera}/image",
-    "rois": "a4d/{robot}/camera/{camera}/rois",
-    "request": "a4d/{robot}/discovery/request/{camera}",
-    "alive": "a4d/{robot}/runtime/alive",
-    "bundle": "a4d/discovery/{peer}/bundle/**",
-    "peer_status": "a4d/discovery/{peer}/status",
-    "peer_alive": "a4d/discovery/{peer}/alive",
+SHORTHANDS: dict[str, Callable[[str, str, str], str]] = {  # (robot, camera, peer) → key, from the contract module
+    "affordance": lambda r, c, p: C.affordance_key(r, c),
+    "uncertain": lambda r, c, p: C.uncertain_key(r, c),
+    "resolution": lambda r, c, p: C.resolution_key(r, c),
+    "ack": lambda r, c, p: C.ack_key(r),
+    "status": lambda r, c, p: C.status_key(r),
+    "image": lambda r, c, p: C.image_key(r, c),
+    "rois": lambda r, c, p: C.rois_key(r, c),
+    "request": lambda r, c, p: C.discovery_request_key(r, c),
+    "alive": lambda r, c, p: C.alive_key(r),
+    "bundle": lambda r, c, p: C.bundle_key(p, "**"),
+    "peer_status": lambda r, c, p: C.peer_status_key(p),
+    "peer_alive": lambda r, c, p: C.peer_alive_key(p),
 }
 
 
@@ -65,7 +67,7 @@ def register(sub: Any) -> None:
     t.set_defaults(func=_top)
 
 
-_KEY_HELP = ("KEY is a Zenoh key expression (wildcards allowed, e.g. 'a4d/*/affordance/*') or a kind: "
+_KEY_HELP = (f"KEY is a Zenoh key expression (wildcards allowed, e.g. '{C.affordance_key('*', '*')}') or a kind: "
              + ", ".join(SHORTHANDS) + " (filled in with --robot, --camera, --peer). Status keys are queried "
              "every --period; alive keys print tokens appearing and going.")
 
@@ -91,7 +93,7 @@ def resolve_key(args: argparse.Namespace) -> str:
 
     key = str(args.key).strip().strip("/")
     if key in SHORTHANDS:
-        return SHORTHANDS[key].format(robot=args.robot, camera=args.camera, peer=args.peer)
+        return SHORTHANDS[key](args.robot, args.camera, args.peer)
     if "/" not in key and key not in ("**", "*"):
         raise UserInputError(f"KEY {args.key!r} is neither a key expression (a4d/...) nor one of "
                              f"{', '.join(SHORTHANDS)}")
@@ -552,7 +554,7 @@ def snapshot(session: Any, timeout: float = 1.0) -> dict[str, Any]:
 
     alive_rt = {k.split("/")[1] for k, _ in _replies(session, contract.ALL_RUNTIMES_ALIVE, timeout, True)}
     alive_peers = {k.split("/")[2] for k, _ in _replies(session, f"{contract.DISCOVERY}/*/alive", timeout, True)}
-    rt = status_of(_replies(session, "a4d/*/runtime/status", timeout), "runtime")
+    rt = status_of(_replies(session, C.status_key("*"), timeout), "runtime")
     peers = status_of(_replies(session, f"{contract.DISCOVERY}/*/status", timeout), "peer")
     runtimes = [{"robot": r, "alive": r in alive_rt, "status": rt[r]["message"] if r in rt else None,
                  "valid": rt[r]["valid"] if r in rt else None} for r in sorted(alive_rt | set(rt))]

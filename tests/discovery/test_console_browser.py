@@ -52,6 +52,7 @@ from selenium.webdriver.common.keys import Keys
 from selenium.webdriver.support.ui import WebDriverWait
 
 from helpers.runtime import status
+from helpers.wait import wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 DOCS = ROOT / "docs"
@@ -212,8 +213,13 @@ def test_a_person_labels_by_keyboard_pushes_a_bundle_and_sees_the_fleet(tmp_path
                    "return i && i.complete && i.naturalWidth > 0 && t.includes('bundle v2')"
                    " && /robot in \\d/.test(t) && /robot p50 \\d/.test(t) ? t : null;",
                 timeout=25, what="robot r1's annotated frame with its status figures")
-            live = json.loads(d.execute_script(
-                "return fetch('/api/live', {headers: {Accept: 'application/json'}}).then(r => r.text())"))
+            def live_with_rates():  # the runtime's rates cover a window: on a busy machine the first may be 0
+                got = json.loads(d.execute_script(
+                    "return fetch('/api/live', {headers: {Accept: 'application/json'}}).then(r => r.text())"))
+                st = got["cameras"][0]["status"] if len(got["cameras"]) == 1 else {}
+                return got if st.get("in_hz", 0) > 0 and (st.get("latency_ms") or {}).get("p50", 0) > 0 else None
+
+            live = wait_until(live_with_rates, 30, "the runtime's status with an input rate and a p50")
             (cam,) = live["cameras"]
             assert cam["bundle"]["id"] == v2.bundle_id and cam["names"] == list(v2.names)
             assert cam["status"]["in_hz"] > 0 and cam["status"]["latency_ms"]["p50"] > 0, cam["status"]
