@@ -205,7 +205,8 @@ def model_embedder(model: str, arch: str | None = None, threads: int = 2):
     return (lambda x: image_embeddings(bb, x)), bb.preprocess, {"kind": "torch", "arch": arch, "step": step}
 
 
-def type_probe(z: np.ndarray, types: Sequence[str], object_ids: Sequence[str], seed: int = 0) -> dict:
+def type_probe(z: np.ndarray, types: Sequence[str] | np.ndarray, object_ids: Sequence[str] | np.ndarray,
+               seed: int = 0) -> dict:
     """Object type from a linear probe: objects split in halves, fit on one, scored on the other, both ways.
 
     Logistic regression on standardised unit embeddings; accuracy per crop of the
@@ -216,18 +217,18 @@ def type_probe(z: np.ndarray, types: Sequence[str], object_ids: Sequence[str], s
     from sklearn.preprocessing import StandardScaler
 
     oid = np.asarray(object_ids)
-    types = np.asarray(types)
+    kind = np.asarray(types)
     objs = sorted(set(oid))
     half = set(np.asarray(objs)[np.random.default_rng(seed).permutation(len(objs))[: len(objs) // 2]])
     in_a = np.array([o in half for o in oid])
     accs, n_test = [], 0
     for fit, score in ((in_a, ~in_a), (~in_a, in_a)):
-        keep = score & np.isin(types, types[fit])
-        if len(set(types[fit])) < 2 or not keep.any():
+        keep = score & np.isin(kind, kind[fit])
+        if len(set(kind[fit])) < 2 or not keep.any():
             continue
         clf = make_pipeline(StandardScaler(), LogisticRegression(max_iter=3000, C=0.5))
-        clf.fit(z[fit], types[fit])
-        accs.append(float((clf.predict(z[keep]) == types[keep]).mean()))
+        clf.fit(z[fit], kind[fit])
+        accs.append(float((clf.predict(z[keep]) == kind[keep]).mean()))
         n_test += int(keep.sum())
     return {"accuracy": float(np.mean(accs)) if accs else None, "n_crops": n_test,
             "n_objects": len(objs), "n_types": len(set(types))}

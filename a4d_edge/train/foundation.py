@@ -227,7 +227,7 @@ def augment(crop: np.ndarray, size: int, rng: np.random.Generator, p: Foundation
     import cv2
 
     s = crop.shape[0]
-    area = s * s * rng.uniform(*p.crop_scale)
+    area = s * s * rng.uniform(p.crop_scale[0], p.crop_scale[1])
     ratio = math.exp(rng.uniform(math.log(p.crop_ratio[0]), math.log(p.crop_ratio[1])))
     w = int(round(min(s, math.sqrt(area * ratio))))
     h = int(round(min(s, math.sqrt(area / ratio))))
@@ -258,8 +258,9 @@ def augment(crop: np.ndarray, size: int, rng: np.random.Generator, p: Foundation
     if rng.random() < p.jpeg_p:
         q = int(rng.integers(p.jpeg_quality[0], p.jpeg_quality[1] + 1))
         ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(img[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, q])
-        if ok:
-            img = cv2.imdecode(buf, cv2.IMREAD_COLOR)[:, :, ::-1]
+        back = cv2.imdecode(buf, cv2.IMREAD_COLOR) if ok else None
+        if back is not None:
+            img = back[:, :, ::-1]
     return np.ascontiguousarray(img)
 
 
@@ -321,7 +322,8 @@ def head_losses(heads, z, t: dict, p: FoundationParams) -> dict:
 
 
 def _param_groups(modules, weight_decay: float):
-    decay, no_decay = [], []
+    decay: list[Any] = []
+    no_decay: list[Any] = []
     for m in modules:
         for n, prm in m.named_parameters():
             if not prm.requires_grad:
