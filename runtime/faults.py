@@ -709,8 +709,9 @@ class Campaign:
         if self.discovery:
             self.phase("discovery peer", self.phase_peer)
             self.phase("discovery peer: flapping VLM", self.phase_peer_vlm)
+            self.phase("discovery peer: console attacks", self.phase_peer_console)
         else:
-            r["peer"] = r["peer_vlm"] = {"skipped": "--no-discovery"}
+            r["peer"] = r["peer_vlm"] = r["peer_console"] = {"skipped": "--no-discovery"}
         r["total_s"] = round(time.monotonic() - self.t0, 1)
         return r
 
@@ -1426,6 +1427,158 @@ class Campaign:
                                "intake_failed": count(st, "intake_failed") - count(st0, "intake_failed")}
         return out
 
+    def phase_peer_console(self) -> None:
+        """The peer's web console under issue 19's attacks: slowloris, parallel guesses, a chunked body, huge ids."""
+        import concurrent.futures
+        import http.client
+        import re
+        import socket
+        from urllib.parse import urlencode
+
+        from a4d_edge import bundle as B
+
+        if "skipped" in self.results.get("peer", {}):
+            self.results["peer_console"] = {"skipped": self.results["peer"]["skipped"]}
+            return
+        work = self.work / "peer_console"
+        work.mkdir(exist_ok=True)
+        self.key.save(work / "peer")
+        B.write(self._bundle(1, lineage="base"), work / "base.a4db")
+        token = "faults-console-secret-0123"
+        web = free_loopback_port()
+        cfg = {"peer": "lab", "store": str(work / "store.sqlite"), "key": str(work / "peer"),
+               "base_bundle": str(work / "base.a4db"), "trusted_keys": [str(work / "peer.pub")],
+               "oracles": ["vlm"], "status_interval_s": 0.2,
+               "vlm": {"base_url": f"http://127.0.0.1:{free_loopback_port()}/v1", "model": "none"},
+               "labeling": {"propose": False, "label_uncertain": False},
+               "console": {"bind": f"127.0.0.1:{web}", "token": token, "header_timeout_s": 2.0},
+               "zenoh": {"listen": [f"tcp/127.0.0.1:{free_loopback_port()}"], "multicast_scouting": False}}
+        (work / "peer.toml").write_text(toml_text(cfg))
+        peer = Proc([sys.executable, "-m", "a4d_edge.cli", "discover", "-c", str(work / "peer.toml")], work, "peer")
+        res: dict[str, Any] = {}
+
+        def login(secret: str, source: str = "127.0.0.1") -> tuple[int, str]:
+            c = http.client.HTTPConnection("127.0.0.1", web, timeout=20, source_address=(source, 0))
+            try:
+                c.request("GET", "/login")
+                r = c.getresponse()
+                body = r.read()
+                cookie = (r.getheader("set-cookie") or "").split(";")[0]
+                m = re.search(rb'<meta name="csrf" content="([^"]+)"', body)
+                c.request("POST", "/login", body=urlencode({"who": "faults", "secret": secret, "next": "/label",
+                                                            "csrf": m.group(1).decode() if m else ""}),
+                          headers={"Cookie": cookie, "Content-Type": "application/x-www-form-urlencoded"})
+                r = c.getresponse()
+                r.read()
+                return r.status, (r.getheader("set-cookie") or cookie).split(";")[0]
+            finally:
+                c.close()
+
+        def get(path: str, cookie: str) -> tuple[int, bytes]:
+            c = http.client.HTTPConnection("127.0.0.1", web, timeout=20)
+            try:
+                c.request("GET", path, headers={"Cookie": cookie})
+                r = c.getresponse()
+                return r.status, r.read()
+            finally:
+                c.close()
+
+        try:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and peer.alive():
+                try:
+                    if get("/login", "")[0] == 200:
+                        break
+                except OSError:
+                    time.sleep(0.1)
+            if not peer.alive() or time.monotonic() >= deadline:
+                res["skipped"] = "the console did not start: " + " | ".join(peer.stderr_lines()[-3:])[-300:]
+                return
+            status_ok, cookie = login(token, "127.0.0.9")
+            page = get("/label", cookie)[1]
+            m = re.search(rb'<meta name="csrf" content="([^"]+)"', page)
+            csrf = m.group(1).decode() if m else ""
+            # slowloris: 300 sockets with half a request head, then 20 logged-in requests
+            slow = []
+            try:
+                for _ in range(300):
+                    sk = socket.create_connection(("127.0.0.1", web))
+                    sk.sendall(b"GET /label HTTP/1.1\r\nHost: x\r\n")
+                    slow.append(sk)
+                codes = [get(p, cookie)[0] for p in ("/api/vocabulary", "/bundles/fleet", "/api/queue?n=4",
+                                                     "/label") * 5]
+                t0 = time.monotonic()
+                open_ = len(slow)
+                while open_ and time.monotonic() - t0 < 20:
+                    open_ = 0
+                    for sk in slow:
+                        try:
+                            while sk.recv(65536, socket.MSG_DONTWAIT):
+                                pass
+                        except BlockingIOError:
+                            open_ += 1
+                        except OSError:
+                            pass
+                    time.sleep(0.1)
+                res["slowloris"] = {"half_open": len(slow), "real_requests": len(codes),
+                                    "real_ok": codes.count(200), "dropped_by_server": len(slow) - open_,
+                                    "dropped_within_s": round(time.monotonic() - t0, 2), "header_timeout_s": 2.0}
+            finally:
+                for sk in slow:
+                    sk.close()
+            # 100 parallel wrong guesses from one address, then the right secret from another
+            t0 = time.monotonic()
+            with concurrent.futures.ThreadPoolExecutor(50) as pool:
+                got = [st for st, _ in pool.map(lambda i: login(f"wrong-{i:04d}-guess"), range(100))]
+            res["guesses"] = {"sent": 100, "checked_401": got.count(401), "refused_429": got.count(429),
+                              "s": round(time.monotonic() - t0, 2),
+                              "right_secret_elsewhere": login(token, "127.0.0.2")[0]}
+            # a chunked 150 MB body, logged in
+            hwm_ok = _reset_hwm(peer.pid)
+            hwm0 = _mem_mb(peer.pid)[1]
+            sk = socket.create_connection(("127.0.0.1", web), timeout=20)
+            sk.sendall(b"POST /api/label HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+                       + f"Cookie: {cookie}\r\nX-CSRF-Token: {csrf}\r\nTransfer-Encoding: chunked\r\n\r\n".encode())
+            chunk = b"2000\r\n" + b"[" * 8192 + b"\r\n"
+            sent, reply = 0, b""
+            sk.settimeout(0.0)
+            try:
+                while sent < 150 << 20 and b"\r\n\r\n" not in reply:
+                    with contextlib.suppress(BlockingIOError, BrokenPipeError, ConnectionResetError):
+                        sk.sendall(chunk)
+                        sent += 8192
+                    try:
+                        reply += sk.recv(65536)
+                    except BlockingIOError:
+                        pass
+                    except OSError:
+                        break
+            finally:
+                sk.close()
+            res["chunked"] = {"status": int(reply[9:12]) if reply[:5] == b"HTTP/" else None,
+                              "client_sent_mb": round(sent / 2 ** 20, 1),
+                              "peak_rss_delta_mb": round(_mem_mb(peer.pid)[1] - hwm0, 1) if hwm_ok else None}
+            # ids beyond 63 bits
+            res["huge_ids"] = {"GET /crop/10^26.jpg": get("/crop/99999999999999999999999999.jpg", cookie)[0]}
+            for name, raw in (("crop_id 10^30", json.dumps({"crop_id": 10 ** 30, "affordance": "movable",
+                                                            "value": "y"})),
+                              ("crop_id 1e400", '{"crop_id": 1e400, "affordance": "movable", "value": "y"}')):
+                c = http.client.HTTPConnection("127.0.0.1", web, timeout=20)
+                try:
+                    c.request("POST", "/api/label", body=raw, headers={"Cookie": cookie, "X-CSRF-Token": csrf,
+                                                                       "Content-Type": "application/json"})
+                    r = c.getresponse()
+                    r.read()
+                    res["huge_ids"][f"POST /api/label {name}"] = r.status
+                finally:
+                    c.close()
+            res["login_ok"] = status_ok
+            res["peer_alive"] = peer.alive()
+        finally:
+            peer.stop()
+            res["peer_tracebacks"] = sum("Traceback" in ln for ln in peer.stderr_lines())
+            self.results["peer_console"] = res
+
     def _peer_status(self, s: Any, peer: Proc, timeout: float = 60.0) -> dict[str, Any] | None:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -1646,6 +1799,26 @@ def format_table(r: Mapping[str, Any]) -> str:
             f"{pv.get('peer_tracebacks', 0)} tracebacks); {pv.get('stored')}/{pv['sent']} crops stored "
             f"(in every mode: {pv.get('stored_in_every_mode')}), {pv.get('labels')} labels on "
             f"{pv.get('labelled_crops')} crops; oracle errors {pv.get('oracle_failures')}; {recovered}")
+    pc = r.get("peer_console", {})
+    if "skipped" in pc:
+        add("discovery console", f"not run: {pc['skipped']}")
+    if "slowloris" in pc:
+        x = pc["slowloris"]
+        add(f"console: {x['half_open']} half-open sockets", f"{x['real_ok']}/{x['real_requests']} logged-in requests "
+                                                            f"200; {x['dropped_by_server']} dropped by the server "
+                                                            f"within {x['dropped_within_s']} s (head timeout "
+                                                            f"{x['header_timeout_s']} s)")
+    if "guesses" in pc:
+        x = pc["guesses"]
+        add(f"console: {x['sent']} parallel wrong secrets", f"{x['checked_401']} checked (401), {x['refused_429']} "
+                                                            f"429 in {x['s']} s; right secret from another address: "
+                                                            f"HTTP {x['right_secret_elsewhere']}")
+    if "chunked" in pc:
+        x = pc["chunked"]
+        add("console: chunked 150 MB body", f"HTTP {x['status']} after the client sent {x['client_sent_mb']} MB; "
+                                            f"peak RSS +{x['peak_rss_delta_mb']} MB")
+    if "huge_ids" in pc:
+        add("console: ids beyond 63 bits", ", ".join(f"{k} → {v}" for k, v in pc["huge_ids"].items()))
     if r.get("failed"):
         add("phases that failed", r["failed"])
     if r.get("skipped"):

@@ -51,6 +51,13 @@ def test_quick_fault_campaign(capsys):
         assert att["ack_flood"]["crops_stored"] == att["ack_flood"]["crops_sent"]
         assert att["ack_flood"]["intake_queue_full"] == 0
         assert att["huge_numbers"]["rejected_bad_attachment"] == 4 and att["huge_numbers"]["intake_failed"] == 0
+        pc = r["peer_console"]  # issue 19: the console under slowloris, guesses, a chunked body, huge ids
+        if "skipped" not in pc:  # the console needs the web extra
+            assert pc["slowloris"]["real_ok"] == pc["slowloris"]["real_requests"] == 20, pc
+            assert pc["guesses"]["refused_429"] > 0 and pc["guesses"]["right_secret_elsewhere"] == 303, pc
+            assert pc["chunked"]["status"] == 413, pc
+            assert all(v in (400, 404) for v in pc["huge_ids"].values()), pc
+            assert pc["peer_alive"] and pc["peer_tracebacks"] == 0, pc
     vlm = r["peer_vlm"]
     if "skipped" not in peer:  # a VLM server that flaps: the peer stays up, stores every crop, labels again
         assert "skipped" not in vlm, vlm
