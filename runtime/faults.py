@@ -472,7 +472,7 @@ class Camera:
 
 # --------------------------------------------------------------------------- a flapping VLM server
 
-VLM_CYCLE = ("up", "down", "slow", "http_500", "http_429", "malformed_json")
+VLM_CYCLE = ("up", "down", "slow", "http_500", "http_429", "malformed_json", "drip", "negative_usage", "huge_usage")
 
 
 class FlappingVLM:
@@ -482,8 +482,11 @@ class FlappingVLM:
     server does when it flaps: ``up`` answers (a label for the label prompt, every base name
     0/1 for a proposal); ``down`` closes the listening socket (connection refused); ``slow``
     answers after ``slow_s``, beyond the client's timeout; ``http_500`` / ``http_429`` reply
-    with that status; ``malformed_json`` is HTTP 200 with a body that is not JSON. The port
-    stays the same throughout, as a restarted server's would. Standard library only.
+    with that status; ``malformed_json`` is HTTP 200 with a body that is not JSON; ``drip``
+    sends a good answer 10 bytes every 0.1 s (each read succeeds, the whole takes longer than
+    the client's timeout); ``negative_usage`` and ``huge_usage`` answer with usage figures of
+    −5,000,000 and 10**30 tokens (issue 19). The port stays the same throughout, as a restarted
+    server's would. Standard library only.
     """
 
     def __init__(self, slow_s: float):
@@ -491,6 +494,7 @@ class FlappingVLM:
         self.slow_s = slow_s
         self.mode = "down"
         self.requests: dict[str, int] = {}
+        self._last_mode = "down"
         self._lock = threading.Lock()
         self._httpd: Any = None
 
@@ -514,9 +518,13 @@ class FlappingVLM:
             httpd.shutdown()
             httpd.server_close()
 
-    def _reply(self, body: Mapping[str, Any]) -> tuple[int, bytes]:
+    def _reply(self, body: Mapping[str, Any]) -> tuple[int, bytes, bool]:
+        status, data = self._answer(body)
+        return status, data, self._last_mode == "drip"
+
+    def _answer(self, body: Mapping[str, Any]) -> tuple[int, bytes]:
         with self._lock:
-            mode = self.mode
+            mode = self._last_mode = self.mode
             self.requests[mode] = self.requests.get(mode, 0) + 1
         if mode == "slow":
             time.sleep(self.slow_s)  # the client has given up by now
@@ -542,6 +550,9 @@ class FlappingVLM:
                "choices": [{"index": 0, "message": {"role": "assistant", "content": json.dumps(answer)},
                             "finish_reason": "stop"}],
                "usage": {"prompt_tokens": 10, "completion_tokens": 5, "total_tokens": 15}}
+        if mode in ("negative_usage", "huge_usage"):
+            tin, tout = (-5_000_000, -4_994_400) if mode == "negative_usage" else (10 ** 30, 10 ** 30)
+            doc["usage"] = {"prompt_tokens": tin, "completion_tokens": tout, "total_tokens": tin + tout}
         return 200, json.dumps(doc).encode()
 
     def _listen(self) -> None:
@@ -561,14 +572,19 @@ class FlappingVLM:
                     body = json.loads(raw)
                 except ValueError:
                     body = {}
-                status, data = vlm._reply(body if isinstance(body, dict) else {})
+                status, data, drip = vlm._reply(body if isinstance(body, dict) else {})
                 with contextlib.suppress(OSError):  # the client timed out and hung up
                     self.send_response(status)
                     self.send_header("Content-Type", "application/json")
                     self.send_header("Content-Length", str(len(data)))
                     self.send_header("Connection", "close")
                     self.end_headers()
-                    self.wfile.write(data)
+                    if not drip:
+                        self.wfile.write(data)
+                    for i in range(0, len(data) if drip else 0, 10):  # each read succeeds, the whole never in time
+                        self.wfile.write(data[i:i + 10])
+                        self.wfile.flush()
+                        time.sleep(0.1)
 
         class Server(ThreadingHTTPServer):
             daemon_threads = True
@@ -1251,7 +1267,9 @@ class Campaign:
             ora: dict[str, Any] = next(iter(st.get("oracles", {}).values()), {})
             return {"alive": True, "crops": st["store"].get("crops", 0), "labels": st["store"].get("labels", 0),
                     "labelled_crops": st["store"].get("labelled_crops", 0), "failures": ora.get("failures", {}),
-                    "outcomes": ora.get("outcomes", {}), "intake": st.get("intake", {})}
+                    "outcomes": ora.get("outcomes", {}), "intake": st.get("intake", {}),
+                    "tokens": int(ora.get("tokens_in", 0)) + int(ora.get("tokens_out", 0)),
+                    "usage_clamped": int(ora.get("usage_clamped", 0))}
 
         def send_for(seconds: float) -> int:
             nonlocal sent
@@ -1288,7 +1306,9 @@ class Campaign:
                 res["modes"].append({"mode": mode, "sent": n, "stored": after["crops"] - before["crops"],
                                      "labels": after["labels"] - before["labels"],
                                      "server_requests": vlm.requests.get(mode, 0) - requests0,
-                                     "client_failures": diff(before["failures"], after["failures"])})
+                                     "client_failures": diff(before["failures"], after["failures"]),
+                                     "tokens": after["tokens"] - before["tokens"],
+                                     "usage_clamped": after["usage_clamped"] - before["usage_clamped"]})
                 before = after
             # the server is back for good: how long until labels are stored again
             vlm.set_mode("up")
@@ -1790,7 +1810,8 @@ def format_table(r: Mapping[str, Any]) -> str:
         add(f"flapping VLM: {x['mode']} ({x['sent']} crops sent)",
             "peer DOWN" if x.get("peer_alive") is False else
             f"{x['stored']} stored, {x['labels']} labels, {x['server_requests']} requests reached the server, "
-            f"client errors {x['client_failures'] or 'none'}")
+            f"client errors {x['client_failures'] or 'none'}"
+            + (f"; tokens counted {x['tokens']}, usage clamped {x['usage_clamped']}" if "tokens" in x else ""))
     if "sent" in pv:
         recovered = (f"labels resumed {pv['recovered_s']} s after the server came back" if pv.get("recovered")
                      else "labels did NOT resume")

@@ -68,6 +68,14 @@ def test_quick_fault_campaign(capsys):
         # every way of failing reached the client and was named
         assert {"connection", "timeout", "http_5xx", "http_429", "bad_response"} <= set(vlm["oracle_failures"]), vlm
         assert vlm["server_requests"].get("down", 0) == 0, vlm
+        by_mode = {m["mode"]: m for m in vlm["modes"]}  # issue 19: a dripping server, lying usage figures
+        if by_mode["drip"]["server_requests"]:
+            assert "timeout" in by_mode["drip"]["client_failures"], by_mode["drip"]
+        if by_mode["negative_usage"]["server_requests"]:
+            assert by_mode["negative_usage"]["tokens"] == 0 < by_mode["negative_usage"]["usage_clamped"]
+        if by_mode["huge_usage"]["server_requests"]:
+            m = by_mode["huge_usage"]
+            assert m["usage_clamped"] > 0 and m["tokens"] <= 2_000_000 * m["server_requests"], m
 
 
 def test_budget_help_says_what_the_code_does():
