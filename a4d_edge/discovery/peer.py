@@ -354,7 +354,8 @@ class DiscoveryPeer:
         if meta["encoder"] != self.encoder:
             raise InputRejected("wrong_encoder", f"crop embedded by encoder {meta['encoder'][:16]}, this peer "
                                 f"learns for {self.encoder[:16]}")
-        emb = np.asarray(meta["embedding"], dtype=np.float32)
+        with np.errstate(over="ignore"):  # 1e300 becomes inf in float32: refused just below, not a warning
+            emb = np.asarray(meta["embedding"], dtype=np.float32)
         if emb.shape != (self.dim,):
             raise InputRejected("wrong_dim", f"embedding of {emb.size} values, the encoder gives {self.dim}")
         if not np.isfinite(emb).all() or not np.any(emb):  # 1e300 is inf in float32; zeros have no direction
