@@ -780,11 +780,10 @@ class DiscoveryPeer:
         """
         cfg = self.cfg.labeling
         now = time.monotonic()
-        first = name not in self._wanted
-        last = self._wanted.get(name, -1e18)
-        self._wanted[name] = last if not first and now - last < cfg.request_interval_s else now
-        if not first and now - last < cfg.request_interval_s:
-            return
+        last = self._wanted.get(name)
+        if last is not None and now - last < cfg.request_interval_s:
+            return  # asked lately; the labeller keeps adding the name to every crop meanwhile
+        self._wanted[name] = now
         room = max(0, self._label_q.maxsize - self._label_q.qsize())
         queued = 0
         for crop in self.store.crops_to_label(name, limit=min(room, cfg.evidence_batch)):

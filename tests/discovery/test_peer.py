@@ -617,3 +617,36 @@ def test_kill_9_mid_stream_loses_no_crop_the_peer_reported_stored(setup):
                     assert c.sha256 in sent and c.embedding.shape == (DIM,)
     finally:
         robot.close()
+
+
+class _Session:
+    def __init__(self):
+        self.puts: list[tuple[str, bytes]] = []
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.puts.append((key, bytes(payload)))
+
+
+def test_short_evidence_queues_stored_crops_and_asks_the_robots_for_frames_once_per_interval(setup):
+    cfg = dataclasses_replace(setup["cfg"], refit_every=0)
+    cfg.labeling.request_frames, cfg.labeling.request_interval_s = 2, 3600.0
+    objects = {f"e{i}": z for i, z in enumerate(objects_around(NEW, 6, seed=4))}
+    peer = DiscoveryPeer(cfg, oracle=RuleOracle(objects))
+    peer.session = _Session()
+    try:
+        for i, (oid, z) in enumerate(objects.items()):
+            peer.ingest(contract.uncertain_key("r1", "cam0"), _jpeg(i), json.dumps(_meta(i, z, oid)).encode(),
+                        time.time_ns())
+        peer._ask_for_evidence(NEW)
+        assert peer._label_q.qsize() == len(objects)  # every stored crop with no label for it
+        (key, payload), = peer.session.puts
+        assert key == contract.discovery_request_key("r1", "cam0")
+        req = schema.validate(schema.DISCOVERY_REQUEST, json.loads(payload))
+        assert req["frames"] == 2 and req["affordance"] == NEW
+        peer._ask_for_evidence(NEW)  # inside the interval: nothing more is sent
+        assert len(peer.session.puts) == 1 and NEW in peer._wanted
+        # the labeller now asks for the wanted name on every crop, as for a learning target
+        cid = peer._label_q.get_nowait()
+        assert NEW in {lab.affordance for lab in peer.discover(cid)}
+    finally:
+        peer.store.close()
