@@ -20,18 +20,23 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     finally:
         if tmp.exists():
             tmp.unlink()
+    fsync_dir(path.parent)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
+
+
+def fsync_dir(folder: str | os.PathLike) -> None:
+    """Make a rename or a new entry in ``folder`` durable (best effort where the OS cannot)."""
     try:
-        dfd = os.open(path.parent, os.O_DIRECTORY)
+        dfd = os.open(folder, os.O_DIRECTORY)
         try:
             os.fsync(dfd)
         finally:
             os.close(dfd)
     except OSError:
         pass
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    atomic_write_bytes(path, text.encode())
 
 
 # ---------------------------------------------------------------- signed artefacts: no silent replace
@@ -61,14 +66,7 @@ def replace_dir(tmp: str | os.PathLike, path: str | os.PathLike) -> None:
     os.replace(tmp, path)
     if old.exists():
         shutil.rmtree(old) if old.is_dir() else old.unlink()
-    try:
-        dfd = os.open(path.parent, os.O_DIRECTORY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
+    fsync_dir(path.parent)
 
 
 class staged_dir:  # noqa: N801 - used as a context manager, like a function
