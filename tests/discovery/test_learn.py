@@ -194,16 +194,6 @@ def test_learn_affordance_prototype_end_to_end_and_bundle(data, tmp_path):
 
 # ---------------------------------------------------------------- text learner (torch)
 
-@pytest.fixture(scope="module")
-def tiny_backbone(tmp_path_factory):
-    pytest.importorskip("torch")
-    pytest.importorskip("open_clip")
-    from a4d_edge.backbone import ModelSpec, load_backbone, save_random_weights
-
-    path = save_random_weights("a4d-tiny", tmp_path_factory.mktemp("w") / "tiny.pt", seed=3)
-    return lambda: load_backbone(ModelSpec(arch="a4d-tiny", weights=str(path)))
-
-
 def _prompts(names):
     from a4d_edge.vocabulary import AffordancePrompt
 

@@ -64,16 +64,6 @@ def test_own_tokens_are_those_no_other_prompt_uses():
 # ---------------------------------------------------------------- with a tiny random model (torch)
 
 @pytest.fixture(scope="module")
-def tiny_backbone(tmp_path_factory):
-    pytest.importorskip("torch")
-    pytest.importorskip("open_clip")
-    from a4d_edge.backbone import ModelSpec, load_backbone, save_random_weights
-
-    path = save_random_weights("a4d-tiny", tmp_path_factory.mktemp("w") / "tiny.pt", seed=3)
-    return lambda: load_backbone(ModelSpec(arch="a4d-tiny", weights=str(path)))
-
-
-@pytest.fixture(scope="module")
 def sets(tiny_backbone):
     bb = tiny_backbone()
     s = world(n_obj=80, d=bb.embed_dim, seed=5, views=1)

@@ -37,6 +37,17 @@ def shapes_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+@pytest.fixture(scope="module")
+def tiny_backbone(tmp_path_factory: pytest.TempPathFactory) -> Callable[[], Any]:
+    """A tiny open_clip model with random weights saved to disk, so the real loading code runs (needs torch)."""
+    pytest.importorskip("torch")
+    pytest.importorskip("open_clip")
+    from a4d_edge.backbone import ModelSpec, load_backbone, save_random_weights
+
+    path = save_random_weights("a4d-tiny", tmp_path_factory.mktemp("w") / "tiny.pt", seed=3)
+    return lambda: load_backbone(ModelSpec(arch="a4d-tiny", weights=str(path)))
+
+
 @pytest.fixture()
 def peer(tmp_path: Path) -> Peer:
     """A fresh peer key, its ``.pub`` saved in the test's folder."""
