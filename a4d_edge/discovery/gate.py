@@ -157,15 +157,21 @@ def object_recalls(correct: np.ndarray, labels: np.ndarray, object_ids: Sequence
     return out
 
 
+def balanced_by_object(correct: np.ndarray, labels: np.ndarray, object_ids: Sequence[str]) -> dict:
+    """Balanced accuracy by object (the mean of the two per-class recalls), with the recalls and counts."""
+    r = object_recalls(correct, labels, object_ids)
+    ba = None if r["pos_recall"] is None or r["neg_recall"] is None else (r["pos_recall"] + r["neg_recall"]) / 2
+    return {"balanced_accuracy": ba, **r}
+
+
 def balanced_with_bound(correct: np.ndarray, labels: np.ndarray, object_ids: Sequence[str], alpha: float) -> dict:
     """Balanced accuracy by object with its lower bound at level ``alpha``."""
-    r = object_recalls(correct, labels, object_ids)
-    n1, n0 = r["pos_objects"], r["neg_objects"]
-    if not n1 or not n0:
-        return {**r, "balanced_accuracy": None, "lower": None, "alpha": alpha}
-    p1, p0 = r["pos_recall"], r["neg_recall"]
-    return {**r, "balanced_accuracy": (p1 + p0) / 2, "lower": balanced_lower_bound(p1, n1, p0, n0, z_value(alpha)),
-            "alpha": alpha}
+    r = balanced_by_object(correct, labels, object_ids)
+    if r["balanced_accuracy"] is None:
+        return {**r, "lower": None, "alpha": alpha}
+    lower = balanced_lower_bound(r["pos_recall"], r["pos_objects"], r["neg_recall"], r["neg_objects"],
+                                 z_value(alpha))
+    return {**r, "lower": lower, "alpha": alpha}
 
 
 def best_possible_lower_bound(n_pos_objects: int, n_neg_objects: int, alpha: float) -> float:

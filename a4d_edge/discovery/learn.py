@@ -41,10 +41,10 @@ from .gate import (
     GateRecorder,
     acting_metrics,
     alpha_for_look,
+    balanced_by_object,
     best_possible_lower_bound,
     cross_fitted_evidence,
     object_counts,
-    object_recalls,
     paired_lower_bound,
     table_decides,
 )
@@ -685,7 +685,7 @@ def learn_affordance(name: str, examples: Examples, *, config: LearnConfig | Non
                   f"needs {g.min_coverage:.2f})", value=act["coverage"], limit=g.min_coverage)
     if zero_shot_axes is not None and name in zero_shot_axes.names:
         zs = project(z_eval, zero_shot_axes)
-        fig["zero_shot"] = object_recalls_ba(decide(zs[:, zero_shot_axes.names.index(name)]) == y_eval.astype(bool),
+        fig["zero_shot"] = balanced_by_object(decide(zs[:, zero_shot_axes.names.index(name)]) == y_eval.astype(bool),
                                              y_eval, oid_eval)
     if refit:
         assert previous_axes is not None and previous_tables is not None
@@ -694,7 +694,7 @@ def learn_affordance(name: str, examples: Examples, *, config: LearnConfig | Non
                                     (eta_old > F32(0.5)) == y_eval.astype(bool), y_eval, oid_eval, alpha,
                                     g.bootstrap, cfg.seed)
         fig["paired"] = paired
-        before = object_recalls_ba((eta_old > F32(0.5)) == y_eval.astype(bool), y_eval, oid_eval)
+        before = balanced_by_object((eta_old > F32(0.5)) == y_eval.astype(bool), y_eval, oid_eval)
         fig["before"], fig["before_source"] = before, "the running axis (paired, same objects)"
         fig["delta_points"] = _pts(paired["delta"])
         rec.check(name, "paired_gain", paired["lower"] is not None and paired["lower"] > 0,
@@ -730,7 +730,7 @@ def learn_affordance(name: str, examples: Examples, *, config: LearnConfig | Non
             if same_axis and same_table:  # bit for bit what the robots run: its figure, nothing to check
                 ex_a = examples.get(a)
                 if ex_a is not None and ex_a.n:
-                    fig_a = object_recalls_ba(
+                    fig_a = balanced_by_object(
                         (_eta(axes, tables, a, ex_a.embeddings) > F32(0.5)) == ex_a.labels.astype(bool), ex_a.labels,
                         ex_a.object_ids)
                     rec.per[a] = {"n": ex_a.n, "n_pos": ex_a.n_pos, "before": fig_a, "after": fig_a,
@@ -747,8 +747,8 @@ def learn_affordance(name: str, examples: Examples, *, config: LearnConfig | Non
                            held_a.embeddings) > F32(0.5)) == y_a
             p = paired_lower_bound(new_ok, old_ok, held_a.labels, held_a.object_ids, alpha, g.bootstrap, cfg.seed)
             rec.per[a] = {"n": held_a.n, "n_pos": held_a.n_pos, "paired": p,
-                          "before": object_recalls_ba(old_ok, held_a.labels, held_a.object_ids),
-                          "after": object_recalls_ba(new_ok, held_a.labels, held_a.object_ids),
+                          "before": balanced_by_object(old_ok, held_a.labels, held_a.object_ids),
+                          "after": balanced_by_object(new_ok, held_a.labels, held_a.object_ids),
                           "before_source": "the running axis (paired, same objects)",
                           "delta_points": _pts(p["delta"])}
             lim = -g.max_drop_points / 100.0
@@ -765,13 +765,6 @@ def learn_affordance(name: str, examples: Examples, *, config: LearnConfig | Non
                    "notes": notes}
     return Candidate(name, learner.kind, res.verdict, res.reasons, axes, tables, prompts, figures, calibration,
                      model, tlog, evidence=line)
-
-
-def object_recalls_ba(correct: np.ndarray, labels: np.ndarray, object_ids: Sequence[str]) -> dict:
-    """Balanced accuracy by object (no bound), in the figures' shape."""
-    r = object_recalls(correct, labels, object_ids)
-    ba = None if r["pos_recall"] is None or r["neg_recall"] is None else (r["pos_recall"] + r["neg_recall"]) / 2
-    return {"balanced_accuracy": ba, **r}
 
 
 def _pts(x: float | None) -> float | None:

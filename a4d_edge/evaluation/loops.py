@@ -77,14 +77,6 @@ def _embed(ds, images: list[str], engine) -> np.ndarray:
     return out
 
 
-def _balanced_by_object(correct: np.ndarray, labels: np.ndarray, objects: Sequence[str]) -> dict:
-    from ..discovery.gate import object_recalls
-
-    r = object_recalls(correct, labels, objects)
-    ba = None if r["pos_recall"] is None or r["neg_recall"] is None else (r["pos_recall"] + r["neg_recall"]) / 2
-    return {"balanced_accuracy": ba, "pos_objects": r["pos_objects"], "neg_objects": r["neg_objects"]}
-
-
 def run_loops(opts: LoopsOptions, progress: bool = True) -> dict:
     import cv2
 
@@ -93,6 +85,7 @@ def run_loops(opts: LoopsOptions, progress: bool = True) -> dict:
     from ..contract import uncertain_key
     from ..dataset import load_dataset
     from ..discovery.config import DiscoveryConfig
+    from ..discovery.gate import balanced_by_object
     from ..discovery.peer import DiscoveryPeer
     from ..keys import SigningKey, TrustedKeys
     from ..method import calibrate, predict, project
@@ -190,7 +183,7 @@ def run_loops(opts: LoopsOptions, progress: bool = True) -> dict:
                             y = np.array([labels[o][a] for o in obj])
                             k = b.names.index(a)
                             eta = calibrate(project(emb[idx], b.axes), b.tables)[:, k]
-                            fresh = _balanced_by_object((eta > 0.5) == y.astype(bool), y, obj)
+                            fresh = balanced_by_object((eta > 0.5) == y.astype(bool), y, obj)
                             st = np.where(eta >= 1 - tau, 1, np.where(eta <= tau, 0, -1))
                             dec = st >= 0
                             pushes.append({**v, "version": b.version, "never_labelled": fresh,
