@@ -13,6 +13,11 @@ connection whose request head has not arrived ``header_timeout_s`` after it open
 its last response), or whose body has not arrived ``body_timeout_s`` later; the limit on
 requests in progress is counted by the app (``guard.InFlight``) over requests whose head
 arrived, so such sockets never take a real request's place.
+
+Large bodies: uvicorn gathers whatever the socket holds into one body message, so a
+chunked body was refused only after 120 KiB. The protocol reads 8 KiB at a time and stops
+reading while the app has body bytes it has not taken, so the app's limit
+(``guard.BodyLimit``, 64 KiB) is crossed by at most one read.
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ from .config import ConsoleCfg, is_loopback, parse_bind
 
 log = logging.getLogger("a4d_edge.discovery.console")
 
+
+READ_SIZE = 8 << 10  # one socket read; the body limit is enforced at most this far past its figure
 
 SLOW_CLOSED: dict[str, int] = {"header": 0, "body": 0}  # connections closed for a slow head / body (this process)
 
@@ -65,7 +72,17 @@ def timed_protocol(header_timeout_s: float, body_timeout_s: float) -> type:
 
         def connection_made(self, transport: Any) -> None:
             super().connection_made(transport)
+            if hasattr(transport, "max_size"):  # asyncio's selector transport: read a socket 8 KiB at a time
+                transport.max_size = READ_SIZE
             self._arm()
+
+        def data_received(self, data: bytes) -> None:
+            super().data_received(data)
+            cycle = self.cycle
+            if cycle is not None and cycle.body and not cycle.response_complete:
+                # body bytes the app has not taken yet: read no more until it has, so that the
+                # app's body limit (guard.BodyLimit) sees each read, not 120 KiB gathered at once
+                self.flow.pause_reading()
 
         def on_response_complete(self) -> None:
             super().on_response_complete()
