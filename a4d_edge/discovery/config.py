@@ -81,8 +81,14 @@ class LabelingCfg:
     request_frames: int = 0
     request_sources: int = 8
     request_interval_s: float = 30.0
+    # Labeller threads. 0: as many as the oracle can serve at once (the VLM client's
+    # vlm.max_concurrency; 1 for the simulator and the human queue), so one slow request
+    # does not hold up the crops behind it.
+    workers: int = 0
 
     def __post_init__(self) -> None:
+        if not 0 <= self.workers <= 64:
+            raise ConfigError(f"labeling.workers must be in 0..64 (0: the oracle's concurrency), not {self.workers}")
         if self.evidence_batch < 0 or not 0 <= self.request_frames <= 10 or self.request_sources < 0:
             raise ConfigError("labeling.evidence_batch ≥ 0, labeling.request_frames in 0..10, "
                               "labeling.request_sources ≥ 0")

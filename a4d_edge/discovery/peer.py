@@ -23,12 +23,14 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import functools
 import json
 import logging
 import queue
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -103,6 +105,9 @@ class DiscoveryPeer:
         # crops the oracle was unavailable for, oldest first: asked again once it answers (bounded)
         self._deferred: collections.OrderedDict[int, None] = collections.OrderedDict()
         self._asked: set[int] = set()  # crops whose discovery ran to an end in this run (answered or not)
+        self._labelling: set[int] = set()  # crops a labeller worker is asking about now
+        self._label_lock = threading.Lock()  # _deferred, _asked, _labelling: shared by the labeller workers
+        self._vocab_lock = threading.RLock()
         self._threads: list[threading.Thread] = []
         self._decl: list[Any] = []
         self._status: dict = {}
@@ -233,8 +238,12 @@ class DiscoveryPeer:
         self._decl.append(s.declare_queryable(contract.peer_status_key(self.cfg.peer), self._on_status_query))
         self._res_pubs: dict[str, Any] = {}
         self._refresh_status()
-        for name, fn in (("intake", self._intake_loop), ("acks", lambda: self._intake_loop(self._ack_q)),
-                         ("labeler", self._label_loop), ("learner", self._learn_loop), ("status", self._status_loop)):
+        workers = self.label_workers()
+        loops: list[tuple[str, Callable[[], None]]] = [
+            ("intake", self._intake_loop), ("acks", lambda: self._intake_loop(self._ack_q)),
+            *((f"labeler-{i}", functools.partial(self._label_loop, sweeper=i == 0)) for i in range(workers)),
+            ("learner", self._learn_loop), ("status", self._status_loop)]
+        for name, fn in loops:
             t = threading.Thread(target=fn, name=f"a4d-discovery-{name}", daemon=True)
             t.start()
             self._threads.append(t)
@@ -452,17 +461,24 @@ class DiscoveryPeer:
     def learning_targets(self) -> list[str]:
         """Names the peer is collecting labels for: known or pending names the bundle does not have yet."""
         have = set(self.current.names)
-        names = [*self.vocab.known_names(), *self.vocab.pending_names()]
+        with self._vocab_lock:
+            names = [*self.vocab.known_names(), *self.vocab.pending_names()]
         return [n for n in dict.fromkeys(names) if n not in have]
 
-    def _label_loop(self) -> None:
-        """Crops through the oracles, one at a time; none is lost to an oracle that is down.
+    def label_workers(self) -> int:
+        """Labeller threads: ``labeling.workers``, or (0) as many requests as the oracle serves at once."""
+        n = self.cfg.labeling.workers
+        return n if n > 0 else max(1, int(getattr(self.oracle, "concurrency", 1)))
+
+    def _label_loop(self, sweeper: bool = True) -> None:
+        """Crops through the oracles, one per worker at a time; none is lost to an oracle that is down.
 
         A crop the oracle is unavailable for (timeout, refused connection, 5xx, 429, a broken
         reply body) waits in ``_deferred`` and the loop backs off (1, 2, 4 … s, at most
         ``labeling.retry_max_s``), trying the next crop — or, when idle, the oldest waiting one —
         as a probe. The first answer puts every waiting crop back in the queue. When idle, a
-        sweep every ``labeling.sweep_s`` queues stored crops that were never asked about.
+        sweep every ``labeling.sweep_s`` (by the first worker) queues stored crops that were never
+        asked about. With several workers, a crop another worker is asking about is skipped.
         """
         cfg = self.cfg.labeling
         delay = 0.0  # the current back-off; 0 while the oracle answers
@@ -475,15 +491,21 @@ class DiscoveryPeer:
             if item is _STOP:
                 break
             if item is None:  # idle
-                if self._deferred:
-                    item = self._deferred.popitem(last=False)[0]
-                elif time.monotonic() >= next_sweep:
+                with self._label_lock:
+                    item = self._deferred.popitem(last=False)[0] if self._deferred else None
+                if item is not None:
+                    pass
+                elif sweeper and time.monotonic() >= next_sweep:
                     next_sweep = time.monotonic() + cfg.sweep_s
                     self._sweep()
                     continue
                 else:
                     continue
             crop_id = int(item)
+            with self._label_lock:
+                if crop_id in self._labelling:
+                    continue  # queued twice (intake and sweep); the other worker has it
+                self._labelling.add(crop_id)
             try:
                 self.discover(crop_id)
             except OracleUnavailable as e:
@@ -497,29 +519,35 @@ class DiscoveryPeer:
             except Exception:  # noqa: BLE001 - one crop never stops the peer
                 self.count("label_failed")
                 log.exception("discovery for crop %s failed", crop_id)
-            self._asked.add(crop_id)
+            finally:
+                with self._label_lock:
+                    self._labelling.discard(crop_id)
+            with self._label_lock:
+                self._asked.add(crop_id)
             if delay:
                 delay = 0.0
                 n = self._requeue_deferred()
                 log.info("oracle answers again; %d waiting crop(s) queued again", n)
 
     def _defer(self, crop_id: int) -> None:
-        self._deferred[crop_id] = None
-        self._deferred.move_to_end(crop_id)
-        while len(self._deferred) > self.cfg.labeling.queue:  # the oldest go; the sweep finds them later
-            self._deferred.popitem(last=False)
-            self.count("deferred_dropped")
+        with self._label_lock:
+            self._deferred[crop_id] = None
+            self._deferred.move_to_end(crop_id)
+            while len(self._deferred) > self.cfg.labeling.queue:  # the oldest go; the sweep finds them later
+                self._deferred.popitem(last=False)
+                self.count("deferred_dropped")
 
     def _requeue_deferred(self) -> int:
         n = 0
-        while self._deferred:
-            crop_id = next(iter(self._deferred))
-            try:
-                self._label_q.put_nowait(crop_id)
-            except queue.Full:
-                break
-            del self._deferred[crop_id]
-            n += 1
+        with self._label_lock:
+            while self._deferred:
+                crop_id = next(iter(self._deferred))
+                try:
+                    self._label_q.put_nowait(crop_id)
+                except queue.Full:
+                    break
+                del self._deferred[crop_id]
+                n += 1
         self.count("requeued", n)
         return n
 
@@ -528,7 +556,9 @@ class DiscoveryPeer:
         if not self.cfg.labeling.propose:
             return  # without proposals the store cannot tell an unasked crop from an answered one
         room = self._label_q.maxsize - self._label_q.qsize()
-        todo = [c for c in self.store.crops_to_propose() if c not in self._asked and c not in self._deferred]
+        stored = self.store.crops_to_propose()
+        with self._label_lock:
+            todo = [c for c in stored if c not in self._asked and c not in self._deferred and c not in self._labelling]
         for crop_id in reversed(todo[:room]):  # oldest first
             self._enqueue_label(crop_id)
         if todo:
@@ -541,7 +571,9 @@ class DiscoveryPeer:
         cfg = self.cfg.labeling
         if cfg.propose and not self.store.proposals(crop_id=crop_id):
             try:
-                proposal = self.oracle.propose(crop, stored.task, self.vocab.known_names())
+                with self._vocab_lock:
+                    known = self.vocab.known_names()
+                proposal = self.oracle.propose(crop, stored.task, known)
                 self.store.add_proposal(crop_id, proposal)
                 self._observe(proposal.affordances, proposal.oracle, crop_id)
             except OracleCannotAnswer as e:
@@ -569,6 +601,10 @@ class DiscoveryPeer:
         return labels
 
     def _observe(self, affordances: dict[str, int], oracle: str, crop_id: int) -> None:
+        with self._vocab_lock:  # labeller workers propose at once; the vocabulary's memory is one
+            self._observe_locked(affordances, oracle, crop_id)
+
+    def _observe_locked(self, affordances: dict[str, int], oracle: str, crop_id: int) -> None:
         self.vocab.observe(affordances, oracle, crop_id)
         self._batch_seen += 1
         if self._batch_seen >= self.cfg.batch_size:

@@ -555,6 +555,55 @@ def test_crops_that_arrive_while_the_vlm_is_down_are_labelled_once_it_answers(se
         server.close()
 
 
+def test_one_slow_vlm_request_does_not_hold_up_the_crops_behind_it(setup, monkeypatch):
+    """vlm.max_concurrency = 3 gives three labeller workers: five crops are labelled while one request hangs."""
+    import base64
+
+    from helpers.chat import ChatServer, Reply, completion
+
+    server = ChatServer()
+    slow_image = base64.b64encode(_jpeg(0)).decode("ascii")
+    answer = completion({"main_object": "a box", "definition": "-", "evidence_for": "-", "evidence_against": "-",
+                         "confidence": "high", "evidence": "-", "label": 1})
+    slow_asked = threading.Event()
+
+    def route(body: dict) -> Reply:
+        if slow_image in json.dumps(body) and not slow_asked.is_set():
+            slow_asked.set()
+            return Reply(answer, delay=8.0)  # the first request about crop 0 hangs for 8 s
+        return Reply(answer)
+
+    server.route = route
+    cfg = _vlm_config(setup, monkeypatch, server, timeout_s=30.0, max_retries=0, max_concurrency=3)
+    cfg.labeling.propose = False
+    peer = DiscoveryPeer(cfg)
+    robot = _robot_session(setup["port"])
+    try:
+        peer.start()
+        assert peer.label_workers() == 3
+        assert sum(t.name.startswith("a4d-discovery-labeler-") for t in threading.enumerate()) == 3
+        pub = _uncertain_publisher(robot)
+        rng = np.random.default_rng(4)
+        pub.put(_jpeg(0), attachment=json.dumps(_meta(0, l2_normalize(rng.normal(size=DIM)), "o0")).encode())
+        _wait(lambda: slow_asked.is_set() and server.in_flight == 1, 20, "the slow request in flight")
+        for i in range(1, 6):
+            pub.put(_jpeg(i), attachment=json.dumps(_meta(i, l2_normalize(rng.normal(size=DIM)), f"o{i}")).encode())
+
+        def fast_ones_labelled() -> bool:
+            oids = {peer.store.crop(lab.crop_id).object_id for lab in peer.store.labels()}
+            return {f"o{i}" for i in range(1, 6)} <= oids
+
+        _wait(fast_ones_labelled, 20, f"the five other crops labelled ({dict(peer.counters)})")
+        assert server.in_flight == 1, "the slow request should still be in flight: the others did not wait for it"
+        _wait(lambda: len({lab.crop_id for lab in peer.store.labels()}) == 6, 30, "the slow crop labelled too")
+        pairs = [(lab.crop_id, lab.affordance) for lab in peer.store.labels()]
+        assert len(pairs) == len(set(pairs))  # no crop asked twice by two workers
+    finally:
+        peer.close()
+        robot.close()
+        server.close()
+
+
 def test_config_errors_name_the_key(tmp_path):
     with pytest.raises(ConfigError, match="oracles"):
         load_discovery_config(None, ['oracles=["crystal_ball"]'])

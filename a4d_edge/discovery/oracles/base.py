@@ -111,6 +111,8 @@ class OracleChain:
             raise ValueError("an oracle chain needs at least one oracle")
         self.oracles = list(oracles)
         self.name = "+".join(o.name for o in self.oracles)
+        # concurrent labellers only if every member takes them (the simulator and the human queue: one)
+        self.concurrency = min(int(getattr(o, "concurrency", 1)) for o in self.oracles)
 
     def propose(self, crop: Crop, task: str | None, known: Sequence[str]) -> Proposal:
         return self._first(lambda o: o.propose(crop, task, known))

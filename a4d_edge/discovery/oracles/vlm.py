@@ -516,6 +516,7 @@ class VLMOracle:
             handlers.append(urllib.request.ProxyHandler({}))  # never send loopback traffic through a proxy
         self._opener = urllib.request.build_opener(*handlers)
         self._slots = threading.BoundedSemaphore(cfg.max_concurrency)
+        self.concurrency = cfg.max_concurrency  # requests it serves at once: the peer runs as many labellers
         self._budget = _HourlyBudget(cfg.hourly_budget, cfg.hourly_token_budget, clock)
         self._stats = _Stats()
         self._lock = threading.Lock()
