@@ -44,7 +44,14 @@ lint: $(FULL_STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/python .ci/typecheck.py
 
-test: lint test-full test-lean
+# The lean suite runs even when the full one fails: both results are reported, exit non-zero if either failed.
+test: lint
+	@full=0; lean=0; \
+	$(MAKE) --no-print-directory test-full || full=$$?; \
+	$(MAKE) --no-print-directory test-lean || lean=$$?; \
+	echo "make test: full suite $$([ $$full -eq 0 ] && echo passed || echo FAILED)," \
+	     "lean suite $$([ $$lean -eq 0 ] && echo passed || echo FAILED)"; \
+	[ $$full -eq 0 ] && [ $$lean -eq 0 ]
 
 test-full: $(FULL_STAMP)
 	A4D_REQUIRE_BROWSER=1 $(VENV)/bin/python -m pytest tests -q $(PYTEST_ARGS)

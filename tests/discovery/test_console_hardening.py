@@ -25,7 +25,7 @@ import tomli_w
 from console_helpers import TOKEN, running_rig, wait
 
 from a4d_edge.discovery.console.config import ConsoleCfg
-from a4d_edge.discovery.console.guard import LoginGuard, client_key
+from a4d_edge.discovery.console.guard import MAX_BODY, LoginGuard, client_key
 from a4d_edge.errors import ConfigError
 from helpers.runtime import make_ca, make_cert
 
@@ -182,7 +182,7 @@ def _rss_mb() -> float:
     return 0.0
 
 
-def test_a_chunked_150_mb_body_is_refused_with_413_after_64_kib(tmp_path):
+def test_a_chunked_150_mb_body_is_refused_with_413_within_64_kib_read(tmp_path):
     with running_rig(tmp_path, learn=False) as rig:
         ana = rig.client("ana")
         cookie = "; ".join(f"{c.name}={c.value}" for c in ana.jar)
@@ -221,7 +221,7 @@ def test_a_chunked_150_mb_body_is_refused_with_413_after_64_kib(tmp_path):
         read = guard["body_max_read_at_refusal"]
         print(f"chunked body: refused with 413 after the app read {read} bytes; the client had sent "
               f"{sent / 2**20:.1f} MB; this process's RSS {rss0:.0f} -> {_rss_mb():.0f} MB")
-        assert 64 << 10 < read <= (64 << 10) + 8192 and sent < 150 << 20
+        assert MAX_BODY < read <= 64 << 10 and sent < 150 << 20
         # a declared Content-Length over the limit is refused before a byte is read
         status, _, _ = ana.request("POST", "/api/label", data=b"x" * 70_000,
                                    headers={"Content-Type": "application/json", "X-CSRF-Token": ana.csrf})

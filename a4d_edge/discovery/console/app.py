@@ -49,13 +49,12 @@ from ..human import check_who
 from ..store import UnknownCrop
 from .backend import Conflict, ConsoleBackend, NotFound, NotInVocabulary, PushFailed
 from .config import ConsoleCfg
-from .guard import BodyLimit, BodyTooLarge, InFlight, LoginGuard, ServerSessions, client_key
+from .guard import MAX_BODY, BodyLimit, BodyTooLarge, InFlight, LoginGuard, ServerSessions, client_key
 from .live import LiveMonitor
 
 log = logging.getLogger("a4d_edge.discovery.console")
 
 COOKIE = "a4d_console"
-MAX_BODY = 64 << 10
 LOGIN_FAIL_DELAY_S = 0.5
 PAGES = (("label", "/label", "Label queue"), ("vocabulary", "/vocabulary", "Vocabulary"),
          ("bundles", "/bundles", "Bundles & fleet"), ("live", "/live", "Live"))

@@ -31,6 +31,7 @@ import time
 from typing import Any
 
 ASGI = Any
+MAX_BODY = 56 << 10  # with server.READ_SIZE (8 KiB) past it at most: no body costs more than 64 KiB read
 
 
 class BodyTooLarge(Exception):

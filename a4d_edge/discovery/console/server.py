@@ -17,7 +17,8 @@ arrived, so such sockets never take a real request's place.
 Large bodies: uvicorn gathers whatever the socket holds into one body message, so a
 chunked body was refused only after 120 KiB. The protocol reads 8 KiB at a time and stops
 reading while the app has body bytes it has not taken, so the app's limit
-(``guard.BodyLimit``, 64 KiB) is crossed by at most one read.
+(``guard.BodyLimit``, 56 KiB) is crossed by at most one read: a refused body costs at most
+64 KiB read.
 """
 
 from __future__ import annotations
