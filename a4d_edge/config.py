@@ -100,11 +100,29 @@ def from_dict(cls, data: dict, where: str = ""):
     unknown = set(data) - names
     if unknown:
         raise ConfigError(f"{where or 'config'}: unknown keys {sorted(unknown)} (known: {sorted(names)})")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    data = {k: _over_default(fields[k], v) for k, v in data.items()}
     kwargs = {k: coerce(hints[k], v, f"{where}.{k}" if where else k) for k, v in data.items()}
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{where or 'config'}: {e}") from None
+
+
+def _over_default(f: dataclasses.Field, value: typing.Any) -> typing.Any:
+    """A partial table for a nested dataclass field overrides that field's own default, key by key.
+
+    Without this, ``--set model.weights=…`` on a config whose ``model`` defaults to
+    ``ModelSpec(arch="a4d-small-cnn")`` would build a ``ModelSpec`` from the class's defaults
+    and silently change the architecture.
+    """
+    if not isinstance(value, dict) or f.default_factory is dataclasses.MISSING:
+        return value
+    default = f.default_factory()
+    if not dataclasses.is_dataclass(default) or isinstance(default, type):
+        return value
+    as_dict = dataclasses.asdict(default)
+    return {**{g.name: as_dict[g.name] for g in dataclasses.fields(default) if g.init}, **value}
 
 
 def read_toml(path: str | Path) -> dict:

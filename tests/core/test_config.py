@@ -20,3 +20,14 @@ def test_toml_with_overrides_and_type_checks(tmp_path):
         load_config(TrainConfig, f, ["train.variant=sideways"])
     with pytest.raises(FileNotFoundError):
         load_config(TrainConfig, tmp_path / "missing.toml")
+
+
+def test_a_partial_nested_table_keeps_the_fields_own_default():
+    """`--set model.weights=…` must not reset `model.arch` to the class default (ViT-B-32)."""
+    from a4d_edge.train.foundation import FoundationConfig
+
+    default = FoundationConfig().model.arch
+    assert default != "ViT-B-32"  # otherwise this test shows nothing
+    cfg = load_config(FoundationConfig, None, ["model.weights=w.pt"])
+    assert cfg.model.arch == default and cfg.model.weights == "w.pt"
+    assert load_config(FoundationConfig, None, ["model.arch=a4d-cnn-128"]).model.arch == "a4d-cnn-128"
