@@ -29,6 +29,8 @@ SUBCOMMAND_MODULES = [
     "a4d_edge.export.cli",
     "a4d_edge.world.cli",
     "a4d_edge.runtime.cli",
+    "a4d_edge.bench.cli",
+    "a4d_edge.reliability.cli",
     "a4d_edge.commands.monitor",
     "a4d_edge.commands.protocol",
     "a4d_edge.commands.label",

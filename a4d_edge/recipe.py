@@ -61,6 +61,8 @@ class RecipeOptions:
     pretrain_batch_size: int = _opt(64, "pretraining batch size")
     pretrain_lr: float = _opt(2e-3, "pretraining learning rate")
     view_weight: float = _opt(0.5, "pretraining: weight of the two-views-of-one-object term")
+    foundation: str = _opt("", "image-tower weights from `a4d-edge pretrain foundation` (its foundation.pt); the "
+                           "A4D fine-tuning starts from them, e.g. with --variant frozen_vision (docs/foundation.md)")
     # stage 2: A4D fine-tuning
     variant: str = _opt("frozen_text", "which tower trains: frozen_text, frozen_vision or unfrozen (the "
                         "shipped default: frozen_text, its text tower is random)")
@@ -84,6 +86,11 @@ class RecipeOptions:
             raise UserInputError("--pretrain-epochs and --pretrain-objects must be ≥ 0, --epochs ≥ 1")
         if self.variant not in ("frozen_text", "frozen_vision", "unfrozen"):
             raise UserInputError(f"--variant {self.variant!r}: expected frozen_text, frozen_vision or unfrozen")
+        if self.foundation and self.pretrain_epochs:
+            raise UserInputError("--foundation and --pretrain-epochs are two ways to start the image tower: choose one")
+        if self.foundation and not Path(self.foundation).is_file():
+            raise UserInputError(f"--foundation {self.foundation}: no such file (a foundation.pt from "
+                                 "`a4d-edge pretrain foundation`)")
 
 
 def _cli(*argv: str) -> None:
@@ -250,6 +257,14 @@ def build_default(opts: RecipeOptions) -> dict:
     lap("world_generate_s")
     pre_report = None
     init_weights = None
+    foundation_report = None
+    if opts.foundation:
+        init_weights = str(Path(opts.foundation).resolve())
+        found = Path(opts.foundation).with_name("foundation_report.json")
+        if found.is_file():
+            rep = json.loads(found.read_text())
+            foundation_report = {k: rep.get(k) for k in ("data", "objects", "training_objects", "crops", "steps")}
+            foundation_report["last"] = (rep.get("history") or [{}])[-1]
     if opts.pretrain_epochs:
         sources = [f"{data}:train+calib"]
         if opts.pretrain_objects:
@@ -326,6 +341,7 @@ def build_default(opts: RecipeOptions) -> dict:
               "scene_crops": scenes, "fewshot": fewshot, "train_history": report["history"],
               "pretrain": ({k: pre_report[k] for k in ("data", "objects", "images", "history", "params")}
                            if pre_report else None),
+              "foundation": ({"weights": init_weights, **(foundation_report or {})} if opts.foundation else None),
               "shippable": ship, "shipped_checkpoint": shipped,
               "calibration": b.manifest["calibration"], "calibrated_names": cal["names"],
               "export": {k: export_report[k] for k in
@@ -372,8 +388,17 @@ def load_template(name: str = "model_card.md") -> string.Template:
     return string.Template(resources.files("a4d_edge").joinpath("templates").joinpath(name).read_text(encoding="utf-8"))
 
 
-def _foundation_text(o: dict, pre: dict | None, last: dict) -> str:
+def _foundation_text(o: dict, pre: dict | None, last: dict, world: dict | None = None) -> str:
     """Stage 1 of the model card: the pretraining that ran, or that none did."""
+    if world:
+        end = world.get("last") or {}
+        return (f"**World foundation.** Architecture `{o['arch']}`, image tower from `a4d-edge pretrain foundation` "
+                f"(`{world['weights']}`): supervised object-property heads (type, material, size, shape) and "
+                f"multi-view instance contrast on label-free renders — never an affordance word "
+                f"(docs/foundation.md); {world.get('steps', '?')} steps on {world.get('objects', '?')} objects / "
+                f"{world.get('crops', '?')} crops of seen classes only, held-out type accuracy "
+                f"{_f(end.get('val_type_accuracy'), 2)} at the end. The A4D fine-tuning below starts from it "
+                f"(variant `{o['variant']}`).")
     if not pre:
         return (f"**No foundation stage.** Architecture `{o['arch']}` (open_clip CLIP, config "
                 f"`a4d_edge/model_configs/{o['arch']}.json`), both towers from random initialisation (seed "
@@ -463,7 +488,7 @@ def model_card(r: dict) -> str:
     fields_ = {
         "command": "a4d-edge recipe default " + " ".join(flags),
         "stage_times": stage_times, "total_min": f"{t['total_s'] / 60:.1f}",
-        "arch": o["arch"], "foundation_text": _foundation_text(o, pre, last),
+        "arch": o["arch"], "foundation_text": _foundation_text(o, pre, last, r.get("foundation")),
         "seed": o["seed"], "variant": o["variant"], "epochs": o["epochs"], "lr": o["lr"], "batch_size": o["batch_size"],
         "finetune_extra": (f", with the pretraining's caption terms kept at weight {o['caption_weight']} so the image "
                            "tower keeps the property structure new affordances are read from"

@@ -1,8 +1,7 @@
-"""``a4d-edge run`` and the runtime benchmark (``a4d-edge bench-runtime``).
+"""``a4d-edge run``: the runtime's command line.
 
-The benchmark is ``a4d-edge bench runtime`` (``a4d_edge.cli`` owns the ``bench`` group and
-calls :func:`register_bench`) and, for scripts, the same command as ``bench-runtime``.
-Nothing here imports more than the runtime needs; heavy work happens in the handlers.
+Nothing here imports more than the runtime needs; heavy work happens in the handler. The
+benchmarks of the runtime (``a4d-edge bench runtime`` …) are ``a4d_edge.bench``.
 """
 
 from __future__ import annotations
@@ -128,102 +127,6 @@ def warn_if_unreachable(cfg: RuntimeConfig) -> None:
                     "by default) or zenoh.connect (a router)")
 
 
-def _bench(args: argparse.Namespace) -> int:
-    from .bench import main as bench_main
-
-    return bench_main(args)
-
-
-def _bench_cameras(args: argparse.Namespace) -> int:
-    from .bench import main_cameras
-
-    return main_cameras(args)
-
-
-def _bench_decode(args: argparse.Namespace) -> int:
-    from .bench import main_decode
-
-    return main_decode(args)
-
-
-def _engine_and_json_args(p: argparse.ArgumentParser,
-                          backend_help: str = "inference backend (openvino needs the extra)") -> None:
-    p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (default 0: its choice)")
-    p.add_argument("--backend", choices=["onnxruntime", "openvino"], default="onnxruntime", help=backend_help)
-    p.add_argument("--json", action="store_true", help="print the results as JSON too")
-
-
-def _cameras_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", help="fused .onnx (default: models/default/model.onnx, else the toy test graph)")
-    p.add_argument("--cameras", default="1,2,4", help="camera counts to run, comma-separated (default 1,2,4)")
-    p.add_argument("--variants", default="per_camera,shared",
-                   help="runtime settings to compare: per_camera, shared, per_camera+reduced, shared+reduced "
-                        "(inference mode, +reduced = decode_reduced on); default per_camera,shared")
-    p.add_argument("--hz", type=float, default=30.0, help="frames per second per camera (default 30)")
-    p.add_argument("--seconds", type=float, default=10.0, help="measured seconds per run (default 10)")
-    p.add_argument("--width", type=int, default=640, help="frame width in pixels (default 640)")
-    p.add_argument("--height", type=int, default=480, help="frame height in pixels (default 480)")
-    p.add_argument("--crops", type=int, default=2, help="ROIs per frame (0 = whole frame; default 2)")
-    _engine_and_json_args(p)
-    p.set_defaults(func=_bench_cameras)
-
-
-def _decode_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", help="fused .onnx (default: models/default/model.onnx, else the toy test graph)")
-    p.add_argument("--frames", type=int, default=40, help="world-like frames (default 40)")
-    p.add_argument("--width", type=int, default=1280, help="frame width (default 1280)")
-    p.add_argument("--height", type=int, default=720, help="frame height (default 720)")
-    p.add_argument("--min-side", type=int, default=200, help="shortest ROI side in pixels (default 200)")
-    p.add_argument("--images", help="object renders to paste (default build/default/data/images; else synthetic)")
-    _engine_and_json_args(p)
-    p.set_defaults(func=_bench_decode)
-
-
-def _bench_dedup(args: argparse.Namespace) -> int:
-    from .bench_dedup import main_dedup
-
-    return main_dedup(args)
-
-
-def _dedup_args(p: argparse.ArgumentParser) -> None:
-    from .config import Limits
-
-    lim = Limits()
-    p.add_argument("--dataset", required=True,
-                   help="dataset folder whose labels.jsonl has object ids (a4d-edge world generate)")
-    p.add_argument("--model", help="fused .onnx (default: models/default/model.onnx, else the toy test graph)")
-    p.add_argument("--window-s", type=float, default=lim.dedup_window_s,
-                   help=f"dedup window in seconds (default {lim.dedup_window_s}, limits.dedup_window_s)")
-    p.add_argument("--max", type=int, default=lim.dedup_max,
-                   help=f"crops the window holds (default {lim.dedup_max}, limits.dedup_max)")
-    p.add_argument("--interval-s", type=float, default=0.1,
-                   help="simulated seconds between two crops of the pass (default 0.1)")
-    p.add_argument("--measure-split", default="calib",
-                   help="split whose objects measure the validated cosine and are left out of the pass "
-                        "(default calib; '' = no measured rule)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the pass's object order (default 0)")
-    _engine_and_json_args(p)
-    p.set_defaults(func=_bench_dedup)
-
-
-def _bench_faults(args: argparse.Namespace) -> int:
-    from .faults import main as faults_main
-
-    return faults_main(args)
-
-
-def _faults_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--quick", action="store_true", help="a short campaign (the one `make test` runs)")
-    p.add_argument("--model", help="fused .onnx (default: models/default/model.onnx of the working directory or "
-                                   "of the checkout, else the toy test graph)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the fuzzed inputs (default 0)")
-    p.add_argument("--budget-s", type=float, default=None,
-                   help="stop starting new phases after this many seconds (default: 600, with --quick 60)")
-    p.add_argument("--no-discovery", action="store_true", help="leave out the discovery peer phases")
-    p.add_argument("--json", action="store_true", help="print the results as JSON too")
-    p.set_defaults(func=_bench_faults)
-
-
 def _add_run(sub: Subparsers[argparse.ArgumentParser]) -> None:
     from a4d_edge.commands.cliutil import DEFAULT_ENDPOINT, HelpFormatter, add_verbose
 
@@ -249,51 +152,13 @@ def _add_run(sub: Subparsers[argparse.ArgumentParser]) -> None:
     p.set_defaults(func=_run)
 
 
-def _bench_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", help="fused .onnx (default: models/default/model.onnx, else the toy test graph)")
-    p.add_argument("--frames", type=int, default=300, help="frames for the latency phase (default 300)")
-    p.add_argument("--saturation-s", type=float, default=5.0, help="seconds of the saturation phase")
-    p.add_argument("--width", type=int, default=640, help="frame width in pixels (default 640)")
-    p.add_argument("--height", type=int, default=480, help="frame height in pixels (default 480)")
-    p.add_argument("--crops", type=int, default=1, help="ROIs per frame (0 = whole frame)")
-    _engine_and_json_args(p, backend_help="inference backend of both the runtime and the bare-inference side")
-    p.set_defaults(func=_bench)
-
-
-def register_bench(bench_sub: Subparsers[argparse.ArgumentParser]) -> None:
-    """Add ``runtime``, ``cameras``, ``decode``, ``faults`` and ``dedup`` to another module's ``bench`` group."""
-    p = bench_sub.add_parser("runtime", help="end-to-end runtime latency vs bare inference, fps, CPU, memory")
-    _bench_args(p)
-    c = bench_sub.add_parser("cameras", help="N cameras at a rate against one runtime: fps, latency, stale skips, "
-                             "CPU, per inference mode",
-                             description="Starts one runtime per (camera count, variant) on loopback; every camera "
-                                         "publishes JPEG frames with ROIs at --hz for --seconds. Bounded in time.")
-    _cameras_args(c)
-    d = bench_sub.add_parser("decode", help="JPEG decode at full vs reduced scale on world-like frames: ms and "
-                             "decision flips (in process)")
-    _decode_args(d)
-    f = bench_sub.add_parser("faults", help="the fault campaign against a runtime it starts (malformed and "
-                             "amplifying inputs, bundle bursts, hot-swaps, kill -9, router restart), one table",
-                             description="Replays the reliability campaign of docs/runtime.md against runtimes "
-                                         "(and a discovery peer) it starts on loopback; bounded in count and time.")
-    _faults_args(f)
-    dd = bench_sub.add_parser("dedup", help="a world pass through the forwarder's dedup with the model's embeddings: "
-                              "forwarded, duplicates, merges of different objects, old rule vs new",
-                              description="Crops of a dataset with object ids through runtime/forward.py's Dedup on a "
-                                          "simulated clock, per rule (old cosine 0.97, detector ids, pixel hash, "
-                                          "pixel hash + a cosine measured on held-out objects). In process.")
-    _dedup_args(dd)
-
-
 def register(subparsers: Subparsers[argparse.ArgumentParser]) -> None:
-    """``run`` and ``bench-runtime``; ``a4d_edge.cli`` calls :func:`register_bench` for ``bench runtime``."""
+    """``run``."""
     _add_run(subparsers)
-    p = subparsers.add_parser("bench-runtime", help="benchmark the runtime end to end (= bench runtime)")
-    _bench_args(p)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m a4d_edge.runtime``: only the runtime's commands (no other module imported)."""
+    """``python -m a4d_edge.runtime``: only the runtime's command (no other module imported)."""
     from a4d_edge.cli import run_handler, setup_logging
 
     parser = argparse.ArgumentParser(prog="a4d-edge-runtime", description=__doc__.splitlines()[0])
@@ -301,10 +166,6 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     register(sub)
-    bench = sub.add_parser("bench", help="benchmarks")
-    bench_sub = bench.add_subparsers(dest="bench_command", metavar="WHAT")
-    bench_sub.required = True
-    register_bench(bench_sub)
     args = parser.parse_args(argv)
     setup_logging(args.verbose)
     return run_handler(args)

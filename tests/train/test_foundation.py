@@ -6,6 +6,7 @@ in seconds without pybullet.
 """
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -199,3 +200,45 @@ def test_foundation_architectures_are_data_within_the_budget(arch, size, max_mb)
     assert fp16_mb < max_mb <= 25  # the image tower the graph carries, fp16
     with torch.no_grad():
         assert bb.model.encode_image(torch.zeros(1, 3, size, size)).shape == (1, 256)
+
+
+@pytest.mark.slow
+def test_the_recipe_fine_tunes_on_a_foundation_and_frozen_vision_keeps_its_embedding(world, tmp_path):
+    """`recipe default --foundation F --variant frozen_vision`: the shipped image tower is the foundation's."""
+    pytest.importorskip("pybullet")
+    from a4d_edge.recipe import RecipeOptions, build_default
+
+    found = train_foundation(FoundationConfig(data=[str(world)], out=str(tmp_path / "found"),
+                                              model=ModelSpec(arch="a4d-tiny", seed=1),
+                                              foundation=FoundationParams(epochs=1, batch_objects=6, warmup_steps=0,
+                                                                          threads=1, val_fraction=0.2, bf16=False)),
+                             progress=False)
+    out = tmp_path / "model"
+    res = build_default(RecipeOptions(out=str(out), work=str(tmp_path / "work"), objects=16, views=1, epochs=1,
+                                      scene_views=1, eval_scenes=2, arch="a4d-tiny", batch_size=8, fewshot_draws=1,
+                                      foundation=found["weights"], variant="frozen_vision"))
+    assert res["foundation"]["weights"] == str(Path(found["weights"]).resolve())
+    assert res["foundation"]["steps"] == found["steps"]
+    assert "World foundation" in (out / "MODEL_CARD.md").read_text()
+    from a4d_edge.train.trainer import image_embeddings
+
+    base = load_backbone(ModelSpec(arch="a4d-tiny", weights=found["weights"]))
+    shipped = load_backbone(ModelSpec(arch="a4d-tiny", weights=str(out / "model.pt")))
+    untrained = load_backbone(ModelSpec(arch="a4d-tiny", seed=1))
+    size = base.preprocess.size
+    images = np.random.default_rng(0).integers(0, 256, (6, size, size, 3), dtype=np.uint8)
+    za, zb, zu = (image_embeddings(b, images) for b in (base, shipped, untrained))
+    cos = np.sum(za * zb, axis=1) / (np.linalg.norm(za, axis=1) * np.linalg.norm(zb, axis=1))
+    assert cos.min() > 0.999, cos  # frozen vision: the foundation's embedding, up to fp16 rounding
+    cos_u = np.sum(za * zu, axis=1) / (np.linalg.norm(za, axis=1) * np.linalg.norm(zu, axis=1))
+    assert cos_u.min() < 0.99  # and the comparison can fail: a different tower gives other embeddings
+
+
+def test_recipe_refuses_a_missing_foundation_and_two_starts(tmp_path):
+    from a4d_edge.recipe import RecipeOptions
+
+    with pytest.raises(UserInputError, match="no such file"):
+        RecipeOptions(foundation=str(tmp_path / "none.pt"))
+    (tmp_path / "f.pt").write_bytes(b"x")
+    with pytest.raises(UserInputError, match="choose one"):
+        RecipeOptions(foundation=str(tmp_path / "f.pt"), pretrain_epochs=2)
