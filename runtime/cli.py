@@ -50,6 +50,9 @@ def _run(args: argparse.Namespace) -> int:
     if args.print_config:
         print(json.dumps(cfg.to_dict(), indent=2))
         return 0
+    from a4d_edge.shipped import resolve_model
+
+    cfg.model = resolve_model(cfg.model)  # models/default/model.onnx missing here: the installed copy
     check_paths(cfg)
     warn_if_unreachable(cfg)
     if cfg.native_stderr == "log":  # libjpeg/libpng/OpenCV stderr → logging; decoder warnings refuse frames
@@ -141,7 +144,8 @@ def _add_run(sub: Subparsers[argparse.ArgumentParser]) -> None:
                    help='override any config key, TOML value syntax: --set tau=0.2 '
                         '--set zenoh.connect=["tcp/127.0.0.1:7447"] (repeatable; all keys: --print-config)')
     p.add_argument("--robot", help="= --set robot=NAME")
-    p.add_argument("--model", help="= --set model=PATH (fused .onnx)")
+    p.add_argument("--model", help="= --set model=PATH (fused .onnx; a missing models/default/model.onnx falls "
+                                   "back to the copy installed with a4d-edge)")
     p.add_argument("--state-dir", dest="state_dir", help="= --set state_dir=DIR")
     p.add_argument("--tau", type=float, help="= --set tau=T")
     p.add_argument("--threads", type=int, help="= --set threads=N")

@@ -1,4 +1,5 @@
-"""``a4d-edge model random|list``: random weights for an architecture (tests, smoke runs); the architectures."""
+"""``a4d-edge model random|list|install-default``: random weights for an architecture (tests, smoke runs);
+the architectures; the shipped default model and example configs written into a folder."""
 
 from __future__ import annotations
 
@@ -19,6 +20,12 @@ def register(sub) -> None:
     r.set_defaults(func=_random)
     ls = add_parser(ms, "list", help="list the architectures --arch accepts (the project's own first)")
     ls.set_defaults(func=_list)
+    d = add_parser(ms, "install-default",
+                   help="write the default model (models/default) and the example configs (configs/) "
+                        "installed with a4d-edge into a folder")
+    d.add_argument("--dir", default=".", help="folder to write models/default/ and configs/ into")
+    d.add_argument("--force", action="store_true", help="overwrite files that exist")
+    d.set_defaults(func=_install_default)
 
 
 def _random(args) -> int:
@@ -43,4 +50,12 @@ def _list(args) -> int:
     for name in open_clip.list_models():
         if name not in own:
             print(f"  {name}")
+    return 0
+
+
+def _install_default(args) -> int:
+    from ..shipped import install_default
+
+    for path in install_default(args.dir, force=args.force):
+        print(path)
     return 0
