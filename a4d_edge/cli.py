@@ -114,6 +114,13 @@ def run_handler(args: argparse.Namespace) -> int:
         print(f"a4d-edge: error: {_one_line(e)}", file=sys.stderr)
         return 2
     except Exception as e:  # noqa: BLE001 - the last line of defence: a bug, said to be one
+        from .extras import missing_extra
+
+        extra = missing_extra(e, _command_name(args))
+        if extra is not None:  # a module of an extra this install lacks: not a bug
+            log.debug("missing extra", exc_info=True)
+            print(f"a4d-edge: error: {extra}", file=sys.stderr)
+            return 2
         if args.verbose:
             traceback.print_exc(file=sys.stderr)
         print(f"a4d-edge: internal error (a bug, please report it): {type(e).__name__}: {_one_line(e)}"
@@ -126,6 +133,13 @@ def run_handler(args: argparse.Namespace) -> int:
 # anything else escaping a command is a bug in a4d-edge.
 USER_ERRORS = (UserInputError, FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError,
                PermissionError)
+
+
+def _command_name(args: argparse.Namespace) -> str:
+    """``a4d-edge world generate`` for the parsed ``args`` (the command and its sub-command)."""
+    words = [str(getattr(args, "command", "") or "")]
+    words += [str(v) for k, v in sorted(vars(args).items()) if k.endswith("_command") and isinstance(v, str)]
+    return "`a4d-edge " + " ".join(w for w in words if w) + "`"
 
 
 def _one_line(e: BaseException) -> str:

@@ -60,8 +60,10 @@ def cpu_has_bf16() -> bool:
 
 
 def _require() -> None:
-    if not available():
-        raise UserInputError("backend 'openvino' needs the extra: pip install 'a4d-edge[openvino]'")
+    from a4d_edge.extras import require
+
+    for module in ("openvino", "onnx"):
+        require(module, "backend 'openvino'", extra="openvino")
 
 
 def _value_info(name: str, elem_type: int, shape: list[Any]) -> Any:

@@ -51,11 +51,10 @@ _typestore: Any = None  # a rosbags Typestore (rosbags is optional: untyped here
 def typestore() -> Any:
     global _typestore
     if _typestore is None:
-        try:
-            from rosbags.typesys import Stores, get_typestore
-        except ImportError as e:
-            raise RuntimeError("ROS 2 topics need rosbags: pip install 'a4d-edge[ros]'") from e
-        from rosbags.typesys import get_types_from_msg
+        from a4d_edge.extras import require
+
+        require("rosbags.typesys", "ROS 2 messages")
+        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
         ts = get_typestore(getattr(Stores, STORE))
         for name, text in VISION_MSGS.items():

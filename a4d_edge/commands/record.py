@@ -187,10 +187,9 @@ def _record(args: argparse.Namespace) -> int:
         raise UserInputError(f"{out} exists; refusing to overwrite a recording")
     if not out.parent.is_dir():
         raise UserInputError(f"{out.parent} is not a folder")
-    try:
-        import mcap  # noqa: F401
-    except ImportError:
-        raise UserInputError("recording MCAP needs the mcap package: pip install 'a4d-edge[ros]'") from None
+    from ..extras import require
+
+    require("mcap", "`a4d-edge record`")
     session = open_zenoh(connect_endpoints(args), "a runtime")
     rec = Recorder(out, args.robot, args.images)
     rec.max_affordance = max(0, args.max_messages)

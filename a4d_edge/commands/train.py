@@ -62,6 +62,9 @@ def check_resume(cfg) -> None:
 
 
 def _train(args) -> int:
+    from ..extras import require
+
+    require("torch", "`a4d-edge train`")
     from ..config import load_config
     from ..train.trainer import TrainConfig, train
 

@@ -315,8 +315,9 @@ class McapSource:
     """
 
     def __init__(self, path: str | Path, topic: str | None = None, loop: bool = False) -> None:
-        from mcap.reader import make_reader
+        from ..extras import require
 
+        make_reader = require("mcap.reader", "`a4d-edge camera --source FILE.mcap`").make_reader
         self.path, self.loop = Path(path), loop
         try:
             with open(self.path, "rb") as f:
@@ -343,13 +344,9 @@ class McapSource:
                                  f"{sorted(images)}, all topics {all_topics}")
         self.topic, self.kind = topic, images[topic]
         if self.kind in (ROS_IMAGE, ROS_COMPRESSED):
-            try:
-                from ..runtime import ros
+            from ..runtime import ros
 
-                self._ts = ros.typestore()
-            except RuntimeError as e:  # rosbags is missing
-                raise UserInputError(f"replaying {self.kind} needs rosbags: pip install 'a4d-edge[ros]' ({e})") \
-                    from None
+            self._ts = ros.typestore()  # MissingExtra (exit 2) without rosbags
 
     def frames(self, jpeg_quality: int = 90) -> Iterator[SourceFrame]:
         from mcap.reader import make_reader

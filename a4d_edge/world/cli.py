@@ -119,7 +119,14 @@ def register(subparsers) -> None:
     record.register(subparsers)
 
 
+def _needs_pybullet(what: str) -> None:
+    from ..extras import require
+
+    require("pybullet", f"`a4d-edge world {what}`")
+
+
 def _cmd_generate(args) -> int:
+    _needs_pybullet("generate")
     from .camera import _stop_on_sigterm
     from .generate import (
         DEFAULT_UNSEEN_AFFORDANCES,
@@ -145,6 +152,7 @@ def _cmd_generate(args) -> int:
 
 
 def _cmd_render(args) -> int:
+    _needs_pybullet("render")
     import json
 
     from ..errors import UserInputError
@@ -161,6 +169,7 @@ def _cmd_render(args) -> int:
 
 
 def _cmd_label(args) -> int:
+    _needs_pybullet("label")
     import numpy as np
 
     from .catalogue import sample_spec
@@ -176,6 +185,7 @@ def _cmd_label(args) -> int:
 
 
 def _cmd_world_camera(args) -> int:
+    _needs_pybullet("camera")
     from .camera import StreamConfig, stream_world_camera
     from .scenes import SceneConfig
 
@@ -193,6 +203,7 @@ def _cmd_source_camera(args) -> int:
 
 
 def _eval_scenes(args) -> int:
+    _needs_pybullet("eval-scenes")
     import json
 
     from .. import bundle as B

@@ -117,13 +117,11 @@ class ConsoleServer:
     """The console of one peer. ``start()`` serves in a daemon thread, ``stop()`` ends it (idempotent)."""
 
     def __init__(self, peer: Any, cfg: ConsoleCfg):
-        try:
-            import uvicorn  # noqa: F401 - fail here, with the fix, when the extra is missing
+        from ...extras import require
 
-            from .app import ConsoleApp
-        except ImportError as e:
-            raise ConfigError(f"console: the web stack is not installed ({e.name}); "
-                              "pip install 'a4d-edge[console]'") from None
+        for module in ("uvicorn", "starlette", "jinja2", "multipart", "itsdangerous"):
+            require(module, "the discovery console", extra="console")  # fail here, with the fix
+        from .app import ConsoleApp
         if not cfg.enabled:
             raise ConfigError("console.bind is empty: no console to serve")
         self.cfg = cfg
