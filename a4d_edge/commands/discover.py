@@ -39,10 +39,13 @@ def register(sub) -> None:
 
 
 def register_bench(bench_sub) -> None:
-    """``bench console`` (docs/console.md); its module imports only the standard library until it runs."""
+    """``bench console`` (docs/console.md), ``bench fleet`` (docs/discovery.md); their modules import only
+    the standard library until they run."""
     from ..discovery.console.bench import register_bench as console_bench
+    from ..discovery.fleet_bench import register_bench as fleet_bench
 
     console_bench(bench_sub)
+    fleet_bench(bench_sub)
 
 
 def _discover(args) -> int:
