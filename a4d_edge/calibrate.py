@@ -12,6 +12,7 @@ flag then means "the conformal set holds both labels".
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,6 +22,8 @@ from .dataset import Dataset
 from .errors import UserInputError
 from .method import AxisSet, CalibrationTables, expected_calibration_error, l2_normalize, project, score
 from .method import calibrate as calibrate_lambda
+
+log = logging.getLogger(__name__)
 
 
 def check_disjoint(ds: Dataset, calib_split: str = "calib", train_split: str = "train") -> None:
@@ -123,7 +126,19 @@ def calibrate(z_by_image: dict[str, np.ndarray], ds: Dataset, axes: AxisSet,
         res.ece_before[split] = expected_calibration_error(score(ls)[ms], ys[ms])
         res.ece_after[split] = expected_calibration_error(calibrate_lambda(ls, tables)[ms], ys[ms])
         res.n[split] = int(ms.sum())
+    warn_if_worse(res)
     return res
+
+
+def warn_if_worse(res: CalibrationResult, tolerance: float = 0.005) -> list[str]:
+    """A WARNING naming the fix for every held-out split whose ECE the tables made worse; those splits."""
+    worse = [s for s in res.ece_after if s != "calib" and res.ece_after[s] > res.ece_before[s] + tolerance]
+    for s in worse:
+        log.warning("calibration made held-out %s worse: ECE %.3f before, %.3f after (%d labels; calib %d): the "
+                    "calib split is too small or unlike %s; add calib objects (a larger `a4d-edge world generate "
+                    "--objects`, or more labels of calib objects) and calibrate again, or keep the previous bundle",
+                    s, res.ece_before[s], res.ece_after[s], res.n.get(s, 0), res.n.get("calib", 0), s)
+    return worse
 
 
 def reliability_diagram(z_by_image, ds: Dataset, axes: AxisSet, tables: CalibrationTables, path,

@@ -161,7 +161,19 @@ def load_dataset(root: str | os.PathLike, check_images: bool = True) -> Dataset:
             records.append(rec)
     if not records:
         raise DatasetError(f"{labels_path}: no records")
+    warn_if_incomplete(root, meta)
     return Dataset(root=root, meta=meta, records=_paper_letters(meta, records, meta_path))
+
+
+def warn_if_incomplete(root: Path, meta: dict) -> bool:
+    """A WARNING naming the fix when dataset.json says ``complete: false`` (an unfinished generate); True then."""
+    if meta.get("complete", True) is not False:
+        return False
+    done, total = meta.get("objects_done", "?"), meta.get("objects", "?")
+    log.warning("%s: dataset.json says complete: false (%s of %s objects written: the generating run was "
+                "interrupted), so what is trained, calibrated or measured on it misses objects; finish it by "
+                "running the same `a4d-edge world generate --out %s ...` again (it resumes)", root, done, total, root)
+    return True
 
 
 def record_setting(rec: Record, meta: dict) -> tuple[bool, bool] | None:

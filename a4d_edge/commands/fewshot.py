@@ -161,6 +161,7 @@ def _fewshot(args) -> int:
                            "synthetic": bool(ds.meta.get("synthetic")), "affordances": {}}
     shots = [int(s) for s in args.shots.split(",") if s]
     learners = [s for s in args.learners.split(",") if s]
+    unmeasured: list[str] = []
     for name in args.affordance:
         rows = [r for r in recs if r.affordance == name]
         sel = np.array([idx[r.image] for r in rows])
@@ -176,11 +177,29 @@ def _fewshot(args) -> int:
                               zero_shot_axes=zero_shot, backbone=backbone, prompts=prompts)
         out["affordances"][name] = res
         print(f"\n## {name} ({len(rows)} labelled crops, {len({r.object_id for r in rows})} objects)")
-        print(format_table(res))
+        if res["results"]:
+            print(format_table(res))
+        else:
+            unmeasured.append(_nothing_measured(name, rows, args.shots))
+            print(unmeasured[-1])
     if args.out:
         with open(args.out, "w") as f:
             json.dump(out, f, indent=2, default=str)
+    if unmeasured:
+        raise UserInputError(" ".join(unmeasured))
     return 0
+
+
+def _nothing_measured(name: str, rows, shots: str) -> str:
+    """Why no shot count of ``name`` could be measured, and the fix."""
+    from ..discovery.fewshot import MIN_TEST_OBJECTS
+
+    pos = len({r.object_id for r in rows if r.label == 1})
+    neg = len({r.object_id for r in rows if r.label != 1})
+    few = "positive" if pos <= neg else "negative"
+    return (f"{name}: nothing measured: {pos} positive and {neg} negative object(s), and every shot count of "
+            f"--shots {shots} needs its draw plus {MIN_TEST_OBJECTS} objects of each class left to test; "
+            f"label more {few} objects or pass smaller --shots")
 
 
 def _probe(args) -> int:
