@@ -1,7 +1,7 @@
 """Same-object vs different-object embedding cosines, and the dedup threshold they validate (numpy only).
 
 The runtime drops a forwarded crop as a duplicate by embedding cosine only with a threshold
-measured on the model (``a4d.dedup_cosine`` in the graph's metadata; :mod:`.forward`). The
+measured on the model (``a4d.dedup_cosine`` in the graph's metadata; :mod:`a4d_edge.runtime.forward`). The
 export measures it on crops whose ``object_id`` is known (export/dedup.py; views of one
 object are same-object pairs, every other pair a different-object pair): the threshold is
 the smallest cosine that at most ``max_pair_rate`` (1 %) of the different-object pairs

@@ -1,6 +1,6 @@
 """The export's side of the embedding-dedup threshold: crops with object ids, and the metadata entry.
 
-The measurement itself is lean (:mod:`a4d_edge.runtime.dedup_measure`, also used by
+The measurement itself is lean (:mod:`a4d_edge.dedup_threshold`, also used by
 ``a4d-edge bench dedup``): on crops of the verify dataset whose ``object_id`` is known, the
 smallest cosine that at most 1 % of different-object pairs reach is stored in the shipped
 graph's metadata as ``a4d.dedup_cosine``; without enough pairs nothing is stored and the
@@ -14,7 +14,7 @@ from collections import defaultdict
 import numpy as np
 
 from a4d_edge.contract import META_DEDUP_COSINE
-from a4d_edge.runtime.dedup_measure import measure
+from a4d_edge.dedup_threshold import measure
 
 __all__ = ["object_crops", "measure", "with_threshold"]
 

@@ -14,7 +14,7 @@ Rules, side by side on the same pass:
 - ``pixels``: no ids — the crop's pixel hash, plus the graph's ``a4d.dedup_cosine`` when it
   has one (the runtime's default without ids);
 - ``pixels+measured``: no ids, pixel hash plus the cosine the export would store, measured
-  (:mod:`.dedup_measure`) on the objects of ``--measure-split`` (default ``calib``), which
+  (:mod:`a4d_edge.dedup_threshold`) on the objects of ``--measure-split`` (default ``calib``), which
   the pass then leaves out for every rule.
 
 Per rule: crops, distinct objects, forwarded, dropped as duplicates, merges (dropped crops
@@ -32,10 +32,11 @@ from typing import Any
 
 import numpy as np
 
+from a4d_edge.dedup_threshold import OLD_RULE, measure
 from a4d_edge.errors import UserInputError
+from a4d_edge.runtime.forward import Dedup, graph_dedup_cosine, identity_key
 
-from .dedup_measure import OLD_RULE, measure
-from .forward import Dedup, graph_dedup_cosine, identity_key
+from .fixtures import resolve_model
 
 
 def load_pass(root: Path, preprocess: Any, exclude_objects: set[str], seed: int) -> tuple[
@@ -98,7 +99,7 @@ def run_rule(ids: list[str], pixels: list[np.ndarray], emb: np.ndarray, *, use_i
 def run_dedup_bench(model: Path, dataset: Path, *, window_s: float, max_items: int, interval_s: float,
                     measure_split: str | None, seed: int = 0, threads: int = 0,
                     backend: str = "onnxruntime") -> dict[str, Any]:
-    from .engine import InferenceEngine
+    from a4d_edge.runtime.engine import InferenceEngine
 
     eng = InferenceEngine(model, threads=threads, backend=backend)
 
@@ -157,8 +158,6 @@ def format_table(r: dict[str, Any]) -> str:
 
 
 def main_dedup(args: argparse.Namespace) -> int:
-    from .bench import resolve_model
-
     model = resolve_model(args.model)
     if not (Path(args.dataset) / "labels.jsonl").is_file():
         raise UserInputError(f"{args.dataset}: not a dataset folder (no labels.jsonl); "

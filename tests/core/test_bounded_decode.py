@@ -17,7 +17,8 @@ import pytest
 from a4d_edge import bounded_decode as bd
 from a4d_edge.errors import InputRejected
 from a4d_edge.preprocess import read_header
-from a4d_edge.runtime import faults, intake
+from a4d_edge.reliability.inputs import jpeg_declaring
+from a4d_edge.runtime import intake
 
 
 def _jpeg(w: int = 48, h: int = 40, seed: int = 0) -> bytes:
@@ -36,7 +37,7 @@ def no_decode(monkeypatch):
 @pytest.mark.parametrize(("w", "h", "kind"), [(20000, 20000, "too_many_pixels"), (65500, 65500, "too_many_pixels"),
                                               (30000, 30000, "too_many_pixels"), (8000, 16, "bad_aspect_ratio")])
 def test_a_jpeg_bomb_is_refused_from_its_header(no_decode, w, h, kind):
-    bomb = faults.jpeg_declaring(w, h)
+    bomb = jpeg_declaring(w, h)
     assert len(bomb) < 1000 and (read_header(bomb).width, read_header(bomb).height) == (w, h)
     with pytest.raises(InputRejected) as e:
         bd.decode_bounded(bomb, "jpeg")
@@ -47,7 +48,7 @@ def test_a_jpeg_bomb_is_refused_from_its_header(no_decode, w, h, kind):
 def test_side_limit_and_payload_limit_before_any_decode(no_decode):
     lim = bd.ImageLimits(max_side=1000, max_payload_bytes=10_000)
     with pytest.raises(InputRejected, match="side_too_long") as e:
-        bd.decode_bounded(faults.jpeg_declaring(1001, 200), "jpeg", lim)
+        bd.decode_bounded(jpeg_declaring(1001, 200), "jpeg", lim)
     assert e.value.kind == "side_too_long"
     with pytest.raises(InputRejected) as e:
         bd.decode_bounded(b"\xff\xd8\xff" + bytes(10_000), "jpeg", lim)
@@ -108,7 +109,7 @@ def test_the_runtime_intake_and_the_peer_share_this_decode(monkeypatch):
     peer._check_crop_image(_jpeg())
     assert calls == ["jpeg", "jpeg"]
     with pytest.raises(InputRejected) as e:
-        peer._check_crop_image(faults.jpeg_declaring(20000, 20000))
+        peer._check_crop_image(jpeg_declaring(20000, 20000))
     assert e.value.kind == "too_large"
 
 

@@ -24,7 +24,7 @@ from a4d_edge import contract, schema
 from a4d_edge.discovery.peer import DiscoveryPeer
 from a4d_edge.errors import InputRejected
 from a4d_edge.method import l2_normalize
-from a4d_edge.runtime import faults
+from a4d_edge.reliability.inputs import jpeg_declaring
 from helpers.wait import wait_until
 
 KEY = contract.uncertain_key("r1", "cam0")
@@ -82,8 +82,7 @@ def test_jpeg_bombs_are_refused_as_too_large_from_their_header(setup):
         wait_until(lambda: (s := _status(robot)) and s["store"]["crops"] == 1, 20, "the warm-up crop stored")
         Path(f"/proc/{proc.pid}/clear_refs").write_text("5")  # peak RSS := current RSS
         before = _mem_kb(proc.pid)
-        bombs = [faults.jpeg_declaring(20000, 20000), faults.jpeg_declaring(65500, 65500),
-                 faults.jpeg_declaring(30000, 30000)]
+        bombs = [jpeg_declaring(20000, 20000), jpeg_declaring(65500, 65500), jpeg_declaring(30000, 30000)]
         assert all(len(b) < 1000 for b in bombs)
         for i, bomb in enumerate(bombs):
             pub.put(bomb, attachment=json.dumps(_meta(10 + i, z, f"bomb{i}")).encode())

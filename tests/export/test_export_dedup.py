@@ -13,10 +13,10 @@ pytest.importorskip("open_clip")
 from a4d_edge.backbone import ModelSpec, load_backbone
 from a4d_edge.contract import META_DEDUP_COSINE
 from a4d_edge.dataset import Record, append_records, write_meta
+from a4d_edge.dedup_threshold import measure, pair_cosines
 from a4d_edge.export.dedup import object_crops
 from a4d_edge.export.pipeline import ExportOptions, export_fused
 from a4d_edge.method import CalibrationTables
-from a4d_edge.runtime.dedup_measure import measure, pair_cosines
 from a4d_edge.runtime.engine import InferenceEngine
 from a4d_edge.runtime.forward import graph_dedup_cosine
 from a4d_edge.synthetic import SHAPES, draw

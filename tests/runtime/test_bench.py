@@ -2,7 +2,7 @@
 
 import pytest
 
-from a4d_edge.runtime.bench import format_table, run_bench
+from a4d_edge.bench.runtime_latency import format_table, run_bench
 
 pytestmark = pytest.mark.lean
 

@@ -25,7 +25,7 @@ from a4d_edge.preprocess import (
     prepare,
     read_header,
 )
-from a4d_edge.runtime.faults import amplification_inputs, jpeg, png_of_zeros, scene
+from a4d_edge.reliability.inputs import amplification_inputs, jpeg, png_of_zeros, scene
 from a4d_edge.runtime.intake import FrameLimits, frame_from_sample
 from a4d_edge.runtime.rois import crop_boxes, parse_rois
 from helpers.runtime import BLOCK, Collector, free_port, put_frame, run_json_script, status

@@ -11,8 +11,9 @@ import random
 
 import pytest
 
-from a4d_edge.runtime.faults import ROBOT, Camera, flood
-from a4d_edge.runtime.faults import status as client_status
+from a4d_edge.reliability.harness import ROBOT, Camera
+from a4d_edge.reliability.harness import status as client_status
+from a4d_edge.reliability.runtime_phases import flood
 from a4d_edge.runtime.rois import CameraInbox
 from a4d_edge.runtime.status import Stats
 from helpers.runtime import client_session, free_port

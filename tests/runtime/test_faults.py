@@ -4,7 +4,7 @@ import shutil
 
 import pytest
 
-from a4d_edge.runtime.faults import VLM_CYCLE, format_table, run_campaign
+from a4d_edge.reliability.faults import VLM_CYCLE, format_table, run_campaign
 from helpers.toy import TOY_GRAPH
 
 pytestmark = pytest.mark.lean
@@ -45,13 +45,13 @@ def test_quick_fault_campaign(capsys):
         assert peer["malformed"]["rejected"] == peer["malformed"]["sent"]
         assert peer["malformed"]["stored"] == peer["malformed"]["good_sent"]
         assert all(x["lost"] == 0 and x["integrity"] == "ok" for x in peer["kill9"])
-        att = peer["attacks"]  # issue 19: bombs, forged acks, an ack flood, 10**30 numbers
+        att = peer["attacks"]  # bombs, forged acks, an ack flood, 10**30 numbers
         assert att["bombs"]["rejected_too_large"] == att["bombs"]["sent"] == 2
         assert att["forged_acks"]["refused"] == 2 and att["forged_acks"]["fleet_unchanged"]
         assert att["ack_flood"]["crops_stored"] == att["ack_flood"]["crops_sent"]
         assert att["ack_flood"]["intake_queue_full"] == 0
         assert att["huge_numbers"]["rejected_bad_attachment"] == 4 and att["huge_numbers"]["intake_failed"] == 0
-        pc = r["peer_console"]  # issue 19: the console under slowloris, guesses, a chunked body, huge ids
+        pc = r["peer_console"]  # the console under slowloris, guesses, a chunked body, huge ids
         if "skipped" not in pc:  # the console needs the web extra
             assert pc["slowloris"]["real_ok"] == pc["slowloris"]["real_requests"] == 20, pc
             assert pc["guesses"]["refused_429"] > 0 and pc["guesses"]["right_secret_elsewhere"] == 303, pc
@@ -68,7 +68,7 @@ def test_quick_fault_campaign(capsys):
         # every way of failing reached the client and was named
         assert {"connection", "timeout", "http_5xx", "http_429", "bad_response"} <= set(vlm["oracle_failures"]), vlm
         assert vlm["server_requests"].get("down", 0) == 0, vlm
-        by_mode = {m["mode"]: m for m in vlm["modes"]}  # issue 19: a dripping server, lying usage figures
+        by_mode = {m["mode"]: m for m in vlm["modes"]}  # a dripping server, lying usage figures
         if by_mode["drip"]["server_requests"]:
             assert "timeout" in by_mode["drip"]["client_failures"], by_mode["drip"]
         if by_mode["negative_usage"]["server_requests"]:
@@ -81,8 +81,8 @@ def test_quick_fault_campaign(capsys):
 def test_budget_help_says_what_the_code_does():
     import argparse
 
-    from a4d_edge.runtime.cli import register_bench
-    from a4d_edge.runtime.faults import BUDGET_S, QUICK_BUDGET_S, Campaign
+    from a4d_edge.reliability.cli import register_bench
+    from a4d_edge.reliability.faults import BUDGET_S, QUICK_BUDGET_S, Campaign
 
     parser = argparse.ArgumentParser()
     register_bench(parser.add_subparsers())
@@ -96,15 +96,15 @@ def test_budget_help_says_what_the_code_does():
 
 
 def test_the_checkouts_model_is_found_from_any_directory(tmp_path, monkeypatch):
+    from a4d_edge.bench import fixtures as bench
     from a4d_edge.errors import UserInputError
-    from a4d_edge.runtime import bench
 
     checkout, elsewhere = tmp_path / "checkout", tmp_path / "elsewhere"
     (checkout / "models" / "default").mkdir(parents=True)
     shutil.copy(TOY_GRAPH, checkout / "models" / "default" / "model.onnx")
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
-    monkeypatch.setattr(bench, "CHECKOUT", checkout)  # what runtime/bench.py resolves to in a checkout
+    monkeypatch.setattr(bench, "CHECKOUT", checkout)  # what a4d_edge/bench/fixtures.py resolves to in a checkout
     assert bench.resolve_model() == checkout / "models" / "default" / "model.onnx"
     monkeypatch.setattr(bench, "CHECKOUT", tmp_path / "nowhere")
     with pytest.raises(UserInputError, match="pass --model"):

@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
+from a4d_edge.bench.dedup import run_dedup_bench, run_rule
+from a4d_edge.cli import main
 from a4d_edge.dataset import Record, append_records, write_meta
-from a4d_edge.runtime.bench_dedup import run_dedup_bench, run_rule
-from a4d_edge.runtime.cli import main
 from helpers.toy import TOY_GRAPH
 
 pytestmark = pytest.mark.lean

@@ -41,7 +41,7 @@ print("LEAN-OK")
 
 def test_runtime_imports_are_lean():
     mods = sorted(p.stem for p in RUNTIME_DIR.glob("*.py") if p.stem not in ("__init__", "__main__"))
-    assert {"node", "swap", "intake", "cli", "engine", "bench", "ros"} <= set(mods)
+    assert {"node", "swap", "intake", "cli", "engine", "ros"} <= set(mods)
     r = subprocess.run([sys.executable, "-c", SCRIPT % (BLOCKED, mods)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "LEAN-OK" in r.stdout and "usage: a4d-edge run" in r.stdout

@@ -1,0 +1,107 @@
+"""What the benches share: the model they run, synthetic camera frames, a runtime process, /proc figures.
+
+A bench runs ``python -m a4d_edge.runtime run`` as its own process on loopback
+(:func:`spawn_runtime`, :func:`wait_alive`, :func:`stop_runtime`) and reads the process's CPU
+and memory from ``/proc``. Without ``--model`` it runs the shipped default model,
+``models/default/model.onnx`` of the working directory, else of the checkout this package
+runs from (:func:`resolve_model`).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from a4d_edge import contract
+from a4d_edge.errors import UserInputError
+
+# Relative to a checkout: the working directory's, then the one this package runs from.
+DEFAULT_MODEL = Path("models") / "default" / "model.onnx"
+CHECKOUT = Path(__file__).resolve().parents[2]
+
+
+def resolve_model(model: str | Path | None = None) -> Path:
+    """``model`` if given (it must exist); else models/default/model.onnx of the working directory,
+    then of the checkout this package runs from."""
+    if model:
+        if not Path(model).is_file():
+            raise UserInputError(f"model {model} does not exist (pass --model FILE.onnx)")
+        return Path(model)
+    for base in (Path.cwd(), CHECKOUT):
+        if (base / DEFAULT_MODEL).is_file():
+            return base / DEFAULT_MODEL
+    raise UserInputError(f"no --model given and no {DEFAULT_MODEL} in the working directory or in {CHECKOUT}: "
+                         f"pass --model FILE.onnx")
+
+
+def proc_cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def proc_mem_mb(pid: int) -> tuple[float, float]:
+    vals = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        k, _, v = line.partition(":")
+        if k in ("VmRSS", "VmHWM"):
+            vals[k] = int(v.split()[0]) / 1024
+    return vals.get("VmRSS", 0.0), vals.get("VmHWM", 0.0)
+
+
+def textured_frame(w: int, h: int, seed: int = 0, blocks: int = 6) -> np.ndarray:
+    """A textured RGB frame (blurred noise and flat blocks): what a camera would send."""
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (h, w, 3), dtype=np.uint8), (0, 0), 3)
+    for _ in range(blocks):
+        x0, y0 = int(rng.integers(0, w - w // 4)), int(rng.integers(0, h - h // 4))
+        img[y0:y0 + h // 4, x0:x0 + w // 4] = rng.integers(0, 256, 3)
+    return img
+
+
+def roi_boxes(w: int, h: int, n: int) -> list[list[int]]:
+    return [[(i * w) // (n + 1), h // 6, (i * w) // (n + 1) + w // 3, h // 6 + h // 2] for i in range(n)]
+
+
+def pct(x: Sequence[float], q: float) -> float:
+    return float(np.percentile(np.asarray(x), q)) if len(x) else float("nan")
+
+
+
+
+def spawn_runtime(cfg_path: Path, tmp: Path) -> subprocess.Popen[bytes]:
+    """``a4d-edge run`` as its own process, logging to ``tmp/runtime.log``."""
+    with open(tmp / "runtime.log", "w") as logf:  # the child keeps its own copy of the descriptor
+        return subprocess.Popen([sys.executable, "-m", "a4d_edge.runtime", "run", "-c", str(cfg_path)],
+                                stdout=logf, stderr=subprocess.STDOUT, cwd=str(tmp))
+
+
+def wait_alive(session: Any, proc: subprocess.Popen[bytes], tmp: Path, timeout_s: float = 60.0) -> None:
+    """Until the runtime's liveliness token shows (bounded); its log if it died or never came up."""
+    deadline = time.monotonic() + timeout_s
+    while not list(session.liveliness().get(contract.alive_key("bench"), timeout=0.5)):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"runtime did not start:\n{(tmp / 'runtime.log').read_text()}")
+        time.sleep(0.05)
+
+
+def stop_runtime(session: Any, proc: subprocess.Popen[bytes]) -> None:
+    """Close the bench's session, then the runtime process it started (killed after 10 s)."""
+    session.close()
+    proc.terminate()
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def two_columns(rows: Sequence[tuple[str, str]]) -> str:
+    w = max(len(a) for a, _ in rows)
+    return "\n".join(f"{a:<{w}}  {b}" for a, b in rows)
