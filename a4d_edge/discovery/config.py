@@ -119,6 +119,8 @@ class DiscoveryConfig:
     refit_window_s: float = 60.0
     learn_interval_s: float = 2.0
     status_interval_s: float = 0.5
+    summary_interval_s: float = 60.0  # one INFO line of crops, labels and verdicts per interval; 0 = never
+    refusal_log_interval_s: float = 60.0  # a WARNING per kind of refused message at most once per interval
     model: ModelCfg = field(default_factory=ModelCfg)
     simulator: SimulatorCfg = field(default_factory=SimulatorCfg)
     vlm: VLMConfig = field(default_factory=VLMConfig)

@@ -42,6 +42,7 @@ from a4d_edge import contract, schema
 from a4d_edge.bundle import Bundle
 from a4d_edge.errors import ConfigError, InputRejected, UserInputError
 from a4d_edge.keys import SigningKey, TrustedKeys
+from a4d_edge.ratelog import RateLimitedLog
 from a4d_edge.vocabulary import BASE_AFFORDANCES, AffordancePrompt
 
 from .config import DiscoveryConfig
@@ -99,6 +100,8 @@ class DiscoveryPeer:
         self._accepted: dict[str, dict] = {}  # affordance → {"first", "last"} accepted candidates (this run)
         self._stop = threading.Event()
         self._intake_q: queue.Queue[Any] = queue.Queue(maxsize=cfg.intake.queue)
+        self._refusals = RateLimitedLog(log, cfg.refusal_log_interval_s)  # one WARNING per kind per interval
+        self._summary = _Summary(log, cfg.summary_interval_s)  # the periodic one-line INFO summary
         self._ack_q: queue.Queue[Any] = queue.Queue(maxsize=cfg.intake.ack_queue)  # acks never crowd out crops
         self._pushed: dict[str, int] = {}  # bundle id → version of bundles this peer served (acks must name one)
         self._label_q: queue.Queue[Any] = queue.Queue(maxsize=cfg.labeling.queue)
@@ -338,10 +341,14 @@ class DiscoveryPeer:
                     self._ingest_ack(item.key, item.payload)
             except InputRejected as e:
                 self.count(f"rejected_{e.kind}")
-                log.debug("skipped a %s message: %s", item.kind, e)
+                self.refused(e, f"a {item.kind} message", item.key)
             except Exception:  # noqa: BLE001 - one message never stops the peer
                 self.count("intake_failed")
                 log.exception("intake of a %s message failed", item.kind)
+
+    def refused(self, e: InputRejected, what: str, key: str) -> None:
+        """A WARNING per kind of refused message naming the reason, rate-limited (status counts every one)."""
+        self._refusals.warn(e.kind, "refused %s on %s as rejected_%s: %s", what, key, e.kind, e.detail)
 
     def ingest(self, key: str, payload: bytes, attachment: bytes | None, received_ns: int) -> tuple[int, bool]:
         """Validate one uncertain crop and commit it; :class:`InputRejected` names what was wrong."""
@@ -361,8 +368,9 @@ class DiscoveryPeer:
         if meta["robot"] != robot or meta["camera"] != camera:
             raise InputRejected("key_mismatch", f"attachment says {meta['robot']}/{meta['camera']}, key {key}")
         if meta["encoder"] != self.encoder:
-            raise InputRejected("wrong_encoder", f"crop embedded by encoder {meta['encoder'][:16]}, this peer "
-                                f"learns for {self.encoder[:16]}")
+            raise InputRejected("wrong_encoder", f"crop embedded by encoder {meta['encoder']}, this peer learns for "
+                                f"{self.encoder}: the robot runs another model than the peer's bundles are for; "
+                                "give the peer the robot's bundle (base_bundle) or run the peer's model on the robot")
         with np.errstate(over="ignore"):  # 1e300 becomes inf in float32: refused just below, not a warning
             emb = np.asarray(meta["embedding"], dtype=np.float32)
         if emb.shape != (self.dim,):
@@ -853,6 +861,9 @@ class DiscoveryPeer:
         while not self._stop.wait(self.cfg.status_interval_s):
             try:
                 self._refresh_status()
+                with self._counter_lock:
+                    counters = dict(self.counters)
+                self._summary.maybe_log(counters)
             except Exception:  # noqa: BLE001
                 self.count("status_failed")
                 log.debug("status refresh failed", exc_info=True)
@@ -933,6 +944,30 @@ class DiscoveryPeer:
                                     upper, claimed, self.current.version)
             out[name] = entry
         return out
+
+
+class _Summary:
+    """One INFO line every ``interval_s`` (0 = never): crops, labels and verdicts since the last one."""
+
+    def __init__(self, logger: logging.Logger, interval_s: float) -> None:
+        self.logger, self.interval_s = logger, interval_s
+        self._last: dict[str, int] = {}
+        self._at = time.monotonic()
+
+    def maybe_log(self, counters: dict[str, int], now: float | None = None) -> str | None:
+        now = time.monotonic() if now is None else now
+        if self.interval_s <= 0 or now - self._at < self.interval_s:
+            return None
+        d = {k: v - self._last.get(k, 0) for k, v in counters.items()}
+        self._last, since, self._at = dict(counters), now - self._at, now
+        refused = {k.removeprefix("rejected_"): v for k, v in sorted(d.items()) if k.startswith("rejected_") and v}
+        line = (f"last {since:.0f} s: {d.get('stored', 0)} crops stored ({d.get('duplicate', 0)} duplicates, "
+                f"{sum(refused.values())} refused{' ' + str(refused) if refused else ''}), "
+                f"{d.get('labels', 0)} labels, verdicts: {d.get('candidates_accepted', 0)} accepted, "
+                f"{d.get('candidates_rejected', 0)} rejected, {d.get('insufficient_evidence', 0)} insufficient "
+                f"evidence; {d.get('bundles_pushed', 0)} bundles pushed")
+        self.logger.info("%s", line)
+        return line
 
 
 def _jsonable(obj: Any) -> Any:

@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 from a4d_edge.errors import ConfigError
+from a4d_edge.ratelog import RateLimitedLog
 from a4d_edge.vocabulary import BASE_AFFORDANCES, antonym_of, check_name
 
 from ..prompts import PromptTemplate, RenderedPrompt, load_template, render
@@ -380,27 +381,6 @@ class _NoRedirect(urllib.request.HTTPRedirectHandler):
         return None
 
 
-class _RateLimitedLog:
-    """One warning per failure kind per ``interval_s``, with the count of the quiet ones."""
-
-    def __init__(self, interval_s: float = 60.0):
-        self.interval_s = interval_s
-        self._last: dict[str, float] = {}
-        self._quiet: collections.Counter[str] = collections.Counter()
-        self._lock = threading.Lock()
-
-    def warn(self, kind: str, msg: str) -> None:
-        now = time.monotonic()
-        with self._lock:
-            last = self._last.get(kind)
-            if last is not None and now - last < self.interval_s:
-                self._quiet[kind] += 1
-                return
-            self._last[kind] = now
-            quiet = self._quiet.pop(kind, 0)
-        log.warning("%s%s", msg, f" ({quiet} more like it not shown)" if quiet else "")
-
-
 class _HourlyBudget:
     """Sliding one-hour windows of requests and tokens; 0 = unlimited."""
 
@@ -520,7 +500,7 @@ class VLMOracle:
         self._budget = _HourlyBudget(cfg.hourly_budget, cfg.hourly_token_budget, clock)
         self._stats = _Stats()
         self._lock = threading.Lock()
-        self._log = _RateLimitedLog()
+        self._log = RateLimitedLog(log)
         self._closing = threading.Event()
         self._rng = random.Random()
 
