@@ -128,6 +128,22 @@ def warn_if_unreachable(cfg: RuntimeConfig) -> None:
         log.warning("zenoh: listen = [] and connect = [] with multicast scouting off: nothing can reach this "
                     "runtime; set zenoh.listen (e.g. --listen tcp/127.0.0.1:7447, where `a4d-edge camera` connects "
                     "by default) or zenoh.connect (a router)")
+        return
+    z = cfg.zenoh
+    if z.config_file:
+        return  # its own file: Zenoh's rules, not ours to second-guess
+    mode, scouting = z.mode or "peer", bool(z.multicast_scouting)
+    if mode == "client" and not z.connect and not scouting:
+        log.warning("zenoh: mode = \"client\" with no zenoh.connect and multicast scouting off: a client only "
+                    "talks through a router it connects to, and there is none; set zenoh.connect to the router")
+    elif mode == "peer" and z.connect and z.gossip is False:
+        log.warning("zenoh: peer mode with gossip = false: this runtime reaches %s, but peers behind that router "
+                    "(a discovery peer, a planner) are never discovered and miss its messages; set zenoh.gossip = "
+                    "true or zenoh.mode = \"client\"", z.connect)
+    elif mode == "peer" and not z.connect and not scouting:
+        log.info("zenoh: peer mode, listening on %s, no zenoh.connect and multicast scouting off: only sessions "
+                 "that connect to it reach this runtime; a router (and the peers behind it) never will unless it is "
+                 "in zenoh.connect", z.listen)
 
 
 def _add_run(sub: Subparsers[argparse.ArgumentParser]) -> None:

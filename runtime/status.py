@@ -25,27 +25,27 @@ from typing import Any
 
 import numpy as np
 
+from a4d_edge.ratelog import RateLimitedLog
+
 from . import native_log
 
 log = logging.getLogger("a4d_edge.runtime")
 
 
 class OnceLogger:
-    """Log the first occurrence of each kind at WARNING, later ones at DEBUG."""
+    """Log each kind at WARNING at most once per ``interval_s`` (the next says how many were quiet), the rest at DEBUG.
 
-    def __init__(self, logger: logging.Logger = log):
-        self._seen: set[str] = set()
-        self._lock = threading.Lock()
+    Refused input is logged with its reason without a flood: a robot fed malformed messages
+    all day logs one line per kind a minute; status counts every one.
+    """
+
+    def __init__(self, logger: logging.Logger = log, interval_s: float = 60.0):
+        self._limited = RateLimitedLog(logger, interval_s)
         self._log = logger
 
     def __call__(self, kind: str, msg: str, *args: object) -> None:
-        with self._lock:
-            first = kind not in self._seen
-            self._seen.add(kind)
-        if first:
-            self._log.warning("[%s] " + msg + " (further %s events are counted in status, not logged)",
-                              kind, *args, kind)
-        else:
+        every = f" (counted in status; logged at most once per {self._limited.interval_s:g} s)"
+        if not self._limited.warn(kind, "[%s] " + msg + every, kind, *args):
             self._log.debug("[%s] " + msg, kind, *args)
 
 
