@@ -28,6 +28,7 @@ SUBCOMMAND_MODULES = [
     "a4d_edge.recipe",
     "a4d_edge.export.cli",
     "a4d_edge.world.cli",
+    "a4d_edge.commands.record",  # the sink beside the world's camera sources
     "a4d_edge.runtime.cli",
     "a4d_edge.bench.cli",
     "a4d_edge.reliability.cli",

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from a4d_edge.commands.cliutil import add_parser
-from a4d_edge.commands.common import add_model_args
+from a4d_edge.cliutil import add_parser
 from a4d_edge.errors import UserInputError
+from a4d_edge.model_args import add_model_args
 
 
 def register(sub) -> None:
@@ -90,9 +90,9 @@ def _head_args(p) -> None:
 
 def _backbone_and_head(args):
     from a4d_edge import bundle as B
-    from a4d_edge.commands.calibrate import backbone_and_prompts
     from a4d_edge.keys import TrustedKeys
     from a4d_edge.method import CalibrationTables
+    from a4d_edge.model_args import backbone_and_prompts
     from a4d_edge.vocabulary import BASE_AFFORDANCES
 
     if args.bundle:

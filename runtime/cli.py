@@ -29,7 +29,7 @@ Subparsers = argparse._SubParsersAction  # what add_subparsers() returns (argpar
 
 
 def _run(args: argparse.Namespace) -> int:
-    from a4d_edge.commands.cliutil import DEFAULT_ENDPOINT
+    from a4d_edge.cliutil import DEFAULT_ENDPOINT
 
     from .config import load
 
@@ -82,7 +82,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _make_node(cfg: RuntimeConfig) -> RuntimeNode:
-    from a4d_edge.commands.cliutil import is_onnxruntime_error
+    from a4d_edge.cliutil import is_onnxruntime_error
 
     from .node import RuntimeNode
 
@@ -101,7 +101,7 @@ def check_paths(cfg: RuntimeConfig) -> None:
     that reads but fails verification is a rejected bundle, acked with its reason.
     """
     from a4d_edge import bundle as B
-    from a4d_edge.commands.cliutil import check_model_path
+    from a4d_edge.cliutil import check_model_path
 
     check_model_path(cfg.model)
     for k in cfg.trusted_keys:
@@ -147,7 +147,7 @@ def warn_if_unreachable(cfg: RuntimeConfig) -> None:
 
 
 def _add_run(sub: Subparsers[argparse.ArgumentParser]) -> None:
-    from a4d_edge.commands.cliutil import DEFAULT_ENDPOINT, HelpFormatter, add_verbose
+    from a4d_edge.cliutil import DEFAULT_ENDPOINT, HelpFormatter, add_verbose
 
     p = sub.add_parser("run", help="run the edge runtime (onnxruntime on Eclipse Zenoh)",
                        description="Serve affordances for camera frames on Zenoh; see docs/runtime.md. Without "

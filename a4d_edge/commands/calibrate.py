@@ -7,8 +7,8 @@ import json
 from pathlib import Path
 
 from ..errors import UserInputError
-from .cliutil import add_parser, quiet_open_clip
-from .common import add_model_args, refuse_random, spec_from_args
+from ..model_args import add_model_args, backbone_and_prompts
+from .cliutil import add_parser
 
 
 def register(sub) -> None:
@@ -39,62 +39,6 @@ def register(sub) -> None:
                         "(folded into the tables for --tau; the graph and runtime are unchanged)")
     p.add_argument("--alpha", type=float, default=0.1, help="conformal miscoverage level (each class ≥ 1 − alpha)")
     p.set_defaults(func=_calibrate)
-
-
-def report_path(report: str | Path, value: str | None) -> str | None:
-    """A path from a train report: absolute, else relative to the report's folder, else (reports
-    written before paths were stored so) relative to where train ran, else the report's folder by name."""
-    if value is None:
-        return None
-    p = Path(value)
-    if p.is_absolute():
-        return str(p)
-    base = Path(report).resolve().parent
-    for cand in (base / p, Path.cwd() / p, base / p.name):
-        if cand.exists():
-            return str(cand)
-    return str(base / p)
-
-
-def _conflicts(args, model: dict) -> list[str]:
-    """Model flags that contradict the train report's model."""
-    out = []
-    if args.arch is not None and args.arch != model.get("arch"):
-        out.append(f"--arch {args.arch} (the report says {model.get('arch')})")
-    if args.quick_gelu is not None and model.get("quick_gelu") is not None and args.quick_gelu != model["quick_gelu"]:
-        out.append(f"--{'' if args.quick_gelu else 'no-'}quick-gelu (the report says {model['quick_gelu']})")
-    if args.model_config is not None and args.model_config != model.get("config_file"):
-        out.append(f"--model-config {args.model_config} (the report says {model.get('config_file')})")
-    return out
-
-
-def backbone_and_prompts(args, names, what: str = "sign a bundle"):
-    from ..backbone import ModelSpec, load_backbone
-    from ..train.trainer import load_report, prompts_for
-    from ..vocabulary import PROMPT_TEMPLATE, AffordancePrompt
-
-    prompts = None
-    spec = spec_from_args(args)
-    if getattr(args, "train_report", None):
-        try:
-            rep = load_report(args.train_report)
-        except ValueError as e:
-            raise UserInputError(str(e)) from None
-        bad = _conflicts(args, rep["model"])
-        if bad:
-            raise UserInputError(f"{args.train_report} fixes the model; conflicting flags: {', '.join(bad)}")
-        model = dict(rep["model"])
-        model["config_file"] = report_path(args.train_report, model.get("config_file"))
-        spec = ModelSpec(**model)
-        spec.weights = args.weights or report_path(args.train_report, rep["weights"])
-        trained = {d["name"]: AffordancePrompt.from_dict(d) for d in rep["prompts"]}
-        prompts = [trained.get(n) or prompts_for([n], PROMPT_TEMPLATE)[0] for n in names]
-    refuse_random(spec, args, what)
-    with quiet_open_clip():
-        bb = load_backbone(spec)
-    if prompts is None:
-        prompts = prompts_for(names, PROMPT_TEMPLATE)
-    return bb, prompts
 
 
 def _version_and_lineage(path: str | Path) -> tuple[int, str]:

@@ -50,7 +50,7 @@ class StreamConfig:
 
     @classmethod
     def from_args(cls, args) -> StreamConfig:
-        from ..commands.cliutil import endpoints
+        from ..cliutil import endpoints
 
         connect, listen = endpoints(args)  # neither given: connect where `a4d-edge run` listens by default
         return cls(robot=args.robot, cam=args.cam, rate=args.rate, duration=args.duration,
@@ -455,7 +455,7 @@ def _stream_source_camera(config: StreamConfig, source: str, loop: bool, topic: 
                           reply_timeout: float, wait_subscriber: float) -> int:
     import zenoh
 
-    from ..commands.cliutil import wait_for_match
+    from ..cliutil import wait_for_match
 
     frames = open_source(source, loop=loop, topic=topic)
     recorded = isinstance(frames, McapSource)

@@ -13,7 +13,7 @@ def _csv(text: str) -> tuple[str, ...]:
 
 
 def _add_zenoh_args(p: argparse.ArgumentParser) -> None:
-    from ..commands.cliutil import add_endpoint_args
+    from ..cliutil import add_endpoint_args
 
     p.add_argument("--robot", default="robot", help="robot name in the key expression (the runtime's default robot)")
     p.add_argument("--cam", default="cam0", help="camera name in the key expression (the runtime's default camera)")
@@ -25,7 +25,7 @@ def _add_zenoh_args(p: argparse.ArgumentParser) -> None:
 
 
 def register(subparsers) -> None:
-    from ..commands.cliutil import HelpFormatter, add_parser, add_verbose
+    from ..cliutil import HelpFormatter, add_parser, add_verbose
 
     world = subparsers.add_parser("world", help="the synthetic affordance world (pybullet): data, labels, camera",
                                   description="The synthetic affordance world: physics labels and CPU renders.")
@@ -112,11 +112,6 @@ def register(subparsers) -> None:
     cam.add_argument("--loop", action="store_true", help="restart files/folders/recordings at the end")
     _add_zenoh_args(cam)
     cam.set_defaults(func=_cmd_source_camera)
-
-    # The sink beside the real sources: `a4d-edge record` (a4d_edge/commands/record.py).
-    from ..commands import record
-
-    record.register(subparsers)
 
 
 def _needs_pybullet(what: str) -> None:

@@ -18,8 +18,8 @@ import pytest
 
 from a4d_edge import bundle as B
 from a4d_edge import cli
-from a4d_edge.commands.calibrate import report_path
 from a4d_edge.keys import SigningKey
+from a4d_edge.model_args import report_path
 from helpers.runtime import make_bundle, save_pub
 from helpers.toy import TOY_GRAPH, toy_head
 
