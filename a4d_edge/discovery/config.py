@@ -53,14 +53,29 @@ class IntakeCfg:
     max_side: int = 8192
     max_aspect_ratio: float = 32.0  # the runtime never forwards a crop more elongated (crop_too_elongated)
     # acks waiting for the intake worker, in their own queue: a flood of acks never crowds out crops
-    ack_queue: int = 64
+    ack_queue: int = 1024  # a fleet acks each push at once: room for every robot
+    # The crops' queue is also bounded in bytes (payload + attachment) and per robot; when it is
+    # full the robot holding the most loses its oldest crop (a flood costs the flooding robot).
+    queue_bytes: int = 64 << 20
+    robot_queue: int = 64
+    workers: int = 2  # validator threads (attachment, embedding, JPEG header and bounded decode)
+    # Group commit: one transaction per commit_max crops, or commit_ms after the group's first crop.
+    commit_max: int = 64
+    commit_ms: float = 20.0
 
     def __post_init__(self) -> None:
-        for name in ("queue", "max_payload_bytes", "max_attachment_bytes", "max_pixels", "max_side", "ack_queue"):
+        for name in ("queue", "max_payload_bytes", "max_attachment_bytes", "max_pixels", "max_side", "ack_queue",
+                     "queue_bytes", "robot_queue", "workers", "commit_max"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"intake.{name} must be at least 1, got {getattr(self, name)}")
         if self.max_aspect_ratio < 1:
             raise ConfigError(f"intake.max_aspect_ratio must be at least 1, got {self.max_aspect_ratio}")
+        if self.queue_bytes < self.max_payload_bytes + self.max_attachment_bytes:
+            raise ConfigError(f"intake.queue_bytes ({self.queue_bytes}) must hold one crop of the largest size "
+                              f"(intake.max_payload_bytes + intake.max_attachment_bytes)")
+        if not 0 <= self.commit_ms <= 10_000 or self.workers > 64:
+            raise ConfigError(f"intake.commit_ms must lie in 0..10000 and intake.workers in 1..64, got "
+                              f"{self.commit_ms} and {self.workers}")
 
 
 @dataclass

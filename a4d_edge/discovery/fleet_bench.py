@@ -16,9 +16,10 @@ What it starts, all on loopback (``tcp/127.0.0.1``, multicast scouting off):
 
 When a crop was stored is read from the peer's SQLite store itself (a read-only connection
 polled every 20 ms sees committed rows only), so *send → store* is send → committed.
-*Push → receipt* runs from the console request to each robot's subscriber. A crop sent while
-the router is down, or before the robot's route to the peer is back, is counted as sent
-during the outage, apart from the others. The peer's RSS (``/proc``, sampled, plus its
+*Push → receipt* runs from the console request to each robot's subscriber. A crop sent from
+0.25 s before the router was killed (it may be in the router's buffers) until that robot's
+first crop after the restart is stored again is counted as sent during the outage, apart
+from the others. The peer's RSS (``/proc``, sampled, plus its
 kernel high-water mark) and CPU (utime + stime over the offering phase) are read from
 outside. Everything is bounded: ``--seconds`` of offering, then at most ``--drain-s`` for
 the last crops; every wait has a deadline. Figures are printed, never asserted.
@@ -51,6 +52,7 @@ MAX_ROBOTS, MAX_RATE, MAX_SECONDS = 500, 50.0, 3600.0
 ENCODER = "f" * 64  # no model runs: the peer only checks that crops name its encoder
 PEER = "fleet"
 CAMERA = "cam0"
+IN_FLIGHT_NS = 250_000_000  # a crop sent this shortly before the router is killed counts as sent during the outage
 NAMES = ("graspable", "movable")
 RETRY = json.dumps({"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2.0})
 ROUTER_MAIN = r"""
@@ -182,8 +184,8 @@ def format_table(res: dict) -> str:
     if res.get("router_restart"):
         rr = res["router_restart"]
         rows.append(("router restart", f"down {rr['down_s']} s; first crop stored {num(rr['first_stored_after_s'])} s "
-                                       f"after it was back; robots routed again after {num(rr['rerouted_p99_s'])} s "
-                                       f"(p99)"))
+                                       f"after it was back; each robot's first crop stored again within "
+                                       f"{num(rr['robots_back_p99_s'])} s (p99)"))
     if res.get("reconnect"):
         rc = res["reconnect"]
         rows.append(("robots that reconnected", f"{rc['robots']}: {rc['got_newest']} got the newest bundle by their "
@@ -655,22 +657,24 @@ def run_bench(opts: BenchOptions, tmp: Path) -> dict:
 def _restart_router(bench: _Bench, router: _Router, robots: list[_Robot], down_s: float) -> dict:
     bench.outage.set()
     t_kill = time.monotonic()
+    kill_ns = time.time_ns()
     router.kill()
+    for s in list(bench.sent.values()):  # in the router's buffers when it died: sent during the outage
+        if s.t_ns >= kill_ns - IN_FLIGHT_NS:
+            s.outage = True
     time.sleep(down_s)
     router.start()
     t_back = time.monotonic()
     t_back_ns = time.time_ns()
-    rerouted: list[float] = []
     pending = [r for r in robots if r.online]
     deadline = t_back + 30
     while pending and time.monotonic() < deadline:
         for r in list(pending):
             if r.routed():
-                rerouted.append(time.monotonic() - t_back)
                 pending.remove(r)
         time.sleep(0.02)
     bench.outage.clear()
-    return {"down_s": round(t_back - t_kill, 2), "back_ns": t_back_ns, "rerouted_p99_s": _r(pct(rerouted, 99), 2),
+    return {"down_s": round(t_back - t_kill, 2), "kill_ns": kill_ns, "back_ns": t_back_ns,
             "not_rerouted": len(pending)}
 
 
@@ -690,6 +694,15 @@ def _figures(opts: BenchOptions, bench: _Bench, robots: list[_Robot], pushes: li
              cpu1: float | None, t0: float, t1: float, t_last_send_ns: int, acks_stored: dict[str, int],
              load_start: list, load_end: list) -> dict:
     sent, stored = bench.sent, bench.stored
+    rr = events.get("router_restart")
+    if rr is not None:  # for each robot the outage lasts until its first crop sent after it is stored again
+        first_ok: dict[str, int] = {}
+        for (robot, _), s in sent.items():
+            if s.t_ns >= rr["back_ns"] and (robot, _) in stored:
+                first_ok[robot] = min(first_ok.get(robot, s.t_ns), s.t_ns)
+        for (robot, _), s in sent.items():
+            if rr["kill_ns"] - IN_FLIGHT_NS <= s.t_ns < first_ok.get(robot, rr["back_ns"]):
+                s.outage = True
     outside = [k for k, s in sent.items() if not s.outage]
     inside = [k for k, s in sent.items() if s.outage]
     ok = [k for k in outside if k in stored]
@@ -698,8 +711,9 @@ def _figures(opts: BenchOptions, bench: _Bench, robots: list[_Robot], pushes: li
     drops = {k: int(v) for k, v in intake.items() if v and (k.startswith("rejected_") or k.endswith("_full")
                                                             or k in ("duplicate", "intake_failed",
                                                                      "callback_failed"))}
-    received = int(intake.get("uncertain_received", 0))
-    never = len(sent) - received - int(intake.get("intake_queue_full", 0))
+    # what the peer's counters do not account for never reached it (no route, Zenoh's own drops)
+    never = (sum(1 for k in sent if k not in stored) - sum(v for k, v in drops.items() if k != "duplicate"
+                                                           and not k.startswith("ack")))
     if never > 0:
         drops["not_received_by_the_peer"] = never
     push_ms: list[float] = []
@@ -717,11 +731,14 @@ def _figures(opts: BenchOptions, bench: _Bench, robots: list[_Robot], pushes: li
     span = max(t1 - t0, 1e-9)
     stored_during = sum(1 for k in stored if k in sent and stored[k] <= t_last_send_ns)
     last_store = max((stored[k] for k in ok), default=None)
-    rr = events.get("router_restart")
     if rr is not None:
         after = [v for k, v in stored.items() if v >= rr["back_ns"]]
         rr["first_stored_after_s"] = _r((min(after) - rr["back_ns"]) / 1e9, 2) if after else None
+        back = [min(stored[k] for k in stored if k[0] == robot and k in sent and sent[k].t_ns >= rr["back_ns"])
+                - rr["back_ns"] for robot in first_ok]
+        rr["robots_back_p99_s"] = _r(pct([b / 1e9 for b in back], 99), 2)
         rr.pop("back_ns", None)
+        rr.pop("kill_ns", None)
     n_acks = sum(acks_stored.values())
     return {
         "options": {k: v for k, v in opts.__dict__.items() if k != "overrides"} | {"overrides": opts.overrides},

@@ -2,9 +2,12 @@
 
 Threads, each with one job, so that nothing slow runs in a Zenoh callback:
 
-- **callbacks** only copy the sample into a bounded queue (full → counted, dropped);
-- **intake** validates each uncertain message (attachment, encoder, embedding size,
-  a JPEG that really decodes) and commits it to the store, or counts why not;
+- **callbacks** only copy the sample into a bounded queue (full → counted, dropped); crops go
+  into a queue bounded in items, bytes and per robot, served robot by robot (``intake.py``);
+- **intake** validator threads check each uncertain message (attachment, encoder, embedding
+  size, a JPEG that really decodes) or count why not, and one writer commits them to the store
+  in groups (a transaction per ``intake.commit_max`` crops or ``intake.commit_ms``); acks have
+  their own thread;
 - **labeler** asks the oracles for proposals (the vocabulary grows from them) and for
   labels of the affordances being learned, and sends each answer straight back to the
   robot on ``a4d/<robot>/resolution/<cam>`` (the fallback, within seconds);
@@ -47,6 +50,7 @@ from a4d_edge.vocabulary import BASE_AFFORDANCES, AffordancePrompt
 
 from .config import DiscoveryConfig
 from .gate import INSUFFICIENT, balanced_lower_bound, balanced_with_bound, z_value
+from .intake import CropIntake, Pending, ValidCrop
 from .learn import Candidate, LabelledSet, learn_affordance, replace_axis, replace_tables, table_row
 from .oracles import Label, Oracle, OracleCannotAnswer, OracleChain, OracleUnavailable
 from .store import AUDIT, DiscoveryStore
@@ -99,9 +103,11 @@ class DiscoveryPeer:
         self._recent: collections.deque[dict] = collections.deque(maxlen=20)  # the last candidates, for status
         self._accepted: dict[str, dict] = {}  # affordance → {"first", "last"} accepted candidates (this run)
         self._stop = threading.Event()
-        self._intake_q: queue.Queue[Any] = queue.Queue(maxsize=cfg.intake.queue)
+        # crops: a fair bounded queue, validator threads and group commits (intake.py)
         self._refusals = RateLimitedLog(log, cfg.refusal_log_interval_s)  # one WARNING per kind per interval
         self._summary = _Summary(log, cfg.summary_interval_s)  # the periodic one-line INFO summary
+        self._intake = CropIntake(cfg.intake, self.store, self._validate_logged, self.count, self._enqueue_label,
+                                  self._stop)
         self._ack_q: queue.Queue[Any] = queue.Queue(maxsize=cfg.intake.ack_queue)  # acks never crowd out crops
         self._pushed: dict[str, int] = {}  # bundle id → version of bundles this peer served (acks must name one)
         self._label_q: queue.Queue[Any] = queue.Queue(maxsize=cfg.labeling.queue)
@@ -229,6 +235,11 @@ class DiscoveryPeer:
         _ = self.oracle  # fail at start, not on the first crop
         zconf = build_config(self.cfg.zenoh)
         zconf.insert_json5("timestamping/enabled", "true")  # the advanced publisher's cache needs it
+        if not self.cfg.zenoh.config_file and not any(k.startswith("transport/shared_memory")
+                                                      for k in self.cfg.zenoh.extra):
+            # every crop is copied out of Zenoh anyway; with shared memory on, the peer maps a 16 MB
+            # pool per sender on its host (docs/discovery.md, "A fleet")
+            zconf.insert_json5("transport/shared_memory/enabled", "false")
         self.session = open_session(zconf)
         s = self.session
         for robot in self.cfg.robots:
@@ -243,7 +254,7 @@ class DiscoveryPeer:
         self._refresh_status()
         workers = self.label_workers()
         loops: list[tuple[str, Callable[[], None]]] = [
-            ("intake", self._intake_loop), ("acks", lambda: self._intake_loop(self._ack_q)),
+            *self._intake.loops(), ("acks", lambda: self._intake_loop(self._ack_q)),
             *((f"labeler-{i}", functools.partial(self._label_loop, sweeper=i == 0)) for i in range(workers)),
             ("learner", self._learn_loop), ("status", self._status_loop)]
         for name, fn in loops:
@@ -259,7 +270,8 @@ class DiscoveryPeer:
 
     def close(self) -> None:
         self._stop.set()
-        for q in (self._intake_q, self._ack_q, self._label_q):
+        self._intake.close()
+        for q in (self._ack_q, self._label_q):
             with contextlib.suppress(queue.Full):  # a full queue's worker sees the stop event instead
                 q.put_nowait(_STOP)
         for t in self._threads:
@@ -286,7 +298,10 @@ class DiscoveryPeer:
 
     def _queue_sample(self, kind: str, sample: Any) -> None:
         """Copy the sample into its kind's own bounded queue (acks and crops never crowd each other out)."""
-        q, full = (self._ack_q, "ack_queue_full") if kind == "ack" else (self._intake_q, "intake_queue_full")
+        if kind != "ack":
+            self._intake.offer(sample)
+            return
+        q, full = self._ack_q, "ack_queue_full"
         try:
             if kind == "ack" and len(sample.payload) > ACK_MAX_BYTES:  # not even copied out of Zenoh
                 self.count("rejected_ack_too_large")
@@ -326,8 +341,8 @@ class DiscoveryPeer:
     # ------------------------------------------------------------ intake
 
     def _intake_loop(self, q: queue.Queue[Any] | None = None) -> None:
-        """Drain one intake queue (crops by default; the ack thread drains ``_ack_q``)."""
-        q = self._intake_q if q is None else q
+        """Drain one intake queue (the ack thread drains ``_ack_q``; crops go through ``intake.py``)."""
+        q = self._ack_q if q is None else q
         while not self._stop.is_set():
             item = q.get()
             if item is _STOP:
@@ -346,13 +361,35 @@ class DiscoveryPeer:
                 self.count("intake_failed")
                 log.exception("intake of a %s message failed", item.kind)
 
+    def ingest(self, key: str, payload: bytes, attachment: bytes | None, received_ns: int) -> tuple[int, bool]:
+        """Validate one uncertain crop and commit it; :class:`InputRejected` names what was wrong."""
+        crop = self.validate_crop(Pending("", key, payload, attachment, received_ns))
+        crop_id, new = self.store.add_crop(crop.jpeg, crop.meta, crop.embedding, received_ns)
+        self.count("stored" if new else "duplicate")
+        if new:
+            log.debug("stored crop %d from %s/%s seq %s (%s)", crop_id, crop.meta["robot"], crop.meta["camera"],
+                      crop.meta["seq"], crop.meta.get("reason", "uncertain"))
+        return crop_id, new
+
     def refused(self, e: InputRejected, what: str, key: str) -> None:
         """A WARNING per kind of refused message naming the reason, rate-limited (status counts every one)."""
         self._refusals.warn(e.kind, "refused %s on %s as rejected_%s: %s", what, key, e.kind, e.detail)
 
-    def ingest(self, key: str, payload: bytes, attachment: bytes | None, received_ns: int) -> tuple[int, bool]:
-        """Validate one uncertain crop and commit it; :class:`InputRejected` names what was wrong."""
+    def _validate_logged(self, item: Pending) -> ValidCrop:
+        try:
+            return self.validate_crop(item)
+        except InputRejected as e:
+            self.refused(e, "an uncertain crop", item.key)
+            raise
+
+    def validate_crop(self, item: Pending) -> ValidCrop:
+        """Every check of one uncertain crop (:class:`InputRejected` names what was wrong), nothing stored.
+
+        What it returns holds the JPEG bytes, the attachment without its embedding and the
+        embedding as float32; the decoded pixels are dropped inside the check.
+        """
         lim = self.cfg.intake
+        key, payload, attachment = item.key, item.payload, item.attachment
         try:
             robot, camera = contract.parse_robot_camera(key, "uncertain")
         except ValueError as e:
@@ -378,12 +415,8 @@ class DiscoveryPeer:
         if not np.isfinite(emb).all() or not np.any(emb):  # 1e300 is inf in float32; zeros have no direction
             raise InputRejected("bad_embedding", "embedding is all zeros or not finite in float32")
         self._check_crop_image(payload)
-        crop_id, new = self.store.add_crop(payload, meta, emb, received_ns)
-        self.count("stored" if new else "duplicate")
-        if new:
-            log.debug("stored crop %d from %s/%s seq %s (%s)", crop_id, robot, camera, meta["seq"],
-                      meta.get("reason", "uncertain"))
-        return crop_id, new
+        meta.pop("embedding", None)  # kept as float32 only
+        return ValidCrop(payload, meta, emb, item.received_ns)
 
     def _check_crop_image(self, payload: bytes) -> None:
         """The crop is a whole JPEG within the size limits: the runtime's bounded decode, header first.

@@ -479,6 +479,76 @@ class DiscoveryStore:
                 self._evict(c, self.max_crops, keep=crop_id)
         return crop_id, True
 
+    def add_crops(self, crops: Sequence[tuple[bytes, dict, np.ndarray, int]]
+                  ) -> list[tuple[int, bool] | InputRejected]:
+        """Store several crops in ONE transaction (a group commit): ``(jpeg, meta, embedding, received_ns)`` each.
+
+        Per crop, in order: ``(crop_id, is_new)`` as :meth:`add_crop` returns it (a JPEG already
+        stored, or earlier in the same group, is not new), or the :class:`InputRejected` that
+        refused it (nothing of it is written). Returns only after COMMIT; an error rolls the whole
+        group back and raises. Retention runs once per group and never evicts a crop of the group.
+        """
+        out: list[tuple[int, bool] | InputRejected] = []
+        rows: list[tuple[int, tuple, list[tuple[str, float, int]]]] = []
+        for i, (jpeg, meta, embedding, received_ns) in enumerate(crops):
+            try:
+                rows.append((i, *self._crop_insert(bytes(jpeg), meta, embedding, received_ns)))
+                out.append((0, False))
+            except InputRejected as e:
+                out.append(e)
+        if not rows:
+            return out
+        first_new: int | None = None
+        with self._write() as c:
+            for i, values, scores in rows:
+                hit = c.execute("SELECT id FROM crops WHERE sha256 = ?", (values[0],)).fetchone()
+                if hit is not None:
+                    out[i] = (int(hit[0]), False)
+                    continue
+                cur = c.execute(
+                    "INSERT INTO crops (sha256, jpeg, embedding, dim, robot, camera, seq, stamp_ns, received_ns, "
+                    "object_id, detector_label, box, task, bundle_id, bundle_version, bundle_kind, encoder, reason) "
+                    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", values)
+                crop_id = int(cur.lastrowid or 0)
+                first_new = crop_id if first_new is None else first_new
+                c.executemany("INSERT INTO crop_scores (crop_id, idx, name, prob, uncertain) VALUES (?, ?, ?, ?, ?)",
+                              [(crop_id, k, n, p, u) for k, (n, p, u) in enumerate(scores)])
+                out[i] = (crop_id, True)
+            if self.max_crops is not None and first_new is not None:
+                self._evict_older(c, self.max_crops, first_new)
+        return out
+
+    def _crop_insert(self, jpeg: bytes, meta: dict, embedding: np.ndarray, received_ns: int
+                     ) -> tuple[tuple, list[tuple[str, float, int]]]:
+        """The crops row's values (sha256 first) and its scores; :class:`InputRejected` (``bad_crop``)."""
+        if not jpeg.startswith(_JPEG_MAGIC):
+            raise InputRejected("bad_crop", "crop bytes are not a JPEG")
+        emb = np.asarray(embedding, dtype=np.float32)
+        if emb.ndim != 1 or emb.shape[0] == 0 or not np.all(np.isfinite(emb)):
+            raise InputRejected("bad_crop", f"embedding must be a finite 1-D vector, got shape {emb.shape}")
+        row, scores = _crop_row(meta)
+        values = (sha256(jpeg).hexdigest(), jpeg, emb.astype("<f4").tobytes(), int(emb.shape[0]), row["robot"],
+                  row["camera"], row["seq"], row["stamp_ns"], int(received_ns), row["object_id"],
+                  row["detector_label"], row["box"], row["task"], row["bundle_id"], row["bundle_version"],
+                  row["bundle_kind"], row["encoder"], row["reason"])
+        return values, scores
+
+    def _evict_older(self, c: sqlite3.Connection, max_crops: int, first_kept: int) -> None:
+        """Retention for a group: as :meth:`_evict`, among crops older than the group's first."""
+        excess = int(c.execute("SELECT count(*) FROM crops").fetchone()[0]) - max_crops
+        if excess <= 0:
+            return
+        ids = [r[0] for r in c.execute(
+            "SELECT id FROM crops c WHERE id < ? AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.crop_id = c.id) "
+            "ORDER BY id LIMIT ?", (first_kept, excess))]
+        if len(ids) < excess:
+            ids += [r[0] for r in c.execute(
+                "SELECT id FROM crops c WHERE id < ? AND EXISTS (SELECT 1 FROM labels l WHERE l.crop_id = c.id) "
+                "ORDER BY id LIMIT ?", (first_kept, excess - len(ids)))]
+        c.executemany("DELETE FROM crops WHERE id = ?", [(i,) for i in ids])
+        _bump(c, "evicted_crops", len(ids))
+        self.evicted += len(ids)
+
     def _evict(self, c: sqlite3.Connection, max_crops: int, keep: int) -> None:
         excess = int(c.execute("SELECT count(*) FROM crops").fetchone()[0]) - max_crops
         if excess <= 0:
