@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 from a4d_edge.errors import ConfigError
 
-MIN_SECRET_LEN = 12
+MIN_SECRET_LEN = 16  # the example config, docs/console.md and this check say the same
 
 
 @dataclass
