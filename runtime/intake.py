@@ -18,7 +18,7 @@ import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -68,6 +68,20 @@ _MIME = {"image/jpeg": "jpeg", "image/png": "png"}
 UNDECLARED = ("", "zenoh/bytes", "application/octet-stream")
 # (width, height) of the frame from its header → the scale to decode it at (1 = full)
 ScaleChooser = Callable[[int, int], int]
+# (seq, width, height) of the frame from its attachment and header → the scale to decode it at
+SeqScaleChooser = Callable[[int | None, int, int], int]
+
+
+class EncodedFrame(Protocol):
+    """A frame as a source received it, not decoded yet: what a camera inbox holds.
+
+    The camera's worker decodes it, so nothing heavy runs where the frame arrived;
+    ``choose_scale(seq, width, height)`` (optional) is asked once the frame's seq and size
+    are known, before any pixel is decoded. Refused input raises
+    :class:`~a4d_edge.errors.InputRejected` with its kind.
+    """
+
+    def decode(self, choose_scale: SeqScaleChooser | None = None) -> Frame: ...
 
 
 def parse_attachment(raw: bytes | None, max_bytes: int = FrameLimits.max_attachment_bytes) -> dict[str, Any]:
@@ -138,7 +152,7 @@ def decode_payload_scaled(data: bytes, encoding: str, meta: dict[str, Any], limi
 
 def frame_from_sample(camera: str, payload: bytes, zenoh_encoding: str, attachment: bytes | None,
                       limits: FrameLimits | int, received_ns: int | None = None,
-                      choose_scale: Callable[[int | None, int, int], int] | None = None) -> Frame:
+                      choose_scale: SeqScaleChooser | None = None) -> Frame:
     """One camera sample → :class:`Frame`; ``limits`` may be just the payload limit (bytes).
 
     ``choose_scale(seq, width, height)`` (optional) picks a reduced JPEG decode once the
@@ -166,5 +180,6 @@ def frame_from_sample(camera: str, payload: bytes, zenoh_encoding: str, attachme
                  scale=scale, full_size=full)
 
 
-__all__ = ["Frame", "FrameLimits", "UNDECLARED", "REDUCED_FLAGS", "NOT_DECODED", "check_size", "parse_attachment",
+__all__ = ["Frame", "FrameLimits", "EncodedFrame", "SeqScaleChooser", "UNDECLARED",
+           "REDUCED_FLAGS", "NOT_DECODED", "check_size", "parse_attachment",
            "detect_encoding", "decode_payload", "decode_payload_scaled", "frame_from_sample"]

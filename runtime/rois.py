@@ -1,8 +1,9 @@
 """A camera's inbox (ROI messages in order, the newest frame), and ROIs matched to frames by seq.
 
-Both subscribers of a camera put what they receive into one :class:`CameraInbox` from
-Zenoh's own receive thread (``indirect=False`` callbacks: nothing but a lock and an
-append there), so the inbox holds them in the order they arrived. The camera worker takes
+A camera's frame sources (:mod:`.pipeline.sources`) and its ROI subscriber put what they
+receive into one :class:`CameraInbox`, still encoded, from their own threads (for Zenoh its
+receive thread, ``indirect=False`` callbacks: nothing but a lock and an append there), so
+the inbox holds them in the order they arrived. The camera worker takes
 the frame together with every ROI message that arrived before it, and parses those ROIs
 itself before it serves the frame: a frame never overtakes the ROIs published before it.
 ROIs arriving after their frame are still waited for, up to ``limits.roi_wait_ms``, once
@@ -24,6 +25,7 @@ from a4d_edge import schema
 from a4d_edge.errors import InputRejected, UserInputError
 from a4d_edge.preprocess import clamp_box
 
+from .intake import EncodedFrame
 from .status import Stats
 
 
@@ -58,14 +60,14 @@ def parse_rois(data: bytes, max_bytes: int, max_rois: int) -> RoiSet:
     return RoiSet(seq=msg["seq"], boxes=boxes, object_ids=list(ids), labels=list(labels), task=msg.get("task"))
 
 
-# What a frame slot holds: (sample, decode function) as the subscriber got it.
-FrameItem = tuple[Any, Callable[[Any], Any]]
+# What a frame slot holds: a frame as its source received it, decoded by the camera's worker.
+FrameItem = EncodedFrame
 # An ROI message as queued: its bytes, or why it was refused unread (too large to copy).
 RoiItem = bytes | InputRejected
 
 
 class CameraInbox:
-    """ROI messages in arrival order and the newest frame; filled from Zenoh callbacks, emptied by one worker.
+    """ROI messages in arrival order and the newest frame; filled by the camera's sources, emptied by one worker.
 
     A frame that replaces one the worker has not taken yet is counted as ``stale_skipped``
     right here (``Stats.frame_received``), so the count is exact whatever the frames' seq.
@@ -114,7 +116,21 @@ class CameraInbox:
             frame, self._frame = self._frame, None
             rois = list(self._rois)
             self._rois.clear()
+            if frame is not None:  # a source pacing itself (wait_slot_free) may put the next one
+                self._cond.notify_all()
         return frame, rois
+
+    def wait_slot_free(self, timeout_s: float) -> bool:
+        """For a source that must not replace frames: wait up to ``timeout_s`` until the worker
+        has taken the frame in the slot; False on timeout or once the inbox is closed."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._frame is not None and not self._closed:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+            return not self._closed
 
     def wait_rois(self, timeout_s: float) -> list[RoiItem]:
         """ROI messages that arrive within ``timeout_s`` (a frame that arrives meanwhile stays in its slot)."""

@@ -1,0 +1,160 @@
+"""The frame path's seams: a sink added through the public protocol, one sink's failure isolated,
+and the crop plan.
+
+Real Zenoh on loopback (explicit ports, no multicast scouting), the toy graph on onnxruntime,
+bounded waits on conditions.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from a4d_edge import contract, schema
+from a4d_edge.runtime.config import RuntimeConfig, from_dict
+from a4d_edge.runtime.node import RuntimeNode
+from a4d_edge.runtime.pipeline import CropPlan, FrameSink, ServedFrame, plan_crops
+from a4d_edge.runtime.rois import RoiSet
+from helpers.runtime import (
+    Collector,
+    client_session,
+    free_port,
+    put_frame,
+    runtime_config,
+    status,
+    wait_for_subscribers,
+)
+
+pytestmark = pytest.mark.lean
+N = 6
+
+
+class ToySink:
+    """A sink written against the protocol alone: it keeps what it is handed."""
+
+    name = "toy"
+
+    def __init__(self) -> None:
+        self.served: list[ServedFrame] = []
+        self.boxes: list[list[list[int]]] = []
+        self._cond = threading.Condition()
+
+    def serve(self, served: ServedFrame) -> None:
+        with self._cond:
+            self.served.append(served)
+            self.boxes.append([list(b) for b, _, _ in served.crops])  # buffers are reused: copy what is kept
+            self._cond.notify_all()
+
+    def wait(self, n: int, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while len(self.served) < n:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+            return True
+
+
+class BrokenSink:
+    name = "broken"
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def serve(self, served: ServedFrame) -> None:
+        self.calls += 1
+        raise RuntimeError("this sink always fails")
+
+
+def _node(tmp_path: Path, port: int, **settings: Any) -> RuntimeNode:
+    cfg: RuntimeConfig = from_dict(RuntimeConfig, runtime_config(tmp_path, port, settings={
+        "limits": {"roi_wait_ms": 2000.0}, **settings}))
+    return RuntimeNode(cfg)
+
+
+def test_a_sink_added_through_the_protocol_gets_every_served_frame(tmp_path: Path):
+    port = free_port()
+    node = _node(tmp_path, port)
+    toy = ToySink()
+    sink: FrameSink = toy  # the protocol is all a sink needs
+    node.add_sink(sink)
+    node.start()
+    session = client_session(port)
+    try:
+        wait_for_subscribers(session, [contract.image_key("r1", "cam0"), contract.rois_key("r1", "cam0")])
+        col = Collector(session, "r1")
+        key = contract.affordance_key("r1", "cam0")
+        for seq in range(N):
+            put_frame(session, "r1", "cam0", seq, fmt="png" if seq % 2 else "jpeg")
+            assert col.wait(lambda seq=seq: len(col.of(key)) == seq + 1, 15), node.stats.snapshot()
+        assert toy.wait(N, 15)
+        msgs = col.json_of(key)
+        assert [s.seq for s in toy.served] == [m["seq"] for m in msgs] == list(range(N))
+        for served, boxes, msg in zip(toy.served, toy.boxes, msgs, strict=True):
+            assert served.camera == "cam0" and served.rois is not None and served.rois.seq == served.seq
+            assert json.loads(json.dumps(served.message)) == msg  # the message the sink saw is the one sent
+            assert boxes == [c["box"] for c in msg["crops"]] and served.plan.mode == msg["rois"] == "detector"
+            assert served.outputs is not None and served.outputs["prob"].shape[0] == len(msg["crops"])
+            assert served.active.names == tuple(msg["names"]) and served.task == msg["task"] == "tidy the table"
+            assert dict(served.timings_ms) == msg["timings_ms"]
+            assert msg["timings_ms"]["total"] >= msg["timings_ms"]["inference"]
+        assert node.stats.snapshot()["errors"] == {}
+    finally:
+        session.close()
+        node.close()
+
+
+def test_a_failing_sink_is_counted_and_the_other_outputs_still_get_the_frame(tmp_path: Path):
+    port = free_port()
+    node = _node(tmp_path, port)
+    broken, toy = BrokenSink(), ToySink()
+    node.add_sink(broken)
+    node.add_sink(toy)
+    node.start()
+    session = client_session(port)
+    try:
+        wait_for_subscribers(session, [contract.image_key("r1", "cam0"), contract.rois_key("r1", "cam0")])
+        col = Collector(session, "r1")
+        key = contract.affordance_key("r1", "cam0")
+        for seq in range(N):
+            put_frame(session, "r1", "cam0", seq)
+            assert col.wait(lambda seq=seq: len(col.of(key)) == seq + 1, 15), node.stats.snapshot()
+        assert toy.wait(N, 15) and broken.calls == N
+        st = status(session, "r1")
+        assert st["errors"] == {"output_failed": N}, st["errors"]
+        cam = st["cameras"]["cam0"]
+        assert cam["frames_out"] == N and cam["frame_errors"] == {}, cam
+        schema.validate(schema.STATUS, st)
+    finally:
+        session.close()
+        node.close()
+
+
+def test_the_crop_plan_counts_refused_boxes_and_picks_the_decode_scale():
+    from a4d_edge.bounded_decode import NOT_DECODED
+    from a4d_edge.preprocess import PreprocessCfg
+
+    rois = RoiSet(seq=3, boxes=[[0, 0, 300, 280], [10, 10, 12, 400], [700, 0, 800, 10]], object_ids=[1, 2, 3],
+                  labels=["cup", None, None], task=None)
+    plan = plan_crops(rois, None, 640, 480, min_side=8)
+    assert isinstance(plan, CropPlan) and plan.mode == "detector"
+    assert plan.crops == [([0, 0, 300, 280], 1, "cup")]
+    assert sorted(k for k, _ in plan.refused) == ["bad_roi_box", "roi_too_small"]
+    assert plan.fits(rois, 640, 480) and not plan.fits(rois, 320, 240) and not plan.fits(None, 640, 480)
+    bilinear, area = PreprocessCfg(size=32), PreprocessCfg(size=32, interpolation="area")
+    assert plan.decode_scale(bilinear, decode_reduced=True) == 1  # a sampling resize needs the full pixels
+    assert plan.decode_scale(area, decode_reduced=False) == 1
+    assert plan.decode_scale(area, decode_reduced=True) == 8  # 280 px ≥ 8 × 32
+    nothing = plan_crops(RoiSet(seq=4, boxes=[[0, 0, 3, 3]], object_ids=[None], labels=[None], task=None),
+                         None, 640, 480, min_side=8)
+    assert nothing.crops == [] and nothing.decode_scale(area, decode_reduced=True) == NOT_DECODED
+    whole = plan_crops(None, None, 640, 480, min_side=8)
+    assert whole.mode == "frame" and whole.crops == [([0, 0, 640, 480], None, None)] and whole.refused == []
+    fixed = plan_crops(None, [10, 20, 110, 120], 640, 480, min_side=8)
+    assert fixed.mode == "crop" and fixed.crops == [([10, 20, 110, 120], None, None)]
