@@ -9,6 +9,7 @@ typo in a robot's config should stop it at start, not be ignored silently.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import sys
 import types
 import typing
@@ -99,7 +100,8 @@ def from_dict(cls, data: dict, where: str = ""):
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - names
     if unknown:
-        raise ConfigError(f"{where or 'config'}: unknown keys {sorted(unknown)} (known: {sorted(names)})")
+        raise ConfigError(f"{where or 'config'}: unknown keys {sorted(unknown)}{did_you_mean(unknown, names)} "
+                          f"(known: {sorted(names)})")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     data = {k: _over_default(fields[k], v) for k, v in data.items()}
     kwargs = {k: coerce(hints[k], v, f"{where}.{k}" if where else k) for k, v in data.items()}
@@ -107,6 +109,18 @@ def from_dict(cls, data: dict, where: str = ""):
         return cls(**kwargs)
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{where or 'config'}: {e}") from None
+
+
+def did_you_mean(unknown: typing.Iterable[str], known: typing.Iterable[str]) -> str:
+    """``"; did you mean 'epochs'?"`` for the unknown keys that are close to a known one (difflib), else ``""``."""
+    known = sorted(known)
+    unknown = sorted(unknown)
+    pairs = [(k, m[0]) for k in unknown if (m := difflib.get_close_matches(k, known, n=1, cutoff=0.6))]
+    if not pairs:
+        return ""
+    if len(unknown) == 1:
+        return f"; did you mean {pairs[0][1]!r}?"
+    return "; did you mean " + ", ".join(f"{m!r} for {k!r}" for k, m in pairs) + "?"
 
 
 def _over_default(f: dataclasses.Field, value: typing.Any) -> typing.Any:
