@@ -176,6 +176,33 @@ class RosCfg:
 
 
 @dataclass
+class SourceCfg:
+    """A frame source beyond the cameras' Zenoh keys and the ROS 2 topics (``[[sources]]``).
+
+    ``kind = "folder"``: the image files (JPEG, PNG) in ``path``, in name order, each served
+    once; with ``watch`` files that appear later are served too (the folder is listed every
+    ``poll_s`` seconds). Frames are never replaced unread: the next file waits for the
+    camera's worker. Kinds are registered in :mod:`a4d_edge.runtime.pipeline.sources`.
+    """
+
+    kind: str
+    camera: str
+    path: str = ""
+    watch: bool = True
+    poll_s: float = 0.2
+
+    def __post_init__(self) -> None:
+        if not is_segment(self.camera):
+            raise ConfigError(f"sources: camera {self.camera!r} must be a key segment: {SEGMENT_RULE}")
+        if self.poll_s <= 0:
+            raise ConfigError(f"sources: poll_s must be positive, got {self.poll_s}")
+        from .pipeline.sources import SOURCE_KINDS
+
+        if self.kind not in SOURCE_KINDS:
+            raise ConfigError(f"sources: kind {self.kind!r}; expected one of {sorted(SOURCE_KINDS)}")
+
+
+@dataclass
 class RuntimeConfig:
     robot: str = "robot"
     cameras: list[CameraCfg] = field(default_factory=lambda: [CameraCfg("cam0")])
@@ -202,6 +229,7 @@ class RuntimeConfig:
     limits: Limits = field(default_factory=Limits)
     output: OutputCfg = field(default_factory=OutputCfg)
     ros: RosCfg = field(default_factory=RosCfg)
+    sources: list[SourceCfg] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if not is_segment(self.robot):
@@ -232,7 +260,7 @@ class RuntimeConfig:
 def load(path: str | Path | None, overrides: Sequence[str] = ()) -> RuntimeConfig:
     """TOML file (optional) + ``--set`` overrides → a checked :class:`RuntimeConfig`.
 
-    Relative paths in the file (model, state_dir, bundle, trusted_keys) are taken
+    Relative paths in the file (model, state_dir, bundle, trusted_keys, sources' paths) are taken
     relative to the file's directory, so a config and its keys can move together.
     """
     data: dict[str, Any] = {}
@@ -254,12 +282,16 @@ def _resolve_paths(data: dict[str, Any], base: Path) -> dict[str, Any]:
             data[key] = fix(data[key])
     if isinstance(data.get("trusted_keys"), list):
         data["trusted_keys"] = [fix(p) if isinstance(p, str) else p for p in data["trusted_keys"]]
+    if isinstance(data.get("sources"), list):
+        data["sources"] = [{**src, "path": fix(src["path"])}
+                           if isinstance(src, dict) and isinstance(src.get("path"), str) else src
+                           for src in data["sources"]]
     if isinstance(data.get("zenoh"), dict):  # zenoh.config_file and zenoh.tls.* paths
         resolved: dict[str, Any] = resolve_zenoh_paths(data["zenoh"], base)
         data["zenoh"] = resolved
     return data
 
 
-__all__ = ["RuntimeConfig", "CameraCfg", "Limits", "OutputCfg", "RosCfg", "RosTopic", "ZenohSettings",
+__all__ = ["RuntimeConfig", "CameraCfg", "Limits", "OutputCfg", "RosCfg", "RosTopic", "SourceCfg", "ZenohSettings",
            "RuntimeZenohSettings", "ConnectRetry", "ROBOT_RETRY", "TlsSettings", "load", "from_dict",
            "apply_override", "parse_value"]

@@ -1,6 +1,7 @@
 """The frame path of the runtime: sources → crop plan → engine → sinks.
 
-- :mod:`.sources`: :class:`FrameSource` (Zenoh image keys, ROS 2 image topics);
+- :mod:`.sources`: :class:`FrameSource` (Zenoh image keys, ROS 2 image topics, folders)
+  and the registry of ``[[sources]]`` kinds;
 - :mod:`.crop_plan`: :class:`CropPlan`, a frame's crops decided once from its ROIs and size;
 - :mod:`.camera_worker`: one camera's worker, from its inbox to a :class:`ServedFrame`;
 - :mod:`.served`: :class:`ServedFrame`, what every output gets;
@@ -11,7 +12,7 @@
 from .crop_plan import CropPlan, plan_crops
 from .served import ServedFrame
 from .sinks import FrameSink, SinkChain
-from .sources import FrameSource, SourceContext, build_sources
+from .sources import FrameSource, SourceContext, build_sources, register_source
 
 __all__ = ["CropPlan", "FrameSink", "FrameSource", "ServedFrame", "SinkChain", "SourceContext", "build_sources",
-           "plan_crops"]
+           "plan_crops", "register_source"]

@@ -5,24 +5,29 @@ from its own thread; the camera's worker decodes them. Built in:
 
 - :class:`ZenohImageSource`: ``a4d/<robot>/camera/<camera>/image`` (JPEG, PNG, raw), one
   per configured camera, and the ROS 2 ``sensor_msgs`` Image / CompressedImage topics
-  through rmw_zenoh (``[[ros.topics]]``).
+  through rmw_zenoh (``[[ros.topics]]``);
+- :class:`FolderSource`: the image files of a directory (``[[sources]] kind = "folder"``).
 
-Another transport is a class with ``camera``, ``start(inbox)`` and ``close()``.
+Another transport is a class with ``camera``, ``start(inbox)`` and ``close()`` and a
+factory registered with :func:`register_source` under the ``kind`` its ``[[sources]]``
+entries name.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol
 
 import zenoh
 
-from a4d_edge.errors import InputRejected
+from a4d_edge.errors import ConfigError, InputRejected
 
-from ..config import RuntimeConfig
+from ..config import RuntimeConfig, SourceCfg
 from ..intake import EncodedFrame, Frame, FrameLimits, SeqScaleChooser, frame_from_sample
 
 log = logging.getLogger("a4d_edge.runtime")
@@ -60,6 +65,9 @@ class SourceContext:
     cfg: RuntimeConfig
     limits: FrameLimits
     on_error: ErrorFn
+
+
+SourceFactory = Callable[[SourceCfg, SourceContext], FrameSource]
 
 
 def frame_limits(cfg: RuntimeConfig) -> FrameLimits:
@@ -153,12 +161,105 @@ def ros_image_sources(ctx: SourceContext) -> list[FrameSource]:
     return out
 
 
+# ---------------------------------------------------------------- files
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+
+
+class _FileFrame:
+    __slots__ = ("path", "camera", "limits", "received_ns")
+
+    def __init__(self, path: Path, camera: str, limits: FrameLimits):
+        self.path, self.camera, self.limits = path, camera, limits
+        self.received_ns = time.time_ns()
+
+    def decode(self, choose_scale: SeqScaleChooser | None = None) -> Frame:
+        try:
+            size = self.path.stat().st_size
+            if size > self.limits.max_payload_bytes:  # never read
+                raise InputRejected("payload_too_large", f"{self.path.name}: {size} bytes is over the "
+                                    f"{self.limits.max_payload_bytes}-byte limit")
+            data = self.path.read_bytes()
+        except OSError as e:
+            raise InputRejected("file_unreadable", f"{self.path}: {e}") from None
+        # no attachment: the encoding from the magic bytes, no seq (the camera counts), stamped when listed
+        return frame_from_sample(self.camera, data, "", None, self.limits, self.received_ns,
+                                 choose_scale=choose_scale)
+
+
+class FolderSource:
+    """The image files of a directory, in name order, each once; later files too while ``watch``.
+
+    Names starting with a dot are skipped (write a file under a dot name, then rename it, so
+    that no half-written file is read). The next file is queued only once the camera's
+    worker has taken the previous one, so no frame is replaced unread.
+    """
+
+    def __init__(self, camera: str, path: Path, limits: FrameLimits, *, watch: bool = True, poll_s: float = 0.2):
+        if not path.is_dir():
+            raise ConfigError(f"sources: folder {path} (camera {camera}) is not a directory")
+        self.camera, self.path, self.limits = camera, path, limits
+        self.watch, self.poll_s = watch, poll_s
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.queued = 0  # files handed to the inbox
+
+    def start(self, inbox: FrameInbox) -> None:
+        self._thread = threading.Thread(target=self._run, args=(inbox,), name=f"a4d-folder-{self.camera}",
+                                        daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+
+    def _new_files(self, seen: set[str]) -> list[Path]:
+        try:
+            return sorted(p for p in self.path.iterdir() if p.name not in seen and not p.name.startswith(".")
+                          and p.suffix.lower() in IMAGE_SUFFIXES)
+        except OSError as e:
+            log.warning("sources: cannot list %s: %s", self.path, e)
+            return []
+
+    def _run(self, inbox: FrameInbox) -> None:
+        seen: set[str] = set()
+        while not self._stop.is_set():
+            for p in self._new_files(seen):
+                while not inbox.wait_slot_free(0.5):
+                    if self._stop.is_set():
+                        return
+                seen.add(p.name)
+                inbox.put_frame(_FileFrame(p, self.camera, self.limits))
+                self.queued += 1
+            if not self.watch or self._stop.wait(self.poll_s):
+                return
+
+
+def folder_source(spec: SourceCfg, ctx: SourceContext) -> FrameSource:
+    return FolderSource(spec.camera, Path(spec.path), ctx.limits, watch=spec.watch, poll_s=spec.poll_s)
+
+
 # ---------------------------------------------------------------- the registry
 
+SOURCE_KINDS: dict[str, SourceFactory] = {"folder": folder_source}
+
+
+def register_source(kind: str, factory: SourceFactory) -> None:
+    """Make ``[[sources]] kind = "<kind>"`` entries build their source with ``factory``."""
+    SOURCE_KINDS[kind] = factory
+
+
 def build_sources(ctx: SourceContext) -> list[FrameSource]:
-    """Every frame source of the config: the cameras' image keys, then the ROS 2 inputs."""
-    return zenoh_image_sources(ctx) + ros_image_sources(ctx)
+    """Every frame source of the config: the cameras' image keys, the ROS 2 inputs, then ``[[sources]]``."""
+    out = zenoh_image_sources(ctx) + ros_image_sources(ctx)
+    for spec in ctx.cfg.sources:
+        factory = SOURCE_KINDS.get(spec.kind)
+        if factory is None:
+            raise ConfigError(f"sources: kind {spec.kind!r}; expected one of {sorted(SOURCE_KINDS)}")
+        out.append(factory(spec, ctx))
+    return out
 
 
-__all__ = ["FrameInbox", "FrameSource", "SourceContext", "ZenohImageSource", "build_sources", "frame_limits",
-           "image_decoder"]
+__all__ = ["FrameInbox", "FrameSource", "SourceContext", "SourceFactory", "ZenohImageSource", "FolderSource",
+           "IMAGE_SUFFIXES", "SOURCE_KINDS", "build_sources", "frame_limits", "image_decoder", "register_source"]

@@ -1,5 +1,5 @@
 """The frame path's seams: a sink added through the public protocol, one sink's failure isolated,
-and the crop plan.
+the crop plan, and a folder of images as a frame source of a real runtime process.
 
 Real Zenoh on loopback (explicit ports, no multicast scouting), the toy graph on onnxruntime,
 bounded waits on conditions.
@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import zenoh
 
 from a4d_edge import contract, schema
 from a4d_edge.runtime.config import RuntimeConfig, from_dict
@@ -21,11 +22,14 @@ from a4d_edge.runtime.node import RuntimeNode
 from a4d_edge.runtime.pipeline import CropPlan, FrameSink, ServedFrame, plan_crops
 from a4d_edge.runtime.rois import RoiSet
 from helpers.runtime import (
+    BLOCK,
     Collector,
     client_session,
+    encode,
     free_port,
     put_frame,
     runtime_config,
+    scene,
     status,
     wait_for_subscribers,
 )
@@ -158,3 +162,58 @@ def test_the_crop_plan_counts_refused_boxes_and_picks_the_decode_scale():
     assert whole.mode == "frame" and whole.crops == [([0, 0, 640, 480], None, None)] and whole.refused == []
     fixed = plan_crops(None, [10, 20, 110, 120], 640, 480, min_side=8)
     assert fixed.mode == "crop" and fixed.crops == [([10, 20, 110, 120], None, None)]
+
+
+def test_a_folder_of_images_feeds_a_runtime_process(tmp_path: Path, start_runtime):
+    folder = tmp_path / "shelf"
+    folder.mkdir()
+    port = free_port()
+    settings = {"sources": [{"kind": "folder", "path": str(folder), "camera": "shelf", "poll_s": 0.05}]}
+    images = [scene(i, w=160 + 16 * i, h=120 + 8 * i) for i in range(N)]
+    with start_runtime(port, settings=settings) as (rt, session):
+        col = Collector(session, "r1", ("cam0", "shelf"))
+        status(session, "r1")  # a reply after our subscriber reached the runtime
+        key = contract.affordance_key("r1", "shelf")
+        for i, img in enumerate(images):
+            fmt = "png" if i % 2 else "jpeg"
+            hidden = folder / f".{i:03d}.{fmt}"  # written under a dot name, then renamed: never read half-written
+            hidden.write_bytes(encode(img, fmt))
+            hidden.rename(folder / f"{i:03d}.{'png' if fmt == 'png' else 'jpg'}")
+        (folder / "notes.txt").write_text("not an image")
+        assert col.wait(lambda: len(col.of(key)) >= N, 30), rt.log()
+        msgs = col.json_of(key)
+        assert len(msgs) == N
+        for i, msg in enumerate(msgs):
+            schema.validate(schema.AFFORDANCE, msg)
+            assert msg["camera"] == "shelf" and msg["seq"] == i  # name order; the camera counts the frames
+            assert msg["image_size"] == [images[i].shape[1], images[i].shape[0]]
+            assert msg["rois"] == "frame" and len(msg["crops"]) == 1
+            crop = msg["crops"][0]
+            assert crop["box"] == [0, 0, *msg["image_size"]]
+            assert len(crop["prob"]) == len(msg["names"]) and all(0.0 <= p <= 1.0 for p in crop["prob"])
+        st = status(session, "r1")
+        shelf = st["cameras"]["shelf"]
+        assert shelf["frames_received"] == shelf["frames_out"] == N, shelf
+        assert shelf["stale_skipped"] == 0 and shelf["frame_errors"] == {}, shelf
+        # a frame on the camera's Zenoh key is still served beside the folder's
+        session.put(contract.image_key("r1", "cam0"), encode(scene(0), "png"), encoding=zenoh.Encoding.IMAGE_PNG,
+                    congestion_control=BLOCK)
+        assert col.wait(lambda: len(col.of(contract.affordance_key("r1", "cam0"))) == 1, 15), rt.log()
+
+
+def test_a_folder_that_is_not_a_directory_stops_the_start(tmp_path: Path):
+    port = free_port()
+    node = _node(tmp_path, port, sources=[{"kind": "folder", "path": str(tmp_path / "missing"), "camera": "c"}])
+    try:
+        with pytest.raises(Exception, match="is not a directory"):
+            node.start()
+    finally:
+        node.close()
+
+
+def test_an_unknown_source_kind_is_a_config_error(tmp_path: Path):
+    from a4d_edge.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="kind 'mcap'"):
+        from_dict(RuntimeConfig, runtime_config(tmp_path, 1, settings={
+            "sources": [{"kind": "mcap", "path": "x", "camera": "c"}]}))
