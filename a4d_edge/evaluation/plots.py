@@ -61,7 +61,7 @@ def settings_plot(s: dict, path: Path, cite: str, synthetic: str) -> str:
 def per_affordance_plot(s: dict, path: Path, cite: str, synthetic: str) -> str:
     plt = _plt()
     names = list(s["per_affordance"])
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = plt.subplots(figsize=(10.5, 4))
     x = np.arange(len(names))
     ax.bar(x - 0.2, [s["per_affordance"][n]["accuracy"] or 0 for n in names], 0.4, label="A4D loss (this report)")
     ax.bar(x + 0.2, [s["per_affordance"][n]["zero_shot"] or 0 for n in names], 0.4,
@@ -74,7 +74,7 @@ def per_affordance_plot(s: dict, path: Path, cite: str, synthetic: str) -> str:
     ax.set_ylabel("accuracy on the 20 % held-out images")
     ax.set_ylim(0, 1.05)
     ax.set_title(f"Per-affordance accuracy, 80/20 image-level split{synthetic}")
-    ax.legend(fontsize=8, loc="lower left")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the axes: it never covers a bar
     return _save(fig, path)
 
 
