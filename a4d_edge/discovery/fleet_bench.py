@@ -55,10 +55,14 @@ CAMERA = "cam0"
 IN_FLIGHT_NS = 250_000_000  # a crop sent this shortly before the router is killed counts as sent during the outage
 NAMES = ("graspable", "movable")
 RETRY = json.dumps({"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2.0})
+# The router's own settings for a fleet (docs/discovery.md): room for 16 batches (1 MiB) per link and
+# priority instead of Zenoh's 2, so a peer that stalls for a moment does not make the router drop crops.
+ROUTER_EXTRA = {"transport/link/tx/queue/size/data": "16"}
 ROUTER_MAIN = r"""
-import sys
+import json, sys
 from a4d_edge.zenoh_config import ZenohSettings, build_config, open_session
-s = open_session(build_config(ZenohSettings(mode="router", listen=[sys.argv[1]], multicast_scouting=False)))
+s = open_session(build_config(ZenohSettings(mode="router", listen=[sys.argv[1]], multicast_scouting=False,
+                                            extra=json.loads(sys.argv[2]))))
 print("ready", flush=True)
 sys.stdin.read()
 s.close()
@@ -89,6 +93,8 @@ def register_bench(bench_sub: Any) -> None:
     p.add_argument("--disconnect-at", type=float, default=0.0, help="when they leave (0: at a third of the run)")
     p.add_argument("--disconnect-s", type=float, default=3.0, help="how long they stay away")
     p.add_argument("--robot-mode", choices=("client", "peer"), default="client", help="the robots' Zenoh mode")
+    p.add_argument("--router-defaults", action="store_true",
+                   help="run the router with Zenoh's default queues instead of the fleet settings (docs/discovery.md)")
     p.add_argument("--drain-s", type=float, default=20.0, help="at most this long for the last crops to be stored")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="a peer config override (TOML value), e.g. --set intake.queue=512 (repeatable)")
@@ -109,7 +115,8 @@ def _bench_fleet(args: argparse.Namespace) -> int:
                         push_every=args.push_every, router_restart_at=args.router_restart_at,
                         router_down_s=args.router_down_s, disconnect=args.disconnect,
                         disconnect_at=args.disconnect_at, disconnect_s=args.disconnect_s,
-                        robot_mode=args.robot_mode, drain_s=args.drain_s, overrides=list(args.set))
+                        robot_mode=args.robot_mode, router_queue=not args.router_defaults, drain_s=args.drain_s,
+                        overrides=list(args.set))
     if args.keep:
         Path(args.keep).mkdir(parents=True, exist_ok=True)
         res = run_bench(opts, Path(args.keep))
@@ -136,6 +143,7 @@ class BenchOptions:
     disconnect_at: float = 0.0
     disconnect_s: float = 3.0
     robot_mode: str = "client"
+    router_queue: bool = True  # the fleet router settings (ROUTER_EXTRA); False: Zenoh's defaults
     drain_s: float = 20.0
     overrides: list[str] = field(default_factory=list)
     start_timeout_s: float = 90.0
@@ -161,7 +169,8 @@ def format_table(res: dict) -> str:
 
     o = res["options"]
     rows = [
-        ("robots × rate", f"{o['robots']} × {o['rate']:g} Hz ({o['robot_mode']} mode) for {o['seconds']:g} s"),
+        ("robots × rate", f"{o['robots']} × {o['rate']:g} Hz ({o['robot_mode']} mode) for {o['seconds']:g} s; "
+                          f"router {'fleet settings' if o.get('router_queue', True) else 'Zenoh defaults'}"),
         ("load average at start / end", f"{res['loadavg_start']} / {res['loadavg_end']} ({res['cpus']} CPUs)"),
         ("crops offered", f"{res['offered']} ({res['offered_rate']}/s); {res['sent_in_outage']} during an outage"),
         ("crops stored", f"{res['stored']} ({res['stored_rate']}/s while offered, "
@@ -199,13 +208,14 @@ def format_table(res: dict) -> str:
 class _Router:
     """A router-mode Zenoh session in its own process, restartable on the same endpoint."""
 
-    def __init__(self, endpoint: str, log_path: Path):
-        self.endpoint, self.log_path = endpoint, log_path
+    def __init__(self, endpoint: str, log_path: Path, extra: dict[str, str]):
+        self.endpoint, self.log_path, self.extra = endpoint, log_path, extra
         self.proc: subprocess.Popen | None = None
 
     def start(self, timeout: float = 30.0) -> None:
         with open(self.log_path, "a") as err:
-            self.proc = subprocess.Popen([sys.executable, "-c", ROUTER_MAIN, self.endpoint], stdin=subprocess.PIPE,
+            self.proc = subprocess.Popen([sys.executable, "-c", ROUTER_MAIN, self.endpoint, json.dumps(self.extra)],
+                                         stdin=subprocess.PIPE,
                                          stdout=subprocess.PIPE, stderr=err, text=True)
         ready: queue.Queue[str] = queue.Queue()
         threading.Thread(target=lambda: ready.put(self.proc.stdout.readline() if self.proc and self.proc.stdout
@@ -519,7 +529,8 @@ def _started(opts: BenchOptions, tmp: Path) -> Iterator[tuple[_Bench, subprocess
     from a4d_edge.zenoh_config import ZenohSettings, build_config, free_loopback_port, open_session
 
     bench = _Bench(opts, tmp)
-    router = _Router(f"tcp/127.0.0.1:{free_loopback_port()}", tmp / "router.log")
+    router = _Router(f"tcp/127.0.0.1:{free_loopback_port()}", tmp / "router.log",
+                     ROUTER_EXTRA if opts.router_queue else {})
     bench.router_ep = router.endpoint
     secret = secrets.token_urlsafe(24)
     console_port = free_loopback_port()
@@ -603,16 +614,16 @@ def run_bench(opts: BenchOptions, tmp: Path) -> dict:
         back_t = float("inf")
         while time.monotonic() < t_end:
             now = time.monotonic()
-            if now >= next_push:
+            if now >= restart_at:
+                restart_at = float("inf")
+                events["router_restart"] = _restart_router(bench, router, robots, opts.router_down_s)
+            if time.monotonic() >= next_push:  # not in the same moment as a restart
                 next_push = now + opts.push_every
                 online = sum(r.online and r.routed() for r in robots)
                 tp = time.monotonic()
                 with contextlib.suppress(Exception):
                     if client.post_form("/bundles/push", {"bundle_id": bench.base_id}) == 303:
                         pushes.append((tp, online))
-            if now >= restart_at:
-                restart_at = float("inf")
-                events["router_restart"] = _restart_router(bench, router, robots, opts.router_down_s)
             if now >= dis_t:
                 dis_t = float("inf")
                 away = robots[-opts.disconnect:]
