@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 from typing import Any
 
 
@@ -229,4 +230,23 @@ def _probe(args) -> int:
     if args.out:
         with open(args.out, "w") as f:
             json.dump(res, f, indent=2, default=str)
+    unmeasured = _probe_unmeasured(res)
+    if unmeasured and len(unmeasured) == len(res["affordances"]):
+        raise UserInputError("; ".join(unmeasured))
+    for line in unmeasured:
+        logging.getLogger("a4d_edge.fewshot").warning("%s", line)
     return 0
+
+
+def _probe_unmeasured(res: dict) -> list[str]:
+    """One line per affordance whose few-shot curve has no measured draw at any shot count, with the fix."""
+    lines = []
+    for name in res["affordances"]:
+        curves = [m["fewshot"][name] for m in res["models"] if name in m.get("fewshot", {})]
+        if curves and all(r["draws"] == 0 for c in curves for r in c["rows"]):
+            c = curves[0]
+            lines.append(f"{name}: no few-shot draw measured: {c['positive_objects']} positive of {c['objects']} "
+                         f"objects; each draw needs both classes among its labels and objects left to test: "
+                         f"generate a world with more objects (or one where {name} is less rare) or pass smaller "
+                         f"--shots")
+    return lines

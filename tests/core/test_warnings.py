@@ -90,3 +90,17 @@ def test_fewshot_with_too_few_positives_exits_2_with_the_reason(tmp_path, capsys
     err = [x for x in cap.err.splitlines() if x.startswith("a4d-edge: error:")]
     assert len(err) == 1 and "rollable: nothing measured: 2 positive and" in err[0], cap.err
     assert "label more positive objects or pass smaller --shots" in err[0]
+
+
+def test_probe_with_no_measured_draw_names_the_positives():
+    from a4d_edge.commands.fewshot import _probe_unmeasured
+
+    def curve(draws):
+        return {"affordance": "traversable", "crops": 40, "objects": 20, "positive_objects": 1,
+                "rows": [{"shots": 4, "draws": draws}, {"shots": 8, "draws": 0}]}
+
+    res = {"affordances": ["traversable"], "models": [{"fewshot": {"traversable": curve(0)}}]}
+    (line,) = _probe_unmeasured(res)
+    assert line.startswith("traversable: no few-shot draw measured: 1 positive of 20 objects") and "--shots" in line
+    res["models"][0]["fewshot"]["traversable"] = curve(3)  # one shot count measured: the curve stands
+    assert _probe_unmeasured(res) == []
