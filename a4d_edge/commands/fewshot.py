@@ -211,9 +211,9 @@ def _probe(args) -> int:
 
     models = list(args.model or [])
     if args.baseline and args.baseline != "none":
-        base = Path(args.baseline)
-        if not base.is_file():  # the checkout's shipped default, from any directory
-            base = Path(__file__).resolve().parents[2] / args.baseline
+        from ..shipped import resolve_model
+
+        base = Path(resolve_model(args.baseline))  # the shipped default, from any directory and any install
         if not base.is_file():
             raise UserInputError(f"baseline {args.baseline} does not exist (--baseline none to skip it)")
         models.insert(0, str(base))
