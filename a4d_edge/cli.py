@@ -74,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _verbose_everywhere(parser: argparse.ArgumentParser) -> None:
     """``-v`` after any (sub)command too (absent there, it leaves the count given before the
     command), and every ``--help`` with the options' defaults, whoever registered the command."""
-    from .commands.cliutil import HelpFormatter, add_verbose
+    from .cliutil import HelpFormatter, add_verbose
 
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):

@@ -10,7 +10,6 @@ import argparse
 import json
 import logging
 import signal
-import sys
 import threading
 from pathlib import Path
 from types import FrameType
@@ -175,21 +174,3 @@ def _add_run(sub: Subparsers[argparse.ArgumentParser]) -> None:
 def register(subparsers: Subparsers[argparse.ArgumentParser]) -> None:
     """``run``."""
     _add_run(subparsers)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m a4d_edge.runtime``: only the runtime's command (no other module imported)."""
-    from a4d_edge.cli import run_handler, setup_logging
-
-    parser = argparse.ArgumentParser(prog="a4d-edge-runtime", description=__doc__.splitlines()[0])
-    parser.add_argument("-v", "--verbose", action="count", default=0)
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    sub.required = True
-    register(sub)
-    args = parser.parse_args(argv)
-    setup_logging(args.verbose)
-    return run_handler(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,8 +1,23 @@
-"""The import graph of the source: no cycles at import time, and a runtime that stays lean.
+"""The import graph of the source: no cycles, a runtime that stays lean and holds no tooling, arrows downward.
 
 Read with ``ast`` from the source tree (mapped to installed module names the way
 pyproject's ``package-dir`` maps them), so a cycle or a forbidden import fails here with
-the modules named, not later as a half-initialised module on a robot.
+the modules named, not later as a half-initialised module on a robot. Imports inside
+functions (lazy imports) count as edges everywhere except where a check says "at import
+time"; imports under ``if TYPE_CHECKING:`` never run and never count.
+
+The floors (docs/design.md §3):
+- no import cycle between modules at import time, and none between packages counting lazy
+  imports (a package is a subpackage of ``a4d_edge`` or a top-level module of it; ``__main__``
+  modules are entry points nobody imports, so they are left out);
+- the runtime reaches none of the workstation packages, and nothing the runtime imports
+  at import time does either;
+- the runtime holds no tooling: it imports neither the benches nor the fault campaign (nor
+  the ``commands`` package), and every module under it is reached from its entry points
+  (``python -m a4d_edge.runtime`` and the ``run`` command) through imports within it;
+- only the tooling imports the tooling;
+- the runtime, export and world never import ``a4d_edge.commands`` (the CLI helpers they
+  share live in ``a4d_edge/cliutil.py`` and ``a4d_edge/model_args.py``).
 
     .venv/bin/python -m pytest tests/core/test_layering.py -q     # the check on its own
 """
@@ -23,6 +38,26 @@ ROOT = Path(__file__).resolve().parents[2]
 RUNTIME = "a4d_edge.runtime"
 # What the robot side must never reach: the workstation packages (torch, pybullet, onnx live there).
 NOT_FROM_RUNTIME = ("a4d_edge.train", "a4d_edge.world", "a4d_edge.discovery", "a4d_edge.export")
+# Tooling: the benches and the fault campaign run against the runtime, never inside it.
+TOOLING = ("a4d_edge.bench", "a4d_edge.reliability")
+COMMANDS = "a4d_edge.commands"
+# Packages below the workstation commands: they may be imported by ``commands``, never the other way.
+BELOW_COMMANDS = (RUNTIME, "a4d_edge.export", "a4d_edge.world")
+# What ``a4d-edge run`` starts from: ``python -m a4d_edge.runtime`` and the command module.
+RUNTIME_ENTRY_POINTS = ("a4d_edge.runtime.__main__", "a4d_edge.runtime.cli")
+# Cycles that exist today and are still to be untangled; a new one fails. An entry may go
+# once its cycle is gone (the check asserts no cycle outside this list, not that these remain).
+KNOWN_PACKAGE_CYCLES = [
+    # world/cli.py's `world pretrain-data` runs train.pretrain; train reads world folders and captions
+    {"a4d_edge.train", "a4d_edge.world"},
+]
+KNOWN_MODULE_CYCLES = [
+    {"a4d_edge.train.trainer", "a4d_edge.train.pretrain"},  # lazy imports both ways
+    # learn.py imports both at its top; they import learn's splits and metrics lazily
+    {"a4d_edge.discovery.gate", "a4d_edge.discovery.learn", "a4d_edge.discovery.text_learner"},
+    # the config checks a source's kind against the registry lazily; the sources import the config's types
+    {"a4d_edge.runtime.config", "a4d_edge.runtime.pipeline.sources"},
+]
 
 
 def _package_dirs() -> dict[str, Path]:
@@ -124,6 +159,70 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
     return None
 
 
+def within(mod: str, packages: str | tuple[str, ...]) -> bool:
+    """``mod`` is one of ``packages`` or inside one of them."""
+    return any(mod == p or mod.startswith(p + ".") for p in ((packages,) if isinstance(packages, str) else packages))
+
+
+def strongly_connected(graph: dict[str, set[str]]) -> list[set[str]]:
+    """Every group of two or more nodes that reach each other (Tarjan), each a set."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    groups: list[set[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            group = set()
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                group.add(w)
+                if w == v:
+                    break
+            if len(group) > 1:
+                groups.append(group)
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return groups
+
+
+def package_of(mod: str, packages: set[str]) -> str:
+    """``a4d_edge.discovery.console.app`` → ``a4d_edge.discovery``; a top-level module is its own package."""
+    parts = mod.split(".")
+    top = ".".join(parts[:2])
+    return top if top in packages else mod
+
+
+def package_graph() -> dict[str, set[str]]:
+    """Imports between packages (lazy ones included), ``__main__`` entry points left out."""
+    mods = source_modules()
+    packages = {name for name, path in mods.items() if path.name == "__init__.py"}
+    graph: dict[str, set[str]] = {}
+    for mod, deps in import_graph(top_level=False).items():
+        if mod.endswith(".__main__"):
+            continue
+        a = package_of(mod, packages)
+        graph.setdefault(a, set()).update(b for b in (package_of(d, packages) for d in deps) if b != a)
+    return graph
+
+
+def _new_cycles(groups: list[set[str]], known: list[set[str]]) -> list[str]:
+    return [" <-> ".join(sorted(g)) for g in groups if g not in known]
+
+
 def test_the_source_is_mapped_like_the_installed_package():
     mods = source_modules()
     assert {"a4d_edge", "a4d_edge.contract", "a4d_edge.runtime", "a4d_edge.runtime.node",
@@ -156,3 +255,62 @@ def test_the_runtime_imports_nothing_from_the_workstation_packages():
             seen.add(m)
             todo.extend(top[m])
     assert not sorted(m for m in seen if m.startswith(NOT_FROM_RUNTIME))
+
+
+def test_lazy_imports_count_and_type_checking_imports_do_not():
+    mods = source_modules()
+    name = "a4d_edge.runtime.cli"
+    lazy = imports_of(name, mods[name], mods, top_level=False)
+    eager = imports_of(name, mods[name], mods, top_level=True)
+    assert "a4d_edge.runtime.node" in lazy - eager  # imported inside _make_node only
+    assert "a4d_edge.runtime.config" in lazy - eager  # also under TYPE_CHECKING, which is not counted
+    assert strongly_connected({"a": {"b"}, "b": {"a", "c"}, "c": set(), "d": {"d"}}) == [{"a", "b"}]
+
+
+def test_no_import_cycles_among_packages_counting_lazy_imports():
+    new = _new_cycles(strongly_connected(package_graph()), KNOWN_PACKAGE_CYCLES)
+    assert not new, "package import cycles (lazy imports count): " + "; ".join(new)
+
+
+def test_no_new_module_cycles_counting_lazy_imports():
+    graph = {m: d for m, d in import_graph(top_level=False).items() if not m.endswith(".__main__")}
+    new = _new_cycles(strongly_connected(graph), KNOWN_MODULE_CYCLES)
+    assert not new, "module import cycles (lazy imports count): " + "; ".join(new)
+
+
+def test_the_runtime_holds_no_tooling_and_no_commands():
+    graph = import_graph(top_level=False)
+    offenders = [f"{mod} imports {dep}" for mod, deps in sorted(graph.items()) if within(mod, RUNTIME)
+                 for dep in sorted(deps) if within(dep, (*TOOLING, COMMANDS))]
+    assert not offenders, "\n".join(offenders)
+
+
+def test_every_runtime_module_is_what_run_executes():
+    """Reached from the runtime's entry points through imports within the runtime (lazy ones count):
+    a module nothing of ``a4d-edge run`` imports (a bench, a campaign, a script) belongs elsewhere."""
+    graph = import_graph(top_level=False)
+    runtime = {m for m in graph if within(m, RUNTIME)}
+    seen, todo = set(), [RUNTIME, *RUNTIME_ENTRY_POINTS]
+    assert set(todo) <= runtime
+    while todo:
+        m = todo.pop()
+        if m not in seen:
+            seen.add(m)
+            todo.extend(d for d in graph[m] if within(d, RUNTIME))
+            todo.extend(p for p in (m.rsplit(".", i)[0] for i in range(1, m.count(".") + 1))
+                        if within(p, RUNTIME))  # importing a.b.c runs a.b's __init__ first
+    assert runtime <= seen, f"under a4d_edge.runtime but never run by a4d-edge run: {sorted(runtime - seen)}"
+
+
+def test_only_the_tooling_imports_the_tooling():
+    graph = import_graph(top_level=False)
+    offenders = [f"{mod} imports {dep}" for mod, deps in sorted(graph.items()) if not within(mod, TOOLING)
+                 for dep in sorted(deps) if within(dep, TOOLING)]
+    assert not offenders, "\n".join(offenders)
+
+
+def test_runtime_export_and_world_never_import_the_commands():
+    graph = import_graph(top_level=False)
+    offenders = [f"{mod} imports {dep}" for mod, deps in sorted(graph.items()) if within(mod, BELOW_COMMANDS)
+                 for dep in sorted(deps) if within(dep, COMMANDS)]
+    assert not offenders, "\n".join(offenders)
