@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from a4d_edge import contract
-from a4d_edge.errors import UserInputError
+from a4d_edge.extras import require
 from a4d_edge.runtime.config import ROBOT_RETRY
 from a4d_edge.zenoh_config import ZenohSettings
 
@@ -34,11 +34,7 @@ LOG_LINE = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} (DEBUG|INFO|WARNIN
 
 def write_toml(path: Path, data: Mapping[str, Any]) -> Path:
     """``data`` as the TOML file ``path`` (the config of a process the campaign starts)."""
-    try:
-        import tomli_w
-    except ModuleNotFoundError as e:  # the `bench` extra
-        raise UserInputError("the fault campaign writes its processes' configs with tomli-w: "
-                             "pip install 'a4d-edge[bench]'") from e
+    tomli_w = require("tomli_w", "`a4d-edge bench faults` (writing its processes' configs)", extra="bench")
     path.write_text(tomli_w.dumps(dict(data)))
     return path
 
