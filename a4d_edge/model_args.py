@@ -46,8 +46,8 @@ def refuse_random(spec: ModelSpec, args, what: str) -> None:
 
 
 def report_path(report: str | Path, value: str | None) -> str | None:
-    """A path from a train report: absolute, else relative to the report's folder, else (reports
-    written before paths were stored so) relative to where train ran, else the report's folder by name."""
+    """A path from a train report: absolute, else relative to the report's folder, else relative to
+    where train ran (a report that stores paths as train saw them), else the report's folder by name."""
     if value is None:
         return None
     p = Path(value)
