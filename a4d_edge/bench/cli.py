@@ -43,13 +43,18 @@ def engine_and_json_args(p: argparse.ArgumentParser,
     p.add_argument("--json", action="store_true", help="print the results as JSON too")
 
 
+def _frame_args(p: argparse.ArgumentParser, crops: int, crops_help: str) -> None:
+    """The camera frame a runtime bench publishes: its size and ROIs per frame."""
+    p.add_argument("--width", type=int, default=640, help="frame width in pixels (default 640)")
+    p.add_argument("--height", type=int, default=480, help="frame height in pixels (default 480)")
+    p.add_argument("--crops", type=int, default=crops, help=crops_help)
+
+
 def _bench_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", help=MODEL_HELP)
     p.add_argument("--frames", type=int, default=300, help="frames for the latency phase (default 300)")
     p.add_argument("--saturation-s", type=float, default=5.0, help="seconds of the saturation phase")
-    p.add_argument("--width", type=int, default=640, help="frame width in pixels (default 640)")
-    p.add_argument("--height", type=int, default=480, help="frame height in pixels (default 480)")
-    p.add_argument("--crops", type=int, default=1, help="ROIs per frame (0 = whole frame)")
+    _frame_args(p, crops=1, crops_help="ROIs per frame (0 = whole frame)")
     engine_and_json_args(p, backend_help="inference backend of both the runtime and the bare-inference side")
     p.set_defaults(func=_bench)
 
@@ -62,9 +67,7 @@ def _cameras_args(p: argparse.ArgumentParser) -> None:
                         "(inference mode, +reduced = decode_reduced on); default per_camera,shared")
     p.add_argument("--hz", type=float, default=30.0, help="frames per second per camera (default 30)")
     p.add_argument("--seconds", type=float, default=10.0, help="measured seconds per run (default 10)")
-    p.add_argument("--width", type=int, default=640, help="frame width in pixels (default 640)")
-    p.add_argument("--height", type=int, default=480, help="frame height in pixels (default 480)")
-    p.add_argument("--crops", type=int, default=2, help="ROIs per frame (0 = whole frame; default 2)")
+    _frame_args(p, crops=2, crops_help="ROIs per frame (0 = whole frame; default 2)")
     engine_and_json_args(p)
     p.set_defaults(func=_bench_cameras)
 
