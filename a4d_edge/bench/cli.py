@@ -9,7 +9,8 @@ from __future__ import annotations
 import argparse
 
 Subparsers = argparse._SubParsersAction  # what add_subparsers() returns (argparse has no public name)
-MODEL_HELP = "fused .onnx (default: models/default/model.onnx of the working directory, else of the checkout)"
+MODEL_HELP = ("fused .onnx (default: models/default/model.onnx of the working directory, else the copy installed "
+              "with a4d-edge)")
 
 
 def _bench(args: argparse.Namespace) -> int:

@@ -3,8 +3,8 @@
 A bench runs ``python -m a4d_edge.runtime run`` as its own process on loopback
 (:func:`spawn_runtime`, :func:`wait_alive`, :func:`stop_runtime`) and reads the process's CPU
 and memory from ``/proc``. Without ``--model`` it runs the shipped default model,
-``models/default/model.onnx`` of the working directory, else of the checkout this package
-runs from (:func:`resolve_model`).
+``models/default/model.onnx`` of the working directory, else the copy installed with
+a4d-edge or the checkout's (:func:`a4d_edge.shipped.default_model_dir`; :func:`resolve_model`).
 """
 
 from __future__ import annotations
@@ -22,24 +22,25 @@ import numpy as np
 
 from a4d_edge import contract
 from a4d_edge.errors import UserInputError
+from a4d_edge.shipped import DEFAULT_MODEL_REL, default_model_dir
 
-# Relative to a checkout: the working directory's, then the one this package runs from.
-DEFAULT_MODEL = Path("models") / "default" / "model.onnx"
-CHECKOUT = Path(__file__).resolve().parents[2]
+DEFAULT_MODEL = DEFAULT_MODEL_REL  # relative to the working directory
 
 
 def resolve_model(model: str | Path | None = None) -> Path:
     """``model`` if given (it must exist); else models/default/model.onnx of the working directory,
-    then of the checkout this package runs from."""
+    else the default model installed with a4d-edge (or the checkout's)."""
     if model:
         if not Path(model).is_file():
             raise UserInputError(f"model {model} does not exist (pass --model FILE.onnx)")
         return Path(model)
-    for base in (Path.cwd(), CHECKOUT):
-        if (base / DEFAULT_MODEL).is_file():
-            return base / DEFAULT_MODEL
-    raise UserInputError(f"no --model given and no {DEFAULT_MODEL} in the working directory or in {CHECKOUT}: "
-                         f"pass --model FILE.onnx")
+    if (Path.cwd() / DEFAULT_MODEL).is_file():
+        return Path.cwd() / DEFAULT_MODEL
+    installed = default_model_dir()
+    if installed is not None:
+        return installed / "model.onnx"
+    raise UserInputError(f"no --model given, no {DEFAULT_MODEL} in the working directory and no default model "
+                         "installed with a4d-edge: pass --model FILE.onnx")
 
 
 def proc_cpu_s(pid: int) -> float:

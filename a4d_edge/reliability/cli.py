@@ -15,8 +15,8 @@ def _bench_faults(args: argparse.Namespace) -> int:
 
 def faults_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="a short campaign (the one `make test` runs)")
-    p.add_argument("--model", help="fused .onnx (default: models/default/model.onnx of the working directory or "
-                                   "of the checkout)")
+    p.add_argument("--model", help="fused .onnx (default: models/default/model.onnx of the working directory, "
+                                   "else the copy installed with a4d-edge)")
     p.add_argument("--seed", type=int, default=0, help="seed of the fuzzed inputs (default 0)")
     p.add_argument("--budget-s", type=float, default=None,
                    help="stop starting new phases after this many seconds (default: 600, with --quick 60)")

@@ -104,9 +104,10 @@ def test_the_checkouts_model_is_found_from_any_directory(tmp_path, monkeypatch):
     shutil.copy(TOY_GRAPH, checkout / "models" / "default" / "model.onnx")
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
-    monkeypatch.setattr(bench, "CHECKOUT", checkout)  # what a4d_edge/bench/fixtures.py resolves to in a checkout
+    # where a4d_edge.shipped finds the default model (the installed copy, else the checkout's)
+    monkeypatch.setattr(bench, "default_model_dir", lambda: checkout / "models" / "default")
     assert bench.resolve_model() == checkout / "models" / "default" / "model.onnx"
-    monkeypatch.setattr(bench, "CHECKOUT", tmp_path / "nowhere")
+    monkeypatch.setattr(bench, "default_model_dir", lambda: None)
     with pytest.raises(UserInputError, match="pass --model"):
         bench.resolve_model()
     with pytest.raises(UserInputError, match="does not exist"):
