@@ -366,16 +366,20 @@ class _Robot:
                 s.close()
 
     def _on_bundle(self, sample: Any) -> None:
-        t = time.monotonic()
-        try:
-            from a4d_edge import bundle as B
+        """The receipt's time and bytes only: verifying and acking happen on the ack thread, so 100 robots'
+        signature checks in this one process do not queue up inside the measured latency."""
+        self.bench.acks.put((self, time.monotonic(), sample.payload.to_bytes()))
 
-            b = B.verify(sample.payload.to_bytes(), self.bench.trusted)
+    def received(self, t: float, data: bytes) -> tuple[str, int, str] | None:
+        from a4d_edge import bundle as B
+
+        try:
+            b = B.verify(data, self.bench.trusted)
         except Exception:  # noqa: BLE001 - a bundle the robot cannot verify is not a receipt
-            return
+            return None
         with self.rlock:
             self.receipts.append(_Receipt(t, b.bundle_id, b.version))
-        self.bench.acks.put((self, b.bundle_id, b.version, b.kind))
+        return b.bundle_id, b.version, b.kind
 
     def ack(self, bundle_id: str, version: int, kind: str) -> bool:
         """The runtime's ack for a bundle it already runs (a re-push): refused as ``not_newer``."""
@@ -423,10 +427,11 @@ class _Bench:
     def ack_loop(self) -> None:
         while not self.stop.is_set():
             try:
-                robot, bid, version, kind = self.acks.get(timeout=0.2)
+                robot, t, data = self.acks.get(timeout=0.2)
             except queue.Empty:
                 continue
-            if robot.ack(bid, version, kind):
+            got = robot.received(t, data)
+            if got is not None and robot.ack(*got):
                 self.acks_sent += 1
 
     def store_poller(self, path: Path) -> None:
@@ -719,9 +724,9 @@ def _figures(opts: BenchOptions, bench: _Bench, robots: list[_Robot], pushes: li
     ok = [k for k in outside if k in stored]
     delays = [(stored[k] - sent[k].t_ns) / 1e6 for k in ok]
     intake = status.get("intake") or {}
-    drops = {k: int(v) for k, v in intake.items() if v and (k.startswith("rejected_") or k.endswith("_full")
-                                                            or k in ("duplicate", "intake_failed",
-                                                                     "callback_failed"))}
+    drops = {k: int(v) for k, v in intake.items()  # the labeller's queue is not a crop lost: it is stored
+             if v and not k.startswith("label") and (k.startswith("rejected_") or k.endswith("_full")
+                                                     or k in ("duplicate", "intake_failed", "callback_failed"))}
     # what the peer's counters do not account for never reached it (no route, Zenoh's own drops)
     never = (sum(1 for k in sent if k not in stored) - sum(v for k, v in drops.items() if k != "duplicate"
                                                            and not k.startswith("ack")))

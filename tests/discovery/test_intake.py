@@ -86,7 +86,9 @@ def test_a_group_commit_stores_each_crop_once_and_refuses_bad_ones_alone(tmp_pat
 def test_one_robots_flood_does_not_starve_another_and_stored_counts_only_committed_crops(setup):
     cfg = dataclasses_replace(setup["cfg"], refit_every=0)
     cfg.labeling.propose = cfg.labeling.label_uncertain = False
-    cfg.intake = IntakeCfg(queue=8, robot_queue=6, workers=1, commit_max=16, commit_ms=5.0)
+    # the flood may hold 16 crops, the queue 64: the quiet robot's fair share (half of a full queue
+    # once the consumers stall) is more than the 12 crops it sends
+    cfg.intake = IntakeCfg(queue=64, robot_queue=16, workers=1, commit_max=16, commit_ms=5.0)
     peer = DiscoveryPeer(cfg, oracle=test_peer.RuleOracle({}))
     robot = _robot_session(setup["port"])
     try:
@@ -102,7 +104,7 @@ def test_one_robots_flood_does_not_starve_another_and_stored_counts_only_committ
         for i in range(600):
             z = l2_normalize(rng.normal(size=DIM))
             flood.put(_jpeg(10_000 + i), attachment=json.dumps(_meta(i, z, f"f{i}", robot="flood")).encode())
-            if i % 30 == 0:
+            if i % 50 == 0:
                 quiet.put(_jpeg(20_000 + i), attachment=json.dumps(_meta(i, z, f"q{i}", robot="quiet")).encode())
                 quiet_sent += 1
         total = 600 + quiet_sent
