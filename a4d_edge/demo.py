@@ -10,9 +10,15 @@ workstation:
 - the **planner** (``examples/planner.py``) finds nothing that affords the task and asks
   the runtime to forward whole frames to discovery;
 - the **discovery peer** (simulator oracle, demo key) proposes the missing affordance,
-  labels crops (answering the planner at once on the resolution topic), learns the new
-  axis from a few labels, gates it and pushes signed bundle v+1;
-- the runtime swaps it in; the planner picks the object the robot now sees as traversable.
+  labels crops (answering the planner at once on the resolution topic), learns a candidate
+  axis from a few labels and asks the gate; only an accepted candidate becomes signed bundle
+  v+1, pushed to the robot;
+- then either the runtime swaps v+1 in and the planner picks from the robot's own prediction
+  (or, when the robot stays unsure, an object an oracle confirmed), or no bundle is pushed and
+  the planner has only the fallback answers.
+
+The story is told in the order things happened: candidate, gate verdict, push, the runtime's
+acceptance.
 
 This module only arranges the processes (:class:`LoopDemo`) and tells the story from
 their messages; every part is the real command a user would run. The scenes are
@@ -47,6 +53,8 @@ DEFAULT_DIR = Path("models") / "default"
 DEMO_KEY = "demo_key.DEMO-ONLY.pem"
 DEMO_PUB = "demo_key.pub"
 # Scenes rich in what the story needs: things a wheeled robot can and cannot drive onto.
+# how long a runtime ack waits for the peer's status to name the candidate it answers
+ACK_GRACE_S = 5.0
 STORY_TYPES = ("slab", "tray", "stairs", "ramp", "box", "table", "ball", "mug", "cube", "bin", "log")
 
 
@@ -87,28 +95,87 @@ class StoryLog:
     messages: int = 0
 
 
+FONT = cv2.FONT_HERSHEY_SIMPLEX
+FONT_SCALE = 0.4
+PANEL_BG = (24, 24, 24)  # BGR: the dark panel behind every label, so the text needs no outline
+
+
+def _line_metrics() -> tuple[int, int]:
+    """(line pitch, cap height) of the label font, one for every line."""
+    (_, th), base = cv2.getTextSize("Ag?", FONT, FONT_SCALE, 1)
+    return th + base + 3, th
+
+
+def _overlap(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> bool:
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+def place_labels(boxes: list[tuple[int, int, int, int]], sizes: list[tuple[int, int]],
+                 width: int, height: int, taken: list[tuple[int, int, int, int]] | None = None
+                 ) -> list[tuple[int, int, int, int]]:
+    """One panel (x0, y0, x1, y1) per box, inside the picture and overlapping no other panel where there is room.
+
+    Each panel of ``sizes[i]`` (w, h) goes at the first free place among: above its box, below it,
+    inside its top edge, right of it, left of it; failing those, slid down from above the box a line
+    at a time; failing that, wherever it overlaps the fewest panels. ``taken`` holds areas to keep free.
+    """
+    placed: list[tuple[int, int, int, int]] = list(taken or [])
+    out: list[tuple[int, int, int, int]] = []
+
+    def clamp(x: int, y: int, w: int, h: int) -> tuple[int, int, int, int]:
+        x = min(max(0, x), max(0, width - w))
+        y = min(max(0, y), max(0, height - h))
+        return (x, y, x + w, y + h)
+
+    for (x0, y0, x1, y1), (w, h) in zip(boxes, sizes, strict=True):
+        spots = [clamp(x0, y0 - h - 1, w, h), clamp(x0, y1 + 2, w, h), clamp(x0 + 3, y0 + 3, w, h),
+                 clamp(x1 + 2, y0, w, h), clamp(x0 - w - 2, y0, w, h)]
+        spots += [clamp(x0, y, w, h) for y in range(max(0, y0 - h - 1), height - h + 1, 4)]
+        spots += [clamp(x, y, w, h) for y in range(0, height - h + 1, 8) for x in range(0, width - w + 1, 16)]
+        free = next((r for r in spots if not any(_overlap(r, p) for p in placed)), None)
+        if free is None:
+            free = min(spots[:5], key=lambda r: sum(_overlap(r, p) for p in placed))
+        placed.append(free)
+        out.append(free)
+    return out
+
+
 def annotate(image: np.ndarray, msg: dict, top: int = 3, highlight: str | None = None) -> np.ndarray:
-    """Each crop's box and its likely affordances; uncertain ones marked '?', ``highlight`` first."""
+    """Each crop's box and one label panel with its likely affordances ('?' marks uncertain ones,
+    ``highlight`` first); panels are placed so they do not overlap one another or the footer."""
     img = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+    h_img, w_img = img.shape[:2]
     names = msg["names"]
+    lh, th = _line_metrics()
+    footer = f"bundle v{msg['bundle']['version']}  (synthetic world)"
+    fw = cv2.getTextSize(footer, FONT, FONT_SCALE, 1)[0][0] + 8
+    footer_box = (0, h_img - lh - 4, min(w_img, fw), h_img)
+    boxes, sizes, texts, colours = [], [], [], []
     for crop in msg["crops"]:
         x0, y0, x1, y1 = (int(v) for v in crop["box"])
         colour = (0, 165, 255) if any(crop["uncertain"]) else (60, 200, 60)
         cv2.rectangle(img, (x0, y0), (x1, y1), colour, 2)
-        order = list(np.argsort(-np.asarray(crop["prob"])))
+        order = [int(i) for i in np.argsort(-np.asarray(crop["prob"]), kind="stable")]
         if highlight in names:
             k = names.index(highlight)
             order = [k] + [i for i in order if i != k]
-        lines = []
-        for i in order[:top]:
-            mark = "?" if crop["uncertain"][i] else ""
-            lines.append(f"{names[i]} {crop['prob'][i]:.2f}{mark}")
+        lines = [f"{names[i]} {crop['prob'][i]:.2f}{'?' if crop['uncertain'][i] else ''}" for i in order[:top]]
+        tw = max(cv2.getTextSize(t, FONT, FONT_SCALE, 1)[0][0] for t in lines) if lines else 0
+        boxes.append((x0, y0, x1, y1))
+        sizes.append((tw + 8, lh * len(lines) + 4))
+        texts.append(lines)
+        colours.append(colour)
+    for (px0, py0, px1, py1), lines, colour in zip(place_labels(boxes, sizes, w_img, h_img, [footer_box]),
+                                                   texts, colours, strict=True):
+        if not lines:
+            continue
+        cv2.rectangle(img, (px0, py0), (px1 - 1, py1 - 1), PANEL_BG, -1)
+        cv2.rectangle(img, (px0, py0), (px1 - 1, py1 - 1), colour, 1)
         for j, text in enumerate(lines):
-            y = max(12, y0 - 4 - 13 * (len(lines) - 1 - j))
-            cv2.putText(img, text, (x0 + 2, y), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 3, cv2.LINE_AA)
-            cv2.putText(img, text, (x0 + 2, y), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (255, 255, 255), 1, cv2.LINE_AA)
-    cv2.putText(img, f"bundle v{msg['bundle']['version']}  (synthetic world)", (8, img.shape[0] - 8),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+            cv2.putText(img, text, (px0 + 4, py0 + 3 + lh * j + th), FONT, FONT_SCALE, (255, 255, 255), 1,
+                        cv2.LINE_AA)
+    cv2.rectangle(img, footer_box[:2], (footer_box[2] - 1, footer_box[3] - 1), PANEL_BG, -1)
+    cv2.putText(img, footer, (4, h_img - 6), FONT, FONT_SCALE, (255, 255, 255), 1, cv2.LINE_AA)
     return img
 
 
@@ -157,6 +224,14 @@ class LoopDemo:
         self.t0 = time.monotonic()
         self.procs: list[ManagedProcess] = []
         self._seen_candidates: set[tuple] = set()
+        # the story in the order things happened: candidate, gate verdict, push, then the runtime's ack,
+        # which arrives on its own topic and can overtake the peer's status that names the candidate
+        self._narrate_lock = threading.RLock()
+        self._pending_acks: list[tuple[float, dict]] = []
+        self._pushed: set[int] = set()
+        self._last_progress = ""
+        self._peer_status: dict | None = None
+        self._wake = threading.Event()
 
     def say(self, text: str) -> None:
         line = f"[{time.monotonic() - self.t0:6.1f}s] {text}"
@@ -253,21 +328,21 @@ class LoopDemo:
             planner = ManagedProcess("planner", plan["argv"]["planner"], self.work / "planner.log",
                                      cwd=str(self.work), stdout_pipe=True)
             self.procs.append(planner)
-            reader = threading.Thread(target=self._relay, args=(planner,), daemon=True)
+            reader = threading.Thread(target=self._relay, args=(planner, session), daemon=True)
             reader.start()
             deadline = time.monotonic() + o.duration
-            last_progress = ""
             while time.monotonic() < deadline and planner.running:
                 for p in self.procs[:3]:
                     if not p.running:
                         raise RuntimeError(f"{p.name} died (exit {p.proc.returncode}):\n{p.tail()}")
-                peer_status = _query(session, contract.peer_status_key("demo")) or peer_status
-                last_progress = self._progress(peer_status, last_progress)
-                time.sleep(1.0)
+                self._narrate(session)
+                self._wake.wait(1.0)  # an ack wakes the loop at once: its candidate is told first
+                self._wake.clear()
             planner.proc.wait(timeout=10)
             reader.join(timeout=5)
             status = _query(session, contract.status_key(o.robot))
-            peer_status = _query(session, contract.peer_status_key("demo")) or peer_status
+            self._narrate(session, final=True)
+            peer_status = self._peer_status
             del subs
         finally:
             for p in reversed(self.procs):
@@ -320,10 +395,7 @@ class LoopDemo:
                 ack = json.loads(sample.payload.to_bytes())
             except ValueError:
                 return
-            with self._lock:
-                self.story.acks.append(ack)
-            verdict = "ACCEPTED" if ack["accepted"] else f"refused ({ack['reason']}: {ack['detail'][:120]})"
-            self.say(f"runtime: bundle v{ack['version']} {verdict}; now serving v{ack['active']['version']}")
+            self.ack_received(ack)
 
         def on_uncertain(sample: Any) -> None:
             with self._lock:
@@ -339,17 +411,49 @@ class LoopDemo:
                 session.declare_subscriber(contract.uncertain_key(o.robot, o.camera), on_uncertain),
                 session.declare_subscriber(contract.resolution_key(o.robot, o.camera), on_resolution)]
 
-    def _relay(self, planner: ManagedProcess) -> None:
+    def _relay(self, planner: ManagedProcess, session: Any) -> None:
         assert planner.proc.stdout is not None  # noqa: S101 - started with stdout_pipe
         for raw in planner.proc.stdout:
             text = raw.rstrip()
             if text:  # the planner stamps its own clock; the story uses one clock
+                if self._pending_acks:  # what the planner saw follows the push it reacts to
+                    self._narrate(session)
                 self.say(text.split("] ", 1)[1] if text.startswith("[") and "] " in text else text)
 
-    def _progress(self, st: dict | None, last: str) -> str:
-        """One line when the peer's label counts or candidates change."""
-        if not st:
-            return last
+    def ack_received(self, ack: dict) -> None:
+        """A runtime ack: kept until the candidate it answers has been told (or ACK_GRACE_S passed)."""
+        with self._lock:
+            self.story.acks.append(ack)
+        with self._narrate_lock:
+            self._pending_acks.append((time.monotonic(), ack))
+        self._wake.set()
+
+    def _narrate(self, session: Any, final: bool = False) -> None:
+        """Ask the peer's status, tell what is new in it, then the acks that now have their candidate."""
+        with self._narrate_lock:
+            st = _query(session, contract.peer_status_key("demo"))
+            self.tell(st or self._peer_status, final=final)
+
+    def tell(self, st: dict | None, final: bool = False) -> None:
+        """Tell the peer's news in ``st`` (label progress, candidates with their gate verdicts and pushes),
+        then every pending ack whose bundle was told pushed, is older than ACK_GRACE_S, or all when ``final``."""
+        with self._narrate_lock:
+            if st:
+                self._peer_status = st
+                self._last_progress = self._progress(st, self._last_progress)
+            now = time.monotonic()
+            keep = []
+            for at, ack in self._pending_acks:
+                if final or ack["version"] in self._pushed or now - at > ACK_GRACE_S:
+                    verdict = ("ACCEPTED" if ack["accepted"]
+                               else f"refused ({ack['reason']}: {str(ack.get('detail', ''))[:120]})")
+                    self.say(f"runtime: bundle v{ack['version']} {verdict}; now serving v{ack['active']['version']}")
+                else:
+                    keep.append((at, ack))
+            self._pending_acks = keep
+
+    def _progress(self, st: dict, last: str) -> str:
+        """One line when the peer's label counts change; per new candidate: it, its gate verdict, its push."""
         a = self.opts.affordance
         t = st["learning"]["targets"].get(a)
         recent = st["bundles"]["recent"]
@@ -365,7 +469,15 @@ class LoopDemo:
             if ident in self._seen_candidates:
                 continue
             self._seen_candidates.add(ident)
-            self.say(f"  gate ({c['learner']} learner): {c.get('evidence') or c.get('verdict')}"[:400])
+            labels = c.get("labels") or {}
+            counts = (f", {labels['n']} labels, {labels.get('n_pos', '?')} positive"
+                      if isinstance(labels, dict) and "n" in labels else "")
+            self.say(f"discovery: candidate '{c['affordance']}' for bundle v{c['version']} "
+                     f"({c['learner']} learner{counts})")
+            self.say(f"  gate verdict: {c.get('evidence') or c.get('verdict')}"[:400])
+            if c.get("accepted"):
+                self._pushed.add(int(c["version"]))
+                self.say(f"discovery: signed bundle v{c['version']} pushed to robot '{self.opts.robot}'")
         return text
 
     # ------------------------------------------------------------ the summary
@@ -471,6 +583,10 @@ class LoopDemo:
             print(f"no bundle with '{a}' was pushed: the gate could not stand behind an axis ({last}). On the "
                   "shipped default model the embedding barely separates this affordance (docs/discovery.md); "
                   f"the robot acted on the oracles' fallback answers instead ({s['resolutions']} sent)")
+            fb = (s["planner"] or {}).get("fallback_pick")
+            if fb:
+                print(f"planner: the fallback confirmed object {fb['object_id']} at {fb['t_s']:.1f} s; "
+                      "the robot's own bundle still has no axis to pick by")
         p = s["planner"].get("pick") if s["planner"] else None
         if p:
             verdicts = {True: "physically right", False: "physically WRONG", None: "not checked"}
@@ -509,4 +625,4 @@ def run_demo(opts: DemoOptions) -> dict:
     return LoopDemo(opts).run()
 
 
-__all__ = ["DemoOptions", "LoopDemo", "annotate", "base_bundle_without", "run_demo"]
+__all__ = ["DemoOptions", "LoopDemo", "annotate", "base_bundle_without", "place_labels", "run_demo"]
