@@ -261,6 +261,24 @@ def test_push_and_signed_rollback_go_out_through_the_peer_and_acks_come_back(tmp
             rejected = rig.peer.store.add_bundle("cafe0000cafe0000", rig.peer.lineage, 3, ["movable"],
                                                  status="rejected")
             assert ana.post_form("/bundles/push", {"bundle_id": rejected.bundle_id})[0] == 409
+            # a refused candidate carries the version it would have had: listed apart, never as a pushed v2
+            refused_v2 = rig.peer.store.add_bundle("cafe0000cafe0002", rig.peer.lineage, 2, ["foldable"],
+                                                   status="rejected", figures={"reasons": ["lower bound 0.44"]})
+            def listed():  # the page's data is shared for a second
+                d = ana.json("/api/bundles")[1]
+                return d if refused_v2.bundle_id in {c["bundle_id"] for c in d["candidates"]} else None
+
+            data = wait(listed, 10, "the refused candidate on the bundles page")
+            assert [b["version"] for b in data["bundles"]].count(2) == 1
+            cands = {b["bundle_id"]: b for b in data["candidates"]}
+            assert {rejected.bundle_id, refused_v2.bundle_id} <= set(cands)
+            assert cands[refused_v2.bundle_id]["version_label"] == "candidate for v2"
+            assert not any(c["pushed"] or c["can_push"] for c in cands.values())
+            status, _, page = ana.get("/bundles")
+            pushed_table, cand_table = page.split(b'id="candidates"')
+            assert status == 200 and pushed_table.count(b"<b>v2</b>") == 1 and b"candidate for v2" not in pushed_table
+            assert b"candidate for v2 <span class=\"tag\">not pushed</span>" in cand_table
+            assert b"refused by the gate, not pushed" in cand_table and b"lower bound 0.44" in cand_table
             assert ana.post_form("/bundles/push", {"bundle_id": v2.bundle_id}, csrf="x")[0] == 403
             assert ana.post_form("/bundles/rollback", {"bundle_id": v2.bundle_id})[0] == 409  # not older
             assert not runtime.received
@@ -307,6 +325,8 @@ def test_push_and_signed_rollback_go_out_through_the_peer_and_acks_come_back(tmp
             assert replies and B.unpack(replies[0])[B.MANIFEST] == rb.files[B.MANIFEST]
             rows = {b["bundle_id"]: b for b in ana.json("/api/bundles")[1]["bundles"]}
             assert rows[v2.bundle_id]["display_status"] == "rolled back" and rows[rb.bundle_id]["current"]
+            labels = [b["version_label"] for b in rows.values()]
+            assert len(labels) == len(set(labels)) and rows[rb.bundle_id]["version_label"] == "v1 (rollback)", labels
             runtime.close()
         finally:
             robot.close()

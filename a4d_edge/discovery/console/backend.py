@@ -439,9 +439,16 @@ class ConsoleBackend:
                             "delta_points": f.get("delta_points"), "before_source": f.get("before_source")})
             per.sort(key=lambda r: (r["role"] != "changed", r["affordance"]))
             rolled = figs.get("rolled_back")
+            # only accepted bundles were signed and pushed (a rolled-back one was, before its rollback); a
+            # refused or undecided candidate carries the version it would have had, and is shown as such
+            pushed = b.status == "accepted" or bool(rolled)
+            display = ("rolled back" if rolled else b.status if pushed
+                       else "refused by the gate, not pushed" if b.status == "rejected" else "undecided, not pushed")
             rows.append({
                 "bundle_id": b.bundle_id, "version": b.version, "parent_version": b.parent_version,
-                "status": b.status, "display_status": "rolled back" if rolled else b.status,
+                "status": b.status, "display_status": display, "pushed": pushed,
+                "version_label": (f"v{b.version}" + (" (rollback)" if figs.get("rollback_of") else "")) if pushed
+                else f"candidate for v{b.version}",
                 "learner": b.learner, "affordances": b.affordances, "created_ns": b.created_ns,
                 "metric": metric, "changed": changed, "per_affordance": per,
                 "reasons": list(figs.get("reasons") or gate.get("reasons") or []),
@@ -450,7 +457,8 @@ class ConsoleBackend:
                 "can_push": b.status == "accepted", "can_rollback": b.status == "accepted" and b.version < cur.version,
             })
         return {"current": {"bundle_id": cur.bundle_id, "version": cur.version, "names": cur.names,
-                            "lineage": self.peer.lineage}, "bundles": rows}
+                            "lineage": self.peer.lineage},
+                "bundles": [r for r in rows if r["pushed"]], "candidates": [r for r in rows if not r["pushed"]]}
 
     def fleet(self) -> dict:
         now = time.time_ns()
