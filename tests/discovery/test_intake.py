@@ -7,11 +7,16 @@ Zenoh (tcp/127.0.0.1, multicast scouting off) and a real SQLite store.
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from dataclasses import replace as dataclasses_replace
+from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import test_peer
+import tomli_w
 import zenoh
 from test_peer import DIM, _jpeg, _meta, _robot_session, _status
 
@@ -144,3 +149,45 @@ def test_a_crop_over_the_size_limit_is_refused_in_the_callback_and_never_queued(
     finally:
         peer.close()
         robot.close()
+
+
+@pytest.mark.parametrize("shared_memory", [None, "true"])
+def test_the_peer_maps_no_senders_shared_memory_unless_its_config_asks(setup, shared_memory):
+    """A robot on the same host puts its crops (over 3 KiB) in its own shared-memory pool; the peer's
+    session does not map it by default (it mapped 16 MiB per sender: docs/discovery.md, "A fleet")."""
+    tmp = setup["tmp"]
+    zenoh_table: dict = {"listen": [f"tcp/127.0.0.1:{setup['port']}"], "multicast_scouting": False}
+    if shared_memory is not None:
+        zenoh_table["extra"] = {"transport/shared_memory/enabled": shared_memory}
+    toml = tmp / "peer.toml"
+    toml.write_text(tomli_w.dumps({
+        "peer": "lab", "store": "store.sqlite", "key": "peer", "base_bundle": "base.a4db",
+        "trusted_keys": ["peer.pub"], "oracles": ["simulator"], "status_interval_s": 0.05,
+        "labeling": {"propose": False, "label_uncertain": False}, "zenoh": zenoh_table}))
+    with open(tmp / "peer.log", "w") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "a4d_edge.cli", "discover", "-c", str(toml)], cwd=tmp,
+                                stdout=subprocess.DEVNULL, stderr=log)
+    robot = _robot_session(setup["port"])  # Zenoh's defaults: shared memory on
+    try:
+        wait_until(lambda: _status(robot), 60, "the peer to answer")
+        pub = test_peer._uncertain_publisher(robot)
+        rng = np.random.default_rng(7)
+        for i in range(20):
+            img = np.random.default_rng(30_000 + i).integers(0, 256, (96, 96, 3), dtype=np.uint8)
+            jpeg = cv2.imencode(".jpg", img)[1].tobytes()
+            assert len(jpeg) > 3072  # over Zenoh's threshold for shared memory
+            pub.put(jpeg, attachment=json.dumps(_meta(i, l2_normalize(rng.normal(size=DIM)), f"s{i}")).encode())
+        wait_until(lambda: (s := _status(robot)) and s["store"]["crops"] == 20, 60, "20 crops stored")
+        maps = [line for line in Path(f"/proc/{proc.pid}/maps").read_text().splitlines() if ".zenoh" in line]
+        if shared_memory is None:
+            assert not maps, maps
+        else:  # the control: the same robot's pool is mapped when the peer's config turns it on
+            assert maps
+    finally:
+        robot.close()
+        proc.terminate()
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
