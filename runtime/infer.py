@@ -11,7 +11,7 @@ A camera worker waits for its own result before it takes its next frame, so it n
 more than one request here; frames that arrive meanwhile replace each other in the
 camera's inbox and are counted ``stale_skipped`` there, exactly as with per-camera runs.
 
-The active bundle is read once per batch, under a claim on :class:`~.swap.ActiveSlot`
+The active bundle is read once per batch, under a claim on :class:`~.active.ActiveSlot`
 that is released only when the last camera of the batch has published its message: a
 hot-swap waits for it, so a message is wholly of one bundle version and the swap's ack
 still follows every message of the old version.
@@ -30,7 +30,7 @@ import numpy as np
 
 from a4d_edge.preprocess import PreprocessCfg
 
-from .swap import Active, ActiveSlot
+from .active import Active, ActiveSlot
 
 log = logging.getLogger("a4d_edge.runtime")
 

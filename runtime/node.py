@@ -30,7 +30,8 @@ from a4d_edge import schema, zenoh_config
 from a4d_edge.errors import InputRejected, RejectReason
 from a4d_edge.keys import TrustedKeys
 
-from . import publish as P
+from . import messages as M
+from .active import ActiveSlot, builtin_active
 from .config import CameraCfg, RuntimeConfig
 from .engine import InferenceEngine
 from .forward import UncertainForwarder
@@ -43,7 +44,7 @@ from .pipeline.sinks import AffordanceJsonSink, FrameSink, RosDetectionsSink, Si
 from .pipeline.sources import FrameSource, SourceContext, build_sources, frame_limits
 from .rois import CameraInbox, RoiBoard
 from .status import Stats
-from .swap import ActiveSlot, BundleManager, Claim, builtin_active
+from .swap import BundleManager, Claim
 
 log = logging.getLogger("a4d_edge.runtime")
 
@@ -129,7 +130,7 @@ class RuntimeNode:
         robot = cfg.robot
         self.session = open_session(build_config(cfg.zenoh))
         s = self.session
-        self._ack_pub = s.declare_publisher(P.ack_key(robot))
+        self._ack_pub = s.declare_publisher(M.ack_key(robot))
         if cfg.ros.enabled:
             from . import ros_out
 
@@ -155,9 +156,9 @@ class RuntimeNode:
                 cam, inbox, self._boards[name], cfg, self.stats, self.slot, self.sinks, shared=self._shared,
                 keep_crops=self._keep_crops, decode_scales=self.decode_scales.setdefault(name, {}))
             self._spawn(f"a4d-cam-{name}", worker.run, self._stop)
-        self._decl.append(s.declare_subscriber(P.BUNDLE_KEYS, self._on_bundle_sample))
-        self._decl.append(s.declare_queryable(P.status_key(robot), self._on_status_query))
-        self._decl.append(s.declare_subscriber(P.discovery_request_key(robot, "*"), self._on_discovery_request))
+        self._decl.append(s.declare_subscriber(M.BUNDLE_KEYS, self._on_bundle_sample))
+        self._decl.append(s.declare_queryable(M.status_key(robot), self._on_status_query))
+        self._decl.append(s.declare_subscriber(M.discovery_request_key(robot, "*"), self._on_discovery_request))
         self.forwarder.start()
         tasks: list[Callable[[], object]] = []
         if cfg.bundle:
@@ -165,7 +166,7 @@ class RuntimeNode:
         if cfg.query_bundles_at_start:
             tasks.append(self._query_bundles)
         self.bundles.start(tasks)
-        self._token = s.liveliness().declare_token(P.alive_key(robot))
+        self._token = s.liveliness().declare_token(M.alive_key(robot))
         log.info("serving robot %s, cameras %s, zenoh %s listen=%s connect=%s", robot,
                  list(self._boards), cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect)
 
@@ -179,7 +180,7 @@ class RuntimeNode:
         self._boards[name] = RoiBoard(lim.roi_cache)
         self.stats.declare_camera(name)  # listed in status (zero counts) before its first frame
         self._affordance_sink.declare(s, robot, name)
-        self._pubs["uncertain/" + name] = s.declare_publisher(P.uncertain_key(robot, name))
+        self._pubs["uncertain/" + name] = s.declare_publisher(M.uncertain_key(robot, name))
 
         def on_rois(sample: zenoh.Sample) -> None:  # Zenoh's receive thread: copy and queue only
             try:
@@ -192,7 +193,7 @@ class RuntimeNode:
             except Exception as e:  # noqa: BLE001 - never let a callback raise
                 self.stats.error("rois_intake", f"{type(e).__name__}: {e}", name)
 
-        self._decl.append(s.declare_subscriber(P.rois_key(robot, name),
+        self._decl.append(s.declare_subscriber(M.rois_key(robot, name),
                                                zenoh.handlers.Callback(on_rois, indirect=False)))
         return inbox
 
@@ -280,7 +281,7 @@ class RuntimeNode:
     def _on_status_query(self, query: zenoh.Query) -> None:
         try:
             msg = self.status()
-            query.reply(P.status_key(self.cfg.robot), json.dumps(msg).encode(),
+            query.reply(M.status_key(self.cfg.robot), json.dumps(msg).encode(),
                         encoding=zenoh.Encoding.APPLICATION_JSON)
         except Exception as e:  # noqa: BLE001
             self.stats.error("status_failed", f"{type(e).__name__}: {e}")
@@ -291,7 +292,7 @@ class RuntimeNode:
             entry = snap["cameras"].get(cam)
             if entry is not None:
                 entry["decode_scales"] = {str(k): v for k, v in sorted(list(counts.items()))}
-        return P.status_message(robot=self.cfg.robot, active=self.slot.active, snapshot=snap)
+        return M.status_message(robot=self.cfg.robot, active=self.slot.active, snapshot=snap)
 
     # ------------------------------------------------------------ bundles at start
 
@@ -308,7 +309,7 @@ class RuntimeNode:
 
     def _query_bundles(self) -> None:
         """Ask discovery peers for their newest bundles (their cache / queryable)."""
-        replies = list(self._session().get(P.BUNDLE_KEYS, timeout=self.cfg.query_timeout_s))
+        replies = list(self._session().get(M.BUNDLE_KEYS, timeout=self.cfg.query_timeout_s))
         n = 0
         for r in replies:
             if r.ok is None:
@@ -326,7 +327,7 @@ class RuntimeNode:
     def _publish_ack(self, accepted: bool, bundle_id: str | None, version: int | None, kind: str | None,
                      reason: str | None, detail: str) -> None:
         try:
-            msg = P.ack_message(robot=self.cfg.robot, accepted=accepted, bundle_id=bundle_id, version=version,
+            msg = M.ack_message(robot=self.cfg.robot, accepted=accepted, bundle_id=bundle_id, version=version,
                                 kind=kind, reason=reason, detail=detail, active=self.slot.active)
             self._ack_pub.put(json.dumps(msg).encode(), encoding=zenoh.Encoding.APPLICATION_JSON)
         except Exception as e:  # noqa: BLE001 - the session may be closing

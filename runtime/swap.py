@@ -1,9 +1,9 @@
 """Hot-swap of signed bundles between two frames, never dropping one.
 
-What a camera worker uses for a frame is one immutable :class:`Active` (engine, head,
-τ, which bundle). A swap builds the next ``Active`` on this module's thread — verify,
-for a model bundle a new session, a smoke inference — and then replaces the reference
-in :class:`ActiveSlot`. Workers read the reference once per frame, so a frame is served
+What a camera worker uses for a frame is one immutable :class:`~.active.Active` (engine,
+head, τ, which bundle). A swap builds the next ``Active`` on this module's thread —
+verify, for a model bundle a new session, a smoke inference — and then replaces the
+reference in the :class:`~.active.ActiveSlot`. Workers read the reference once per frame, so a frame is served
 wholly by the old or wholly by the new bundle; the ack is published only after every
 frame that started on the old one has been published, so each message after an ack
 carries the new version. Any failure leaves the old ``Active`` in place.
@@ -19,16 +19,14 @@ swap thread, and an ack for every other one.
 from __future__ import annotations
 
 import collections
-import contextlib
 import hashlib
 import json
 import logging
 import struct
 import threading
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -39,7 +37,8 @@ from a4d_edge.keys import TrustedKeys
 from a4d_edge.method import predict
 from a4d_edge.preprocess import prepare
 
-from .engine import Head, InferenceEngine
+from .active import Active, ActiveSlot, active_from_bundle, builtin_active
+from .engine import InferenceEngine
 from .status import Stats
 
 log = logging.getLogger("a4d_edge.runtime.swap")
@@ -52,70 +51,6 @@ MAX_MANIFEST_BYTES = 1 << 20  # a claim is read only from a manifest this small
 Ident = tuple[str | None, int | None, str | None]
 # ack(accepted, bundle_id, version, kind, reason, detail): publishes the ack message
 AckFn = Callable[[bool, str | None, int | None, str | None, str | None, str], None]
-
-
-@dataclass(frozen=True)
-class Active:
-    engine: InferenceEngine
-    head: Head | None  # None: the graph's built-in head
-    names: tuple[str, ...]
-    tau: float
-    bundle_id: str
-    version: int
-    kind: str  # "builtin" | "axis" | "model"
-    fingerprint: str
-
-    def ref(self) -> dict[str, Any]:
-        return {"id": self.bundle_id, "version": int(self.version), "kind": self.kind}
-
-    def describe(self) -> str:
-        return (f"bundle {self.bundle_id or '<builtin>'} v{self.version} ({self.kind}), "
-                f"K={len(self.names)} affordances {list(self.names)}, tau {self.tau}, "
-                f"encoder {self.fingerprint[:16]}, input {self.engine.size}px")
-
-
-def builtin_active(engine: InferenceEngine, tau: float | None) -> Active:
-    info = engine.info
-    return Active(engine=engine, head=None, names=tuple(info.affordances),
-                  tau=float(tau if tau is not None else info.tau_default), bundle_id=info.bundle_id or "builtin",
-                  version=int(info.bundle_version), kind="builtin", fingerprint=info.fingerprint)
-
-
-def active_from_bundle(engine: InferenceEngine, b: Bundle, tau: float | None) -> Active:
-    head = Head(b.axes, b.tables, version=b.version, bundle_id=b.bundle_id)
-    return Active(engine=engine, head=head, names=tuple(b.names), tau=float(tau if tau is not None else b.tau_default),
-                  bundle_id=b.bundle_id, version=b.version, kind=b.kind, fingerprint=engine.info.fingerprint)
-
-
-class ActiveSlot:
-    """The one reference workers read; ``install`` swaps it and waits for in-flight frames."""
-
-    def __init__(self, active: Active):
-        self._active = active
-        self._cond = threading.Condition()
-        self._busy: dict[str, Active] = {}
-
-    @property
-    def active(self) -> Active:
-        return self._active
-
-    @contextlib.contextmanager
-    def use(self, worker: str) -> Iterator[Active]:
-        with self._cond:
-            a = self._active
-            self._busy[worker] = a
-        try:
-            yield a
-        finally:
-            with self._cond:
-                self._busy.pop(worker, None)
-                self._cond.notify_all()
-
-    def install(self, new: Active, timeout_s: float = 5.0) -> bool:
-        """Swap; True once no frame is still being served by an older Active."""
-        with self._cond:
-            self._active = new
-            return self._cond.wait_for(lambda: all(b is new for b in self._busy.values()), timeout_s)
 
 
 def smoke_images(engine: InferenceEngine, extra: np.ndarray | None = None) -> np.ndarray:

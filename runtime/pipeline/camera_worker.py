@@ -21,13 +21,13 @@ from a4d_edge.errors import InputRejected
 from a4d_edge.preprocess import PreprocessCfg, check_crop, prepare
 from a4d_edge.schema import SchemaError
 
-from .. import publish as P
+from .. import messages as M
+from ..active import Active, ActiveSlot
 from ..config import CameraCfg, RuntimeConfig
 from ..infer import PreprocessChanged, SharedInference, released
 from ..intake import EncodedFrame, Frame
 from ..rois import CameraInbox, Crop, RoiBoard, RoiItem, RoiSet, parse_rois
 from ..status import Stats
-from ..swap import Active, ActiveSlot
 from .crop_plan import CropPlan, plan_crops
 from .served import ServedFrame
 from .sinks import SinkChain
@@ -230,7 +230,7 @@ class CameraWorker:
         name = self.cam.name
         timings["total"] = (t_end - t_start) * 1e3  # the one clock reading of the frame's end
         try:
-            msg = P.affordance_message(
+            msg = M.affordance_message(
                 robot=self.cfg.robot, camera=name, seq=seq, stamp_ns=frame.stamp_ns, source=frame.source,
                 active=active, task=rois.task if rois else None, rois_mode=plan.mode,
                 image_size=(frame.width, frame.height), crops=kept, outputs=out, timings=timings,

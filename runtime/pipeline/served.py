@@ -8,9 +8,9 @@ from typing import Any
 
 import numpy as np
 
+from ..active import Active
 from ..intake import Frame
 from ..rois import Crop, RoiSet
-from ..swap import Active
 from .crop_plan import CropPlan
 
 

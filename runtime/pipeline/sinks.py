@@ -22,7 +22,7 @@ import zenoh
 
 from a4d_edge.preprocess import clamp_box
 
-from .. import publish as P
+from .. import messages as M
 from ..forward import UncertainForwarder, graph_dedup_cosine
 from ..status import Stats
 from .discovery_requests import DiscoveryRequests
@@ -81,7 +81,7 @@ class AffordanceJsonSink:
         self._pubs: dict[str, zenoh.Publisher] = {}
 
     def declare(self, session: zenoh.Session, robot: str, camera: str) -> None:
-        self._pubs[camera] = session.declare_publisher(P.affordance_key(robot, camera))
+        self._pubs[camera] = session.declare_publisher(M.affordance_key(robot, camera))
 
     def serve(self, served: ServedFrame) -> None:
         payload = json.dumps(served.message).encode()
@@ -139,7 +139,7 @@ class UncertainCropSink:
             box, oid, label = boxes[int(i)]
             x0, y0, x1, y1 = box if frame.scale == 1 else clamp_box(frame.in_image(box), frame.image.shape[1],
                                                                       frame.image.shape[0])
-            meta = P.uncertain_meta(robot=self.robot, camera=cam, seq=served.seq, stamp_ns=frame.stamp_ns, box=box,
+            meta = M.uncertain_meta(robot=self.robot, camera=cam, seq=served.seq, stamp_ns=frame.stamp_ns, box=box,
                                     object_id=oid, detector_label=label, task=task, active=active,
                                     prob=out["prob"][i], unc=unc[i], embedding=out["embedding"][i],
                                     reason=reason)

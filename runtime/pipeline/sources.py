@@ -133,9 +133,9 @@ def image_decoder(camera: str, limits: FrameLimits) -> SampleDecoder:
 
 def zenoh_image_sources(ctx: SourceContext) -> list[FrameSource]:
     """One source per configured camera, on its image key."""
-    from .. import publish as P
+    from .. import messages as M
 
-    return [ZenohImageSource(ctx.session, P.image_key(ctx.cfg.robot, cam.name), cam.name,
+    return [ZenohImageSource(ctx.session, M.image_key(ctx.cfg.robot, cam.name), cam.name,
                              image_decoder(cam.name, ctx.limits), ctx.on_error) for cam in ctx.cfg.cameras]
 
 

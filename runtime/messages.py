@@ -28,8 +28,8 @@ from a4d_edge.contract import (
     uncertain_key,
 )
 
+from .active import Active
 from .rois import Crop
-from .swap import Active
 
 __all__ = ["BUNDLE_KEYS", "ack_key", "affordance_key", "alive_key", "bundle_key", "discovery_request_key", "image_key",
            "resolution_key", "rois_key", "status_key", "uncertain_key", "affordance_message", "uncertain_meta",
