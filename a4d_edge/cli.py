@@ -13,7 +13,7 @@ import logging
 import sys
 import traceback
 
-from .errors import UserInputError
+from .errors import UserInputError, without_source_locations
 
 # (module, register function); order is the order in --help.
 SUBCOMMAND_MODULES = [
@@ -144,7 +144,8 @@ def _command_name(args: argparse.Namespace) -> str:
 
 
 def _one_line(e: BaseException) -> str:
-    return " ".join(str(e).split()) or type(e).__name__
+    """The error as one line, without a native library's source locations (the full text is under -v)."""
+    return " ".join(without_source_locations(str(e)).split()) or type(e).__name__
 
 
 if __name__ == "__main__":

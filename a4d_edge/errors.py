@@ -15,6 +15,16 @@ traceback under ``-v``.
 from __future__ import annotations
 
 import enum
+import re
+
+# A Rust source location as native libraries (Zenoh) append it to their error text, possibly
+# several times and inside brackets: " at /root/.cargo/registry/src/…/zenoh-…/src/tcp.rs:61."
+_SOURCE_LOCATION = re.compile(r"\s+at\s+\S+?\.rs:\d+(?::\d+)?\.?(?=[\])}]|\s|$)")
+
+
+def without_source_locations(text: str) -> str:
+    """``text`` without the Rust source locations a native library put in it: what a user reads."""
+    return _SOURCE_LOCATION.sub("", text).strip()
 
 
 class A4DError(Exception):

@@ -16,12 +16,11 @@ from __future__ import annotations
 import json
 import logging
 import os
-import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError
+from .errors import ConfigError, without_source_locations
 
 log = logging.getLogger("a4d_edge.zenoh_config")
 
@@ -125,12 +124,10 @@ def resolve_paths(table: dict, base: str | os.PathLike) -> dict:
     return table
 
 
-_RUST_LOCATION = re.compile(r"\s+at \S+\.rs:\d+\.?\s*$")
-
-
 def _zenoh_message(e: Exception) -> str:
-    """Zenoh's error text without the Rust source location it appends."""
-    return _RUST_LOCATION.sub("", str(e)).strip()
+    """Zenoh's error text without the Rust source locations in it (the full text is logged at DEBUG)."""
+    log.debug("zenoh error, full text: %s", e)
+    return without_source_locations(str(e))
 
 
 def _load_file(path_text: str):
