@@ -1,5 +1,6 @@
 """The frame path's seams: a sink added through the public protocol, one sink's failure isolated,
-the crop plan, and a folder of images as a frame source of a real runtime process.
+the crop plan, a folder of images as a frame source of a real runtime process, and a source
+kind registered without editing the runtime.
 
 Real Zenoh on loopback (explicit ports, no multicast scouting), the toy graph on onnxruntime,
 bounded waits on conditions.
@@ -217,3 +218,71 @@ def test_an_unknown_source_kind_is_a_config_error(tmp_path: Path):
     with pytest.raises(ConfigError, match="kind 'mcap'"):
         from_dict(RuntimeConfig, runtime_config(tmp_path, 1, settings={
             "sources": [{"kind": "mcap", "path": "x", "camera": "c"}]}))
+
+
+class _ArrayFrame:
+    """An encoded frame of a toy transport: the pixels themselves."""
+
+    def __init__(self, camera: str, image: Any, seq: int):
+        self.camera, self.image, self.seq = camera, image, seq
+
+    def decode(self, choose_scale: Any = None) -> Any:
+        from a4d_edge.runtime.intake import Frame
+
+        return Frame(camera=self.camera, seq=self.seq, stamp_ns=time.time_ns(), image=self.image, encoding="rgb8",
+                     received_ns=time.time_ns(), decode_ms=0.0)
+
+
+class ToySource:
+    """A transport written against the FrameSource protocol alone: frames handed to it by the test."""
+
+    def __init__(self, camera: str):
+        self.camera = camera
+        self.inbox: Any = None
+        self.closed = False
+
+    def start(self, inbox: Any) -> None:
+        self.inbox = inbox
+
+    def close(self) -> None:
+        self.closed = True
+
+    def send(self, image: Any, seq: int) -> None:
+        assert self.inbox.wait_slot_free(10)
+        self.inbox.put_frame(_ArrayFrame(self.camera, image, seq))
+
+
+def test_a_registered_source_kind_feeds_its_camera(tmp_path: Path):
+    from a4d_edge.runtime.pipeline import FrameSource, register_source
+    from a4d_edge.runtime.pipeline.sources import SOURCE_KINDS
+
+    made: list[ToySource] = []
+
+    def factory(spec: Any, ctx: Any) -> FrameSource:
+        made.append(ToySource(spec.camera))
+        return made[-1]
+
+    register_source("toy", factory)
+    try:
+        port = free_port()
+        node = _node(tmp_path, port, sources=[{"kind": "toy", "camera": "arm"}])
+        node.start()
+        session = client_session(port)
+        try:
+            col = Collector(session, "r1", ("cam0", "arm"))
+            status(session, "r1")  # a reply after our subscriber reached the runtime
+            (src,) = made
+            key = contract.affordance_key("r1", "arm")
+            for seq in range(N):
+                src.send(scene(seq), seq)
+            assert col.wait(lambda: len(col.of(key)) == N, 15), node.stats.snapshot()
+            msgs = col.json_of(key)
+            assert [m["seq"] for m in msgs] == list(range(N))
+            assert all(m["image_size"] == [160, 120] and m["rois"] == "frame" for m in msgs)
+            assert node.stats.snapshot()["cameras"]["arm"]["frames_out"] == N
+        finally:
+            session.close()
+            node.close()
+        assert src.closed
+    finally:
+        SOURCE_KINDS.pop("toy", None)
