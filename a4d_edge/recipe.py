@@ -120,19 +120,15 @@ def zero_shot_baseline(arch: str, seed: int, dataset: Path, weights: str | None 
 def constant_baseline(ds, splits=("test_A", "test_B", "test_C", "test_D"), names=None) -> dict:
     """The best constant guess per affordance, chosen on the split itself: an upper bound for
     anything that ignores the image (labels are imbalanced; a rare affordance is mostly 0)."""
-    import numpy as np
+    from .metrics import constant_guess
 
     out = {}
     for split in splits:
         recs = [r for r in ds.split(split) if names is None or r.affordance in names]
         if not recs:
             continue
-        by_aff: dict[str, list[int]] = {}
-        for r in recs:
-            by_aff.setdefault(r.affordance, []).append(r.label)
-        correct = sum(max(sum(v), len(v) - sum(v)) for v in by_aff.values())
-        out[split] = {"n": len(recs), "accuracy": correct / len(recs),
-                      "per_affordance": {a: float(max(np.mean(v), 1 - np.mean(v))) for a, v in sorted(by_aff.items())}}
+        guess = constant_guess([r.label for r in recs], [r.affordance for r in recs])
+        out[split] = {"n": len(recs), "accuracy": guess["accuracy"], "per_affordance": guess["per_group"]}
     return out
 
 

@@ -54,7 +54,7 @@ def _register_loops(sub) -> None:
 def _loops(args) -> int:
     import json
 
-    from ..evaluation.loops import LoopsOptions, format_loops, run_loops
+    from ..discovery.loops import LoopsOptions, format_loops, run_loops
 
     opts = LoopsOptions(dataset=args.dataset, model=args.model, bundle=args.bundle, trusted=args.trusted,
                         affordance=args.affordance, loops=args.loops, labelled_fraction=args.labelled_fraction,
@@ -71,10 +71,12 @@ def _register_report(sub) -> None:
     from ..evaluation.context import SECTIONS
 
     r = add_parser(sub, "report", help="the paper's experiments on a dataset: report.md, PNG plots, results.json "
-                                       "(resumable; --quick for a few minutes' version)")
+                                       "(resumable; --quick shrinks the trainings, not the data: for trying it)")
     r.add_argument("--dataset", required=True, help="an a4d.dataset/v1 folder (the affordance world or your photos)")
     r.add_argument("--out", required=True, help="report folder (report.md, *.png, results.json, cache/)")
-    r.add_argument("--quick", action="store_true", help="shrink every experiment (epochs, draws, label counts)")
+    r.add_argument("--quick", action="store_true",
+                   help="shrink every experiment (epochs, draws, label counts); every image is still embedded, "
+                        "so the time grows with the dataset (docs/evaluation.md has measured times)")
     r.add_argument("--model", default=None, metavar="DIR",
                    help="a model folder (model.onnx, bundle.a4db, *.pub, model.pt): the shipped row, latency, "
                         "calibration and export fidelity are measured on it")

@@ -62,15 +62,15 @@ def register(sub) -> None:
 
 
 def _forgetting(args, ds, eng) -> int:
-    """``--forgetting``: ``a4d_edge.discovery.text_learner.measure_forgetting`` on every labelled crop."""
+    """``--forgetting``: ``a4d_edge.learning.text_learner.measure_forgetting`` on every labelled crop."""
     import numpy as np
 
     from .. import bundle as B
     from ..backbone import ModelSpec, load_backbone
-    from ..discovery.learn import LabelledSet
-    from ..discovery.text_learner import format_forgetting, measure_forgetting, parse_variant
     from ..errors import UserInputError
     from ..keys import TrustedKeys
+    from ..learning.data import LabelledSet
+    from ..learning.text_learner import format_forgetting, measure_forgetting, parse_variant
     from ..preprocess import load_image, prepare
     from ..train.probe import world_crops
     from ..vocabulary import AffordancePrompt

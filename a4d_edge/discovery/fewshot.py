@@ -18,20 +18,12 @@ from collections.abc import Sequence
 import numpy as np
 
 from a4d_edge.errors import UserInputError
+from a4d_edge.learning.data import Examples, LabelledSet, stratified_sample
+from a4d_edge.learning.prototype import PrototypeConfig, PrototypeLearner
+from a4d_edge.learning.text_learner import TextLearner, TextLearnerConfig
 from a4d_edge.method import AxisSet
+from a4d_edge.metrics import axis_metrics, constant_guess
 from a4d_edge.vocabulary import AffordancePrompt
-
-from .learn import (
-    Examples,
-    LabelledSet,
-    PrototypeConfig,
-    PrototypeLearner,
-    TextLearner,
-    TextLearnerConfig,
-    axis_metrics,
-    constant_guess,
-    stratified_sample,
-)
 
 log = logging.getLogger("a4d_edge.discovery.fewshot")
 

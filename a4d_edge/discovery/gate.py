@@ -1,7 +1,7 @@
 """The gate: may a learned axis replace what the robots run? Decided on evidence with a bound.
 
-Why it looks like this (issue 17, measured from outside on objects the peer never
-labelled): a gate that scores a handful of held-out crops and accepts the first candidate
+Why it looks like this (measured from outside on objects the peer never labelled,
+``a4d-edge eval loops``): a gate that scores a handful of held-out crops and accepts the first candidate
 that beats the constant guess pushes axes at chance — with enough retries, luck passes.
 So this gate
 
@@ -39,7 +39,9 @@ from typing import Any
 import numpy as np
 
 from a4d_edge.errors import ConfigError
+from a4d_edge.learning.data import object_folds
 from a4d_edge.method import CalibrationTables, state
+from a4d_edge.metrics import balanced_by_object
 
 F32 = np.float32
 
@@ -135,33 +137,6 @@ def balanced_lower_bound(p1: float, n1: float, p0: float, n0: float, z: float) -
     l1, _ = wilson_bounds(p1, n1, z)
     l0, _ = wilson_bounds(p0, n0, z)
     return (p1 + p0) / 2 - math.sqrt((p1 - l1) ** 2 + (p0 - l0) ** 2) / 2
-
-
-def object_recalls(correct: np.ndarray, labels: np.ndarray, object_ids: Sequence[str]) -> dict:
-    """Per class: the mean over objects of each object's fraction of right crops, and the object count.
-
-    Crops of one object are not independent, so the unit of evidence is the object: an
-    object photographed ten times counts once.
-    """
-    correct = np.asarray(correct, dtype=np.float64).ravel()
-    labels = np.asarray(labels).astype(int).ravel()
-    out: dict[str, Any] = {}
-    for c, name in ((1, "pos"), (0, "neg")):
-        per: dict[str, list[float]] = {}
-        for ok, y, o in zip(correct, labels, object_ids, strict=True):
-            if y == c:
-                per.setdefault(str(o), []).append(float(ok))
-        means = [float(np.mean(v)) for v in per.values()]
-        out[f"{name}_objects"] = len(means)
-        out[f"{name}_recall"] = float(np.mean(means)) if means else None
-    return out
-
-
-def balanced_by_object(correct: np.ndarray, labels: np.ndarray, object_ids: Sequence[str]) -> dict:
-    """Balanced accuracy by object (the mean of the two per-class recalls), with the recalls and counts."""
-    r = object_recalls(correct, labels, object_ids)
-    ba = None if r["pos_recall"] is None or r["neg_recall"] is None else (r["pos_recall"] + r["neg_recall"]) / 2
-    return {"balanced_accuracy": ba, **r}
 
 
 def balanced_with_bound(correct: np.ndarray, labels: np.ndarray, object_ids: Sequence[str], alpha: float) -> dict:
@@ -279,8 +254,6 @@ def cross_fitted_evidence(fit_lambda: Callable[[np.ndarray, np.ndarray], Callabl
 
     ``fit_lambda(train_idx, …)`` returns a function z → λ; ``fit_table(λ, y)`` a one-row table.
     """
-    from .learn import object_folds  # the one fold assignment (per class, by object)
-
     labels = np.asarray(labels).astype(np.int64).ravel()
     n_pos, n_neg = object_counts(labels, object_ids)
     k = max(2, min(folds, n_pos, n_neg))

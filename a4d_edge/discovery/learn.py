@@ -1,16 +1,12 @@
-"""Learning a new affordance axis from a few labelled crops: learners, calibration, the gate.
+"""The learn pipeline: labelled crops → learner → cross-fitted evidence → calibration → gate → a candidate.
 
 Why this shape: the robots send unit-norm image embeddings from the deployed encoder in
 their uncertain messages, and the encoder never changes in discovery (frozen-vision), so
 every update is only new axis endpoints — a small axis bundle under the same encoder
-fingerprint. Two learners produce those endpoints:
-
-- :class:`TextLearner` — the paper's: fine-tune only the text tower with the A4D loss on
-  the new affordance's labels plus a small stratified replay of earlier affordances, then
-  recompute every axis from the prompts. Needs a model with a text tower.
-- :class:`PrototypeLearner` — no text tower at all: a linear rule ``w·z > t`` fitted on
-  the embeddings, turned into endpoints whose λ reproduces that rule exactly (derivation
-  at :func:`endpoints_for_rule`). Works for any encoder.
+fingerprint. The pieces live in ``a4d_edge.learning``: the labelled sets and their
+object-level splits (``data``), the two learners (``prototype``: a linear rule on the
+embeddings, any encoder; ``text_learner``: the paper's text-tower update), the tables of an
+update (``calibration``); the metrics are ``a4d_edge.metrics``.
 
 :func:`learn_affordance` fits the candidate on every labelled crop, makes out-of-sample
 evidence by k-fold cross-fitting over objects, fits the isotonic table on the pooled
@@ -23,15 +19,27 @@ bound; it returns a :class:`Candidate`, and the caller builds and signs the bund
 from __future__ import annotations
 
 import logging
-from collections.abc import Collection, Mapping, Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from a4d_edge.calibrate import fit_tables
 from a4d_edge.errors import ConfigError, UserInputError
-from a4d_edge.method import AxisSet, CalibrationTables, calibrate, decide, l2_normalize, project
+from a4d_edge.learning import LEARNERS
+from a4d_edge.learning.calibration import (
+    axis_eta,
+    fit_row,
+    replace_axis,
+    replace_tables,
+    same_endpoints,
+    table_row,
+)
+from a4d_edge.learning.data import Examples, LabelledSet, stratified_split
+from a4d_edge.learning.prototype import AxisLearner, PrototypeConfig, PrototypeLearner
+from a4d_edge.learning.text_learner import TextLearner, TextLearnerConfig
+from a4d_edge.method import AxisSet, CalibrationTables, decide, project
+from a4d_edge.metrics import balanced_by_object
 from a4d_edge.vocabulary import AffordancePrompt
 
 from .gate import (
@@ -41,411 +49,17 @@ from .gate import (
     GateRecorder,
     acting_metrics,
     alpha_for_look,
-    balanced_by_object,
     best_possible_lower_bound,
     cross_fitted_evidence,
     object_counts,
     paired_lower_bound,
     table_decides,
 )
-from .text_learner import TextFit, TextLearner, TextLearnerConfig  # noqa: F401 (TextFit: re-exported)
 
 log = logging.getLogger("a4d_edge.discovery.learn")
 
 F32 = np.float32
-LEARNERS = ("text", "prototype")
-PROTOTYPE_METHODS = ("centroid_unit", "centroid", "lda", "logreg")
-THRESHOLDS = ("midpoint", "balanced")
 
-
-# ---------------------------------------------------------------- labelled data
-
-@dataclass
-class LabelledSet:
-    """One affordance's labelled crops: unit-norm embeddings [N, D], labels [N] in {0, 1}, object ids.
-
-    Object ids matter because crops of one object are not independent: splits and folds
-    never put the same object on both sides.
-    """
-
-    embeddings: np.ndarray
-    labels: np.ndarray
-    object_ids: list[str]
-
-    def __post_init__(self) -> None:
-        z = np.asarray(self.embeddings, dtype=F32)
-        if z.ndim != 2:
-            raise UserInputError(f"embeddings must be [N, D], got shape {z.shape}")
-        y = np.asarray(self.labels).ravel()
-        if y.size and not np.isin(y, (0, 1)).all():
-            raise UserInputError("labels must be 0 or 1")
-        ids = [str(o) for o in self.object_ids]
-        if not (len(z) == len(y) == len(ids)):
-            raise UserInputError(f"{len(z)} embeddings, {len(y)} labels and {len(ids)} object ids")
-        if not np.isfinite(z).all():
-            raise UserInputError("embeddings contain NaN or infinity")
-        self.embeddings = l2_normalize(z) if len(z) else z
-        self.labels = y.astype(np.int64)
-        self.object_ids = ids
-
-    @property
-    def n(self) -> int:
-        return len(self.labels)
-
-    @property
-    def n_pos(self) -> int:
-        return int(self.labels.sum())
-
-    @property
-    def n_neg(self) -> int:
-        return self.n - self.n_pos
-
-    @property
-    def dim(self) -> int:
-        return int(self.embeddings.shape[1])
-
-    def subset(self, idx: np.ndarray | Sequence[int]) -> LabelledSet:
-        idx = np.asarray(idx, dtype=np.int64)
-        return LabelledSet(self.embeddings[idx], self.labels[idx], [self.object_ids[i] for i in idx])
-
-    def concat(self, other: LabelledSet) -> LabelledSet:
-        return LabelledSet(np.concatenate([self.embeddings, other.embeddings]),
-                           np.concatenate([self.labels, other.labels]), self.object_ids + other.object_ids)
-
-
-# What the peer hands over: every affordance's labelled crops (the new one, and the earlier
-# ones for replay and for the gate's forgetting check).
-Examples = Mapping[str, LabelledSet]
-
-
-def labelled_sets(embeddings: np.ndarray, labels: np.ndarray, object_ids: Sequence[str],
-                  names: Sequence[str]) -> dict[str, LabelledSet]:
-    """Per-affordance sets from one label matrix [N, K] (−1 = not labelled for that affordance)."""
-    y = np.asarray(labels)
-    if y.ndim != 2 or y.shape[1] != len(names) or y.shape[0] != len(embeddings):
-        raise UserInputError(f"labels must be [N={len(embeddings)}, K={len(names)}], got {y.shape}")
-    out = {}
-    for k, n in enumerate(names):
-        m = y[:, k] >= 0
-        ids = [o for o, keep in zip(object_ids, m, strict=True) if keep]
-        out[n] = LabelledSet(np.asarray(embeddings)[m], y[m, k], ids)
-    return out
-
-
-def _object_labels(labels: np.ndarray, object_ids: Sequence[str]) -> dict[str, int]:
-    """Each object's label for stratifying: the majority of its crops (ties count as 1)."""
-    tally: dict[str, list[int]] = {}
-    for y, o in zip(labels, object_ids, strict=True):
-        tally.setdefault(str(o), [0, 0])[int(y)] += 1
-    return {o: int(c[1] >= c[0]) for o, c in tally.items()}
-
-
-def stratified_split(labels: np.ndarray, object_ids: Sequence[str], held_out_fraction: float,
-                     seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(train, held-out) sample indices: split by object, stratified by label.
-
-    In each class, ``round(fraction · objects)`` objects are held out, at least one and at
-    most all but one when the class has two or more objects (a class with one object stays
-    in training). Deterministic in ``seed``.
-    """
-    if not 0.0 < held_out_fraction < 1.0:
-        raise ConfigError(f"held_out_fraction must lie in (0, 1), got {held_out_fraction}")
-    labels = np.asarray(labels).ravel()
-    obj_label = _object_labels(labels, object_ids)
-    rng = np.random.default_rng(seed)
-    held_objects: set[str] = set()
-    for c in (0, 1):
-        objs = sorted(o for o, y in obj_label.items() if y == c)
-        if len(objs) < 2:
-            continue
-        k = int(round(held_out_fraction * len(objs)))
-        k = min(max(k, 1), len(objs) - 1)
-        perm = rng.permutation(len(objs))
-        held_objects.update(objs[i] for i in perm[:k])
-    held = np.array([i for i, o in enumerate(object_ids) if str(o) in held_objects], dtype=np.int64)
-    train = np.array([i for i, o in enumerate(object_ids) if str(o) not in held_objects], dtype=np.int64)
-    return train, held
-
-
-def object_folds(labels: np.ndarray, object_ids: Sequence[str], folds: int, seed: int) -> np.ndarray:
-    """Fold id per sample for cross-fitting: objects dealt round-robin per class after a shuffle."""
-    if folds < 2:
-        raise ConfigError(f"cross-fitting needs at least 2 folds, got {folds}")
-    obj_label = _object_labels(np.asarray(labels).ravel(), object_ids)
-    rng = np.random.default_rng(seed)
-    fold_of: dict[str, int] = {}
-    start = 0
-    for c in (0, 1):
-        objs = sorted(o for o, y in obj_label.items() if y == c)
-        for j, i in enumerate(rng.permutation(len(objs))):
-            fold_of[objs[i]] = (start + j) % folds
-        start = (start + len(objs)) % folds  # the next class continues where this one stopped
-    return np.array([fold_of[str(o)] for o in object_ids], dtype=np.int64)
-
-
-def stratified_sample(labels: np.ndarray, object_ids: Sequence[str], n: int, seed: int,
-                      balance: str = "equal") -> np.ndarray:
-    """Indices of ``n`` crops from ``n`` distinct objects, stratified by label.
-
-    ``balance="equal"``: half positives, half negatives (as far as the classes allow; the
-    paper's "stratified few-shot" updates). ``"proportional"``: the classes' own ratio, at
-    least one of each when both exist.
-    """
-    if balance not in ("equal", "proportional"):
-        raise ConfigError(f"balance must be 'equal' or 'proportional', got {balance!r}")
-    labels = np.asarray(labels).ravel()
-    rng = np.random.default_rng(seed)
-    obj_label = _object_labels(labels, object_ids)
-    by_obj: dict[str, list[int]] = {}
-    for i, o in enumerate(object_ids):
-        by_obj.setdefault(str(o), []).append(i)
-    pools = {c: sorted(o for o, y in obj_label.items() if y == c) for c in (0, 1)}
-    avail = {c: len(pools[c]) for c in (0, 1)}
-    n = min(n, avail[0] + avail[1])
-    if balance == "equal":
-        want1 = min(avail[1], (n + 1) // 2)
-    else:
-        frac = avail[1] / max(1, avail[0] + avail[1])
-        want1 = min(avail[1], max(1 if avail[1] else 0, int(round(frac * n))))
-    want0 = min(avail[0], n - want1)
-    want1 = min(avail[1], n - want0)
-    out = []
-    for c, k in ((0, want0), (1, want1)):
-        for j in rng.permutation(avail[c])[:k]:
-            crops = [i for i in by_obj[pools[c][j]] if labels[i] == c] or by_obj[pools[c][j]]
-            out.append(crops[int(rng.integers(len(crops)))])
-    return np.array(sorted(out), dtype=np.int64)
-
-
-# ---------------------------------------------------------------- metrics
-
-def decision_metrics(pred: np.ndarray, labels: np.ndarray) -> dict:
-    """Accuracy and balanced accuracy (mean of the per-class recalls over the classes present)."""
-    pred = np.asarray(pred).astype(bool).ravel()
-    y = np.asarray(labels).astype(bool).ravel()
-    n = int(y.size)
-    if n == 0:
-        return {"n": 0, "n_pos": 0, "accuracy": None, "balanced_accuracy": None, "tpr": None, "tnr": None}
-    tpr = float((pred[y]).mean()) if y.any() else None
-    tnr = float((~pred[~y]).mean()) if (~y).any() else None
-    recalls = [r for r in (tpr, tnr) if r is not None]
-    return {"n": n, "n_pos": int(y.sum()), "accuracy": float((pred == y).mean()),
-            "balanced_accuracy": float(np.mean(recalls)), "tpr": tpr, "tnr": tnr}
-
-
-def constant_guess(labels: np.ndarray) -> dict:
-    """The better of always-0 / always-1 by accuracy, chosen on ``labels`` themselves."""
-    y = np.asarray(labels).astype(int).ravel()
-    value = int(y.mean() >= 0.5) if y.size else 0
-    m = decision_metrics(np.full(y.shape, bool(value)), y)
-    m["value"] = value
-    return m
-
-
-def axis_metrics(axes: AxisSet, name: str, data: LabelledSet) -> dict:
-    """Decision metrics of one axis (λ > ½, from ``a4d_edge.method``) on labelled crops."""
-    k = axes.names.index(name)
-    lam = project(data.embeddings, axes)[:, k]
-    return decision_metrics(decide(lam), data.labels)
-
-
-# ---------------------------------------------------------------- prototype learner
-
-@dataclass
-class PrototypeConfig:
-    """The prototype learner (no text tower). ``method``:
-
-    - ``centroid_unit``: z_a, z_ā = normalised class means (a cosine nearest-centroid rule);
-    - ``centroid``: raw class means as endpoints (Euclidean nearest centroid, λ = 0/1 at the means);
-    - ``lda``: shrinkage LDA direction (Ledoit–Wolf unless ``lda_shrinkage`` is set), equal priors;
-    - ``logreg``: L2 logistic regression with balanced class weights (``logreg_c``).
-
-    ``threshold`` (centroid/lda): ``midpoint`` of the projected class means, or ``balanced``
-    (best training balanced accuracy, ties broken towards the midpoint). ``prior_strength``
-    κ shrinks the direction toward a zero-shot text axis with weight κ / (κ + n).
-
-    Default ``logreg`` (C = 10): over 20 draws each of 8/16/32 labels it was best or within
-    0.01 of the best balanced accuracy on the default encoder's containable, traversable
-    and openable crops and on the tests' synthetic embeddings; the plain normalised
-    centroids were 0.01–0.02 lower at 16 labels (measure again with
-    :func:`a4d_edge.discovery.fewshot.measure_fewshot` for another encoder).
-    """
-
-    method: str = "logreg"
-    threshold: str = "midpoint"
-    prior_strength: float = 0.0
-    lda_shrinkage: float | None = None
-    logreg_c: float = 10.0
-
-    def __post_init__(self) -> None:
-        if self.method not in PROTOTYPE_METHODS:
-            raise ConfigError(f"prototype.method {self.method!r}; expected one of {PROTOTYPE_METHODS}")
-        if self.threshold not in THRESHOLDS:
-            raise ConfigError(f"prototype.threshold {self.threshold!r}; expected one of {THRESHOLDS}")
-        if self.prior_strength < 0 or self.logreg_c <= 0:
-            raise ConfigError("prototype.prior_strength must be ≥ 0 and logreg_c > 0")
-        if self.lda_shrinkage is not None and not 0.0 <= self.lda_shrinkage <= 1.0:
-            raise ConfigError(f"prototype.lda_shrinkage must lie in [0, 1], got {self.lda_shrinkage}")
-
-
-@dataclass(frozen=True)
-class LinearRule:
-    """The decision ``w·z > t`` on unit embeddings, and the λ scale ``h`` (λ = ½ + (w·z − t) / 2h)."""
-
-    w: np.ndarray  # [D] float64
-    t: float
-    h: float
-    anchor: np.ndarray  # [D] float64: where the endpoints sit across w (does not change λ)
-
-    def decision_function(self, z: np.ndarray) -> np.ndarray:
-        return np.asarray(z, np.float64) @ self.w - self.t
-
-    def expected_lambda(self, z: np.ndarray) -> np.ndarray:
-        return 0.5 + self.decision_function(z) / (2.0 * self.h)
-
-
-def endpoints_for_rule(w: np.ndarray, t: float, h: float, anchor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Endpoints (z_a, z_ā) whose λ = ⟨z − z_ā, u⟩/‖u‖² reproduces ``w·z > t`` exactly.
-
-    Take u = c·w. Then λ(z) = (w·z − w·z_ā) / (c‖w‖²). Put the antonym end where w·z_ā =
-    t − h and choose c = 2h/‖w‖²: λ(z) = (w·z − t + h) / 2h = ½ + (w·z − t)/2h, so λ > ½ ⇔
-    w·z > t, λ = 0 at w·z = t − h and 1 at t + h. The component of z_ā across w is free
-    (it cancels in λ); we take it from ``anchor`` so the endpoints stay near the data:
-    z_ā = anchor + ((t − h) − w·anchor)/‖w‖² · w, z_a = z_ā + u. Endpoints need not be unit
-    norm: ``method.AxisSet`` and the graph use them as given.
-    """
-    w = np.asarray(w, np.float64)
-    ww = float(w @ w)
-    if not (ww > 0 and h > 0 and np.isfinite(ww) and np.isfinite(t)):
-        raise ValueError("a rule needs a non-zero direction and a positive scale")
-    a = np.asarray(anchor, np.float64)
-    neg = a + ((t - h) - float(w @ a)) / ww * w
-    pos = neg + (2.0 * h / ww) * w
-    return pos.astype(F32), neg.astype(F32)
-
-
-class AxisLearner(Protocol):
-    """What cross-fitted calibration needs from a learner: one axis from one labelled set."""
-
-    kind: str
-
-    def fit_axis(self, name: str, data: LabelledSet) -> AxisSet: ...
-
-
-class PrototypeLearner:
-    """Endpoints from labelled embeddings alone (see :class:`PrototypeConfig`)."""
-
-    kind = "prototype"
-
-    def __init__(self, config: PrototypeConfig | None = None, zero_shot: AxisSet | None = None):
-        self.config = config or PrototypeConfig()
-        self.zero_shot = zero_shot
-
-    def fit_rule(self, data: LabelledSet, name: str | None = None) -> LinearRule:
-        """The linear rule for ``data`` (both classes needed)."""
-        if data.n_pos < 1 or data.n_neg < 1:
-            raise UserInputError(f"the prototype learner needs both classes, got {data.n_pos} positive "
-                                 f"and {data.n_neg} negative")
-        cfg = self.config
-        z = data.embeddings.astype(np.float64)
-        y = data.labels.astype(bool)
-        mu1, mu0 = z[y].mean(0), z[~y].mean(0)
-        if cfg.method == "centroid_unit":
-            p, q = mu1 / max(np.linalg.norm(mu1), 1e-12), mu0 / max(np.linalg.norm(mu0), 1e-12)
-            w = p - q
-            t = 0.5 * float(p @ p - q @ q)
-            return LinearRule(w, t, 0.5 * float(w @ w), 0.5 * (p + q))
-        if cfg.method == "centroid":
-            w = mu1 - mu0
-        elif cfg.method == "lda":
-            w = self._lda_direction(z, y, mu1, mu0)
-        else:
-            w, t_lr = self._logreg(z, y)
-        w = self._shrink(w, name, data.n)
-        if not np.linalg.norm(w) > 1e-12:  # the embeddings do not tell the classes apart at all (collapsed):
-            w = mu1 - mu0 if np.linalg.norm(mu1 - mu0) > 1e-12 else np.eye(len(mu1))[0]  # any axis; λ is constant
-        if cfg.method == "logreg" and cfg.prior_strength == 0:
-            t = t_lr
-        else:
-            t = self._threshold(z @ w, y, float(w @ (mu0 + mu1)) / 2)
-        p1, p0 = float(mu1 @ w), float(mu0 @ w)
-        h = max(p1 - t, t - p0)
-        if not h > 0:
-            h = float(np.std(z @ w)) or 1e-3
-        return LinearRule(w, float(t), float(h), 0.5 * (mu0 + mu1))
-
-    def fit_axis(self, name: str, data: LabelledSet) -> AxisSet:
-        return self.fit_axis_and_rule(name, data)[0]
-
-    def fit_axis_and_rule(self, name: str, data: LabelledSet) -> tuple[AxisSet, LinearRule]:
-        rule = self.fit_rule(data, name)
-        if self.config.method == "centroid_unit":
-            z = data.embeddings.astype(np.float64)
-            y = data.labels.astype(bool)
-            pos, neg = l2_normalize(z[y].mean(0)[None]), l2_normalize(z[~y].mean(0)[None])
-            return AxisSet((name,), pos, neg), rule
-        pos, neg = endpoints_for_rule(rule.w, rule.t, rule.h, rule.anchor)
-        return AxisSet((name,), pos[None], neg[None]), rule
-
-    # -- pieces
-
-    def _lda_direction(self, z, y, mu1, mu0) -> np.ndarray:
-        n, d = z.shape
-        if n <= 2:
-            return mu1 - mu0
-        xc = np.where(y[:, None], z - mu1, z - mu0)
-        cov = xc.T @ xc / max(n - 2, 1)
-        alpha = self.config.lda_shrinkage
-        if alpha is None:
-            from sklearn.covariance import ledoit_wolf_shrinkage
-
-            alpha = float(ledoit_wolf_shrinkage(xc, assume_centered=True))
-        nu = float(np.trace(cov)) / d
-        reg = (1.0 - alpha) * cov + alpha * max(nu, 1e-12) * np.eye(d)
-        return np.linalg.solve(reg, mu1 - mu0)
-
-    def _logreg(self, z, y) -> tuple[np.ndarray, float]:
-        from sklearn.linear_model import LogisticRegression
-
-        m = LogisticRegression(C=self.config.logreg_c, class_weight="balanced", max_iter=2000)
-        m.fit(z, y.astype(int))
-        return m.coef_[0].astype(np.float64), -float(m.intercept_[0])
-
-    def _shrink(self, w: np.ndarray, name: str | None, n: int) -> np.ndarray:
-        k = self.config.prior_strength
-        zs = self.zero_shot
-        if k <= 0 or zs is None or name is None or name not in zs.names:
-            return w
-        u0 = zs.direction[zs.names.index(name)].astype(np.float64)
-        beta = k / (k + n)
-        w_hat = w / max(np.linalg.norm(w), 1e-12)
-        return (1 - beta) * w_hat + beta * u0 / max(np.linalg.norm(u0), 1e-12)
-
-    def _threshold(self, s: np.ndarray, y: np.ndarray, midpoint: float) -> float:
-        if self.config.threshold == "midpoint":
-            return midpoint
-        order = np.sort(np.unique(s))
-        cuts = np.concatenate([[order[0] - 1e-6], (order[:-1] + order[1:]) / 2, [order[-1] + 1e-6]])
-        best, best_t = -1.0, midpoint
-        for c in cuts:
-            ba = decision_metrics(s > c, y)["balanced_accuracy"]
-            if ba > best + 1e-12 or (abs(ba - best) <= 1e-12 and abs(c - midpoint) < abs(best_t - midpoint)):
-                best, best_t = ba, float(c)
-        return best_t
-
-
-# ---------------------------------------------------------------- calibration
-
-def table_row(tables: CalibrationTables, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """One axis's knots with the padding (repeats of the last knot) removed."""
-    x, y = tables.x[k], tables.y[k]
-    m = len(x)
-    while m > 2 and x[m - 1] == x[m - 2] and y[m - 1] == y[m - 2]:
-        m -= 1
-    return x[:m].copy(), y[:m].copy()
-
-
-# ---------------------------------------------------------------- orchestration
 
 @dataclass
 class LearnConfig:
@@ -498,56 +112,6 @@ class Candidate:
         return {"axes": self.axes, "tables": self.tables, "prompts": list(self.prompts),
                 "calibration": self.calibration, "extra": {"discovery": self.figures}}
 
-
-def replace_axis(axes: AxisSet | None, row: AxisSet) -> AxisSet:
-    """``axes`` with the rows of ``row`` replaced (same name) or appended (new name)."""
-    if axes is None:
-        return row
-    if row.dim != axes.dim:
-        raise UserInputError(f"new axis is {row.dim}-D, the bundle's are {axes.dim}-D")
-    names, pos, neg = list(axes.names), axes.axis_pos.copy(), axes.axis_neg.copy()
-    for i, n in enumerate(row.names):
-        if n in names:
-            k = names.index(n)
-            pos[k], neg[k] = row.axis_pos[i], row.axis_neg[i]
-        else:
-            names.append(n)
-            pos = np.vstack([pos, row.axis_pos[i:i + 1]])
-            neg = np.vstack([neg, row.axis_neg[i:i + 1]])
-    return AxisSet(tuple(names), pos, neg)
-
-
-def replace_tables(names: Sequence[str], tables: CalibrationTables | None, tables_names: Sequence[str],
-                   rows: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> CalibrationTables:
-    """Tables for ``names``: ``rows`` where given, else the row of ``tables`` (by name), else identity."""
-    have = list(tables_names)
-    knots = []
-    for n in names:
-        if n in rows:
-            knots.append(rows[n])
-        elif tables is not None and n in have:
-            knots.append(table_row(tables, have.index(n)))
-        else:
-            knots.append((np.array([0.0, 1.0], F32), np.array([0.0, 1.0], F32)))
-    return CalibrationTables.from_knots(knots)
-
-
-def fit_row(lam: np.ndarray, y: np.ndarray, min_samples: int) -> tuple[np.ndarray, np.ndarray]:
-    """One isotonic row fitted on float32 λ (``a4d_edge.calibrate.fit_tables``)."""
-    t, _ = fit_tables(np.asarray(lam, F32)[:, None], np.asarray(y, F32)[:, None], np.ones((len(lam), 1), bool),
-                      min_samples=min_samples)
-    return table_row(t, 0)
-
-
-def _eta(axes: AxisSet, tables: CalibrationTables, name: str, z: np.ndarray) -> np.ndarray:
-    """η of one axis for embeddings ``z``, through the reference (``a4d_edge.method``)."""
-    k = axes.names.index(name)
-    return calibrate(project(z, axes), tables)[:, k]
-
-
-def _axes_equal(a: AxisSet, b: AxisSet, name: str) -> bool:
-    i, j = a.names.index(name), b.names.index(name)
-    return bool(np.array_equal(a.axis_pos[i], b.axis_pos[j]) and np.array_equal(a.axis_neg[i], b.axis_neg[j]))
 
 
 def learn_affordance(name: str, examples: Examples, *, config: LearnConfig | None = None,
@@ -651,7 +215,7 @@ def learn_affordance(name: str, examples: Examples, *, config: LearnConfig | Non
     notes = {name: f"isotonic on λ, {ev.note}"}
     if cfg.learner == "text":  # refit the tables of the text axes that moved (held-out crops of both classes)
         for a in axes.names:
-            if previous_axes is not None and a in previous_axes.names and _axes_equal(axes, previous_axes, a):
+            if previous_axes is not None and a in previous_axes.names and same_endpoints(axes, previous_axes, a):
                 continue  # bit for bit the running axis (the tokens update leaves other prompts alone): keep its table
             if a != name and a not in fixed_axes and a in held and held[a].n >= cfg.calibration_min_samples \
                     and held[a].n_pos and held[a].n_neg:
@@ -668,7 +232,7 @@ def learn_affordance(name: str, examples: Examples, *, config: LearnConfig | Non
     if judge_on_audit:  # a refit judged on crops the robots forwarded at random, never trained on
         assert aud is not None
         z_eval, y_eval, oid_eval = aud.embeddings, aud.labels, aud.object_ids
-        eta_new = _eta(axes, tables, name, z_eval)
+        eta_new = axis_eta(axes, tables, name, z_eval)
         rec.per[name]["evidence"]["judged_on"] = (f"{aud.n} audited crops of {aud_counts[0]}+{aud_counts[1]} "
                                                   "objects the candidate never saw")
     else:  # every crop judged by a learner and a table that never saw its object
@@ -689,7 +253,7 @@ def learn_affordance(name: str, examples: Examples, *, config: LearnConfig | Non
                                              y_eval, oid_eval)
     if refit:
         assert previous_axes is not None and previous_tables is not None
-        eta_old = _eta(previous_axes, previous_tables, name, z_eval)
+        eta_old = axis_eta(previous_axes, previous_tables, name, z_eval)
         paired = paired_lower_bound((eta_new > F32(0.5)) == y_eval.astype(bool),
                                     (eta_old > F32(0.5)) == y_eval.astype(bool), y_eval, oid_eval, alpha,
                                     g.bootstrap, cfg.seed)
@@ -722,7 +286,7 @@ def learn_affordance(name: str, examples: Examples, *, config: LearnConfig | Non
                 continue
             if a == name:
                 continue
-            same_axis = _axes_equal(axes, previous_axes, a)
+            same_axis = same_endpoints(axes, previous_axes, a)
             new_row = table_row(tables, axes.names.index(a))
             same_table = previous_tables is not None and all(
                 np.array_equal(u, v) for u, v in zip(new_row, table_row(previous_tables, previous_axes.names.index(a)),
@@ -730,9 +294,8 @@ def learn_affordance(name: str, examples: Examples, *, config: LearnConfig | Non
             if same_axis and same_table:  # bit for bit what the robots run: its figure, nothing to check
                 ex_a = examples.get(a)
                 if ex_a is not None and ex_a.n:
-                    fig_a = balanced_by_object(
-                        (_eta(axes, tables, a, ex_a.embeddings) > F32(0.5)) == ex_a.labels.astype(bool), ex_a.labels,
-                        ex_a.object_ids)
+                    ok_a = (axis_eta(axes, tables, a, ex_a.embeddings) > F32(0.5)) == ex_a.labels.astype(bool)
+                    fig_a = balanced_by_object(ok_a, ex_a.labels, ex_a.object_ids)
                     rec.per[a] = {"n": ex_a.n, "n_pos": ex_a.n_pos, "before": fig_a, "after": fig_a,
                                   "delta_points": 0.0, "before_source": "the running axis (unchanged, bit for bit)"}
                 continue
@@ -742,8 +305,8 @@ def learn_affordance(name: str, examples: Examples, *, config: LearnConfig | Non
                           "to show it did not get worse")
                 continue
             y_a = held_a.labels.astype(bool)
-            new_ok = (_eta(axes, tables, a, held_a.embeddings) > F32(0.5)) == y_a
-            old_ok = (_eta(previous_axes, previous_tables or CalibrationTables.identity(previous_axes.k), a,
+            new_ok = (axis_eta(axes, tables, a, held_a.embeddings) > F32(0.5)) == y_a
+            old_ok = (axis_eta(previous_axes, previous_tables or CalibrationTables.identity(previous_axes.k), a,
                            held_a.embeddings) > F32(0.5)) == y_a
             p = paired_lower_bound(new_ok, old_ok, held_a.labels, held_a.object_ids, alpha, g.bootstrap, cfg.seed)
             rec.per[a] = {"n": held_a.n, "n_pos": held_a.n_pos, "paired": p,

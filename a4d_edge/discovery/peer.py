@@ -45,13 +45,15 @@ from a4d_edge import contract, schema
 from a4d_edge.bundle import Bundle
 from a4d_edge.errors import ConfigError, InputRejected, UserInputError
 from a4d_edge.keys import SigningKey, TrustedKeys
+from a4d_edge.learning.calibration import replace_axis, replace_tables, table_row
+from a4d_edge.learning.data import LabelledSet
 from a4d_edge.ratelog import RateLimitedLog
 from a4d_edge.vocabulary import BASE_AFFORDANCES, AffordancePrompt
 
 from .config import DiscoveryConfig
 from .gate import INSUFFICIENT, balanced_lower_bound, balanced_with_bound, z_value
 from .intake import CropIntake, Pending, ValidCrop
-from .learn import Candidate, LabelledSet, learn_affordance, replace_axis, replace_tables, table_row
+from .learn import Candidate, learn_affordance
 from .oracles import Label, Oracle, OracleCannotAnswer, OracleChain, OracleUnavailable
 from .store import AUDIT, DiscoveryStore
 from .vocab import VocabularyMemory
@@ -126,7 +128,7 @@ class DiscoveryPeer:
         log.info("peer %s: store %s, serving %s; oracles %s; learner %s (min %d labels)", cfg.peer, cfg.store,
                  self.current.summary(), cfg.oracles, cfg.learn.learner, cfg.learn.min_labels)
         if cfg.learn.learner == "text":  # what the text learner would break, said at start (docs/discovery.md)
-            from .text_learner import startup_warnings
+            from a4d_edge.learning.text_learner import startup_warnings
 
             for w in startup_warnings(cfg.learn.text, self.backbone(), self.current.axes, self.current.prompts):
                 log.warning("text learner: %s", w)

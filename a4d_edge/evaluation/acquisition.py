@@ -15,20 +15,15 @@ from collections import defaultdict
 
 import numpy as np
 
-from ..discovery.learn import (
-    LabelledSet,
-    PrototypeLearner,
-    TextLearner,
-    TextLearnerConfig,
-    axis_metrics,
-    constant_guess,
-    stratified_sample,
-)
+from ..learning import LEARNERS
+from ..learning.data import LabelledSet, stratified_sample
+from ..learning.prototype import PrototypeLearner
+from ..learning.text_learner import TextLearner, TextLearnerConfig
+from ..metrics import axis_metrics, constant_guess
 from . import paper
 from .context import Context, records_without, seen_lists
 from .models import prompts
 
-LEARNERS = ("text", "prototype")
 MIN_EVAL_OBJECTS = 2
 
 

@@ -13,7 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from ..discovery.learn import LabelledSet, TextLearner, TextLearnerConfig, axis_metrics, stratified_sample
+from ..learning.data import LabelledSet, stratified_sample
+from ..learning.text_learner import TextLearner, TextLearnerConfig
+from ..metrics import axis_metrics
 from . import paper
 from .context import INCREMENTAL_ADDED, Context, records_without, seen_lists
 from .models import prompts

@@ -3,7 +3,8 @@
 A :class:`Predictions` table has one row per labelled (image, affordance) record: its
 split, object, λ and (when calibrated) η. Sections select rows and call the metric
 functions here, so "accuracy", "balanced accuracy" and "best constant guess" mean the same
-thing in every table of the report.
+thing in every table of the report; those two figures are defined once, in
+``a4d_edge.metrics``, for the report, the discovery peer and the few-shot curves.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from ..method import (
     project,
     score,
 )
+from ..metrics import constant_guess, decision_metrics
 
 F32 = np.float32
 
@@ -114,28 +116,18 @@ def from_graph_outputs(records: Sequence[Record], names: Sequence[str], lam_by_i
 
 # ---------------------------------------------------------------- decision metrics
 
-def balanced_accuracy(p: Predictions) -> float | None:
-    """Mean over affordances of (TPR + TNR) / 2 over the classes present: 0.5 for any constant guess."""
-    vals = []
-    for a in sorted(set(p.affordance)):
-        m = p.affordance == a
-        y, lab = p.y[m].astype(bool), p.label[m]
-        recalls = [float(np.mean(lab[y])) if y.any() else None, float(np.mean(~lab[~y])) if (~y).any() else None]
-        rr = [v for v in recalls if v is not None]
-        if rr:
-            vals.append(float(np.mean(rr)))
-    return float(np.mean(vals)) if vals else None
+def mean_over_affordances(p: Predictions) -> float | None:
+    """Balanced accuracy (``a4d_edge.metrics``) of each affordance's rows, averaged over affordances."""
+    vals = [decision_metrics(p.label[m], p.y[m])["balanced_accuracy"]
+            for m in (p.affordance == a for a in sorted(set(p.affordance)))]
+    present = [v for v in vals if v is not None]
+    return float(np.mean(present)) if present else None
 
 
-def constant_guess_accuracy(p: Predictions) -> float | None:
-    """The better of always-0 / always-1 per affordance, chosen on these rows themselves."""
-    if not len(p):
-        return None
-    correct = 0
-    for a in set(p.affordance):
-        y = p.y[p.affordance == a]
-        correct += max(int(y.sum()), int(y.size - y.sum()))
-    return correct / len(p)
+def constant_accuracy(p: Predictions) -> float | None:
+    """Accuracy of the best constant guess per affordance (``a4d_edge.metrics.constant_guess``)."""
+    acc: float | None = constant_guess(p.y, p.affordance)["accuracy"]
+    return acc
 
 
 def decision_summary(p: Predictions, tau: float | None = None) -> dict:
@@ -144,8 +136,8 @@ def decision_summary(p: Predictions, tau: float | None = None) -> dict:
         return {"n": 0}
     c = p.correct
     out: dict = {"n": len(p), "objects": int(len(set(p.object_id))), "accuracy": float(np.mean(c)),
-                 "se": clustered_se(c, p.object_id), "balanced_accuracy": balanced_accuracy(p),
-                 "constant_accuracy": constant_guess_accuracy(p),
+                 "se": clustered_se(c, p.object_id), "balanced_accuracy": mean_over_affordances(p),
+                 "constant_accuracy": constant_accuracy(p),
                  "per_affordance": {a: float(np.mean(c[p.affordance == a])) for a in sorted(set(p.affordance))}}
     if p.eta is not None:
         out["ece"] = expected_calibration_error(p.eta, p.y)

@@ -14,7 +14,7 @@ import numpy as np
 
 from . import paper
 from .context import Context, seen_lists
-from .metrics import constant_guess_accuracy, decision_summary
+from .metrics import constant_accuracy, decision_summary
 from .models import torch_predictions
 
 
@@ -41,7 +41,7 @@ def compute(ctx: Context) -> dict:
     base = decision_summary(zs)
     per = {a: {"n": int(np.sum(pred.affordance == a)), "accuracy": ours["per_affordance"].get(a),
                "zero_shot": base["per_affordance"].get(a),
-               "constant": constant_guess_accuracy(pred.where(affordances=[a]))} for a in seen}
+               "constant": constant_accuracy(pred.where(affordances=[a]))} for a in seen}
     return {"variant": ctx.variant, "images": len(images), "test_images": len(test_images), "n_test": len(test),
             "overall": {"accuracy": ours.get("accuracy"), "balanced_accuracy": ours.get("balanced_accuracy"),
                         "constant": ours.get("constant_accuracy"), "zero_shot": base.get("accuracy"),

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from ..evaluate import SETTINGS
+from ..metrics import constant_guess
 from ..preprocess import load_image, prepare
 from . import paper
 from .context import VARIANTS, Context, seen_lists
@@ -97,11 +98,8 @@ def compute(ctx: Context) -> dict:
     for s in TEST_SPLITS:
         recs = ctx.ds.split(s)
         if recs:
-            by: dict[str, list[int]] = {}
-            for r in recs:
-                by.setdefault(r.affordance, []).append(r.label)
-            best = sum(max(sum(v), len(v) - sum(v)) for v in by.values())
-            constant[s] = {"n": len(recs), "accuracy": best / len(recs)}
+            guess = constant_guess([r.label for r in recs], [r.affordance for r in recs])
+            constant[s] = {"n": len(recs), "accuracy": guess["accuracy"]}
     return {"rows": rows, "constant": constant, "latency": lat, "settings": {s: SETTINGS[s] for s in TEST_SPLITS},
             "tau": tau, "seen_affordances": seen, "unseen_affordances": unseen, "paper": paper.TABLE1,
             "paper_row": paper.TABLE1_ROW}

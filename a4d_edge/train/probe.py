@@ -1,4 +1,4 @@
-"""Can an affordance the model was never taught be learnt from a few labels? (issue 8)
+"""Can an affordance the model was never taught be learnt from a few labels?
 
 The measurement the default model is built against: on a world's objects, draw ``n``
 labelled objects (half positive, half negative; one crop each), make a prototype axis
@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..method import AxisSet, decide, l2_normalize, project
+from ..metrics import constant_guess, decision_metrics
 
 log = logging.getLogger(__name__)
 
@@ -81,14 +82,6 @@ def embed_crops(crops: WorldCrops, embed: Callable[[np.ndarray], np.ndarray], si
     return l2_normalize(np.concatenate(out)) if out else np.zeros((0, 0), np.float32)
 
 
-def _metrics(pred: np.ndarray, y: np.ndarray) -> tuple[float, float]:
-    pred, y = pred.astype(bool), y.astype(bool)
-    recalls = [float(pred[y].mean())] if y.any() else []
-    if (~y).any():
-        recalls.append(float((~pred[~y]).mean()))
-    return float((pred == y).mean()), float(np.mean(recalls))
-
-
 def prototype_axis(name: str, z: np.ndarray, y: np.ndarray) -> AxisSet:
     """z_a, z_ā = normalised means of the positive / negative embeddings."""
     y = y.astype(bool)
@@ -125,18 +118,17 @@ def fewshot_curve(name: str, z: np.ndarray, y: np.ndarray, object_ids: Sequence[
             if len(set(y[idx])) < 2 or not test.any():
                 continue
             axis = prototype_axis(name, z[idx], y[idx])
-            a, b = _metrics(decide(project(z[test], axis)[:, 0]), y[test])
-            acc.append(a)
-            bal.append(b)
-            const = np.full(test.sum(), y[test].mean() >= 0.5)
-            a, b = _metrics(const, y[test])
-            c_acc.append(a)
-            c_bal.append(b)
+            m = decision_metrics(decide(project(z[test], axis)[:, 0]), y[test])
+            acc.append(m["accuracy"])
+            bal.append(m["balanced_accuracy"])
+            m = constant_guess(y[test])
+            c_acc.append(m["accuracy"])
+            c_bal.append(m["balanced_accuracy"])
             if zero_shot is not None and name in zero_shot.names:
                 k = zero_shot.names.index(name)
-                a, b = _metrics(decide(project(z[test], zero_shot)[:, k]), y[test])
-                z_acc.append(a)
-                z_bal.append(b)
+                m = decision_metrics(decide(project(z[test], zero_shot)[:, k]), y[test])
+                z_acc.append(m["accuracy"])
+                z_bal.append(m["balanced_accuracy"])
 
         def agg(v):
             return {"mean": float(np.mean(v)), "std": float(np.std(v))} if v else None

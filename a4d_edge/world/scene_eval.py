@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..metrics import constant_guess
 from ..preprocess import prepare
 from .oracle import SimulatorOracle
 from .render import render_scene
@@ -40,7 +41,8 @@ def evaluate_scenes(engine, head, scenes: int = 30, seed: int = 1000, tau: float
                 truth[n].append(int(labels[n].label))
                 uncertain.append(bool(out["uncertain"][i, k]))
     allc = [c for v in correct.values() for c in v]
-    constant = sum(max(sum(v), len(v) - sum(v)) for v in truth.values()) / max(1, len(allc))
+    flat = [(n, y) for n, v in truth.items() for y in v]
+    constant = constant_guess([y for _, y in flat], [n for n, _ in flat])["accuracy"] if flat else 0.0
     return {"constant_guess_accuracy": constant, "scenes": scenes, "seed": seed, "n": len(allc),
             "accuracy": float(np.mean(allc)) if allc else None,
             "uncertain_rate": float(np.mean(uncertain)) if uncertain else None,

@@ -17,7 +17,11 @@ The floors (docs/design.md §3):
   (``python -m a4d_edge.runtime`` and the ``run`` command) through imports within it;
 - only the tooling imports the tooling;
 - the runtime, export and world never import ``a4d_edge.commands`` (the CLI helpers they
-  share live in ``a4d_edge/cliutil.py`` and ``a4d_edge/model_args.py``).
+  share live in ``a4d_edge/cliutil.py`` and ``a4d_edge/model_args.py``);
+- the evaluation harness never imports the discovery peer: what both need (labelled sets,
+  learners, the few-shot harness) is ``a4d_edge.learning``, and their metrics ``a4d_edge.metrics``;
+- balanced accuracy and the best constant guess are each defined once, in
+  ``a4d_edge/metrics.py``.
 
     .venv/bin/python -m pytest tests/core/test_layering.py -q     # the check on its own
 """
@@ -37,7 +41,7 @@ else:  # pragma: no cover - Python 3.10
 ROOT = Path(__file__).resolve().parents[2]
 RUNTIME = "a4d_edge.runtime"
 # What the robot side must never reach: the workstation packages (torch, pybullet, onnx live there).
-NOT_FROM_RUNTIME = ("a4d_edge.train", "a4d_edge.world", "a4d_edge.discovery", "a4d_edge.export")
+NOT_FROM_RUNTIME = ("a4d_edge.train", "a4d_edge.world", "a4d_edge.discovery", "a4d_edge.learning", "a4d_edge.export")
 # Tooling: the benches and the fault campaign run against the runtime, never inside it.
 TOOLING = ("a4d_edge.bench", "a4d_edge.reliability")
 COMMANDS = "a4d_edge.commands"
@@ -45,6 +49,10 @@ COMMANDS = "a4d_edge.commands"
 BELOW_COMMANDS = (RUNTIME, "a4d_edge.export", "a4d_edge.world")
 # What ``a4d-edge run`` starts from: ``python -m a4d_edge.runtime`` and the command module.
 RUNTIME_ENTRY_POINTS = ("a4d_edge.runtime.__main__", "a4d_edge.runtime.cli")
+EVALUATION, DISCOVERY = "a4d_edge.evaluation", "a4d_edge.discovery"
+# Figures every table, gate and curve reads the same way: one function each, in this module.
+METRICS_MODULE = "a4d_edge.metrics"
+SINGLE_DEFINITIONS = {"balanced_accuracy": "balanced_accuracy", "constant guess": "constant_guess"}
 # Cycles that exist today and are still to be untangled; a new one fails. An entry may go
 # once its cycle is gone (the check asserts no cycle outside this list, not that these remain).
 KNOWN_PACKAGE_CYCLES = [
@@ -53,8 +61,6 @@ KNOWN_PACKAGE_CYCLES = [
 ]
 KNOWN_MODULE_CYCLES = [
     {"a4d_edge.train.trainer", "a4d_edge.train.pretrain"},  # lazy imports both ways
-    # learn.py imports both at its top; they import learn's splits and metrics lazily
-    {"a4d_edge.discovery.gate", "a4d_edge.discovery.learn", "a4d_edge.discovery.text_learner"},
     # the config checks a source's kind against the registry lazily; the sources import the config's types
     {"a4d_edge.runtime.config", "a4d_edge.runtime.pipeline.sources"},
 ]
@@ -314,3 +320,29 @@ def test_runtime_export_and_world_never_import_the_commands():
     offenders = [f"{mod} imports {dep}" for mod, deps in sorted(graph.items()) if within(mod, BELOW_COMMANDS)
                  for dep in sorted(deps) if within(dep, COMMANDS)]
     assert not offenders, "\n".join(offenders)
+
+
+def test_the_evaluation_never_imports_the_discovery_peer():
+    graph = import_graph(top_level=False)  # lazy imports count
+    offenders = [f"{mod} imports {dep}" for mod, deps in sorted(graph.items()) if within(mod, EVALUATION)
+                 for dep in sorted(deps) if within(dep, DISCOVERY)]
+    assert not offenders, "\n".join(offenders)
+
+
+def function_definitions() -> dict[str, list[str]]:
+    """Every function and method of the source by name → the modules defining one of that name."""
+    out: dict[str, list[str]] = {}
+    for mod, path in source_modules().items():
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                out.setdefault(node.name, []).append(mod)
+    return out
+
+
+def test_balanced_accuracy_and_the_constant_guess_are_defined_once():
+    defs = function_definitions()
+    for what, fn in SINGLE_DEFINITIONS.items():
+        assert defs.get(fn) == [METRICS_MODULE], f"{what}: defined in {defs.get(fn)}, expected {METRICS_MODULE} only"
+        # and no second function under a variant of the name (constant_guess_accuracy, _balanced_accuracy, ...)
+        variants = {name: mods for name, mods in defs.items() if fn in name and name != fn}
+        assert not variants, f"{what}: other functions named like it: {variants}"

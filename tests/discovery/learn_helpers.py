@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from a4d_edge.discovery.learn import LabelledSet
+from a4d_edge.learning.data import LabelledSet
 from a4d_edge.method import l2_normalize
 
 

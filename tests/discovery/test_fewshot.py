@@ -4,7 +4,7 @@ import numpy as np
 from learn_helpers import world
 
 from a4d_edge.discovery.fewshot import format_table, measure_fewshot
-from a4d_edge.discovery.learn import PrototypeLearner
+from a4d_edge.learning.prototype import PrototypeLearner
 
 
 def test_fewshot_curve_on_synthetic_embeddings():

@@ -29,8 +29,10 @@ from a4d_edge.discovery.gate import (
     wilson_bounds,
     z_value,
 )
-from a4d_edge.discovery.learn import LabelledSet, LearnConfig, PrototypeLearner, learn_affordance, stratified_sample
+from a4d_edge.discovery.learn import LearnConfig, learn_affordance
 from a4d_edge.errors import ConfigError
+from a4d_edge.learning.data import LabelledSet, stratified_sample
+from a4d_edge.learning.prototype import PrototypeLearner
 from a4d_edge.method import AxisSet, CalibrationTables, calibrate, project
 
 

@@ -5,24 +5,14 @@ import pytest
 from learn_helpers import world
 
 from a4d_edge import bundle
-from a4d_edge.discovery.learn import (
-    GateConfig,
-    LabelledSet,
-    LearnConfig,
-    PrototypeConfig,
-    PrototypeLearner,
-    TextLearnerConfig,
-    axis_metrics,
-    constant_guess,
-    endpoints_for_rule,
-    labelled_sets,
-    learn_affordance,
-    object_folds,
-    stratified_sample,
-    stratified_split,
-)
+from a4d_edge.discovery.gate import GateConfig
+from a4d_edge.discovery.learn import LearnConfig, learn_affordance
 from a4d_edge.keys import SigningKey, TrustedKeys
+from a4d_edge.learning.data import LabelledSet, labelled_sets, object_folds, stratified_sample, stratified_split
+from a4d_edge.learning.prototype import PrototypeConfig, PrototypeLearner, endpoints_for_rule
+from a4d_edge.learning.text_learner import TextLearnerConfig
 from a4d_edge.method import AxisSet, CalibrationTables, decide, l2_normalize, project
+from a4d_edge.metrics import axis_metrics, constant_guess
 
 
 @pytest.fixture(scope="module")
@@ -204,7 +194,7 @@ def _prompts(names):
 def test_text_learner_trains_only_the_text_tower(tiny_backbone):
     import torch
 
-    from a4d_edge.discovery.learn import TextLearner
+    from a4d_edge.learning.text_learner import TextLearner
 
     bb = tiny_backbone()
     sets = world(n_obj=80, d=bb.embed_dim, seed=5, views=1)

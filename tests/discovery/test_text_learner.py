@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 from learn_helpers import world
 
-from a4d_edge.discovery.learn import TextLearner as TextLearnerFromLearn
-from a4d_edge.discovery.learn import stratified_sample
-from a4d_edge.discovery.text_learner import (
+from a4d_edge.discovery.learn import TextLearner as TextLearnerOfThePipeline
+from a4d_edge.errors import ConfigError, UserInputError
+from a4d_edge.learning.data import stratified_sample
+from a4d_edge.learning.text_learner import (
     TextLearner,
     TextLearnerConfig,
     format_forgetting,
@@ -14,7 +15,6 @@ from a4d_edge.discovery.text_learner import (
     own_tokens,
     parse_variant,
 )
-from a4d_edge.errors import ConfigError, UserInputError
 from a4d_edge.vocabulary import AffordancePrompt
 
 
@@ -22,8 +22,8 @@ def _prompts(names):
     return [AffordancePrompt.default(n) for n in names]
 
 
-def test_learn_re_exports_the_text_learner():
-    assert TextLearnerFromLearn is TextLearner
+def test_the_learn_pipeline_runs_the_shared_text_learner():
+    assert TextLearnerOfThePipeline is TextLearner
 
 
 def test_config_validation_names_the_key():
@@ -168,8 +168,8 @@ def test_measure_forgetting_reports_every_variant_against_the_same_objects(tiny_
 
 @pytest.mark.torch
 def test_startup_warnings_say_what_the_text_learner_would_break(tiny_backbone):
-    from a4d_edge.discovery.learn import replace_axis
-    from a4d_edge.discovery.text_learner import startup_warnings
+    from a4d_edge.learning.calibration import replace_axis
+    from a4d_edge.learning.text_learner import startup_warnings
     from a4d_edge.method import AxisSet
 
     bb = tiny_backbone()

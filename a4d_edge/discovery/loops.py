@@ -8,7 +8,7 @@ objects, in a random order, reach it as uncertain crops with the model's own emb
 the world's physics labels answer as the oracle, and the peer learns as labels arrive.
 Every verdict is kept; every pushed axis is scored (η > ½ through its own table, by
 object) on the other half — objects the peer never saw — beside the gate's figure and
-bound. ``a4d-edge eval loops``; protocol of issue 17.
+bound. ``a4d-edge eval loops``.
 """
 
 from __future__ import annotations
@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import UserInputError
+from a4d_edge.errors import UserInputError
 
-log = logging.getLogger("a4d_edge.evaluation.loops")
+log = logging.getLogger("a4d_edge.discovery.loops")
 
 
 @dataclass
@@ -54,12 +54,12 @@ class _WorldOracle:
         self.labels = labels
 
     def propose(self, crop, task, known):
-        from ..discovery.oracles import Proposal
+        from .oracles import Proposal
 
         return Proposal(dict(self.labels[str(crop.object_id)]), self.name)
 
     def label(self, crop, affordance: str):
-        from ..discovery.oracles import Label, OracleCannotAnswer
+        from .oracles import Label, OracleCannotAnswer
 
         got = self.labels.get(str(crop.object_id), {})
         if affordance not in got:
@@ -68,7 +68,7 @@ class _WorldOracle:
 
 
 def _embed(ds, images: list[str], engine) -> np.ndarray:
-    from ..preprocess import load_image, prepare
+    from a4d_edge.preprocess import load_image, prepare
 
     out = np.zeros((len(images), engine.info.embedding_dim), np.float32)
     for i in range(0, len(images), 32):
@@ -80,16 +80,17 @@ def _embed(ds, images: list[str], engine) -> np.ndarray:
 def run_loops(opts: LoopsOptions, progress: bool = True) -> dict:
     import cv2
 
-    from .. import bundle as B
-    from .. import schema
-    from ..contract import uncertain_key
-    from ..dataset import load_dataset
-    from ..discovery.config import DiscoveryConfig
-    from ..discovery.gate import balanced_by_object
-    from ..discovery.peer import DiscoveryPeer
-    from ..keys import SigningKey, TrustedKeys
-    from ..method import calibrate, predict, project
-    from ..runtime.engine import InferenceEngine
+    from a4d_edge import bundle as B
+    from a4d_edge import schema
+    from a4d_edge.contract import uncertain_key
+    from a4d_edge.dataset import load_dataset
+    from a4d_edge.keys import SigningKey, TrustedKeys
+    from a4d_edge.method import calibrate, predict, project
+    from a4d_edge.metrics import balanced_by_object
+    from a4d_edge.runtime.engine import InferenceEngine
+
+    from .config import DiscoveryConfig
+    from .peer import DiscoveryPeer
 
     if not 0 < opts.labelled_fraction < 1 or opts.loops < 1 or opts.learn_every < 1:
         raise UserInputError("labelled_fraction in (0, 1), loops ≥ 1 and learn_every ≥ 1")

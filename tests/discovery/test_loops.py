@@ -65,7 +65,7 @@ def _rule(z, rng):
 
 
 def test_pushes_are_scored_on_objects_the_peer_never_labelled(tmp_path):
-    from a4d_edge.evaluation.loops import LoopsOptions, format_loops, run_loops
+    from a4d_edge.discovery.loops import LoopsOptions, format_loops, run_loops
 
     ds = _world(tmp_path / "world", _rule)
     bundle, pub = _base(tmp_path)
@@ -84,7 +84,7 @@ def test_pushes_are_scored_on_objects_the_peer_never_labelled(tmp_path):
 
 
 def test_labels_without_signal_are_not_pushed(tmp_path):
-    from a4d_edge.evaluation.loops import LoopsOptions, run_loops
+    from a4d_edge.discovery.loops import LoopsOptions, run_loops
 
     ds = _world(tmp_path / "world", lambda z, rng: rng.integers(0, 2, len(z)))
     bundle, pub = _base(tmp_path)

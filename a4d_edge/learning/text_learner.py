@@ -30,18 +30,19 @@ import logging
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from a4d_edge.errors import ConfigError, UserInputError
 from a4d_edge.method import AxisSet
+from a4d_edge.metrics import axis_metrics
 from a4d_edge.vocabulary import AffordancePrompt
 
-if TYPE_CHECKING:  # learn.py imports this module at its top: its names are imported lazily below
-    from .learn import LabelledSet
+from .data import LabelledSet, stratified_sample
+from .prototype import PrototypeLearner
 
-log = logging.getLogger("a4d_edge.discovery.text_learner")
+log = logging.getLogger("a4d_edge.learning.text_learner")
 
 UPDATES = ("tokens", "full")
 SPECIAL_TOKENS = (0, 49406, 49407)  # open_clip's padding, start and end of text: shared by every prompt
@@ -142,8 +143,6 @@ class TextLearner:
 
     def replay_set(self, changed: str) -> dict[str, LabelledSet]:
         """A stratified sample of ``replay_per_affordance`` crops of every earlier affordance."""
-        from .learn import stratified_sample
-
         n = self.config.replay_per_affordance
         out = {}
         for p in self.prompts:
@@ -160,8 +159,6 @@ class TextLearner:
         from a4d_edge.backbone import Backbone, state_fingerprint
         from a4d_edge.train.loss import a4d_loss
         from a4d_edge.train.trainer import set_trainable
-
-        from .learn import axis_metrics
 
         cfg = self.config
         names = [p.name for p in self.prompts]
@@ -373,7 +370,6 @@ def measure_forgetting(sets: Mapping[str, LabelledSet], backbone, base_prompts: 
     points; ``worst_drop`` is the largest base-axis drop of a draw. The prototype learner on
     the same labels is the reference for what the embedding allows.
     """
-    from .learn import PrototypeLearner, axis_metrics, stratified_sample
 
     new = new_prompt.name
     base_names = [p.name for p in base_prompts]
