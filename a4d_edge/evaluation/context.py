@@ -80,7 +80,8 @@ class ReportConfig:
             raise UserInputError("--seeds and --threads must be ≥ 1")
 
     def quick_version(self) -> ReportConfig:
-        """Every experiment shrunk so the whole report takes a few minutes on two cores."""
+        """Every experiment shrunk (trainings, draws, label counts) for trying the command; not the data: every
+        model still embeds every image, so the time grows with the dataset (docs/evaluation.md)."""
         return replace(self, quick=True, epochs=1 if self.epochs is None else min(self.epochs, 1),
                        max_steps_per_epoch=self.max_steps_per_epoch or 4, batch_size=self.batch_size or 16,
                        seeds=min(self.seeds, 2), shots=tuple(s for s in self.shots if s <= 32) or (0, 4),
@@ -116,22 +117,53 @@ class TrainedModel:
 
 
 class Progress:
-    """One bar over the whole report, in planned work units (a training is one unit); tqdm gives the ETA."""
+    """One bar per report section (``stage``), each over that section's own planned work units.
 
-    def __init__(self, total: float, enabled: bool) -> None:
+    A unit is one piece of the section's work of similar cost within that section (a training
+    and the embeddings of its model; a few-shot fit is a small fraction of one), so each bar's
+    ETA is its own section's rate and never another section's. A section's steps never move its
+    bar past its total (no float drift over it: the bar is clamped and set to the total when the
+    section ends); a section that does not step shows its elapsed time only.
+    """
+
+    BAR_FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {n:.2f}/{total:.2f} [{elapsed}<{remaining}] {postfix}"
+
+    def __init__(self, total: float = 0.0, enabled: bool = False, stages: int = 0, file: Any = None) -> None:
         self.done = 0.0
         self.total = total
-        self.bar = None
-        if enabled:
+        self.enabled = enabled
+        self.stages = stages
+        self.file = file
+        self.index = 0
+        self.bar: Any = None
+        self._stage_total = 0.0
+        self._stage_done = 0.0
+
+    def stage(self, title: str, total: float) -> None:
+        """Start the next section's bar (the previous one is finished first)."""
+        self.end_stage()
+        self.index += 1
+        self._stage_total, self._stage_done = max(0.0, float(total)), 0.0
+        if self.enabled:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=round(total, 2), desc="report", unit="step", dynamic_ncols=True,
-                            bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} [{elapsed}<{remaining}] {postfix}")
+            of = f"/{self.stages}" if self.stages else ""
+            name = title.split(". ", 1)[1] if title[:1].isdigit() and ". " in title else title
+            self.bar = tqdm(total=self._stage_total or 1.0, desc=f"report {self.index}{of}: {name}"[:60],
+                            unit="unit", dynamic_ncols=True, bar_format=self.BAR_FORMAT, file=self.file, leave=True)
 
     def step(self, units: float, what: str = "") -> None:
+        units = max(0.0, float(units))
+        if self.index:  # inside a section: never past its total
+            units = min(units, self._stage_total - self._stage_done)
+        self._stage_done += units
         self.done += units
         if self.bar is not None:
-            self.bar.update(units)
+            if self._stage_done >= self._stage_total:
+                self.bar.n = self.bar.total  # the exact total, not a sum of floats a hair over or under it
+                self.bar.refresh()
+            else:
+                self.bar.update(units)
             if what:
                 self.bar.set_postfix_str(what[:60])
 
@@ -139,9 +171,20 @@ class Progress:
         if self.bar is not None:
             self.bar.set_postfix_str(what[:60])
 
+    def end_stage(self) -> None:
+        """The current section is done: its bar at its total, closed."""
+        self.done += self._stage_total - self._stage_done
+        self._stage_done = self._stage_total
+        if self.bar is not None:
+            self.bar.n = self.bar.total
+            self.bar.set_postfix_str("done")
+            self.bar.close()
+            self.bar = None
+
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+            self.bar = None
 
 
 class Context:

@@ -54,7 +54,8 @@ def machine() -> dict:
 
 
 def planned_units(ctx: Context) -> dict[str, float]:
-    """Work per section in trainings (the dominant cost), for the progress bar's ETA."""
+    """Work units per section, for that section's progress bar: a training (with its model's embeddings) is
+    one, a few-shot fit or an incremental round 0.02 of one; sections that do not step have a nominal total."""
     cfg = ctx.cfg
     seen, _ = seen_lists(ctx.ds)
     fits = len([s for s in cfg.shots if s]) * cfg.seeds * 0.02
@@ -86,18 +87,19 @@ def run_report(cfg: ReportConfig, argv: list[str] | None = None) -> dict:
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     ctx = Context(cfg)
     plan = planned_units(ctx)
-    ctx.progress = Progress(sum(plan.values()), cfg.progress)
+    ctx.progress = Progress(sum(plan.values()), cfg.progress, stages=len(plan))
     sections: dict[str, Any] = {}
     try:
         for name in SECTIONS:
             if name not in cfg.sections:
                 continue
-            before, ts = ctx.progress.done, time.monotonic()
+            ts = time.monotonic()
             log.info("section %s", TITLES[name])
+            ctx.progress.stage(TITLES[name], plan[name])
             res = RUNNERS[name](ctx)
             res["_meta"]["wall_s"] = round(time.monotonic() - ts, 2)
             sections[name] = res
-            ctx.progress.step(max(0.0, plan[name] - (ctx.progress.done - before)), TITLES[name])
+            ctx.progress.end_stage()
             log.info("section %s: %s in %.1f s", name, "cached" if res["_meta"].get("cached") else "computed",
                      res["_meta"]["wall_s"])
     finally:
