@@ -18,11 +18,12 @@ from collections.abc import Sequence
 import numpy as np
 
 from a4d_edge.errors import UserInputError
+from a4d_edge.fewshot_harness import FEW_TEST_OBJECTS, ONE_CLASS, fewshot_draws, reference_figures
 from a4d_edge.learning.data import Examples, LabelledSet, stratified_sample
 from a4d_edge.learning.prototype import PrototypeConfig, PrototypeLearner
 from a4d_edge.learning.text_learner import TextLearner, TextLearnerConfig
 from a4d_edge.method import AxisSet
-from a4d_edge.metrics import axis_metrics, constant_guess
+from a4d_edge.metrics import axis_metrics
 from a4d_edge.vocabulary import AffordancePrompt
 
 log = logging.getLogger("a4d_edge.discovery.fewshot")
@@ -73,46 +74,46 @@ def measure_fewshot(embeddings: np.ndarray, labels: np.ndarray, object_ids: Sequ
         notes.append("text learner skipped: needs a backbone with a text tower and prompts including "
                      f"{name!r}")
         specs = [s for s in specs if s[0] != "text"]
-    for n_shots in shots:
-        for seed in range(seeds):
-            idx = stratified_sample(data.labels, data.object_ids, n_shots, seed, balance)
-            train = data.subset(idx)
-            drawn = set(train.object_ids)
-            test = data.subset([i for i, o in enumerate(data.object_ids) if o not in drawn])
-            if train.n_pos == 0 or train.n_neg == 0 or test.n == 0:
-                notes.append(f"{n_shots} shots, seed {seed}: sample lacks a class or no test crops left")
-                continue
-            left = {c: len({o for o, y in zip(test.object_ids, test.labels, strict=True) if y == c}) for c in (0, 1)}
-            if min(left.values()) < MIN_TEST_OBJECTS:
-                # one class (nearly) used up by the draw: balanced accuracy would be read off a handful of crops
-                notes.append(f"{n_shots} shots, seed {seed}: only {left[1]} positive and {left[0]} negative "
-                             f"object(s) left to test (need {MIN_TEST_OBJECTS} of each): skipped")
-                continue
-            refs = {"constant": constant_guess(test.labels)}
-            if zero_shot_axes is not None and name in zero_shot_axes.names:
-                refs["zero_shot"] = axis_metrics(zero_shot_axes, name, test)
-            for ref, m in refs.items():
-                b = baselines.setdefault((ref, n_shots), {"accuracy": [], "balanced_accuracy": []})
-                b["accuracy"].append(m["accuracy"])
-                b["balanced_accuracy"].append(m["balanced_accuracy"])
-            for kind, variant in specs:
-                label = kind if variant is None else f"{kind}:{variant}"
-                if kind == "prototype":
-                    cfg = prototype or PrototypeConfig()
-                    if variant is not None:
-                        cfg = PrototypeConfig(**{**cfg.__dict__, "method": variant})
-                    axis = PrototypeLearner(cfg, zero_shot=zero_shot_axes).fit_axis(name, train)
-                else:
-                    tcfg = text or TextLearnerConfig()
-                    tcfg = TextLearnerConfig(**{**tcfg.__dict__, "seed": seed})
-                    axis = TextLearner(backbone, list(prompts or []), tcfg, replay=replay).fit_axis(name, train)
-                m = axis_metrics(axis, name, test)
-                acc = per_run.setdefault((label, n_shots), {"accuracy": [], "balanced_accuracy": [],
-                                                            "n_train": [], "n_test": []})
-                acc["accuracy"].append(m["accuracy"])
-                acc["balanced_accuracy"].append(m["balanced_accuracy"])
-                acc["n_train"].append(train.n)
-                acc["n_test"].append(test.n)
+
+    def sample(n_shots: int, seed: int) -> np.ndarray:
+        return stratified_sample(data.labels, data.object_ids, n_shots, seed, balance)
+
+    # one class (nearly) used up by a draw: balanced accuracy would be read off a handful of crops
+    for draw in fewshot_draws(data.labels, data.object_ids, shots, seeds, sample,
+                              min_objects_per_class=MIN_TEST_OBJECTS):
+        n_shots, seed = draw.shots, draw.draw
+        if draw.skipped == ONE_CLASS:
+            notes.append(f"{n_shots} shots, seed {seed}: sample lacks a class or no test crops left")
+            continue
+        if draw.skipped == FEW_TEST_OBJECTS:
+            left = draw.test_objects
+            notes.append(f"{n_shots} shots, seed {seed}: only {left[1]} positive and {left[0]} negative "
+                         f"object(s) left to test (need {MIN_TEST_OBJECTS} of each): skipped")
+            continue
+        train, test = data.subset(draw.train), data.subset(draw.test)
+        refs = reference_figures(test.embeddings, test.labels, name, zero_shot_axes)
+        for ref, m in refs.items():
+            b = baselines.setdefault((ref, n_shots), {"accuracy": [], "balanced_accuracy": []})
+            b["accuracy"].append(m["accuracy"])
+            b["balanced_accuracy"].append(m["balanced_accuracy"])
+        for kind, variant in specs:
+            label = kind if variant is None else f"{kind}:{variant}"
+            if kind == "prototype":
+                cfg = prototype or PrototypeConfig()
+                if variant is not None:
+                    cfg = PrototypeConfig(**{**cfg.__dict__, "method": variant})
+                axis = PrototypeLearner(cfg, zero_shot=zero_shot_axes).fit_axis(name, train)
+            else:
+                tcfg = text or TextLearnerConfig()
+                tcfg = TextLearnerConfig(**{**tcfg.__dict__, "seed": seed})
+                axis = TextLearner(backbone, list(prompts or []), tcfg, replay=replay).fit_axis(name, train)
+            m = axis_metrics(axis, name, test)
+            acc = per_run.setdefault((label, n_shots), {"accuracy": [], "balanced_accuracy": [],
+                                                        "n_train": [], "n_test": []})
+            acc["accuracy"].append(m["accuracy"])
+            acc["balanced_accuracy"].append(m["balanced_accuracy"])
+            acc["n_train"].append(train.n)
+            acc["n_test"].append(test.n)
     for (label, n_shots), acc in per_run.items():
         rows.append({"learner": label, "shots": n_shots, "accuracy": _agg(acc["accuracy"]),
                      "balanced_accuracy": _agg(acc["balanced_accuracy"]),

@@ -15,6 +15,7 @@ from collections import defaultdict
 
 import numpy as np
 
+from ..fewshot_harness import fewshot_draws, reference_figures
 from ..learning import LEARNERS
 from ..learning.data import LabelledSet, stratified_sample
 from ..learning.prototype import PrototypeLearner
@@ -46,9 +47,9 @@ def compute(ctx: Context) -> dict:
     per_affordance: dict[str, dict] = {}
     for a in held_out_affordances(ctx):
         model = ctx.train(ctx.derived_dataset(f"loo-{a}", records_without(ds, [a])), ctx.variant, f"without {a}")
-        ctx.progress.step(1.0, f"without {a}")
         bb = ctx.backbone(model)
         z = ctx.embeddings(model.key, bb)
+        ctx.progress.step(1.0, f"without {a}")
         earlier = [n for n in model.names if n != a]
         prm = prompts(earlier + [a])
         base = bb.axes(prm)
@@ -65,24 +66,27 @@ def compute(ctx: Context) -> dict:
             if shots and n_objects - shots < MIN_EVAL_OBJECTS:
                 notes.append(f"{a}: {shots} labels skipped ({n_objects} objects outside training)")
                 continue
-            for seed in range(cfg.seeds if shots else 1):
-                if shots == 0:
-                    m = axis_metrics(base, a, pool)
-                    for learner in LEARNERS:
-                        runs.append({"affordance": a, "learner": learner, "shots": 0, "seed": seed,
-                                     "accuracy": m["accuracy"], "balanced_accuracy": m["balanced_accuracy"],
-                                     "constant": constant_guess(pool.labels)["accuracy"], "n_eval": pool.n,
-                                     "earlier": float(np.mean(list(before.values()))) if before else None,
-                                     "earlier_before": float(np.mean(list(before.values()))) if before else None})
-                    continue
-                idx = stratified_sample(pool.labels, pool.object_ids, shots, cfg.seed * 1000 + seed)
-                train = pool.subset(idx)
-                drawn = set(train.object_ids)
-                test = pool.subset([i for i, o in enumerate(pool.object_ids) if o not in drawn])
-                if train.n_pos == 0 or train.n_neg == 0 or len(set(test.object_ids)) < MIN_EVAL_OBJECTS:
+            if shots == 0:
+                m = axis_metrics(base, a, pool)
+                for learner in LEARNERS:
+                    runs.append({"affordance": a, "learner": learner, "shots": 0, "seed": 0,
+                                 "accuracy": m["accuracy"], "balanced_accuracy": m["balanced_accuracy"],
+                                 "constant": constant_guess(pool.labels)["accuracy"], "n_eval": pool.n,
+                                 "earlier": float(np.mean(list(before.values()))) if before else None,
+                                 "earlier_before": float(np.mean(list(before.values()))) if before else None})
+                continue
+
+            def sample(n: int, seed: int, pool=pool) -> np.ndarray:
+                return stratified_sample(pool.labels, pool.object_ids, n, cfg.seed * 1000 + seed)
+
+            for draw in fewshot_draws(pool.labels, pool.object_ids, [shots], cfg.seeds, sample,
+                                      min_objects=MIN_EVAL_OBJECTS):
+                seed = draw.draw
+                if draw.skipped:
                     notes.append(f"{a}: {shots} labels, draw {seed}: one class only or too few objects left")
                     continue
-                const = constant_guess(test.labels)["accuracy"]
+                train, test = pool.subset(draw.train), pool.subset(draw.test)
+                const = reference_figures(test.embeddings, test.labels, a)["constant"]["accuracy"]
                 for learner in LEARNERS:
                     if learner == "prototype":
                         axes = PrototypeLearner().fit_axis(a, train)

@@ -4,7 +4,8 @@ The measurement the default model is built against: on a world's objects, draw `
 labelled objects (half positive, half negative; one crop each), make a prototype axis
 (z_a = normalised mean of the positive embeddings, z_ā = of the negatives), decide
 λ > ½ with :func:`a4d_edge.method.project` on every crop of the objects not drawn, and
-repeat over several draws. Reported next to the best constant guess and the zero-shot
+repeat over several draws (the draws and the references through
+:mod:`a4d_edge.fewshot_harness`). Reported next to the best constant guess and the zero-shot
 axis on the same crops. Labels come from the world's ``progress.jsonl``, which holds
 every object's physics labels (the dataset's records omit held-out affordances of
 training objects on purpose).
@@ -20,8 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..fewshot_harness import fewshot_draws, reference_figures
 from ..method import AxisSet, decide, l2_normalize, project
-from ..metrics import constant_guess, decision_metrics
+from ..metrics import decision_metrics
 
 log = logging.getLogger(__name__)
 
@@ -108,27 +110,27 @@ def fewshot_curve(name: str, z: np.ndarray, y: np.ndarray, object_ids: Sequence[
                   zero_shot: AxisSet | None = None) -> dict:
     """Prototype-axis accuracy and balanced accuracy per shot count (mean ± std over draws)."""
     oid = np.asarray(object_ids)
+
+    def sample(n: int, d: int) -> np.ndarray:
+        return draw_labelled(y, object_ids, n, np.random.default_rng([seed, n, d]))
+
     rows = []
     for n in shots:
         acc, bal, c_acc, c_bal, z_acc, z_bal = [], [], [], [], [], []
-        for d in range(draws):
-            rng = np.random.default_rng([seed, n, d])
-            idx = draw_labelled(y, object_ids, n, rng)
-            test = ~np.isin(oid, oid[idx])
-            if len(set(y[idx])) < 2 or not test.any():
+        for draw in fewshot_draws(y, object_ids, [n], draws, sample):
+            if draw.skipped:
                 continue
+            idx, test = draw.train, draw.test
             axis = prototype_axis(name, z[idx], y[idx])
             m = decision_metrics(decide(project(z[test], axis)[:, 0]), y[test])
             acc.append(m["accuracy"])
             bal.append(m["balanced_accuracy"])
-            m = constant_guess(y[test])
-            c_acc.append(m["accuracy"])
-            c_bal.append(m["balanced_accuracy"])
-            if zero_shot is not None and name in zero_shot.names:
-                k = zero_shot.names.index(name)
-                m = decision_metrics(decide(project(z[test], zero_shot)[:, k]), y[test])
-                z_acc.append(m["accuracy"])
-                z_bal.append(m["balanced_accuracy"])
+            refs = reference_figures(z[test], y[test], name, zero_shot)
+            c_acc.append(refs["constant"]["accuracy"])
+            c_bal.append(refs["constant"]["balanced_accuracy"])
+            if "zero_shot" in refs:
+                z_acc.append(refs["zero_shot"]["accuracy"])
+                z_bal.append(refs["zero_shot"]["balanced_accuracy"])
 
         def agg(v):
             return {"mean": float(np.mean(v)), "std": float(np.std(v))} if v else None

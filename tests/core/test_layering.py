@@ -20,6 +20,8 @@ The floors (docs/design.md §3):
   share live in ``a4d_edge/cliutil.py`` and ``a4d_edge/model_args.py``);
 - the evaluation harness never imports the discovery peer: what both need (labelled sets,
   learners, the few-shot harness) is ``a4d_edge.learning``, and their metrics ``a4d_edge.metrics``;
+- the few-shot curves (``a4d-edge fewshot``, ``probe``, the report's acquisition section)
+  draw and score through the one harness, ``a4d_edge/fewshot_harness.py``;
 - balanced accuracy and the best constant guess are each defined once, in
   ``a4d_edge/metrics.py``.
 
@@ -53,6 +55,9 @@ EVALUATION, DISCOVERY = "a4d_edge.evaluation", "a4d_edge.discovery"
 # Figures every table, gate and curve reads the same way: one function each, in this module.
 METRICS_MODULE = "a4d_edge.metrics"
 SINGLE_DEFINITIONS = {"balanced_accuracy": "balanced_accuracy", "constant guess": "constant_guess"}
+# The few-shot curves of `a4d-edge fewshot`, `a4d-edge probe` and the eval report: one protocol.
+FEWSHOT_HARNESS = "a4d_edge.fewshot_harness"
+FEWSHOT_CURVES = ("a4d_edge.discovery.fewshot", "a4d_edge.train.probe", "a4d_edge.evaluation.acquisition")
 # Cycles that exist today and are still to be untangled; a new one fails. An entry may go
 # once its cycle is gone (the check asserts no cycle outside this list, not that these remain).
 KNOWN_PACKAGE_CYCLES = [
@@ -346,3 +351,9 @@ def test_balanced_accuracy_and_the_constant_guess_are_defined_once():
         # and no second function under a variant of the name (constant_guess_accuracy, _balanced_accuracy, ...)
         variants = {name: mods for name, mods in defs.items() if fn in name and name != fn}
         assert not variants, f"{what}: other functions named like it: {variants}"
+
+
+def test_the_fewshot_curves_share_one_harness():
+    graph = import_graph(top_level=False)
+    missing = [m for m in FEWSHOT_CURVES if FEWSHOT_HARNESS not in graph[m]]
+    assert not missing, f"few-shot curves not drawn through {FEWSHOT_HARNESS}: {missing}"
