@@ -2,9 +2,9 @@
 
 Why this module: the text tower is shared by every axis, so fine-tuning it for one new
 affordance moves every other prompt's text embedding too, and with it every base axis the
-robots already act on. In a 300 s peer run all 7 candidates of the original update (all text
-weights, 40 steps, lr 1e-4, 8 replay crops per earlier affordance) were refused by the gate
-because base affordances lost 4–62 points. Two ways to keep the base axes are offered:
+robots already act on: training every text weight (40 steps, lr 1e-4, 8 replay crops per
+earlier affordance) with no guard lost base affordances 4–62 points, and the gate refused all 7
+candidates of a 300 s peer run. Two ways to keep the base axes are offered:
 
 - ``update = "tokens"`` (the default): train only the token-embedding rows of the tokens that
   appear in the changed affordance's two prompts and in no other prompt. The text tower is
