@@ -126,7 +126,7 @@ class Progress:
     section ends); a section that does not step shows its elapsed time only.
     """
 
-    BAR_FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {n:.2f}/{total:.2f} [{elapsed}<{remaining}] {postfix}"
+    BAR_FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {n:.2f}/{total:.2f} [{elapsed}<{remaining}]{postfix}"
 
     def __init__(self, total: float = 0.0, enabled: bool = False, stages: int = 0, file: Any = None) -> None:
         self.done = 0.0

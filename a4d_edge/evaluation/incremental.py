@@ -44,9 +44,9 @@ def compute(ctx: Context) -> dict:
     added = added_affordances(ctx)
     model = ctx.train(ctx.derived_dataset("seed-" + "-".join(added), records_without(ds, added)), ctx.variant,
                       "seed model")
-    ctx.progress.step(1.0, "seed model")
     bb0 = ctx.backbone(model)
     z = ctx.embeddings(model.key, bb0)
+    ctx.progress.step(1.0, "seed model")
     seed_names = [n for n in model.names if n not in added]
     test = {a: [r for r in ds.records if r.affordance == a and r.split in ("test_A", "test_C")]
             for a in seed_names + added}

@@ -36,8 +36,8 @@ def compute(ctx: Context) -> dict:
             recs, flipped = noisy_records(ctx, pct)
             data = ctx.derived_dataset(f"noise{pct}", recs)
         model = ctx.train(data, ctx.variant, f"{pct} % label noise")
-        ctx.progress.step(1.0, f"{pct} % noise")
         pred, _, _ = torch_predictions(ctx, model, seen)
+        ctx.progress.step(1.0, f"{pct} % noise")
         row: dict[str, Any] = {"noise_percent": pct, "flipped": flipped}
         for s in ("test_A", "test_C"):
             d = decision_summary(pred.where([s]))

@@ -27,7 +27,6 @@ def compute(ctx: Context) -> dict:
     split_recs = [dataclasses.replace(r, split="test_A" if r.image in test_images else "train") for r in recs]
     data = ctx.derived_dataset("split80", split_recs)
     model = ctx.train(data, ctx.variant, "80/20 image-level split")
-    ctx.progress.step(1.0, "80/20 split")
     test = [r for r in split_recs if r.split == "test_A"]
     pred, _, _ = torch_predictions(ctx, model, seen)
     pred = pred.where(affordances=seen)
@@ -37,6 +36,7 @@ def compute(ctx: Context) -> dict:
                                  key=(f"init:{ctx.init_key}:{ctx.arch}" if ctx.cfg.init_weights
                                       else f"untrained:{ctx.arch}:{ctx.cfg.seed}"))
     zs = zs.select(np.isin(zs.image, sorted(test_images)))
+    ctx.progress.step(1.0, "80/20 split")
     ours = decision_summary(pred)
     base = decision_summary(zs)
     per = {a: {"n": int(np.sum(pred.affordance == a)), "accuracy": ours["per_affordance"].get(a),

@@ -54,13 +54,16 @@ def machine() -> dict:
 
 
 def planned_units(ctx: Context) -> dict[str, float]:
-    """Work units per section, for that section's progress bar: a training (with its model's embeddings) is
-    one, a few-shot fit or an incremental round 0.02 of one; sections that do not step have a nominal total."""
+    """Work units per section, for that section's progress bar: a pass of one model over the dataset (its
+    training, if any, with its embeddings or predictions) is one, a few-shot fit or an incremental round 0.02
+    of one; sections that do not step have a nominal total."""
     cfg = ctx.cfg
     seen, _ = seen_lists(ctx.ds)
     fits = len([s for s in cfg.shots if s]) * cfg.seeds * 0.02
     loo = len(acquisition.held_out_affordances(ctx))
-    units = {"settings": float(len(VARIANTS)), "per_affordance": 1.0, "acquisition": loo * (1.0 + fits),
+    # section 1: the zero-shot row(s), each variant, and the shipped model with its latency
+    settings = 1.0 + bool(cfg.init_weights) + len(VARIANTS) + (ctx.model_dir is not None)
+    units = {"settings": float(settings), "per_affordance": 1.0, "acquisition": loo * (1.0 + fits),
              "noise": float(len([n for n in cfg.noise_levels if n])) + (1.0 if 0 in cfg.noise_levels else 0.0),
              "incremental": 1.0 + 3 * (1 + 2 * cfg.seeds) * 0.02, "uncertainty": 0.3, "conformal": 0.2,
              "fidelity": 0.3}

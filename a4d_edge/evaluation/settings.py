@@ -67,6 +67,7 @@ def compute(ctx: Context) -> dict:
     rows.append({"name": "zero-shot (untrained)", "kind": "zero-shot",
                  "what": f"{ctx.arch}, random initialisation (seed {ctx.cfg.seed}), default prompts",
                  "splits": _summaries(pred, tau)})
+    ctx.progress.step(1.0, "zero-shot")
     if ctx.cfg.init_weights:
         pred, _, _ = torch_predictions(ctx, None, names, weights=ctx.cfg.init_weights,
                                        key=f"init:{ctx.init_key}:{ctx.arch}")
@@ -74,11 +75,12 @@ def compute(ctx: Context) -> dict:
         rows.append({"name": "zero-shot (init)", "kind": "zero-shot",
                      "what": f"the starting checkpoint {ctx.cfg.init_weights}, before the A4D loss",
                      "splits": _summaries(pred, tau)})
+        ctx.progress.step(1.0, "zero-shot (init)")
     for v in VARIANTS:
         model = ctx.train(ctx.ds.root, v, f"variant {v}")
-        ctx.progress.step(1.0, f"variant {v}")
         pred, _, _ = torch_predictions(ctx, model, names)
         pred, _ = calibrated(pred, names)
+        ctx.progress.step(1.0, f"variant {v}")
         rows.append({"name": v, "kind": "variant", "what": f"{v}, {ctx.epochs} epochs from "
                      f"{'the starting checkpoint' if ctx.cfg.init_weights else 'random initialisation'}",
                      "train_seconds": model.seconds, "splits": _summaries(pred, tau)})
@@ -93,6 +95,7 @@ def compute(ctx: Context) -> dict:
                      "splits": _summaries(gp, tau),
                      "names": list(head.names)})
         lat = latency(ctx)
+        ctx.progress.step(1.0, "shipped model")
     seen, unseen = seen_lists(ctx.ds)
     constant = {}  # the best constant guess over every record of each split
     for s in TEST_SPLITS:
