@@ -161,6 +161,24 @@ NOTES: dict[str, dict[str, str]] = {
         "detail": "one human-readable line",
         "active": "the bundle the runtime serves after the decision",
     },
+    S.STATUS: {
+        "uncertain.dropped_by_cause": "forwarded crops dropped, by cause: `duplicate`, `rate_limited`, `queue_full`, "
+                                      "`encode_failed`, `publish_failed`, `undelivered` (a held crop pushed out by "
+                                      "a newer one)",
+        "uncertain.undelivered": "crops (uncertain, requested and audit) that found no subscriber on their camera's "
+                                 "uncertain key, or whose put failed; the newest `keep_per_camera` per camera are "
+                                 "held and sent when a subscriber matches again",
+        "uncertain.undelivered.crops": "crops not delivered when first sent (each counted once)",
+        "uncertain.undelivered.by_cause": "`no_route` (no matching subscriber: the peer or the router is down) or "
+                                          "`put_failed`",
+        "uncertain.undelivered.held": "crops held now, every camera (`crops` = `resent` + `evicted` + `held`)",
+        "uncertain.undelivered.held_by_camera": "camera → crops held now (cameras holding none left out)",
+        "uncertain.undelivered.resent": "held crops sent once the route was back (also counted in `sent` or "
+                                        "`audit.sent`)",
+        "uncertain.undelivered.evicted": "held crops pushed out by newer ones (also in `dropped_by_cause."
+                                         "undelivered`)",
+        "uncertain.undelivered.keep_per_camera": "`limits.keep_undelivered`: crops held per camera at most",
+    },
     S.ROIS: {
         "boxes": "`[x0, y0, x1, y1]` per object in frame pixels (clamped to the image; thin boxes skipped)",
         "object_ids": "one per box",
@@ -240,7 +258,9 @@ EXAMPLES: dict[str, dict[str, Any]] = {
         "errors": {}, "latency_ms": {"p50": 20.9, "p99": 31.0, "n": 374},
         "swaps": {"accepted": 1, "rejected": 0, "rejected_by_reason": {}},
         "uncertain": {"sent": 12, "dropped": 3, "dropped_by_cause": {"duplicate": 3},
-                      "duplicate_by": {"object_id": 3}, "audit": {"sent": 1, "dropped": 0, "dropped_by_cause": {}}},
+                      "duplicate_by": {"object_id": 3}, "audit": {"sent": 1, "dropped": 0, "dropped_by_cause": {}},
+                      "undelivered": {"crops": 2, "by_cause": {"no_route": 2}, "held": 0, "held_by_camera": {},
+                                      "resent": 2, "evicted": 0, "keep_per_camera": 4}},
         "requests": {"received": 0, "served_frames": 0, "refused": {}}, "cameras_configured": ["front"],
     },
     S.IMAGE_META: {"seq": 42, "stamp_ns": STAMP, "encoding": "jpeg", "width": 640, "height": 480},

@@ -321,7 +321,12 @@ STATUS_SPEC = Obj(
                          # optional (older runtimes): duplicates by dedup rule, audit crops counted apart
                          optional={"duplicate_by": Obj({}, extra=True),
                                    "audit": Obj({"sent": Int(lo=0), "dropped": Int(lo=0),
-                                                 "dropped_by_cause": Obj({}, extra=True)})}),
+                                                 "dropped_by_cause": Obj({}, extra=True)}),
+                                   # crops with no route (or a failed put): counted, the newest held per camera
+                                   "undelivered": Obj({"crops": Int(lo=0), "by_cause": Obj({}, extra=True),
+                                                       "held": Int(lo=0), "held_by_camera": Obj({}, extra=True),
+                                                       "resent": Int(lo=0), "evicted": Int(lo=0),
+                                                       "keep_per_camera": Int(lo=0)})}),
     },
     optional={"requests": Obj({"received": Int(lo=0), "served_frames": Int(lo=0), "refused": Obj({}, extra=True)}),
               "cameras_configured": Arr(NAME),

@@ -76,6 +76,9 @@ class Limits:
     audit_window_s: float = 600.0  # one object (id or pixels) is audited at most once in this window
     audit_seed: int | None = None  # seed of the audit draw (unset: random); tests fix it
     uncertain_queue: int = 16
+    # crops kept per camera when they cannot be delivered (no subscriber on the uncertain key, a
+    # failed put), newest first, sent when the route is back; 0 = count them only
+    keep_undelivered: int = 4
     bundle_queue: int = 4
     roi_cache: int = 64
     roi_queue: int = 64  # ROI messages waiting for the camera worker (the oldest is dropped, counted)
@@ -97,7 +100,7 @@ class Limits:
         if not 0.0 <= self.audit_fraction <= 1.0:
             raise ConfigError(f"limits.audit_fraction must lie in [0, 1], got {self.audit_fraction}")
         for name in ("audit_rate", "audit_burst", "audit_window_s", "uncertain_rate", "uncertain_burst",
-                     "dedup_window_s"):
+                     "dedup_window_s", "keep_undelivered"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"limits.{name} must not be negative, got {getattr(self, name)}")
 

@@ -4,7 +4,16 @@ The camera worker only does O(window) work here (token bucket, a bounded hash of
 identity keys and cosines against a short window of recent crops) and a non-blocking put
 into a bounded queue; JPEG encoding and the Zenoh put happen on this module's own thread.
 Every drop is counted by cause: ``rate_limited``, ``duplicate``, ``queue_full``,
-``encode_failed``, ``publish_failed``.
+``encode_failed``, ``publish_failed`` (the attachment failed its schema), ``undelivered``.
+
+A crop with nowhere to go — no subscriber matches its camera's uncertain key (the peer or the
+router is down), or the put raised — is not lost silently: it is counted (status
+``uncertain.undelivered``) and held, the newest ``keep_undelivered`` per camera as encoded
+JPEG + attachment, until the route is back (:meth:`UncertainForwarder.route_back`, called
+from the publisher's matching listener, or the next crop of that camera finds a route); then
+the held crops go out first, oldest first. A held crop pushed out by a newer one is dropped
+as ``undelivered``. So every crop taken into the queue ends in ``sent``, in
+``dropped_by_cause`` or, for now, in ``undelivered.held``.
 
 Duplicates are decided by what identifies an object (:class:`Dedup`): the detector's object
 id when the crop has one, else the crop's pixels (a hash), and embedding cosine only with a
@@ -20,6 +29,7 @@ may fill at most half of the queue, so they never take budget or room from uncer
 from __future__ import annotations
 
 import collections
+import contextlib
 import hashlib
 import json
 import logging
@@ -44,6 +54,8 @@ from .workers import stop_worker
 Clock = Callable[[], float]
 # publish(camera, jpeg bytes, attachment bytes)
 PublishFn = Callable[[str, bytes, bytes], None]
+# route(camera): does a subscriber match this camera's uncertain key now?
+RouteFn = Callable[[str], bool]
 
 log = logging.getLogger("a4d_edge.runtime.forward")
 
@@ -197,13 +209,31 @@ class UncertainItem:
     meta: dict[str, Any]  # the JSON attachment, already complete
 
 
+@dataclass
+class _Held:
+    """A crop that could not be delivered, ready to send: JPEG bytes and attachment bytes."""
+
+    jpeg: bytes
+    attachment: bytes
+    audit: bool
+
+
+_WAKE = UncertainItem(np.zeros((0, 0, 3), np.uint8), {})  # queued by route_back: look at the held crops
+
+
 class UncertainForwarder:
     def __init__(self, publish: PublishFn, stats: Stats, *, rate: float, burst: int, dedup_window_s: float,
                  dedup_threshold: float | None, dedup_max: int = 256, queue_size: int = 16, jpeg_quality: int = 90,
                  audit_fraction: float = 0.0, audit_rate: float = 0.0, audit_burst: int = 0,
-                 audit_window_s: float = 600.0, audit_seed: int | None = None):
+                 audit_window_s: float = 600.0, audit_seed: int | None = None, route: RouteFn | None = None,
+                 keep_undelivered: int = 4):
         self._publish = publish
+        self._route = route  # None: always a route (a put that raises is still held)
         self.stats = stats
+        self.keep_undelivered = max(0, int(keep_undelivered))
+        stats.keep_undelivered = self.keep_undelivered
+        self._held: dict[str, collections.deque[_Held]] = {}  # camera → oldest first; the drain thread only
+        self._woken: set[str] = set()  # cameras whose route came back (under _lock)
         self.bucket = TokenBucket(rate, burst)
         self.dedup = Dedup(dedup_window_s, dedup_threshold, dedup_max)
         # audits: their own budget and an identity-only memory (no embedding rule: a random sample)
@@ -224,6 +254,17 @@ class UncertainForwarder:
 
     def stop(self) -> None:
         stop_worker(self._stop, self._q, self._thread, 2.0)
+
+    def route_back(self, camera: str) -> None:
+        """A subscriber matches ``camera``'s uncertain key again: send its held crops (cheap, never blocks)."""
+        with self._lock:
+            self._woken.add(camera)
+        with contextlib.suppress(queue.Full):  # a full queue: the drain thread is awake and looks after each crop
+            self._q.put_nowait(_WAKE)
+
+    def held(self, camera: str) -> int:
+        """Crops held for ``camera`` now (undelivered, waiting for a route)."""
+        return len(self._held.get(camera, ()))
 
     def draw_audits(self, confident: Sequence[int] | np.ndarray) -> list[int]:
         """Of a frame's confident crops (indices), those drawn for an audit: each with ``audit_fraction``."""
@@ -274,19 +315,72 @@ class UncertainForwarder:
             item = self._q.get()
             if item is None:
                 break
-            try:
-                ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(item.crop_rgb, cv2.COLOR_RGB2BGR),
-                                        [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
-                if not ok:
-                    raise ValueError("cv2.imencode returned False")
-            except Exception as e:  # noqa: BLE001 - a crop we cannot encode is dropped, counted
-                self.stats.uncertain(False, "encode_failed", audit=item.meta.get("reason") == "audit")
-                self.stats.log_once("uncertain_encode_failed", "could not encode an uncertain crop: %s", e)
-                continue
-            try:
-                schema.validate(schema.UNCERTAIN, item.meta)
-                self._publish(item.meta["camera"], jpeg.tobytes(), json.dumps(item.meta).encode())
-                self.stats.uncertain(True, audit=item.meta.get("reason") == "audit")
-            except Exception as e:  # noqa: BLE001 - the session may be closing
-                self.stats.uncertain(False, "publish_failed", audit=item.meta.get("reason") == "audit")
-                self.stats.log_once("uncertain_publish_failed", "could not publish an uncertain crop: %s", e)
+            if item is not _WAKE:
+                self._forward(item)
+            with self._lock:
+                woken, self._woken = self._woken, set()
+            for cam in woken:
+                self._flush(cam)
+
+    def _forward(self, item: UncertainItem) -> None:
+        audit = item.meta.get("reason") == "audit"
+        try:
+            ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(item.crop_rgb, cv2.COLOR_RGB2BGR),
+                                    [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+            if not ok:
+                raise ValueError("cv2.imencode returned False")
+        except Exception as e:  # noqa: BLE001 - a crop we cannot encode is dropped, counted
+            self.stats.uncertain(False, "encode_failed", audit=audit)
+            self.stats.log_once("uncertain_encode_failed", "could not encode an uncertain crop: %s", e)
+            return
+        try:
+            schema.validate(schema.UNCERTAIN, item.meta)
+            held = _Held(jpeg.tobytes(), json.dumps(item.meta).encode(), audit)
+        except Exception as e:  # noqa: BLE001 - a bug: an attachment that fails its schema is never sent
+            self.stats.uncertain(False, "publish_failed", audit=audit)
+            self.stats.log_once("uncertain_publish_failed", "could not publish an uncertain crop: %s", e)
+            return
+        cam = str(item.meta["camera"])
+        if not self._has_route(cam):
+            self._hold(cam, held, "no_route")
+            return
+        if not self._flush(cam):  # the held crops first; one that fails again keeps the new one waiting too
+            self._hold(cam, held, "no_route" if not self._has_route(cam) else "put_failed")
+            return
+        if self._put(cam, held):
+            self.stats.uncertain(True, audit=audit)
+        else:
+            self._hold(cam, held, "put_failed")
+
+    def _has_route(self, cam: str) -> bool:
+        if self._route is None:
+            return True
+        try:
+            return bool(self._route(cam))
+        except Exception:  # noqa: BLE001 - the session may be closing: no route
+            return False
+
+    def _put(self, cam: str, held: _Held) -> bool:
+        try:
+            self._publish(cam, held.jpeg, held.attachment)
+            return True
+        except Exception as e:  # noqa: BLE001 - the session may be closing
+            self.stats.log_once("uncertain_put_failed", "could not put an uncertain crop (held): %s", e)
+            return False
+
+    def _hold(self, cam: str, held: _Held, cause: str) -> None:
+        """Keep ``held`` as the camera's newest undelivered crop, pushing out its oldest beyond the bound."""
+        self.stats.undelivered_held_crop(cam, cause)
+        q = self._held.setdefault(cam, collections.deque())
+        q.append(held)
+        while len(q) > self.keep_undelivered:
+            self.stats.undelivered_evicted_crop(cam, q.popleft().audit)
+
+    def _flush(self, cam: str) -> bool:
+        """Send ``cam``'s held crops, oldest first, while it has a route; True when none is left."""
+        q = self._held.get(cam)
+        while q:
+            if not self._has_route(cam) or not self._put(cam, q[0]):
+                return False
+            self.stats.undelivered_resent_crop(cam, q.popleft().audit)
+        return True

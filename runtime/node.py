@@ -107,7 +107,8 @@ class RuntimeNode:
                                             dedup_threshold=lim.dedup_threshold, dedup_max=lim.dedup_max,
                                             queue_size=lim.uncertain_queue, audit_fraction=lim.audit_fraction,
                                             audit_rate=lim.audit_rate, audit_burst=lim.audit_burst,
-                                            audit_window_s=lim.audit_window_s, audit_seed=lim.audit_seed)
+                                            audit_window_s=lim.audit_window_s, audit_seed=lim.audit_seed,
+                                            route=self._uncertain_route, keep_undelivered=lim.keep_undelivered)
         self._shared: SharedInference | None = None
         if cfg.inference == "shared":
             self._shared = SharedInference(self.slot, on_batch=self._keep_crops)
@@ -180,7 +181,13 @@ class RuntimeNode:
         self._boards[name] = RoiBoard(lim.roi_cache)
         self.stats.declare_camera(name)  # listed in status (zero counts) before its first frame
         self._affordance_sink.declare(s, robot, name)
-        self._pubs["uncertain/" + name] = s.declare_publisher(M.uncertain_key(robot, name))
+        pub = self._pubs["uncertain/" + name] = s.declare_publisher(M.uncertain_key(robot, name))
+
+        def on_matching(status: Any) -> None:  # Zenoh's thread: only tell the forwarder
+            if status.matching:
+                self.forwarder.route_back(name)
+
+        self._decl.append(pub.declare_matching_listener(on_matching))
 
         def on_rois(sample: zenoh.Sample) -> None:  # Zenoh's receive thread: copy and queue only
             try:
@@ -332,6 +339,11 @@ class RuntimeNode:
             self._ack_pub.put(json.dumps(msg).encode(), encoding=zenoh.Encoding.APPLICATION_JSON)
         except Exception as e:  # noqa: BLE001 - the session may be closing
             self.stats.error("ack_failed", f"{type(e).__name__}: {e}")
+
+    def _uncertain_route(self, cam: str) -> bool:
+        """Does a subscriber (the discovery peer, a recorder) match ``cam``'s uncertain key now?"""
+        pub: Any = self._pubs.get("uncertain/" + cam)  # the stub says bool; it is a MatchingStatus
+        return pub is not None and bool(pub.matching_status.matching)
 
     def _publish_uncertain(self, cam: str, jpeg: bytes, attachment: bytes) -> None:
         self._pubs["uncertain/" + cam].put(jpeg, encoding=zenoh.Encoding.IMAGE_JPEG, attachment=attachment)

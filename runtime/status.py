@@ -104,6 +104,13 @@ class Stats:
         self.duplicate_by: collections.Counter[str] = collections.Counter()  # which dedup rule (forward.Dedup)
         self.audit_sent = 0  # confident crops forwarded as reason "audit", counted apart
         self.audit_dropped: collections.Counter[str] = collections.Counter()
+        # crops the forwarder could not deliver (no route, put failed), by cause; held per camera
+        # until the route is back (resent) or pushed out by newer ones (evicted, dropped "undelivered")
+        self.undelivered: collections.Counter[str] = collections.Counter()
+        self.undelivered_held: collections.Counter[str] = collections.Counter()  # camera → crops held now
+        self.undelivered_resent = 0
+        self.undelivered_evicted = 0
+        self.keep_undelivered = 0  # crops held per camera at most (limits.keep_undelivered)
         self.requests_received = 0
         self.requests_served = 0
         self.requests_refused: collections.Counter[str] = collections.Counter()
@@ -189,6 +196,29 @@ class Stats:
             if rule is not None and not sent and not audit:
                 self.duplicate_by[rule] += 1
 
+    def undelivered_held_crop(self, camera: str, cause: str) -> None:
+        """A crop found no route (``no_route``) or its put failed (``put_failed``): now held for ``camera``."""
+        with self._lock:
+            self.undelivered[cause] += 1
+            self.undelivered_held[camera] += 1
+
+    def undelivered_evicted_crop(self, camera: str, audit: bool) -> None:
+        """A held crop pushed out by a newer one: dropped for good, cause ``undelivered``."""
+        with self._lock:
+            self.undelivered_held[camera] -= 1
+            self.undelivered_evicted += 1
+            (self.audit_dropped if audit else self.uncertain_dropped)["undelivered"] += 1
+
+    def undelivered_resent_crop(self, camera: str, audit: bool) -> None:
+        """A held crop published once its route was back: counted as sent now."""
+        with self._lock:
+            self.undelivered_held[camera] -= 1
+            self.undelivered_resent += 1
+            if audit:
+                self.audit_sent += 1
+            else:
+                self.uncertain_sent += 1
+
     def latency(self) -> dict[str, Any]:
         with self._lock:
             lat = np.asarray(self.latency_ms, dtype=np.float64)
@@ -212,7 +242,14 @@ class Stats:
                               "dropped_by_cause": dict(self.uncertain_dropped),
                               "duplicate_by": dict(self.duplicate_by),
                               "audit": {"sent": self.audit_sent, "dropped": sum(self.audit_dropped.values()),
-                                        "dropped_by_cause": dict(self.audit_dropped)}},
+                                        "dropped_by_cause": dict(self.audit_dropped)},
+                              "undelivered": {"crops": sum(self.undelivered.values()),
+                                              "by_cause": dict(self.undelivered),
+                                              "held": sum(self.undelivered_held.values()),
+                                              "held_by_camera": {c: n for c, n in self.undelivered_held.items() if n},
+                                              "resent": self.undelivered_resent,
+                                              "evicted": self.undelivered_evicted,
+                                              "keep_per_camera": self.keep_undelivered}},
                 "requests": {"received": self.requests_received, "served_frames": self.requests_served,
                              "refused": dict(self.requests_refused)},
             }
