@@ -7,7 +7,11 @@ Starts ``python -m a4d_edge.runtime run`` as its own process on loopback, then:
    both alike;
 2. saturation: publish faster than the runtime can serve for a few seconds and count
    messages per second (newest-only intake drops the rest);
-3. the runtime process's CPU (utime+stime from /proc/PID/stat) and resident memory.
+3. the runtime process's CPU (utime+stime from /proc/PID/stat) and resident memory;
+4. the transport's own floor: the same JPEG and attachment sent to a plain Zenoh echo process
+   (:mod:`.echo`, its own session on loopback), which answers with as many bytes as the
+   runtime's affordance message, measured in blocks interleaved with the other two; the
+   runtime's own overhead is then e2e − bare decode+prepare+run − echo round trip (p50s).
 Figures only, never a pass/fail test.
 """
 
@@ -15,6 +19,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -28,6 +34,7 @@ import numpy as np
 from a4d_edge import contract
 from a4d_edge.zenoh_config import free_loopback_port
 
+from .echo import PING, PONG
 from .fixtures import (
     pct,
     proc_cpu_s,
@@ -62,18 +69,38 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
         f'[limits]\nroi_wait_ms = 100.0\nuncertain_rate = 0.0\nuncertain_burst = 0\naudit_fraction = 0.0\n')
     t_spawn = time.perf_counter()
     proc = spawn_runtime(cfg_path, tmp)
+    echo_port = free_loopback_port()
+    echo = subprocess.Popen([sys.executable, "-m", "a4d_edge.bench.echo", str(echo_port)], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, cwd=str(tmp))
     session = zenoh.open(build_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{port}"])))
+    echo_session: Any = None
     received: dict[int, float] = {}
+    echoed: dict[int, float] = {}
+    reply_bytes = [0]  # size of the runtime's last affordance message: the echo answers as much
     cond = threading.Condition()
 
     def on_msg(sample: Any) -> None:  # a zenoh.Sample
         t = time.perf_counter()
-        seq = json.loads(sample.payload.to_bytes())["seq"]
+        payload = sample.payload.to_bytes()
+        seq = json.loads(payload)["seq"]
         with cond:
             received[seq] = t
+            reply_bytes[0] = len(payload)
+            cond.notify_all()
+
+    def on_pong(sample: Any) -> None:  # a zenoh.Sample
+        t = time.perf_counter()
+        seq = json.loads(sample.attachment.to_bytes())["seq"]
+        with cond:
+            echoed[seq] = t
             cond.notify_all()
 
     try:
+        if echo.stdout is None or echo.stdout.readline().strip() != b"ready":
+            raise RuntimeError(f"the echo process did not start (exit {echo.poll()})")
+        echo_session = zenoh.open(build_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{echo_port}"])))
+        echo_sub = echo_session.declare_subscriber(PONG, on_pong)
+        ping_pub = echo_session.declare_publisher(PING)
         sub = session.declare_subscriber(contract.affordance_key("bench", "cam0"), on_msg)
         wait_alive(session, proc, tmp)
         startup_s = time.perf_counter() - t_spawn
@@ -100,13 +127,27 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
                 cond.wait_for(lambda: seq in received, timeout=5.0)
             return (received[seq] - sent[seq]) * 1e3 if seq in received else None
 
+        def echo_ping(seq: int) -> float | None:
+            t0 = time.perf_counter()
+            ping_pub.put(jpeg, encoding=zenoh.Encoding.IMAGE_JPEG,
+                         attachment=json.dumps({"seq": seq, "stamp_ns": time.time_ns(),
+                                                "reply_bytes": reply_bytes[0]}).encode())
+            with cond:
+                cond.wait_for(lambda: seq in echoed, timeout=5.0)
+            return (echoed[seq] - t0) * 1e3 if seq in echoed else None
+
         engine = InferenceEngine(model, threads=threads, backend=backend)
         pcfg = engine.info.preprocess
         batch = np.stack([prepare(img, pcfg, b) for b in crop_boxes])
-        for s in range(-20, 0):  # warm-up both paths
+        for s in range(-20, 0):  # warm-up every path
             ping(s + 10_000_000)
             engine.run(batch)
-        e2e, bare_pipe, bare_inf = [], [], []
+        deadline = time.monotonic() + 10.0  # the echo's subscription reaches this session (bounded)
+        while not ping_pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        for s in range(20):
+            echo_ping(10_000_000 + s)
+        e2e, bare_pipe, bare_inf, echo_rt = [], [], [], []
         seq = 0
         block = 25
         while seq < frames:
@@ -124,7 +165,13 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
                 t2 = time.perf_counter()
                 bare_pipe.append((t2 - t0) * 1e3)
                 bare_inf.append((t2 - t1) * 1e3)
+            for i in range(block):
+                rt = echo_ping(seq * 100 + i)
+                if rt is not None:
+                    echo_rt.append(rt)
         lost = frames - len(e2e)
+        echo_lost = len(bare_pipe) - len(echo_rt)
+        del echo_sub
         del engine
         # saturation: publish every ~1 ms; the runtime takes the newest frame each time
         with cond:
@@ -143,6 +190,13 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
         rss, hwm = proc_mem_mb(proc.pid)
         del sub
     finally:
+        if echo_session is not None:
+            echo_session.close()
+        echo.terminate()
+        try:
+            echo.wait(10)
+        except subprocess.TimeoutExpired:
+            echo.kill()
         stop_runtime(session, proc)
     res: dict[str, Any] = {
         "model": str(model), "frame": f"{width}x{height} JPEG {len(jpeg) // 1024} KB", "crops": max(crops, 1),
@@ -154,7 +208,10 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
         "saturation_fps": round(served / saturation_s, 1),
         "cpu_percent_of_one_core": round(100 * (cpu1 - cpu0) / wall, 1),
         "rss_mb": round(rss, 1), "peak_rss_mb": round(hwm, 1),
+        "echo_p50_ms": pct(echo_rt, 50), "echo_p99_ms": pct(echo_rt, 99), "echo_lost": echo_lost,
+        "echo_payload_bytes": len(jpeg), "echo_reply_bytes": reply_bytes[0],
     }
+    res["overhead_p50_ms"] = round(res["e2e_p50_ms"] - res["bare_pipeline_p50_ms"] - res["echo_p50_ms"], 3)
     res["ratio_vs_bare_pipeline"] = res["e2e_p50_ms"] / res["bare_pipeline_p50_ms"]
     res["ratio_vs_bare_inference"] = res["e2e_p50_ms"] / res["bare_inference_p50_ms"]
     return res
@@ -172,6 +229,10 @@ def format_table(r: dict[str, Any]) -> str:
          f'{r["bare_inference_p50_ms"]:.2f} / {r["bare_inference_p99_ms"]:.2f} ms'),
         ("ratio e2e / bare pipeline", f'{r["ratio_vs_bare_pipeline"]:.2f}x'),
         ("ratio e2e / bare inference", f'{r["ratio_vs_bare_inference"]:.2f}x'),
+        ("zenoh echo round trip         p50 / p99",
+         f'{r["echo_p50_ms"]:.2f} / {r["echo_p99_ms"]:.2f} ms ({r["echo_payload_bytes"] // 1024} KB out, '
+         f'{r["echo_reply_bytes"]} B back, {r["echo_lost"]} lost)'),
+        ("runtime's own overhead (p50)", f'{r["overhead_p50_ms"]:.2f} ms (e2e − bare pipeline − echo)'),
         ("saturation (offered)", f'{r["saturation_fps"]:.1f} fps ({r["published_per_s"]:.0f} frames/s offered)'),
         ("runtime CPU at saturation", f'{r["cpu_percent_of_one_core"]:.0f} % of one core'),
         ("runtime resident memory", f'{r["rss_mb"]:.0f} MB (peak {r["peak_rss_mb"]:.0f} MB)'),
