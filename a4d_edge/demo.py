@@ -562,7 +562,7 @@ class LoopDemo:
         print(f"labels by oracle: {json.dumps(s['labels_by_oracle'])}; fallback answers sent: {s['resolutions']}")
         acks = ", ".join(f"v{x['version']} {'accepted' if x['accepted'] else 'refused: ' + str(x['reason'])}"
                          for x in s["acks"])
-        print(f"bundles: {acks}; versions in affordance messages: {s['versions_published']}")
+        print(f"bundles: {acks or 'none pushed'}; versions in affordance messages: {s['versions_published']}")
         print(f"base axes unchanged in every pushed bundle: {s['base_unchanged']}")
         for v in s["verdicts"]:
             print(f"gate verdict: {v['evidence'] or v['verdict']}"[:600])
@@ -585,7 +585,7 @@ class LoopDemo:
                   f"the robot acted on the oracles' fallback answers instead ({s['resolutions']} sent)")
             fb = (s["planner"] or {}).get("fallback_pick")
             if fb:
-                print(f"planner: the fallback confirmed object {fb['object_id']} at {fb['t_s']:.1f} s; "
+                print(f"planner: the fallback confirmed object {fb['object_id']} as '{a}' first; "
                       "the robot's own bundle still has no axis to pick by")
         p = s["planner"].get("pick") if s["planner"] else None
         if p:
