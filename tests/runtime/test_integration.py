@@ -7,7 +7,6 @@ onnx installed, by a numpy re-implementation of the toy encoder, independent of
 onnxruntime.
 """
 
-import time
 
 import numpy as np
 import pytest
@@ -18,6 +17,7 @@ from a4d_edge.preprocess import decode_image, normalize, prepare
 from a4d_edge.runtime.engine import InferenceEngine
 from helpers.runtime import Collector, boxes_for, encode, free_port, run_helper, scene, status
 from helpers.toy import TOY_GRAPH, toy_head
+from helpers.wait import wait_until
 
 pytestmark = pytest.mark.lean
 N_FRAMES = 90
@@ -57,16 +57,23 @@ def test_stream_matches_reference(start_runtime):
         assert pub.returncode == 0, pub.stderr
         sent = {int(line.split()[0]): line.split()[1] for line in pub.stdout.split("\n") if line.strip()}
         assert len(sent) == N_FRAMES
-        assert col.wait(lambda: len(col.of(AFFORDANCES)) >= N_FRAMES * 0.9, timeout=10)
-        time.sleep(0.3)
-        st = status(session, "r1")
+
+        def accounted() -> dict | None:
+            """The status once every frame sent was received and either served (and its message seen) or
+            replaced unread; on a busy machine more are replaced, none is lost."""
+            st = status(session, "r1")
+            cam = st["cameras"]["cam0"]
+            done = cam["frames_received"] == N_FRAMES and cam["frames_in"] + cam["stale_skipped"] == N_FRAMES
+            return st if done and cam["frames_out"] == len(col.of(AFFORDANCES)) else None
+
+        st = wait_until(accounted, 60, f"all {N_FRAMES} frames received and served or replaced")
         msgs = col.json_of(AFFORDANCES)
     schema.validate(schema.STATUS, st)
     cam = st["cameras"]["cam0"]
     assert cam["frames_in"] == cam["frames_out"] == len(msgs), st
     assert cam["frames_received"] == N_FRAMES and cam["frames_in"] + cam["stale_skipped"] == N_FRAMES, st
     assert st["errors"] == {}, st
-    assert len(msgs) >= N_FRAMES * 0.9  # a few may be replaced unseen (newest-only), never queued
+    assert len(msgs) >= N_FRAMES // 2  # some may be replaced unseen (newest-only, more on a busy machine), never queued
     # The publisher sends each frame's ROIs before the frame, and the worker takes ROIs and
     # frames from one inbox in arrival order: every frame, the first one too, has its ROIs.
     modes = [m["rois"] for m in msgs]

@@ -10,6 +10,7 @@ from a4d_edge import schema
 from a4d_edge.contract import ack_key, affordance_key, bundle_key
 from helpers.runtime import Collector, free_port, make_bundle, put_frame, status
 from helpers.toy import TOY_GRAPH
+from helpers.wait import wait_until
 
 pytestmark = pytest.mark.lean
 N_SWAPS = 10
@@ -48,12 +49,21 @@ def test_ten_hot_swaps_lose_no_frame(peer, start_runtime):
                 bundle_pub.put(b.pack())
                 assert col.wait(lambda v=version: any(a["version"] == v for a in col.json_of(ACKS)),
                                 timeout=10), rt.log()
-                time.sleep(0.25)
+                # frames flow under the new version before the next swap (6 of them: the stream runs through)
+                assert col.wait(lambda v=version: sum(m["bundle"]["version"] == v for m in col.json_of(AFFORDANCES))
+                                >= 6, timeout=20), rt.log()
         finally:
             stop.set()
             cam.join(5)
-        time.sleep(0.5)
-        st = status(session, "r1")
+
+        def drained() -> dict | None:
+            """The status once every frame taken up has produced a message that reached the collector."""
+            st = status(session, "r1")
+            cs = st["cameras"]["cam0"]
+            taken = cs["frames_received"] == len(sent) and cs["frames_in"] == cs["frames_out"]
+            return st if taken and cs["frames_out"] == len(col.of(AFFORDANCES)) else None
+
+        st = wait_until(drained, 20, "every frame taken up served and received")
         items = list(col.items)
     acks = [json.loads(p) for key_, p, _ in items if key_ == ACKS]
     assert [a["accepted"] for a in acks] == [True] * N_SWAPS, acks

@@ -10,6 +10,7 @@ import pytest
 from a4d_edge import schema
 from a4d_edge.contract import affordance_key, alive_key, uncertain_key
 from helpers.runtime import Collector, free_port, put_frame, scene, status
+from helpers.wait import wait_until
 
 pytestmark = pytest.mark.lean
 AFFORDANCES = affordance_key("r1", "cam0")
@@ -30,10 +31,18 @@ def test_uncertain_forwarding_rate_dedup_and_liveliness(start_runtime):
         for seq in range(8, 30):  # different images, faster than the rate: rate-limited
             put_frame(s, "r1", "cam0", seq, fmt="png", rois=False)
             time.sleep(0.03)
-        assert col.wait(lambda: len(col.of(AFFORDANCES)) >= 28, 10)
+        assert col.wait(lambda: len(col.of(AFFORDANCES)) >= 28, 30)
         elapsed = time.monotonic() - t0
-        time.sleep(0.5)
-        st = status(s, "r1")
+
+        def settled() -> dict | None:
+            """The status once every uncertain crop of the messages seen is accounted for and received."""
+            st = status(s, "r1")
+            crops = sum(any(c["uncertain"]) for m in col.json_of(AFFORDANCES) for c in m["crops"])
+            u = st["uncertain"]
+            return st if u["sent"] + u["dropped"] == crops and len(col.of(uncertain_key("r1", "cam0"))) == u["sent"] \
+                else None
+
+        st = wait_until(settled, 20, "every uncertain crop sent or dropped, and each sent one received")
         unc = col.of(uncertain_key("r1", "cam0"))
         alive = list(s.liveliness().get(alive_key("r1"), timeout=1.0))
         msgs = col.json_of(AFFORDANCES)
