@@ -284,7 +284,7 @@ def build_default(opts: RecipeOptions) -> dict:
         init_weights = pre_report["weights"]
         lap("pretrain_s")
     run = work / "train"
-    argv = ["train", "--dataset", str(data), "--out", str(run), "--variant", opts.variant,
+    argv = ["train", "--dataset", str(data), "--out", str(run), "--variant", opts.variant, "--no-progress",
             "--set", f"model.arch={json.dumps(opts.arch)}", "--set", f"model.seed={opts.seed}",
             "--set", f"train.epochs={opts.epochs}", "--set", f"train.lr={opts.lr}",
             "--set", f"train.batch_size={opts.batch_size}", "--set", f"train.seed={opts.seed}",

@@ -130,11 +130,11 @@ def _fewshot(args) -> int:
     from ..discovery.fewshot import format_table, measure_fewshot
     from ..errors import UserInputError
     from ..preprocess import load_image, prepare
-    from ..runtime.engine import InferenceEngine
     from ..vocabulary import AffordancePrompt
+    from .cliutil import load_engine
 
+    eng = load_engine(args.model, threads=args.threads)  # a missing or non-ONNX model: one line, exit 2
     ds = load_dataset(args.dataset)
-    eng = InferenceEngine(args.model, threads=args.threads)
     if args.forgetting:
         return _forgetting(args, ds, eng)
     splits = [s for s in args.splits.split(",") if s]

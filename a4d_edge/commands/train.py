@@ -25,6 +25,7 @@ def register(sub) -> None:
     p.add_argument("--variant", choices=["frozen_text", "frozen_vision", "unfrozen"], default=None,
                    help="= --set train.variant=V: which tower trains (default: frozen_vision)")
     p.add_argument("--no-resume", action="store_true", help="start again even if checkpoints exist")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (for logs)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config (every key) and exit")
     p.set_defaults(func=_train)
 
@@ -86,7 +87,7 @@ def _train(args) -> int:
     if not args.no_resume:
         check_resume(cfg)
     with quiet_open_clip():
-        report = train(cfg, resume=not args.no_resume)
+        report = train(cfg, resume=not args.no_resume, progress=not args.no_progress)
     last = report["history"][-1] if report["history"] else {}
     print(json.dumps({"weights": report["weights"], "last_epoch": last,
                       "zero_shot_test_A": (report["zero_shot_test_A"] or {}).get("accuracy")}, indent=2))

@@ -27,6 +27,13 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
         assert "Traceback" not in r.stderr
 
 
+def test_fewshot_with_a_missing_model_is_bad_input(tmp_path):
+    r = _run("fewshot", "--dataset", str(tmp_path), "--model", str(tmp_path / "models" / "model.onnx"),
+             "--affordance", "traversable")
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert "does not exist" in r.stderr and "internal error" not in r.stderr
+
+
 def test_a_bug_is_reported_as_one_with_traceback_under_verbose(tmp_path, monkeypatch, capsys):
     def broken_read(path):
         return {}["manifest.json"]  # a KeyError from inside the command: a bug, not bad input
