@@ -535,31 +535,23 @@ class DiscoveryStore:
 
     def _evict_older(self, c: sqlite3.Connection, max_crops: int, first_kept: int) -> None:
         """Retention for a group: as :meth:`_evict`, among crops older than the group's first."""
-        excess = int(c.execute("SELECT count(*) FROM crops").fetchone()[0]) - max_crops
-        if excess <= 0:
-            return
-        ids = [r[0] for r in c.execute(
-            "SELECT id FROM crops c WHERE id < ? AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.crop_id = c.id) "
-            "ORDER BY id LIMIT ?", (first_kept, excess))]
-        if len(ids) < excess:
-            ids += [r[0] for r in c.execute(
-                "SELECT id FROM crops c WHERE id < ? AND EXISTS (SELECT 1 FROM labels l WHERE l.crop_id = c.id) "
-                "ORDER BY id LIMIT ?", (first_kept, excess - len(ids)))]
-        c.executemany("DELETE FROM crops WHERE id = ?", [(i,) for i in ids])
-        _bump(c, "evicted_crops", len(ids))
-        self.evicted += len(ids)
+        self._evict_where(c, max_crops, "id < ?", first_kept)
 
     def _evict(self, c: sqlite3.Connection, max_crops: int, keep: int) -> None:
+        self._evict_where(c, max_crops, "id != ?", keep)
+
+    def _evict_where(self, c: sqlite3.Connection, max_crops: int, spare: str, arg: int) -> None:
+        """The oldest crops over ``max_crops``, unlabelled ones first, among those matching ``spare``."""
         excess = int(c.execute("SELECT count(*) FROM crops").fetchone()[0]) - max_crops
         if excess <= 0:
             return
         ids = [r[0] for r in c.execute(
-            "SELECT id FROM crops c WHERE id != ? AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.crop_id = c.id) "
-            "ORDER BY id LIMIT ?", (keep, excess))]
+            f"SELECT id FROM crops c WHERE {spare} AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.crop_id = c.id) "
+            "ORDER BY id LIMIT ?", (arg, excess))]
         if len(ids) < excess:
             ids += [r[0] for r in c.execute(
-                "SELECT id FROM crops c WHERE id != ? AND EXISTS (SELECT 1 FROM labels l WHERE l.crop_id = c.id) "
-                "ORDER BY id LIMIT ?", (keep, excess - len(ids)))]
+                f"SELECT id FROM crops c WHERE {spare} AND EXISTS (SELECT 1 FROM labels l WHERE l.crop_id = c.id) "
+                "ORDER BY id LIMIT ?", (arg, excess - len(ids)))]
         c.executemany("DELETE FROM crops WHERE id = ?", [(i,) for i in ids])
         _bump(c, "evicted_crops", len(ids))
         self.evicted += len(ids)
