@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -24,7 +23,7 @@ import pytest
 from a4d_edge import bundle as B
 from a4d_edge import cli, contract, schema
 from a4d_edge.keys import SigningKey
-from helpers.runtime import Collector, client_session, free_port, make_bundle, scene, status
+from helpers.runtime import Collector, client_session, free_port, make_bundle, scene, status, stop_process
 from helpers.toy import TOY_GRAPH
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -51,16 +50,6 @@ def _frames(folder: Path, n: int = 3) -> Path:
         cv2.imwrite(str(folder / f"f{i}.png"), cv2.cvtColor(scene(i), cv2.COLOR_RGB2BGR))
     return folder
 
-
-def _stop(proc: subprocess.Popen) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-    return proc.returncode
 
 
 def _wait_alive(session, robot: str, proc: subprocess.Popen, log: Path, timeout: float = 30.0) -> None:
@@ -110,7 +99,7 @@ def test_the_readme_robot_command_serves_the_camera_with_both_defaults(tmp_path)
     finally:
         if session is not None:
             session.close()
-        assert _stop(rt) == 0, log.read_text()[-3000:]
+        assert stop_process(rt) == 0, log.read_text()[-3000:]
 
 
 def test_camera_says_when_nobody_listens(tmp_path, capsys):
@@ -135,7 +124,7 @@ def test_a_runtime_nobody_can_reach_warns_at_start(tmp_path):
             time.sleep(0.2)
         assert "nothing can reach this runtime" in log.read_text()
     finally:
-        _stop(proc)
+        stop_process(proc)
 
 
 def test_bundle_push_prints_each_robots_ack(tmp_path, capsys, start_runtime, peer):

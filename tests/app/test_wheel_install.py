@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import sysconfig
@@ -23,7 +22,7 @@ from pathlib import Path
 import cv2
 
 from a4d_edge import contract, schema
-from helpers.runtime import Collector, client_session, free_port, scene
+from helpers.runtime import Collector, client_session, free_port, scene, stop_process
 
 ROOT = Path(__file__).resolve().parents[2]
 LEAN_SITE = ROOT / ".venv-lean" / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}" / "site-packages"
@@ -64,16 +63,6 @@ def _venv(tmp: Path, wheel: Path) -> Path:
     (site / "a4d_test_deps.pth").write_text(f"{deps}\n")
     return venv
 
-
-def _stop(proc: subprocess.Popen) -> int | None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-    return proc.returncode
 
 
 def test_the_wheel_in_a_fresh_venv_serves_a_camera_from_an_empty_folder(tmp_path):
@@ -137,5 +126,5 @@ def test_the_wheel_in_a_fresh_venv_serves_a_camera_from_an_empty_folder(tmp_path
     finally:
         if session is not None:
             session.close()
-        assert _stop(rt) == 0, log.read_text()[-3000:]
+        assert stop_process(rt) == 0, log.read_text()[-3000:]
     assert not (empty / "models").exists()

@@ -25,6 +25,7 @@ from a4d_edge.discovery.peer import DiscoveryPeer
 from a4d_edge.errors import InputRejected
 from a4d_edge.method import l2_normalize
 from a4d_edge.reliability.inputs import jpeg_declaring
+from helpers.runtime import stop_process
 from helpers.wait import wait_until
 
 KEY = contract.uncertain_key("r1", "cam0")
@@ -59,15 +60,6 @@ def _mem_kb(pid: int) -> dict[str, int]:
     return out
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    proc.terminate()
-    try:
-        proc.wait(15)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(10)
-
-
 # ---------------------------------------------------------------- 1. image bombs at intake
 
 def test_jpeg_bombs_are_refused_as_too_large_from_their_header(setup):
@@ -98,7 +90,7 @@ def test_jpeg_bombs_are_refused_as_too_large_from_their_header(setup):
         assert st["intake"].get("intake_failed", 0) == 0
     finally:
         robot.close()
-        _stop(proc)
+        stop_process(proc)
 
 
 # ---------------------------------------------------------------- 4. acks bound to their key, their own queue
@@ -318,5 +310,5 @@ def test_after_kill_9_during_a_push_the_restarted_peer_answers_and_stores_new_cr
     finally:
         sub.undeclare()
         robot.close()
-        _stop(proc)
+        stop_process(proc)
         chat.close()

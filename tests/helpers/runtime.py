@@ -73,6 +73,18 @@ def start_helper(name: str, *args: object, **kw: Any) -> subprocess.Popen[str]:
 
 # ---------------------------------------------------------------- frames
 
+def stop_process(proc: subprocess.Popen) -> int | None:
+    """SIGTERM, 15 s to exit, then SIGKILL; the exit code."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return proc.returncode
+
+
 def run_json_script(script: str, cwd: Path, timeout: float = 180) -> tuple[Any, str]:
     """``python -c script`` in a fresh process (its own fd 2, threads, native state) →
     (its last stdout line as JSON, its stderr)."""
