@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from .cliutil import quiet_open_clip
 from .errors import UserInputError
 from .method import AxisSet
 from .preprocess import PreprocessCfg
@@ -142,7 +143,8 @@ def load_backbone(spec: ModelSpec) -> Backbone:
             raise UserInputError(f"weights {weights!r} is a hub name that is not in the local cache and "
                              f"nothing is downloaded here; pass a local file instead ({type(e).__name__})") from None
     else:
-        model = open_clip.create_model(spec.arch, pretrained=None, **kwargs)
+        with quiet_open_clip():  # "initialized randomly" comes before local weights load; our own line says which
+            model = open_clip.create_model(spec.arch, pretrained=None, **kwargs)
         if weights is not None:
             sd = _read_state_dict(Path(weights))
             try:
