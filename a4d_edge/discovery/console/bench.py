@@ -377,15 +377,24 @@ def _rig(tmp: Path, crops: int) -> Iterator[_Rig]:
     console = None
     robot = None
     rig = _Rig(peer, None, None, secret)
-    add_crop = peer.store.add_crop
+    add_crop, add_crops = peer.store.add_crop, peer.store.add_crops
 
     def timed_add_crop(payload: bytes, meta: dict, emb: Any, received_ns: int) -> Any:
         out = add_crop(payload, meta, emb, received_ns)
         rig.commits.setdefault(int(meta["seq"]), time.time_ns())
         return out
 
+    def timed_add_crops(crops: Any) -> Any:  # the intake's group commit: every crop of it committed at once
+        out = add_crops(crops)
+        now = time.time_ns()
+        for (_, meta, _, _), res in zip(crops, out, strict=True):
+            if not isinstance(res, Exception):
+                rig.commits.setdefault(int(meta["seq"]), now)
+        return out
+
     # the bench's clock on the peer's own commit; nothing else about the store changes
-    setattr(peer.store, "add_crop", timed_add_crop)  # noqa: B010 - an instance attribute, not the method
+    setattr(peer.store, "add_crop", timed_add_crop)  # noqa: B010 - instance attributes, not the methods
+    setattr(peer.store, "add_crops", timed_add_crops)  # noqa: B010
     try:
         console = ConsoleServer(peer, cfg.console)
         peer.start()
