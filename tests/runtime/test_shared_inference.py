@@ -234,13 +234,23 @@ def test_hot_swaps_under_two_shared_cameras_never_mix_versions(peer, start_runti
                 ks[version] = b
                 pub.put(b.pack())
                 assert col.wait(lambda v=version: any(a["version"] == v for a in col.json_of(acks)), 15), rt.log()
-                time.sleep(0.3)
+                # both streams served under the new version before the next swap
+                assert col.wait(lambda v=version: all(
+                    sum(m["bundle"]["version"] == v for m in col.json_of(contract.affordance_key("r1", c))) >= 6
+                    for c in CAMS), 20), rt.log()
         finally:
             stop.set()
             for t in threads:
                 t.join(10)
-        time.sleep(0.5)
-        st = status(session, "r1")
+
+        def drained() -> dict | None:
+            st = status(session, "r1")
+            cams = st["cameras"]
+            done = all(cams[c]["frames_received"] == len(sent[c]) and cams[c]["frames_in"] == cams[c]["frames_out"]
+                       == len(col.of(contract.affordance_key("r1", c))) for c in CAMS)
+            return st if done else None
+
+        st = wait_until(drained, 20, "both streams served and received")
         items = list(col.items)
     assert st["errors"] == {} and st["swaps"]["accepted"] == 4, st
     current = {c: 1 for c in CAMS}  # the newest acked version, per camera stream
