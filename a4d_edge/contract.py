@@ -81,6 +81,9 @@ BUNDLE_KEYS = f"{DISCOVERY}/*/bundle/**"
 ALL_UNCERTAIN = f"{ROOT}/*/uncertain/*"
 ALL_ACKS = f"{ROOT}/*/runtime/ack"
 ALL_RUNTIMES_ALIVE = f"{ROOT}/*/runtime/alive"
+# the transport-floor bench's own echo pair (a4d_edge/bench/echo.py), under no robot's keys
+BENCH_ECHO_PING = f"{ROOT}/bench/echo/ping"
+BENCH_ECHO_PONG = f"{ROOT}/bench/echo/pong"
 
 
 # A robot or camera name, i.e. one key segment taken from the network: letters, digits, _ . -, at most 64,

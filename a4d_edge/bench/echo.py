@@ -16,8 +16,10 @@ import sys
 import threading
 from typing import Any
 
-PING = "a4d/bench/echo/ping"
-PONG = "a4d/bench/echo/pong"
+from a4d_edge import contract
+
+PING = contract.BENCH_ECHO_PING
+PONG = contract.BENCH_ECHO_PONG
 
 
 def serve(port: int, stop: threading.Event) -> None:

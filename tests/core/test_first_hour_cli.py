@@ -266,19 +266,19 @@ def test_the_readme_workflow_outputs_are_ignored():
 
 
 def test_open_clip_s_random_init_warning_is_silenced_where_local_weights_load(caplog):
-    pytest.importorskip("open_clip")
+    """load_backbone builds every model; open_clip's "initialized randomly" (said before local weights load) never
+    reaches the user from it, while open_clip on its own does say it (so the filter is what silences it)."""
+    open_clip = pytest.importorskip("open_clip")
     import logging
 
     from a4d_edge.backbone import ModelSpec, load_backbone
-    from a4d_edge.commands.cliutil import quiet_open_clip
 
     def warned() -> bool:
         return any("initialized randomly" in r.getMessage() for r in caplog.records)
 
     with caplog.at_level(logging.WARNING, logger="open_clip"):
-        load_backbone(ModelSpec(arch="a4d-tiny"))
+        open_clip.create_model("a4d-tiny", pretrained=None)
         assert warned()  # what open_clip says on its own
         caplog.clear()
-        with quiet_open_clip():
-            load_backbone(ModelSpec(arch="a4d-tiny"))
+        load_backbone(ModelSpec(arch="a4d-tiny"))
         assert not warned()
