@@ -30,7 +30,8 @@ DRIP_BYTES = 10
 class Reply:
     """One answer: ``body`` (a dict or list → JSON; str or bytes sent as they are), status, extra headers.
 
-    ``delay`` waits before answering; ``drip_s`` > 0 sends the body :data:`DRIP_BYTES` bytes at a
+    ``delay`` waits before answering (``hold``: until that event is set, at most ``delay`` seconds);
+    ``drip_s`` > 0 sends the body :data:`DRIP_BYTES` bytes at a
     time with that pause between pieces (every read succeeds, the whole takes long).
     """
 
@@ -39,6 +40,7 @@ class Reply:
     headers: dict[str, str] = field(default_factory=dict)
     delay: float = 0.0
     drip_s: float = 0.0
+    hold: threading.Event | None = None
 
     def data(self) -> bytes:
         b = self.body
@@ -119,7 +121,10 @@ class ChatServer:
                 reply = chat._next_reply(self.path, {k.lower(): v for k, v in self.headers.items()},
                                          body if isinstance(body, dict) else {})
                 try:
-                    time.sleep(reply.delay)
+                    if reply.hold is not None:
+                        reply.hold.wait(reply.delay)
+                    else:
+                        time.sleep(reply.delay)
                     data = reply.data()
                 finally:
                     chat._done()  # before the reply leaves: the client cannot see it before this count drops

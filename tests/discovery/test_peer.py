@@ -556,7 +556,8 @@ def test_crops_that_arrive_while_the_vlm_is_down_are_labelled_once_it_answers(se
 
 
 def test_one_slow_vlm_request_does_not_hold_up_the_crops_behind_it(setup, monkeypatch):
-    """vlm.max_concurrency = 3 gives three labeller workers: five crops are labelled while one request hangs."""
+    """vlm.max_concurrency = 3 gives three labeller workers: five crops are labelled while one request hangs
+    (until the test releases it; with one worker the five would wait behind it and this times out)."""
     import base64
 
     from helpers.chat import ChatServer, Reply, completion
@@ -565,16 +566,16 @@ def test_one_slow_vlm_request_does_not_hold_up_the_crops_behind_it(setup, monkey
     slow_image = base64.b64encode(_jpeg(0)).decode("ascii")
     answer = completion({"main_object": "a box", "definition": "-", "evidence_for": "-", "evidence_against": "-",
                          "confidence": "high", "evidence": "-", "label": 1})
-    slow_asked = threading.Event()
+    slow_asked, release = threading.Event(), threading.Event()
 
     def route(body: dict) -> Reply:
         if slow_image in json.dumps(body) and not slow_asked.is_set():
             slow_asked.set()
-            return Reply(answer, delay=8.0)  # the first request about crop 0 hangs for 8 s
+            return Reply(answer, delay=90.0, hold=release)  # the first request about crop 0 hangs until released
         return Reply(answer)
 
     server.route = route
-    cfg = _vlm_config(setup, monkeypatch, server, timeout_s=30.0, max_retries=0, max_concurrency=3)
+    cfg = _vlm_config(setup, monkeypatch, server, timeout_s=120.0, max_retries=0, max_concurrency=3)
     cfg.labeling.propose = False
     peer = DiscoveryPeer(cfg)
     robot = _robot_session(setup["port"])
@@ -593,12 +594,14 @@ def test_one_slow_vlm_request_does_not_hold_up_the_crops_behind_it(setup, monkey
             oids = {peer.store.crop(lab.crop_id).object_id for lab in peer.store.labels()}
             return {f"o{i}" for i in range(1, 6)} <= oids
 
-        _wait(fast_ones_labelled, 20, f"the five other crops labelled ({dict(peer.counters)})")
-        assert server.in_flight == 1, "the slow request should still be in flight: the others did not wait for it"
-        _wait(lambda: len({lab.crop_id for lab in peer.store.labels()}) == 6, 30, "the slow crop labelled too")
+        _wait(fast_ones_labelled, 60, f"the five other crops labelled while one request hangs ({dict(peer.counters)})")
+        assert server.in_flight == 1 and not release.is_set()  # the others did not wait for it
+        release.set()
+        _wait(lambda: len({lab.crop_id for lab in peer.store.labels()}) == 6, 60, "the slow crop labelled too")
         pairs = [(lab.crop_id, lab.affordance) for lab in peer.store.labels()]
         assert len(pairs) == len(set(pairs))  # no crop asked twice by two workers
     finally:
+        release.set()
         peer.close()
         robot.close()
         server.close()
