@@ -114,8 +114,10 @@ class LabelingCfg:
 @dataclass
 class DiscoveryConfig:
     peer: str = "discovery"
+    # An SQLite file (the default), or "postgresql://…" for a database several peers share
     store: str = "discovery.sqlite"
     max_crops: int = 20000  # retention: the oldest unlabelled crops go first
+    keep_acks: int = 100  # retention: the newest acks kept per robot
     robots: list[str] = field(default_factory=lambda: ["*"])  # robot names to listen to
     key: str = ""  # the peer's private signing key (a4d-edge keys new)
     base_bundle: str = ""  # the bundle the robots start from (e.g. models/default/bundle.a4db)
@@ -157,6 +159,8 @@ class DiscoveryConfig:
             check_tau(self.tau)
         if self.batch_size < 1 or self.learn_interval_s <= 0 or self.max_crops < 1 or self.refit_window_s < 0:
             raise ConfigError("batch_size, max_crops ≥ 1, learn_interval_s > 0 and refit_window_s ≥ 0")
+        if self.keep_acks < 1:
+            raise ConfigError(f"keep_acks must be at least 1, got {self.keep_acks}")
         for r in self.robots:
             if not r or "/" in r:
                 raise ConfigError(f"robot {r!r} must be a key segment or *")
@@ -175,7 +179,7 @@ def _resolve_paths(data: dict, base: Path) -> dict:
 
     data = dict(data)
     for key in ("store", "key", "base_bundle", "reference_bundle"):
-        if key in data:
+        if key in data and not (key == "store" and "://" in str(data[key])):  # a database URL is not a path
             data[key] = fix(data[key])
     if isinstance(data.get("trusted_keys"), list):
         data["trusted_keys"] = [fix(p) for p in data["trusted_keys"]]
