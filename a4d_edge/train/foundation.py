@@ -1,4 +1,4 @@
-"""The world foundation: an image tower that knows what objects are (issue 18).
+"""The world foundation: an image tower that knows what objects are.
 
 Why: an embedding trained only with the A4D loss on seven affordances collapses onto
 them, and a new affordance cannot be read off it from a few labels. Here the image
@@ -143,33 +143,24 @@ class FoundationData:
         self._seen: set[tuple[str, str]] = set()
 
     def refresh(self) -> int:
-        from ..world.generate import PROGRESS_FILE
+        from ..world.folder import is_world, progress_path, world_objects
 
         added = 0
         for root in self.sources:
-            prog = root / PROGRESS_FILE
-            if not prog.is_file():
-                raise UserInputError(f"{prog} does not exist: foundation data are world folders "
+            if not is_world(root):
+                raise UserInputError(f"{progress_path(root)} does not exist: foundation data are world folders "
                                      "(a4d-edge world render)")
-            files: dict[str, list[Path]] = {}
-            for p in sorted((root / "images").glob("*.png")):
-                files.setdefault(p.stem.rsplit("_", 1)[0], []).append(p)
-            lines = prog.read_text().splitlines(keepends=True)
-            for line in lines:
-                if not line.endswith("\n"):
-                    continue  # being written
-                m = json.loads(line)
-                key = (str(root), m["object_id"])
+            for obj in world_objects(root):  # objects still being written have no marker yet
+                key = (str(root), obj.object_id)
                 if key in self._seen:
                     continue
-                if m["spec"]["object_type"] in self.exclude:
-                    raise UserInputError(f"{root}: object {m['object_id']} is a {m['spec']['object_type']}, a class "
+                if obj.object_type in self.exclude:
+                    raise UserInputError(f"{root}: object {obj.object_id} is a {obj.object_type}, a class "
                                          "held out of the foundation (foundation.exclude_classes)")
-                paths = files.get(m["object_id"], [])
-                if not paths:
+                if not obj.images:
                     continue
-                crops = np.stack([prepare(load_image(p), self.store) for p in paths])
-                self.objects.append(Obj(m["object_id"], str(root), int(m["index"]), m["spec"], crops))
+                crops = np.stack([prepare(load_image(p), self.store) for p in obj.image_paths()])
+                self.objects.append(Obj(obj.object_id, str(root), obj.index, obj.spec, crops))
                 self._seen.add(key)
                 added += 1
         return added
@@ -500,7 +491,10 @@ def train_foundation(cfg: FoundationConfig, resume: bool = True, progress: bool 
     def epoch_order(e: int) -> np.ndarray:
         return np.random.default_rng([p.seed, e, 7]).permutation(len(train_objs))
 
-    while step < stop and not out_of_time():
+    # read once per epoch, where the epoch is recorded: a run that stops there on time records the
+    # schedule's end (min_lr), one that does not goes on for at least one more step
+    budget_spent = out_of_time()
+    while step < stop and not budget_spent:
         # the epoch of this step, and its object order
         epoch = len(epoch_of_step) - 1
         in_epoch = step - epoch_of_step[-1]
@@ -564,11 +558,13 @@ def train_foundation(cfg: FoundationConfig, resume: bool = True, progress: bool 
                     break
         finally:
             pre.close()
-        if step - epoch_of_step[-1] >= steps_per_epoch or step >= total or out_of_time():
+        now = elapsed()
+        budget_spent = p.time_budget_min > 0 and now >= 60 * p.time_budget_min
+        if step - epoch_of_step[-1] >= steps_per_epoch or step >= total or budget_spent:
             val = _val_type_accuracy(model, heads, targets, val_objs, size, pp)
             history.append({"epoch": len(epoch_of_step), "step": step, "objects": len(train_objs),
                             **{k: float(np.mean(v)) for k, v in stats.items()}, "val_type_accuracy": val,
-                            "lr": lr_at(step - 1, total, p, elapsed()), "elapsed_s": round(elapsed(), 1)})
+                            "lr": lr_at(step - 1, total, p, now), "elapsed_s": round(now, 1)})
             stats = {}
             log.info("epoch %d (step %d/%d, %d objects): loss %.3f, batch type accuracy %.2f, held-out type "
                      "accuracy %s", history[-1]["epoch"], step, total, len(train_objs), history[-1]["loss"],
