@@ -13,7 +13,8 @@ LEAN_STAMP := $(LEAN)/.a4d-installed
 # installed first so that nothing else pulls another build.
 TORCH_PAIR := torch==2.14.1 torchvision==0.29.1
 PYTEST_ARGS ?=
-# Debian's chromium + chromium-driver for the console's browser test (root here; sudo elsewhere)
+# Debian's chromium + chromium-driver for the console's browser test, and Debian's postgresql for the
+# shared-store tests (tests/helpers/postgres.py) (root here; sudo elsewhere)
 SUDO := $(shell [ "$$(id -u)" -eq 0 ] || echo sudo)
 
 .PHONY: install install-lean lint test test-full test-lean demo bench clean
@@ -25,10 +26,13 @@ $(FULL_STAMP): pyproject.toml
 	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install -q --upgrade pip setuptools wheel
 	$(VENV)/bin/python -m pip install -q $(TORCH_PAIR)
-	$(VENV)/bin/python -m pip install -q -e ".[train,sim,ros,dev,console]"
+	$(VENV)/bin/python -m pip install -q -e ".[train,sim,ros,dev,console,postgres]"
 	command -v chromium >/dev/null 2>&1 && command -v chromedriver >/dev/null 2>&1 || { \
 	  $(SUDO) apt-get update -q && \
 	  $(SUDO) env DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium chromium-driver; }
+	ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || { \
+	  $(SUDO) apt-get update -q && \
+	  $(SUDO) env DEBIAN_FRONTEND=noninteractive apt-get install -y -q postgresql; }
 	touch $@
 
 # The robot's install: the base distribution alone (no extras), plus the test runner.
@@ -54,7 +58,7 @@ test: lint
 	[ $$full -eq 0 ] && [ $$lean -eq 0 ]
 
 test-full: $(FULL_STAMP)
-	A4D_REQUIRE_BROWSER=1 $(VENV)/bin/python -m pytest tests -q $(PYTEST_ARGS)
+	A4D_REQUIRE_BROWSER=1 A4D_REQUIRE_POSTGRES=1 $(VENV)/bin/python -m pytest tests -q $(PYTEST_ARGS)
 
 # Runs from a directory outside the source tree, so only the installed package is importable.
 # The tests that must hold on the robot carry the `lean` marker (pytestmark in their modules).

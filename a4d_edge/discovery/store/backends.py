@@ -1,0 +1,362 @@
+"""The two backends behind :class:`~a4d_edge.discovery.store.DiscoveryStore`, and every dialect difference.
+
+- :class:`SQLiteBackend`: one file, embedded, the default. WAL mode with ``synchronous=FULL``;
+  writers take the file's lock up front (``BEGIN IMMEDIATE``) and wait up to ``busy_timeout_s``.
+  The schema version is ``PRAGMA user_version``.
+- :class:`PostgresBackend`: ``store = "postgresql://…"`` (psycopg 3, the ``postgres`` extra), a
+  database several peers share. The schema version lives in the table ``a4d_store_meta``;
+  statements that must not interleave across peers (migrations, vocabulary upserts, acks) take a
+  transaction-level advisory lock (:meth:`PostgresBackend.serialize`); the learner's lock is a
+  session-level advisory lock on a connection of its own (:class:`LeaderLock`).
+
+The table modules write their SQL once, with ``?`` placeholders; this module is where the
+dialects differ: the placeholder style, the column types of the migrations
+(:func:`postgres_statement`), how an inserted id comes back, conflicts on a unique key, and how
+an untyped ``object_id`` keeps an int an int (JSONB in PostgreSQL).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import sqlite3
+from hashlib import sha256
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit, urlunsplit
+
+from ...errors import UserInputError
+from .migrations import APPLICATION_ID
+
+log = logging.getLogger("a4d_edge.discovery.store")
+
+URL_SCHEMES = ("postgresql://", "postgres://")
+
+
+def is_database_url(location: str | os.PathLike) -> bool:
+    """Whether ``store`` names a PostgreSQL database rather than an SQLite file."""
+    return str(location).startswith(URL_SCHEMES)
+
+
+def open_backend(location: str | os.PathLike, *, create: bool,
+                 busy_timeout_s: float) -> SQLiteBackend | PostgresBackend:
+    if is_database_url(location):
+        return PostgresBackend(str(location), busy_timeout_s=busy_timeout_s)
+    return SQLiteBackend(Path(location), create=create, busy_timeout_s=busy_timeout_s)
+
+
+def lock_key(name: str) -> int:
+    """A stable signed 64-bit advisory-lock key for ``name`` (the same in every peer)."""
+    return int.from_bytes(sha256(f"a4d-edge:{name}".encode()).digest()[:8], "big", signed=True)
+
+
+class AlwaysLeader:
+    """The learner's lock on a store no other peer shares (an SQLite file): always held."""
+
+    held = True
+
+    def try_acquire(self) -> bool:
+        return True
+
+    def release(self) -> None:
+        pass
+
+
+# ---------------------------------------------------------------- SQLite
+
+class SQLiteBackend:
+    name = "sqlite"
+    shared = False  # one peer per file (an a4d-edge label session may write beside it)
+    begin_write = "BEGIN IMMEDIATE"
+    begin_read = "BEGIN"
+    tiebreak = "rowid DESC"  # the newest row among bundles of one version and time
+    integrity_errors: tuple[type[BaseException], ...] = (sqlite3.IntegrityError,)
+
+    def __init__(self, path: Path, *, create: bool, busy_timeout_s: float):
+        self.path = path
+        self.busy_timeout_s = busy_timeout_s
+        if not path.exists():
+            if not create:
+                raise UserInputError(f"{path}: no such discovery store")
+            path.parent.mkdir(parents=True, exist_ok=True)
+        elif path.is_dir():
+            raise UserInputError(f"{path}: is a directory, not a discovery store file")
+
+    @property
+    def location(self) -> Path:
+        return self.path
+
+    def connect(self) -> sqlite3.Connection:
+        try:
+            conn = sqlite3.connect(str(self.path), timeout=self.busy_timeout_s, isolation_level=None,
+                                   check_same_thread=False)
+        except sqlite3.Error as e:
+            raise UserInputError(f"{self.path}: cannot open the store ({e})") from None
+        try:
+            conn.execute(f"PRAGMA busy_timeout = {int(self.busy_timeout_s * 1000)}")
+            mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+            if str(mode).lower() != "wal":
+                raise UserInputError(f"{self.path}: the store needs WAL mode, the file system gave {mode!r}")
+            conn.execute("PRAGMA synchronous = FULL")
+            conn.execute("PRAGMA foreign_keys = ON")
+        except sqlite3.DatabaseError as e:
+            conn.close()
+            raise UserInputError(f"{self.path}: not a discovery store ({e})") from None
+        except BaseException:
+            conn.close()
+            raise
+        return conn
+
+    def snapshot_connection(self) -> sqlite3.Connection:
+        """A second connection for one long read (an export) that does not block this store's writers."""
+        return sqlite3.connect(str(self.path), timeout=self.busy_timeout_s, isolation_level=None)
+
+    @staticmethod
+    def in_transaction(conn: Any) -> bool:
+        return bool(conn.in_transaction)
+
+    @staticmethod
+    def insert(c: Any, sql: str, args: Any) -> int:
+        return int(c.execute(sql, args).lastrowid or 0)
+
+    def insert_new(self, c: Any, sql: str, args: Any, unique: str) -> int | None:
+        """Insert unless a row with the same ``unique`` column exists (None). The write lock excludes races."""
+        return self.insert(c, sql, args)
+
+    def serialize(self, c: Any, what: str) -> None:
+        """Nothing to do: ``BEGIN IMMEDIATE`` already serialises every writer of the file."""
+
+    @staticmethod
+    def schema_version(c: Any) -> int:
+        return int(c.execute("PRAGMA user_version").fetchone()[0])
+
+    def claim_empty(self, c: Any) -> None:
+        app = int(c.execute("PRAGMA application_id").fetchone()[0])
+        tables = c.execute("SELECT count(*) FROM sqlite_master WHERE type = 'table'").fetchone()[0]
+        if tables or app not in (0, APPLICATION_ID):
+            raise UserInputError(f"{self.path}: an SQLite file that is not a discovery store")
+
+    @staticmethod
+    def set_schema_version(c: Any, version: int) -> None:
+        c.execute(f"PRAGMA user_version = {int(version)}")
+
+    @staticmethod
+    def statement(stmt: str) -> str | None:
+        return stmt
+
+    @staticmethod
+    def object_id(value: Any) -> Any:
+        return value
+
+    def leader(self, name: str) -> AlwaysLeader:
+        return AlwaysLeader()
+
+
+# ---------------------------------------------------------------- PostgreSQL
+
+_PG_TYPES = [  # SQLite's column types → PostgreSQL's, in this order (the first two name the ids)
+    (re.compile(r"\bINTEGER PRIMARY KEY AUTOINCREMENT\b"), "BIGINT GENERATED BY DEFAULT AS IDENTITY PRIMARY KEY"),
+    (re.compile(r"\bid INTEGER PRIMARY KEY\b"), "id BIGINT GENERATED BY DEFAULT AS IDENTITY PRIMARY KEY"),
+    (re.compile(r"\bINTEGER\b"), "BIGINT"),  # nanosecond stamps overflow PostgreSQL's 32-bit INTEGER
+    (re.compile(r"\bBLOB\b"), "BYTEA"),
+    (re.compile(r"\bREAL\b"), "DOUBLE PRECISION"),
+    (re.compile(r"\bobject_id,"), "object_id JSONB,"),  # untyped in SQLite: an int stays an int, a str a str
+    (re.compile(r"\) GROUP BY oracle, hour"), ") AS usage GROUP BY oracle, hour"),  # a subquery needs a name
+]
+
+
+def postgres_statement(stmt: str) -> str | None:
+    """One migration statement in PostgreSQL's dialect; None for what only SQLite has (PRAGMA)."""
+    if stmt.lstrip().upper().startswith("PRAGMA"):
+        return None
+    for pattern, repl in _PG_TYPES:
+        stmt = pattern.sub(repl, stmt)
+    return stmt
+
+
+def _placeholders(sql: str) -> str:
+    return sql.replace("%", "%%").replace("?", "%s")
+
+
+def redact(url: str) -> str:
+    """The URL without its password, for messages and the status."""
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    host = parts.hostname or ""
+    netloc = f"{parts.username}:***@{host}" + (f":{parts.port}" if parts.port else "")
+    return urlunsplit((parts.scheme, netloc, parts.path, parts.query, parts.fragment))
+
+
+def _psycopg() -> Any:
+    try:
+        import psycopg
+    except ImportError:
+        raise UserInputError("a PostgreSQL store needs the 'postgres' extra: "
+                             "pip install 'a4d-edge[postgres]'") from None
+    return psycopg
+
+
+class PgConnection:
+    """A psycopg connection that takes the store's ``?`` placeholders (autocommit; BEGIN/COMMIT explicit)."""
+
+    def __init__(self, raw: Any):
+        self.raw = raw
+
+    def execute(self, sql: str, args: Any = ()) -> Any:
+        return self.raw.execute(_placeholders(sql), tuple(args) if args else None)
+
+    def executemany(self, sql: str, seq: Any) -> None:
+        with self.raw.cursor() as cur:
+            cur.executemany(_placeholders(sql), list(seq))
+
+    @property
+    def closed(self) -> bool:
+        return bool(self.raw.closed)
+
+    def close(self) -> None:
+        self.raw.close()
+
+
+class LeaderLock:
+    """A session-level advisory lock on a connection of its own: held until released or the session dies.
+
+    :meth:`try_acquire` never blocks: it returns whether this process holds the lock now (and,
+    while it does, that its session is still alive). A peer that dies (``kill -9``, a lost
+    network) loses its session, and with it the lock, so another peer's next try gets it.
+    """
+
+    def __init__(self, backend: PostgresBackend, name: str):
+        self._backend, self.name, self.key = backend, name, lock_key(name)
+        self._conn: PgConnection | None = None
+        self.held = False
+
+    def try_acquire(self) -> bool:
+        psycopg = _psycopg()
+        try:
+            if self._conn is None or self._conn.closed:
+                self.held = False
+                self._conn = self._backend.connect(application_name="a4d-edge leader")
+            if self.held:
+                self._conn.execute("SELECT 1")  # the lock lives as long as this session does
+            else:
+                self.held = bool(self._conn.execute("SELECT pg_try_advisory_lock(?)", (self.key,)).fetchone()[0])
+                if self.held:
+                    log.info("took the lock of %s", self.name)
+        except (psycopg.Error, UserInputError) as e:
+            if self.held:
+                log.warning("lost the lock of %s: %s", self.name, e)
+            self.held = False
+            self._drop()
+        return self.held
+
+    def release(self) -> None:
+        if self._conn is not None and self.held:
+            try:
+                self._conn.execute("SELECT pg_advisory_unlock(?)", (self.key,))
+            except Exception:  # noqa: BLE001 - the session's end releases it anyway
+                log.debug("advisory unlock", exc_info=True)
+        self.held = False
+        self._drop()
+
+    def _drop(self) -> None:
+        if self._conn is not None:
+            try:
+                self._conn.close()
+            except Exception:  # noqa: BLE001
+                log.debug("closing the leader connection", exc_info=True)
+        self._conn = None
+
+
+class PostgresBackend:
+    name = "postgresql"
+    shared = True  # several peers on one database
+    begin_write = "BEGIN"
+    begin_read = "BEGIN ISOLATION LEVEL REPEATABLE READ"  # several SELECTs see one snapshot
+    tiebreak = "bundle_id DESC"
+
+    def __init__(self, url: str, *, busy_timeout_s: float):
+        self.url = url
+        self.busy_timeout_s = busy_timeout_s
+        self.path = redact(url)
+        psycopg = _psycopg()
+        self.integrity_errors: tuple[type[BaseException], ...] = (psycopg.errors.IntegrityError,)
+
+    @property
+    def location(self) -> str:
+        return self.path
+
+    def connect(self, application_name: str = "a4d-edge store") -> PgConnection:
+        psycopg = _psycopg()
+        try:
+            raw = psycopg.connect(self.url, autocommit=True, connect_timeout=max(1, int(self.busy_timeout_s)),
+                                  application_name=application_name)
+        except psycopg.Error as e:
+            raise UserInputError(f"{self.path}: cannot connect to the store ({str(e).strip()})") from None
+        conn = PgConnection(raw)
+        conn.execute(f"SET lock_timeout = {int(self.busy_timeout_s * 1000)}")
+        return conn
+
+    def snapshot_connection(self) -> PgConnection:
+        return self.connect(application_name="a4d-edge export")
+
+    @staticmethod
+    def in_transaction(conn: Any) -> bool:
+        from psycopg.pq import TransactionStatus
+
+        return bool(conn.raw.info.transaction_status != TransactionStatus.IDLE)
+
+    @staticmethod
+    def insert(c: Any, sql: str, args: Any) -> int:
+        return int(c.execute(sql + " RETURNING id", args).fetchone()[0])
+
+    @staticmethod
+    def insert_new(c: Any, sql: str, args: Any, unique: str) -> int | None:
+        """Insert unless a row with the same ``unique`` column exists, committed by another peer meanwhile (None)."""
+        row = c.execute(f"{sql} ON CONFLICT ({unique}) DO NOTHING RETURNING id", args).fetchone()
+        return None if row is None else int(row[0])
+
+    @staticmethod
+    def serialize(c: Any, what: str) -> None:
+        """Writers of ``what`` in every peer take turns until this transaction ends."""
+        c.execute("SELECT pg_advisory_xact_lock(?)", (lock_key(f"store:{what}"),))
+
+    @staticmethod
+    def schema_version(c: Any) -> int:
+        if c.execute("SELECT to_regclass('a4d_store_meta')").fetchone()[0] is None:
+            return 0
+        r = c.execute("SELECT value FROM a4d_store_meta WHERE name = 'user_version'").fetchone()
+        return 0 if r is None else int(r[0])
+
+    def claim_empty(self, c: Any) -> None:
+        if c.execute("SELECT to_regclass('a4d_store_meta')").fetchone()[0] is not None:
+            app = c.execute("SELECT value FROM a4d_store_meta WHERE name = 'application_id'").fetchone()
+            if app is None or int(app[0]) != APPLICATION_ID:
+                raise UserInputError(f"{self.path}: a PostgreSQL database that is not a discovery store")
+            return
+        n = int(c.execute("SELECT count(*) FROM information_schema.tables "
+                          "WHERE table_schema = current_schema()").fetchone()[0])
+        if n:
+            raise UserInputError(f"{self.path}: a PostgreSQL database with {n} other table(s), not a discovery "
+                                 "store; give the store a database (or schema) of its own")
+        c.execute("CREATE TABLE a4d_store_meta (name TEXT PRIMARY KEY, value BIGINT NOT NULL)")
+        c.execute("INSERT INTO a4d_store_meta (name, value) VALUES ('application_id', ?)", (APPLICATION_ID,))
+
+    @staticmethod
+    def set_schema_version(c: Any, version: int) -> None:
+        c.execute("INSERT INTO a4d_store_meta (name, value) VALUES ('user_version', ?) "
+                  "ON CONFLICT (name) DO UPDATE SET value = excluded.value", (int(version),))
+
+    @staticmethod
+    def statement(stmt: str) -> str | None:
+        return postgres_statement(stmt)
+
+    @staticmethod
+    def object_id(value: Any) -> Any:
+        from psycopg.types.json import Jsonb
+
+        return None if value is None else Jsonb(value)
+
+    def leader(self, name: str) -> LeaderLock:
+        return LeaderLock(self, name)
