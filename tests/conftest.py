@@ -2,7 +2,7 @@
 
 import os
 
-pytest_plugins = ["helpers.fixtures"]
+pytest_plugins = ["helpers.fixtures", "helpers.postgres"]
 
 # Tests must never reach a hub.
 os.environ.setdefault("HF_HUB_OFFLINE", "1")

@@ -1,5 +1,7 @@
-"""The discovery store on real SQLite files: dedup, round trips, migrations, retention, threads,
-export through ``load_dataset``, and committed rows surviving ``kill -9``."""
+"""The discovery store on real SQLite files and a real PostgreSQL server: dedup, round trips,
+migrations, retention, threads, export through ``load_dataset``, and committed rows surviving
+``kill -9``. The facade's behaviour is checked on both backends (``location``); what only a
+file has (pragmas, a hand-made v1 file, kill -9 of a writer) on SQLite."""
 
 from __future__ import annotations
 
@@ -47,13 +49,28 @@ def lbl(aff: str, value: int, oracle: str = "simulator", **kw) -> Label:
     return Label(affordance=aff, value=value, confidence=kw.pop("confidence", "high"), oracle=oracle, **kw)
 
 
+@pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)])
+def location(request, tmp_path) -> str:
+    """Where a store lives: a new SQLite file, or a new database on the session's PostgreSQL server."""
+    if request.param == "postgresql":
+        return request.getfixturevalue("postgres_url")
+    return str(tmp_path / "store.db")
+
+
 @pytest.fixture
-def store(tmp_path):
+def store(location):
+    with DiscoveryStore(location) as s:
+        yield s
+
+
+@pytest.fixture
+def sqlite_store(tmp_path):
     with DiscoveryStore(tmp_path / "store.db") as s:
         yield s
 
 
-def test_pragmas_and_version(store):
+def test_pragmas_and_version(sqlite_store):
+    store = sqlite_store
     c = sqlite3.connect(store.path)
     assert c.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     assert c.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == store.schema_version
@@ -203,8 +220,8 @@ def test_refuses_files_that_are_not_stores(tmp_path):
         DiscoveryStore(tmp_path / "x.db", max_crops=0)
 
 
-def test_retention_evicts_unlabelled_first(tmp_path):
-    with DiscoveryStore(tmp_path / "s.db", max_crops=4) as s:
+def test_retention_evicts_unlabelled_first(location):
+    with DiscoveryStore(location, max_crops=4) as s:
         ids = [add(s, k) for k in range(4)]
         s.add_label(ids[0], lbl("movable", 1))
         s.add_label(ids[1], lbl("movable", 0))
@@ -218,7 +235,7 @@ def test_retention_evicts_unlabelled_first(tmp_path):
         assert s.crop_ids() == [ids[1], new[1], new[2], last]
         assert [lab.crop_id for lab in s.labels()] == [ids[1], new[1], new[2]]
         assert s.evicted == 4 and s.counts()["evicted_crops"] == 4
-    with DiscoveryStore(tmp_path / "s.db") as s:  # the total is in the file
+    with DiscoveryStore(location) as s:  # the total is in the store
         assert s.counts()["evicted_crops"] == 4 and len(s.crop_ids()) == 4
 
 
@@ -342,10 +359,9 @@ def test_counts_summary_is_json(store):
     assert c["fleet"]["r1"]["version"] == 1 and c["schema_version"] == SCHEMA_VERSION
 
 
-def test_concurrent_writers(tmp_path):
-    """Two threads on one store object and a third on a second connection to the same file."""
-    path = tmp_path / "s.db"
-    s1, s2 = DiscoveryStore(path), DiscoveryStore(path)
+def test_concurrent_writers(location):
+    """Two threads on one store object and a third on a second connection to the same store."""
+    s1, s2 = DiscoveryStore(location), DiscoveryStore(location)
     errors: list[BaseException] = []
     per = 40
 
