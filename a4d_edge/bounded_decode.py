@@ -25,11 +25,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .errors import InputRejected
+from .errors import InputKind, InputRejected
 from .preprocess import ImageHeader, decode_image, read_header
 
 # The kinds a size check refuses with (a caller may fold them into one of its own, e.g. the peer's too_large).
-SIZE_KINDS = ("too_many_pixels", "bad_aspect_ratio", "side_too_long")
+SIZE_KINDS = (InputKind.TOO_MANY_PIXELS, InputKind.BAD_ASPECT_RATIO, InputKind.SIDE_TOO_LONG)
 DECODERS = {"jpeg": "libjpeg", "png": "libpng"}
 # libjpeg's DCT-domain scaling: it decodes 1/2, 1/4 or 1/8 of each side (rounded up). EXIF orientation is
 # ignored, as the full decode (IMREAD_UNCHANGED) ignores it: boxes are in the header's pixel grid either way.
@@ -56,13 +56,13 @@ class ImageLimits:
 def check_size(width: int, height: int, limits: ImageLimits, what: str) -> None:
     """Refuse an image by its declared size: ``too_many_pixels``, ``bad_aspect_ratio``, ``side_too_long``."""
     if width * height > limits.max_pixels:
-        raise InputRejected("too_many_pixels", f"{what} of {width}x{height} = {width * height} pixels is over "
+        raise InputRejected(InputKind.TOO_MANY_PIXELS, f"{what} of {width}x{height} = {width * height} pixels is over "
                             f"the limit of {limits.max_pixels}")
     if max(width, height) > limits.max_aspect * min(width, height):
-        raise InputRejected("bad_aspect_ratio", f"{what} of {width}x{height} has an aspect ratio over "
+        raise InputRejected(InputKind.BAD_ASPECT_RATIO, f"{what} of {width}x{height} has an aspect ratio over "
                             f"{limits.max_aspect:g}:1")
     if max(width, height) > limits.max_side:
-        raise InputRejected("side_too_long", f"{what} of {width}x{height} has a side over {limits.max_side} px")
+        raise InputRejected(InputKind.SIDE_TOO_LONG, f"{what} of {width}x{height} has a side over {limits.max_side} px")
 
 
 @contextlib.contextmanager
@@ -73,12 +73,13 @@ def _no_capture(source: str) -> Iterator[list[str]]:
 def _decode_jpeg_reduced(data: bytes, header: ImageHeader, scale: int) -> np.ndarray:
     """A JPEG decoded at 1/``scale`` by libjpeg; the same refusals as :func:`decode_image`."""
     if data.find(b"\xff\xd9", header.scan_offset) < 0:
-        raise InputRejected("bad_image", f"truncated JPEG ({len(data)} bytes, no end-of-image marker)")
+        raise InputRejected(InputKind.BAD_IMAGE, f"truncated JPEG ({len(data)} bytes, no end-of-image marker)")
     if header.bit_depth > 8:
-        raise InputRejected("bad_depth", f"jpeg with {header.bit_depth}-bit samples; only 8-bit images are accepted")
+        raise InputRejected(InputKind.BAD_DEPTH,
+                            f"jpeg with {header.bit_depth}-bit samples; only 8-bit images are accepted")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), REDUCED_FLAGS[scale])
     if img is None:
-        raise InputRejected("bad_image", f"could not decode {len(data)} bytes as jpeg")
+        raise InputRejected(InputKind.BAD_IMAGE, f"could not decode {len(data)} bytes as jpeg")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
@@ -96,9 +97,10 @@ def decode_bounded(data: bytes, encoding: str, limits: ImageLimits | None = None
     """
     limits = limits or ImageLimits()
     if len(data) > limits.max_payload_bytes:
-        raise InputRejected("payload_too_large", f"{len(data)} bytes is over the {limits.max_payload_bytes}-byte limit")
+        raise InputRejected(InputKind.PAYLOAD_TOO_LARGE,
+                            f"{len(data)} bytes is over the {limits.max_payload_bytes}-byte limit")
     if encoding not in DECODERS:
-        raise InputRejected("unknown_encoding", f"encoding {encoding!r}")
+        raise InputRejected(InputKind.UNKNOWN_ENCODING, f"encoding {encoding!r}")
     header = read_header(data, expect=encoding)  # unknown_encoding if the payload is another format
     check_size(header.width, header.height, limits, encoding.upper())
     decoder = DECODERS[encoding]
@@ -115,15 +117,15 @@ def decode_bounded(data: bytes, encoding: str, limits: ImageLimits | None = None
         except InputRejected as e:
             failure = e
         except cv2.error as e:  # pragma: no cover - OpenCV raising instead of returning None
-            failure = InputRejected("bad_image", f"OpenCV: {e}")
+            failure = InputRejected(InputKind.BAD_IMAGE, f"OpenCV: {e}")
     if failure is not None:
         said = f" ({decoder}: {messages[0]})" if messages else ""
         raise InputRejected(failure.kind, failure.detail + said)
     if encoding == "jpeg" and messages:
         # libjpeg warns and fills in what is missing: a corrupt or truncated image, not a picture
-        raise InputRejected("bad_image", f"corrupt JPEG ({len(data)} bytes), {decoder} warned: {messages[0]}")
+        raise InputRejected(InputKind.BAD_IMAGE, f"corrupt JPEG ({len(data)} bytes), {decoder} warned: {messages[0]}")
     if decoded is None:  # pragma: no cover - decode_image returns an image or raises
-        raise InputRejected("bad_image", f"could not decode {len(data)} bytes as {encoding}")
+        raise InputRejected(InputKind.BAD_IMAGE, f"could not decode {len(data)} bytes as {encoding}")
     return decoded, scale, header
 
 

@@ -5,8 +5,9 @@
   a file's contents). The CLI prints it as one line and exits 2.
 - :class:`RejectReason` / :class:`BundleRejected` — why a bundle was refused; the enum's
   values are the strings that travel on the ack topic (``docs/runtime.md``).
-- :class:`InputRejected` — a frame, ROI or uncertain message that a long-running process
-  skips and counts under ``kind``.
+- :class:`InputKind` / :class:`InputRejected` — a frame, ROI or uncertain message that a
+  long-running process skips and counts under ``kind``; the enum's values are the counters'
+  names in status JSON.
 
 Anything else escaping a command is a bug: the CLI says so, exits 1, and shows the
 traceback under ``-v``.
@@ -77,10 +78,54 @@ class BundleRejected(UserInputError):
         self.detail = detail
 
 
-class InputRejected(UserInputError):
-    """A message a long-running process skips; ``kind`` is the counter it is filed under."""
+class InputKind(str, enum.Enum):
+    """Why a frame, ROI, crop or other input message was skipped; each value is the counter it is filed
+    under, as it appears in status JSON (``docs/protocol.md``) and in the processes' logs."""
 
-    def __init__(self, kind: str, detail: str):
-        super().__init__(f"{kind}: {detail}")
+    # the payload and its attachment, before anything is decoded
+    PAYLOAD_TOO_LARGE = "payload_too_large"
+    TOO_LARGE = "too_large"  # the peer: a crop over its byte or pixel limits
+    BAD_ATTACHMENT = "bad_attachment"
+    NO_ATTACHMENT = "no_attachment"
+    KEY_MISMATCH = "key_mismatch"
+    BAD_KEY = "bad_key"
+    # the image: its header, its size and its pixels
+    UNKNOWN_ENCODING = "unknown_encoding"
+    BAD_IMAGE = "bad_image"
+    BAD_JPEG = "bad_jpeg"
+    BAD_RAW_SIZE = "bad_raw_size"
+    BAD_DEPTH = "bad_depth"
+    BAD_CDR = "bad_cdr"
+    TOO_MANY_PIXELS = "too_many_pixels"
+    BAD_ASPECT_RATIO = "bad_aspect_ratio"
+    SIDE_TOO_LONG = "side_too_long"
+    TOO_SMALL = "too_small"
+    FILE_UNREADABLE = "file_unreadable"
+    # detector ROIs and crops
+    BAD_ROIS = "bad_rois"
+    ROIS_TOO_LARGE = "rois_too_large"
+    BAD_CROP = "bad_crop"
+    CROP_TOO_ELONGATED = "crop_too_elongated"
+    BAD_EMBEDDING = "bad_embedding"
+    WRONG_DIM = "wrong_dim"
+    WRONG_ENCODER = "wrong_encoder"
+    UNKNOWN_BUNDLE = "unknown_bundle"
+    # requests and acks
+    BAD_REQUEST = "bad_request"
+    BAD_ACK = "bad_ack"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+class InputRejected(UserInputError):
+    """A message a long-running process skips; ``kind`` (an :class:`InputKind`) is the counter it is filed under."""
+
+    def __init__(self, kind: InputKind | str, detail: str):
+        try:
+            kind = InputKind(kind)
+        except ValueError:
+            raise TypeError(f"unknown input rejection kind {kind!r}") from None
+        super().__init__(f"{kind.value}: {detail}")
         self.kind = kind
         self.detail = detail

@@ -20,7 +20,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .errors import InputRejected, UserInputError
+from .errors import InputKind, InputRejected, UserInputError
 
 OPENAI_MEAN = (0.48145466, 0.4578275, 0.40821073)
 OPENAI_STD = (0.26862954, 0.26130258, 0.27577711)
@@ -105,7 +105,7 @@ def intermediate_pixels(width: int, height: int, cfg: PreprocessCfg) -> int:
 
 
 def check_crop(width: int, height: int, cfg: PreprocessCfg, max_intermediate: float = MAX_INTERMEDIATE) -> None:
-    """Raise ``InputRejected("crop_too_elongated")`` if preparing this crop would build more
+    """Raise ``InputRejected(InputKind.CROP_TOO_ELONGATED)`` if preparing this crop would build more
     than ``max_intermediate`` model inputs of pixels (``shortest`` resize of a thin crop).
 
     Refused rather than cropped in source coordinates first: OpenCV's resize coefficients
@@ -114,7 +114,7 @@ def check_crop(width: int, height: int, cfg: PreprocessCfg, max_intermediate: fl
     """
     n = intermediate_pixels(width, height, cfg)
     if n > max_intermediate * cfg.size * cfg.size:
-        raise InputRejected("crop_too_elongated",
+        raise InputRejected(InputKind.CROP_TOO_ELONGATED,
                             f"a {width}x{height} crop would be resized through {n} pixels "
                             f"(over {max_intermediate:g} x {cfg.size}² ; aspect ratio "
                             f"{max(width, height) / max(1, min(width, height)):.0f}:1)")
@@ -231,22 +231,22 @@ def read_header(data: bytes, expect: str | None = None) -> ImageHeader:
     """
     fmt = sniff(data)
     if expect is not None and fmt != expect:
-        raise InputRejected("unknown_encoding", f"declared {expect}, but the payload is "
+        raise InputRejected(InputKind.UNKNOWN_ENCODING, f"declared {expect}, but the payload is "
                             f"{fmt or 'no known format'} ({len(data)} bytes starting {bytes(data[:8]).hex()})")
     if fmt == "png":
         return _png_header(data)
     if fmt == "jpeg":
         return _jpeg_header(data)
-    raise InputRejected("unknown_encoding", f"{fmt or 'unknown'} payload; only JPEG and PNG are decoded")
+    raise InputRejected(InputKind.UNKNOWN_ENCODING, f"{fmt or 'unknown'} payload; only JPEG and PNG are decoded")
 
 
 def _png_header(data: bytes) -> ImageHeader:
     if len(data) < 33 or data[12:16] != b"IHDR" or int.from_bytes(data[8:12], "big") != 13:
-        raise InputRejected("bad_image", f"PNG of {len(data)} bytes without a valid IHDR chunk")
+        raise InputRejected(InputKind.BAD_IMAGE, f"PNG of {len(data)} bytes without a valid IHDR chunk")
     w, h = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
     depth = data[24]
     if w < 1 or h < 1:
-        raise InputRejected("bad_image", f"PNG header says {w}x{h}")
+        raise InputRejected(InputKind.BAD_IMAGE, f"PNG header says {w}x{h}")
     return ImageHeader("png", w, h, depth)
 
 
@@ -256,7 +256,7 @@ def _jpeg_header(data: bytes) -> ImageHeader:
     size: tuple[int, int, int] | None = None
     while pos + 4 <= len(data) and n < _MAX_SEGMENTS:
         if data[pos] != 0xFF:
-            raise InputRejected("bad_image", f"JPEG: no marker at byte {pos}")
+            raise InputRejected(InputKind.BAD_IMAGE, f"JPEG: no marker at byte {pos}")
         marker = data[pos + 1]
         if marker == 0xFF:  # fill byte
             pos += 1
@@ -269,15 +269,15 @@ def _jpeg_header(data: bytes) -> ImageHeader:
             break
         length = int.from_bytes(data[pos + 2:pos + 4], "big")
         if length < 2:
-            raise InputRejected("bad_image", f"JPEG: segment of length {length} at byte {pos}")
+            raise InputRejected(InputKind.BAD_IMAGE, f"JPEG: segment of length {length} at byte {pos}")
         if marker in _SOF and size is None:
             if length < 8 or pos + 2 + length > len(data):
-                raise InputRejected("bad_image", "JPEG: truncated frame header")
+                raise InputRejected(InputKind.BAD_IMAGE, "JPEG: truncated frame header")
             precision = data[pos + 4]
             h = int.from_bytes(data[pos + 5:pos + 7], "big")
             w = int.from_bytes(data[pos + 7:pos + 9], "big")
             if w < 1 or h < 1:
-                raise InputRejected("bad_image", f"JPEG frame header says {w}x{h}")
+                raise InputRejected(InputKind.BAD_IMAGE, f"JPEG frame header says {w}x{h}")
             size = (w, h, precision)
         elif marker == 0xDA:  # start of scan: the frame header must have come first
             if size is None:
@@ -285,7 +285,7 @@ def _jpeg_header(data: bytes) -> ImageHeader:
             return ImageHeader("jpeg", size[0], size[1], size[2], scan_offset=pos)
         pos += 2 + length
         n += 1
-    raise InputRejected("bad_image", f"JPEG of {len(data)} bytes: no frame header and scan in its first "
+    raise InputRejected(InputKind.BAD_IMAGE, f"JPEG of {len(data)} bytes: no frame header and scan in its first "
                         f"{_MAX_SEGMENTS} segments")
 
 
@@ -298,28 +298,28 @@ def decode_image(data: bytes, expect: str | None = None) -> np.ndarray:
     after that marker are ignored.
     """
     if not data:
-        raise InputRejected("bad_image", "empty image payload")
+        raise InputRejected(InputKind.BAD_IMAGE, "empty image payload")
     header = read_header(data, expect)
     if header.format == "jpeg" and data.find(b"\xff\xd9", header.scan_offset) < 0:
-        raise InputRejected("bad_image", f"truncated JPEG ({len(data)} bytes, no end-of-image marker)")
+        raise InputRejected(InputKind.BAD_IMAGE, f"truncated JPEG ({len(data)} bytes, no end-of-image marker)")
     if header.format == "png" and data.find(b"IEND", 33) < 0:
-        raise InputRejected("bad_image", f"truncated PNG ({len(data)} bytes, no IEND chunk)")
+        raise InputRejected(InputKind.BAD_IMAGE, f"truncated PNG ({len(data)} bytes, no IEND chunk)")
     if header.bit_depth > 8:
-        raise InputRejected("bad_depth", f"{header.format} with {header.bit_depth}-bit samples; "
+        raise InputRejected(InputKind.BAD_DEPTH, f"{header.format} with {header.bit_depth}-bit samples; "
                             "only 8-bit images are accepted")
     arr = np.frombuffer(data, np.uint8)
     img = cv2.imdecode(arr, cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise InputRejected("bad_image", f"could not decode {len(data)} bytes as {header.format}")
+        raise InputRejected(InputKind.BAD_IMAGE, f"could not decode {len(data)} bytes as {header.format}")
     if img.dtype != np.uint8:
-        raise InputRejected("bad_depth", f"image has {img.dtype} samples; only 8-bit images are accepted")
+        raise InputRejected(InputKind.BAD_DEPTH, f"image has {img.dtype} samples; only 8-bit images are accepted")
     if img.ndim == 2:
         return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
     if img.shape[2] == 4:
         return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
     if img.shape[2] == 3:
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    raise InputRejected("bad_image", f"image has {img.shape[2]} channels")
+    raise InputRejected(InputKind.BAD_IMAGE, f"image has {img.shape[2]} channels")
 
 
 def load_image(path) -> np.ndarray:

@@ -15,11 +15,11 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .config import path_field
 from .errors import ConfigError, without_source_locations
 
 log = logging.getLogger("a4d_edge.zenoh_config")
@@ -40,11 +40,11 @@ DEFAULTS: dict[str, Any] = {
 class TlsSettings:
     """Passed through to ``transport/link/tls/<key>``; empty path / ``None`` = not set."""
 
-    root_ca_certificate: str = ""
-    listen_certificate: str = ""
-    listen_private_key: str = ""
-    connect_certificate: str = ""
-    connect_private_key: str = ""
+    root_ca_certificate: str = path_field("")
+    listen_certificate: str = path_field("")
+    listen_private_key: str = path_field("")
+    connect_certificate: str = path_field("")
+    connect_private_key: str = path_field("")
     enable_mtls: bool | None = None
     verify_name_on_connect: bool | None = None
 
@@ -58,9 +58,9 @@ class ZenohSettings:
     connect: list[str] | None = None
     multicast_scouting: bool | None = None
     gossip: bool | None = None
-    # A Zenoh JSON5/JSON/YAML config file; relative to the TOML file when a loader knows it
-    # (resolve_paths), else to the working directory.
-    config_file: str = ""
+    # A Zenoh JSON5/JSON/YAML config file; written in a TOML file, relative to that file's folder
+    # (a path_field of a4d_edge.config), else to the working directory.
+    config_file: str = path_field("")
     # Extra raw config entries, key path → JSON5 value text, for anything not covered above.
     extra: dict[str, str] = field(default_factory=dict)
     tls: TlsSettings = field(default_factory=TlsSettings)
@@ -103,25 +103,6 @@ class ZenohSettings:
             if value is not None:
                 out[f"transport/link/tls/{key}"] = bool(value)
         return out
-
-
-def resolve_paths(table: dict, base: str | os.PathLike) -> dict:
-    """A raw ``[zenoh]`` TOML table with relative file paths made relative to ``base``.
-
-    For loaders that know where the TOML file is (``runtime/config.py``); ``--set``
-    values should not go through this: they are relative to the working directory.
-    """
-    base = Path(base)
-
-    def fix(p: Any) -> Any:
-        return p if not isinstance(p, str) or not p or Path(p).is_absolute() else str(base / p)
-
-    table = dict(table)
-    if "config_file" in table:
-        table["config_file"] = fix(table["config_file"])
-    if isinstance(table.get("tls"), dict):
-        table["tls"] = {k: (fix(v) if k in TLS_PATHS else v) for k, v in table["tls"].items()}
-    return table
 
 
 def _zenoh_message(e: Exception) -> str:

@@ -29,8 +29,9 @@ Subparsers = argparse._SubParsersAction  # what add_subparsers() returns (argpar
 
 def _run(args: argparse.Namespace) -> int:
     from a4d_edge.cliutil import DEFAULT_ENDPOINT
+    from a4d_edge.config import load_config
 
-    from .config import load
+    from .config import RuntimeConfig
 
     overrides = list(args.set or [])
     for flag, key in (("robot", "robot"), ("model", "model"), ("state_dir", "state_dir"), ("tau", "tau"),
@@ -45,7 +46,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.config is None and not any(o.strip().startswith("zenoh.") for o in overrides):
         # No config and no endpoints: listen where `a4d-edge camera` connects by default.
         overrides.insert(0, f"zenoh.listen={json.dumps([DEFAULT_ENDPOINT])}")
-    cfg = load(args.config, overrides)
+    cfg = load_config(RuntimeConfig, args.config, overrides)
     if args.print_config:
         print(json.dumps(cfg.to_dict(), indent=2))
         return 0

@@ -1,30 +1,25 @@
-"""Runtime configuration: dataclasses loaded from TOML, every key overridable.
+"""The runtime's configuration (``a4d-edge run --config``): the dataclasses of its TOML.
 
-``--set a.b=VALUE`` parses VALUE as a TOML value (``--set zenoh.connect=["tcp/127.0.0.1:7447"]``,
-``--set tau=0.2``) and falls back to a plain string (``--set robot=r2``). Unknown keys are
-errors: a typo in a robot's config should stop it at start, not be ignored silently.
+Loaded by the one config loader, :func:`a4d_edge.config.load_config`: ``--set a.b=VALUE`` parses
+VALUE as a TOML value (``--set zenoh.connect=["tcp/127.0.0.1:7447"]``, ``--set tau=0.2``) and falls
+back to a plain string (``--set robot=r2``); unknown keys are errors; the fields declared with
+``path_field`` (model, state_dir, bundle, trusted_keys, a source's path, the Zenoh file paths) are
+relative to the config file when written in it.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from a4d_edge import config as _config
+from a4d_edge.config import path_field
 from a4d_edge.contract import SEGMENT_RULE, check_tau, is_segment
 from a4d_edge.errors import ConfigError
 from a4d_edge.zenoh_config import TlsSettings, ZenohSettings
-from a4d_edge.zenoh_config import resolve_paths as resolve_zenoh_paths
 
-# a4d_edge.config is not annotated; typed handles to it for this strictly checked module
-from_dict: Callable[..., Any] = _config.from_dict
-apply_override: Callable[..., Any] = _config.apply_override
-apply_overrides: Callable[..., Any] = _config.apply_overrides
-parse_value: Callable[[str], Any] = _config.parse_value
-read_toml: Callable[..., dict[str, Any]] = _config.read_toml
+if TYPE_CHECKING:
+    from .intake import FrameLimits
 
 NATIVE_STDERR = ("log", "inherit")
 # How camera workers reach the engine (docs/runtime.md): each runs its own engine.run, or all
@@ -46,15 +41,23 @@ class CameraCfg:
             raise ConfigError(f"camera {self.name}: crop must be [x0, y0, x1, y1] with x1 > x0, y1 > y0")
 
 
+_FRAME = "a4d.runtime.frame_limit"
+
+
+def _frame(default: Any, name: str = "") -> Any:
+    """A :class:`Limits` field that is also a field of :class:`FrameLimits` (under ``name``, default: its own)."""
+    return field(default=default, metadata={_FRAME: name})
+
+
 @dataclass
 class Limits:
-    max_payload_bytes: int = 8 << 20  # images and bundles over this are dropped unread
+    max_payload_bytes: int = _frame(8 << 20)  # images and bundles over this are dropped unread
     max_bundle_bytes: int = 256 << 20
     # Bounded work per frame, checked from the header before decoding (docs/runtime.md)
-    max_pixels: int = 4096 * 2304  # 9.4 Mpx: DCI 4K (4096×2160) fits
-    max_side: int = 8192
-    max_aspect_ratio: float = 16.0  # long side / short side of a frame
-    max_attachment_bytes: int = 64 << 10
+    max_pixels: int = _frame(4096 * 2304)  # 9.4 Mpx: DCI 4K (4096×2160) fits
+    max_side: int = _frame(8192)
+    max_aspect_ratio: float = _frame(16.0, "max_aspect")  # long side / short side of a frame
+    max_attachment_bytes: int = _frame(64 << 10)
     max_roi_bytes: int = 64 << 10  # an ROI message over this is refused unread (rois_too_large)
     min_roi_side_px: int = 8  # a detector box thinner than this is skipped (roi_too_small)
     roi_wait_ms: float = 30.0  # how long a frame waits for its ROIs once a detector has been seen
@@ -86,10 +89,22 @@ class Limits:
     request_max_frames: int = 3  # a request for more frames is cut to this
     request_min_interval_s: float = 1.0  # per camera; requests closer together are refused
     request_max_crops: int = 32  # crops forwarded per requested frame
+    max_request_bytes: int = 64 << 10  # a discovery request over this is refused unread (bad_request)
+    # The runtime's own housekeeping
+    smoke_crops: int = 4  # the last real crops kept to smoke-test the next bundle with (docs/runtime.md)
+    stop_join_s: float = 2.0  # at stop, how long each worker thread is waited for before it is left behind
+
+    def frame(self) -> FrameLimits:
+        """What one frame may cost, as the decoder checks it: the fields declared with ``_frame``."""
+        from .intake import FrameLimits
+
+        return FrameLimits(**{f.metadata[_FRAME] or f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                              if _FRAME in f.metadata})
 
     def __post_init__(self) -> None:
         for name in ("max_payload_bytes", "max_bundle_bytes", "max_pixels", "max_side", "max_attachment_bytes",
-                     "max_roi_bytes", "min_roi_side_px", "max_rois", "roi_queue", "bundle_queue"):
+                     "max_roi_bytes", "min_roi_side_px", "max_rois", "roi_queue", "bundle_queue",
+                     "max_request_bytes", "smoke_crops"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"limits.{name} must be at least 1, got {getattr(self, name)}")
         if self.max_aspect_ratio < 1:
@@ -100,7 +115,7 @@ class Limits:
         if not 0.0 <= self.audit_fraction <= 1.0:
             raise ConfigError(f"limits.audit_fraction must lie in [0, 1], got {self.audit_fraction}")
         for name in ("audit_rate", "audit_burst", "audit_window_s", "uncertain_rate", "uncertain_burst",
-                     "dedup_window_s", "keep_undelivered"):
+                     "dedup_window_s", "keep_undelivered", "stop_join_s"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"limits.{name} must not be negative, got {getattr(self, name)}")
 
@@ -190,7 +205,7 @@ class SourceCfg:
 
     kind: str
     camera: str
-    path: str = ""
+    path: str = path_field("")
     watch: bool = True
     poll_s: float = 0.2
 
@@ -209,14 +224,14 @@ class SourceCfg:
 class RuntimeConfig:
     robot: str = "robot"
     cameras: list[CameraCfg] = field(default_factory=lambda: [CameraCfg("cam0")])
-    model: str = "models/default/model.onnx"
-    state_dir: str = "state"
-    bundle: str = ""  # optional bundle file to apply at start (if newer than the persisted one)
+    model: str = path_field("models/default/model.onnx")
+    state_dir: str = path_field("state")
+    bundle: str = path_field("")  # optional bundle file to apply at start (if newer than the persisted one)
     tau: float | None = None  # None: the active bundle's default
     threads: int = 0  # onnxruntime intra-op threads; 0 = onnxruntime's choice
     # "onnxruntime" (base install) or "openvino" (pip install 'a4d-edge[openvino]'); same graph, same contract
     backend: str = "onnxruntime"
-    trusted_keys: list[str] = field(default_factory=list)
+    trusted_keys: list[str] = path_field(default_factory=list)
     query_bundles_at_start: bool = True
     query_timeout_s: float = 2.0
     # "log": what C libraries write to stderr (libjpeg, libpng, OpenCV, ...) goes through the
@@ -258,43 +273,5 @@ class RuntimeConfig:
         return dataclasses.asdict(self)
 
 
-# ---------------------------------------------------------------- loading
-
-def load(path: str | Path | None, overrides: Sequence[str] = ()) -> RuntimeConfig:
-    """TOML file (optional) + ``--set`` overrides → a checked :class:`RuntimeConfig`.
-
-    Relative paths in the file (model, state_dir, bundle, trusted_keys, sources' paths) are taken
-    relative to the file's directory, so a config and its keys can move together.
-    """
-    data: dict[str, Any] = {}
-    if path is not None:
-        data = _resolve_paths(read_toml(path), Path(path).resolve().parent)
-    apply_overrides(data, list(overrides))
-    # --set paths are relative to the working directory, like any command-line path
-    cfg: RuntimeConfig = from_dict(RuntimeConfig, data)
-    return cfg
-
-
-def _resolve_paths(data: dict[str, Any], base: Path) -> dict[str, Any]:
-    def fix(p: str) -> str:
-        return p if not p or Path(p).is_absolute() else str(base / p)
-
-    data = dict(data)
-    for key in ("model", "state_dir", "bundle"):
-        if isinstance(data.get(key), str):
-            data[key] = fix(data[key])
-    if isinstance(data.get("trusted_keys"), list):
-        data["trusted_keys"] = [fix(p) if isinstance(p, str) else p for p in data["trusted_keys"]]
-    if isinstance(data.get("sources"), list):
-        data["sources"] = [{**src, "path": fix(src["path"])}
-                           if isinstance(src, dict) and isinstance(src.get("path"), str) else src
-                           for src in data["sources"]]
-    if isinstance(data.get("zenoh"), dict):  # zenoh.config_file and zenoh.tls.* paths
-        resolved: dict[str, Any] = resolve_zenoh_paths(data["zenoh"], base)
-        data["zenoh"] = resolved
-    return data
-
-
 __all__ = ["RuntimeConfig", "CameraCfg", "Limits", "OutputCfg", "RosCfg", "RosTopic", "SourceCfg", "ZenohSettings",
-           "RuntimeZenohSettings", "ConnectRetry", "ROBOT_RETRY", "TlsSettings", "load", "from_dict",
-           "apply_override", "parse_value"]
+           "RuntimeZenohSettings", "ConnectRetry", "ROBOT_RETRY", "TlsSettings"]

@@ -25,7 +25,7 @@ import numpy as np
 
 from a4d_edge import schema
 from a4d_edge.bounded_decode import NOT_DECODED, REDUCED_FLAGS, ImageLimits, check_size, decode_bounded
-from a4d_edge.errors import InputRejected
+from a4d_edge.errors import InputKind, InputRejected
 from a4d_edge.preprocess import read_header, sniff
 
 from . import native_log
@@ -88,17 +88,18 @@ def parse_attachment(raw: bytes | None, max_bytes: int = FrameLimits.max_attachm
     if not raw:
         return {}
     if len(raw) > max_bytes:
-        raise InputRejected("bad_attachment", f"attachment of {len(raw)} bytes is over the {max_bytes}-byte limit")
+        raise InputRejected(InputKind.BAD_ATTACHMENT,
+                            f"attachment of {len(raw)} bytes is over the {max_bytes}-byte limit")
     try:
         meta = json.loads(raw)
     except (ValueError, UnicodeDecodeError):
-        raise InputRejected("bad_attachment", f"attachment of {len(raw)} bytes is not JSON") from None
+        raise InputRejected(InputKind.BAD_ATTACHMENT, f"attachment of {len(raw)} bytes is not JSON") from None
     except RecursionError:
-        raise InputRejected("bad_attachment", f"attachment of {len(raw)} bytes is nested too deeply") from None
+        raise InputRejected(InputKind.BAD_ATTACHMENT, f"attachment of {len(raw)} bytes is nested too deeply") from None
     try:
         validated: dict[str, Any] = schema.validate(schema.IMAGE_META, meta)
     except schema.SchemaError as e:
-        raise InputRejected("bad_attachment", str(e)) from None
+        raise InputRejected(InputKind.BAD_ATTACHMENT, str(e)) from None
     return validated
 
 
@@ -116,9 +117,9 @@ def detect_encoding(zenoh_encoding: str, meta: dict[str, Any], data: bytes) -> s
         fmt = sniff(data)
         if fmt in ("jpeg", "png"):
             return fmt
-        raise InputRejected("unknown_encoding", f"no declared encoding, and the payload is "
+        raise InputRejected(InputKind.UNKNOWN_ENCODING, f"no declared encoding, and the payload is "
                             f"{fmt or 'no known format'} (only JPEG, PNG and raw rgb8/bgr8 are decoded)")
-    raise InputRejected("unknown_encoding", f"declared encoding {enc!r} is not one the runtime decodes "
+    raise InputRejected(InputKind.UNKNOWN_ENCODING, f"declared encoding {enc!r} is not one the runtime decodes "
                         f"({', '.join(schema.IMAGE_ENCODINGS)})")
 
 
@@ -140,10 +141,11 @@ def decode_payload_scaled(data: bytes, encoding: str, meta: dict[str, Any], limi
     if encoding in schema.RAW_ENCODINGS:
         w, h = meta.get("width"), meta.get("height")
         if not w or not h:
-            raise InputRejected("bad_raw_size", f"raw {encoding} frame without width/height in its attachment")
+            raise InputRejected(InputKind.BAD_RAW_SIZE, f"raw {encoding} frame without width/height in its attachment")
         check_size(int(w), int(h), limits, f"raw {encoding} frame")
         if len(data) != w * h * 3:
-            raise InputRejected("bad_raw_size", f"raw {encoding} {w}x{h} needs {w * h * 3} bytes, got {len(data)}")
+            raise InputRejected(InputKind.BAD_RAW_SIZE,
+                                f"raw {encoding} {w}x{h} needs {w * h * 3} bytes, got {len(data)}")
         img = np.frombuffer(data, np.uint8).reshape(h, w, 3)
         return (cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if encoding == "bgr8" else img.copy()), 1
     decoded, scale, _ = decode_bounded(data, encoding, limits, choose_scale, capture=native_log.decoding)
@@ -162,7 +164,8 @@ def frame_from_sample(camera: str, payload: bytes, zenoh_encoding: str, attachme
     received_ns = time.time_ns() if received_ns is None else received_ns
     t0 = time.perf_counter()
     if len(payload) > lim.max_payload_bytes:
-        raise InputRejected("payload_too_large", f"{len(payload)} bytes is over the {lim.max_payload_bytes}-byte limit")
+        raise InputRejected(InputKind.PAYLOAD_TOO_LARGE,
+                            f"{len(payload)} bytes is over the {lim.max_payload_bytes}-byte limit")
     meta = parse_attachment(attachment, lim.max_attachment_bytes)
     encoding = detect_encoding(zenoh_encoding, meta, payload)
     seq = meta.get("seq")

@@ -27,7 +27,7 @@ import numpy as np
 import zenoh
 
 from a4d_edge import schema, zenoh_config
-from a4d_edge.errors import InputRejected, RejectReason
+from a4d_edge.errors import InputKind, InputRejected, RejectReason
 from a4d_edge.keys import TrustedKeys
 
 from . import messages as M
@@ -193,7 +193,7 @@ class RuntimeNode:
             try:
                 n = len(sample.payload)
                 if n > lim.max_roi_bytes:  # never copied out of Zenoh
-                    inbox.put_rois(InputRejected("rois_too_large", f"ROI message of {n} bytes is over the "
+                    inbox.put_rois(InputRejected(InputKind.ROIS_TOO_LARGE, f"ROI message of {n} bytes is over the "
                                                  f"{lim.max_roi_bytes}-byte limit"))
                 else:
                     inbox.put_rois(sample.payload.to_bytes())
@@ -234,7 +234,7 @@ class RuntimeNode:
             except Exception:  # noqa: BLE001
                 log.debug("session close", exc_info=True)
         for t in self._threads:
-            t.join(timeout=2.0)
+            t.join(timeout=self.cfg.limits.stop_join_s)
 
     def run(self, stop: threading.Event) -> None:
         self.start()
@@ -267,12 +267,13 @@ class RuntimeNode:
                 self.stats.log_once("request_unknown_camera", "discovery request for unknown camera %r", cam)
                 return
             data = sample.payload.to_bytes()
-            if len(data) > 64 << 10:
-                raise InputRejected("bad_request", f"request of {len(data)} bytes is over the 64 KiB limit")
+            if len(data) > self.cfg.limits.max_request_bytes:
+                raise InputRejected(InputKind.BAD_REQUEST, f"request of {len(data)} bytes is over the limit of "
+                                    f"{self.cfg.limits.max_request_bytes} (limits.max_request_bytes)")
             try:
                 req = schema.validate(schema.DISCOVERY_REQUEST, json.loads(data))
             except (ValueError, UnicodeDecodeError, RecursionError) as e:
-                raise InputRejected("bad_request", f"discovery request: {e}") from None
+                raise InputRejected(InputKind.BAD_REQUEST, f"discovery request: {e}") from None
             granted = self.requests.accept(cam, int(req["frames"]), req.get("task"))
             if granted is None:
                 self.stats.request("rate_limited")
@@ -352,7 +353,7 @@ class RuntimeNode:
 
     def _keep_crops(self, batch: np.ndarray) -> None:
         """The last real crops, for the next swap's smoke test (a copy: the batch buffer is reused)."""
-        self._last_crops = batch[:4].copy()
+        self._last_crops = batch[:self.cfg.limits.smoke_crops].copy()
 
     def process(self, cam: CameraCfg, frame: Frame, t_start: float | None = None) -> dict[str, Any] | None:
         """Serve one decoded frame on ``cam``'s worker path; → the affordance message (None: refused, counted)."""

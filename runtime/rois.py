@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from a4d_edge import schema
-from a4d_edge.errors import InputRejected, UserInputError
+from a4d_edge.errors import InputKind, InputRejected, UserInputError
 from a4d_edge.preprocess import clamp_box
 
 from .intake import EncodedFrame
@@ -40,20 +40,21 @@ class RoiSet:
 
 def parse_rois(data: bytes, max_bytes: int, max_rois: int) -> RoiSet:
     if len(data) > max_bytes:
-        raise InputRejected("rois_too_large", f"ROI message of {len(data)} bytes is over the {max_bytes}-byte limit")
+        raise InputRejected(InputKind.ROIS_TOO_LARGE,
+                            f"ROI message of {len(data)} bytes is over the {max_bytes}-byte limit")
     try:
         msg = json.loads(data)
     except (ValueError, UnicodeDecodeError):
-        raise InputRejected("bad_rois", f"ROI message of {len(data)} bytes is not JSON") from None
+        raise InputRejected(InputKind.BAD_ROIS, f"ROI message of {len(data)} bytes is not JSON") from None
     except RecursionError:
-        raise InputRejected("bad_rois", f"ROI message of {len(data)} bytes is nested too deeply") from None
+        raise InputRejected(InputKind.BAD_ROIS, f"ROI message of {len(data)} bytes is nested too deeply") from None
     try:
         schema.validate(schema.ROIS, msg)
     except schema.SchemaError as e:
-        raise InputRejected("bad_rois", str(e)) from None
+        raise InputRejected(InputKind.BAD_ROIS, str(e)) from None
     boxes = msg["boxes"]
     if len(boxes) > max_rois:
-        raise InputRejected("bad_rois", f"{len(boxes)} boxes is over the limit of {max_rois}")
+        raise InputRejected(InputKind.BAD_ROIS, f"{len(boxes)} boxes is over the limit of {max_rois}")
     n = len(boxes)
     ids = msg.get("object_ids") or [None] * n
     labels = msg.get("labels") or [None] * n

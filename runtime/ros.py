@@ -19,7 +19,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from a4d_edge.errors import ConfigError, InputRejected
+from a4d_edge.errors import ConfigError, InputKind, InputRejected
 
 from .intake import Frame, FrameLimits, check_size, decode_payload
 
@@ -130,11 +130,13 @@ def image_from_msg(msg: Any, limits: FrameLimits | None = None) -> np.ndarray:
         check_size(w, h, limits or FrameLimits(), "sensor_msgs/Image")
     channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3}.get(enc)
     if channels is None:
-        kind = "bad_depth" if enc.endswith("16") or "16u" in enc or "32f" in enc else "unknown_encoding"
+        kind = (InputKind.BAD_DEPTH if enc.endswith("16") or "16u" in enc or "32f" in enc
+                else InputKind.UNKNOWN_ENCODING)
         raise InputRejected(kind, f"sensor_msgs/Image encoding {msg.encoding!r} is not supported (8-bit only)")
     data = np.asarray(msg.data, np.uint8)
     if h < 1 or w < 1 or step < w * channels or data.size != step * h:
-        raise InputRejected("bad_raw_size", f"Image {w}x{h} {enc} step {step} needs {step * h} bytes, got {data.size}")
+        raise InputRejected(InputKind.BAD_RAW_SIZE,
+                            f"Image {w}x{h} {enc} step {step} needs {step * h} bytes, got {data.size}")
     rows = data.reshape(h, step)[:, : w * channels].reshape(h, w, channels)
     if channels == 1:
         return cv2.cvtColor(rows, cv2.COLOR_GRAY2RGB)
@@ -166,13 +168,13 @@ def make_decoder(camera: str, ros_type: str, limits: FrameLimits | int) -> Calla
         received = time.time_ns()
         t0 = time.perf_counter()
         if len(sample.payload) > max_payload:
-            raise InputRejected("payload_too_large",
+            raise InputRejected(InputKind.PAYLOAD_TOO_LARGE,
                                 f"{len(sample.payload)} bytes is over the {max_payload}-byte limit")
         raw = sample.payload.to_bytes()
         try:
             msg = ts.deserialize_cdr(raw, ros_type)
         except Exception as e:  # noqa: BLE001 - rosbags raises several kinds for bad CDR
-            raise InputRejected("bad_cdr", f"{ros_type}: {type(e).__name__}: {e}") from None
+            raise InputRejected(InputKind.BAD_CDR, f"{ros_type}: {type(e).__name__}: {e}") from None
         image = image_from_msg(msg, lim) if ros_type == IMAGE else image_from_compressed(msg, lim)
         seq, src_stamp = parse_attachment(None if sample.attachment is None else sample.attachment.to_bytes())
         st = msg.header.stamp

@@ -52,10 +52,11 @@ def _discover(args) -> int:
     import dataclasses
     import json
 
-    from ..discovery.config import load_discovery_config
+    from ..config import load_config
+    from ..discovery.config import DiscoveryConfig
     from ..discovery.peer import run_peer
 
-    cfg = load_discovery_config(args.config, args.set)
+    cfg = load_config(DiscoveryConfig, args.config, args.set)
     if args.console is not None:  # replace() re-runs the checks: a console needs a login secret
         cfg.console = dataclasses.replace(cfg.console, bind=args.console)
     if args.print_config:
@@ -86,11 +87,12 @@ def _status(args) -> int:
     import json
 
     from .. import contract
-    from ..discovery.config import load_discovery_config
+    from ..config import load_config
+    from ..discovery.config import DiscoveryConfig
     from ..errors import UserInputError
     from ..zenoh_config import open_client, reach_endpoints
 
-    cfg = load_discovery_config(args.config, args.set)
+    cfg = load_config(DiscoveryConfig, args.config, args.set)
     # a client session: the peer's own listen port is taken while it runs (docs/discovery.md)
     connect = list(args.connect) or reach_endpoints(cfg.zenoh)
     with open_client(connect, like=cfg.zenoh, what=f"discovery peer {cfg.peer!r}") as session:

@@ -1,19 +1,19 @@
 """``discovery.toml``: the peer's configuration as data (every key overridable with ``--set``).
 
-Relative paths are resolved against the TOML file's folder, so a config next to its keys
-and bundles works from any working directory. See ``docs/discovery.md`` for every key.
+Loaded by the one config loader, :func:`a4d_edge.config.load_config`: the fields declared with
+``path_field`` are resolved against the TOML file's folder, so a config next to its keys and
+bundles works from any working directory (``--set`` paths: the working directory; a database
+URL is left as it is). See ``docs/discovery.md`` for every key.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
-from a4d_edge.config import apply_overrides, from_dict, read_toml
+from a4d_edge.config import path_field
 from a4d_edge.contract import check_tau
 from a4d_edge.errors import ConfigError
 from a4d_edge.zenoh_config import ZenohSettings
-from a4d_edge.zenoh_config import resolve_paths as resolve_zenoh_paths
 
 from .console.config import ConsoleCfg
 from .learn import LearnConfig
@@ -30,7 +30,7 @@ class SimulatorCfg:
     scene_types: list[str] = field(default_factory=list)
     min_objects: int = 3
     max_objects: int = 6
-    dataset: str = ""  # a generated world folder whose object ids the oracle should know too
+    dataset: str = path_field("")  # a generated world folder whose object ids the oracle should know too
 
 
 @dataclass
@@ -38,8 +38,8 @@ class ModelCfg:
     """The workstation's copy of the robots' model, for the ``text`` learner and synonym merging."""
 
     arch: str = ""  # empty: no text tower (the prototype learner still works)
-    weights: str = ""
-    model_config: str = ""
+    weights: str = path_field("")
+    model_config: str = path_field("")
 
 
 @dataclass
@@ -115,16 +115,16 @@ class LabelingCfg:
 class DiscoveryConfig:
     peer: str = "discovery"
     # An SQLite file (the default), or "postgresql://…" for a database several peers share
-    store: str = "discovery.sqlite"
+    store: str = path_field("discovery.sqlite")
     max_crops: int = 20000  # retention: the oldest unlabelled crops go first
     keep_acks: int = 100  # retention: the newest acks kept per robot
     robots: list[str] = field(default_factory=lambda: ["*"])  # robot names to listen to
-    key: str = ""  # the peer's private signing key (a4d-edge keys new)
-    base_bundle: str = ""  # the bundle the robots start from (e.g. models/default/bundle.a4db)
-    trusted_keys: list[str] = field(default_factory=list)  # keys the base bundle must verify against
+    key: str = path_field("")  # the peer's private signing key (a4d-edge keys new)
+    base_bundle: str = path_field("")  # the bundle the robots start from (e.g. models/default/bundle.a4db)
+    trusted_keys: list[str] = path_field(default_factory=list)  # keys the base bundle must verify against
     # A bundle whose axes are the zero-shot reference in the gate's figures (e.g. the text
     # tower's untrained axis for a name), when no text tower is configured.
-    reference_bundle: str = ""
+    reference_bundle: str = path_field("")
     encoder: str = ""  # expected encoder fingerprint; empty: the base bundle's
     oracles: list[str] = field(default_factory=lambda: ["simulator"])  # in order; the first that can answer does
     tau: float | None = None  # τ of pushed bundles; None: the base bundle's
@@ -164,29 +164,3 @@ class DiscoveryConfig:
         for r in self.robots:
             if not r or "/" in r:
                 raise ConfigError(f"robot {r!r} must be a key segment or *")
-
-
-def load_discovery_config(path: str | Path | None, overrides: list[str] | None = None) -> DiscoveryConfig:
-    """TOML paths are relative to the file's folder; ``--set`` paths to the working directory."""
-    data = _resolve_paths(read_toml(path), Path(path).resolve().parent) if path else {}
-    apply_overrides(data, overrides)
-    return from_dict(DiscoveryConfig, data)
-
-
-def _resolve_paths(data: dict, base: Path) -> dict:
-    def fix(p):
-        return p if not isinstance(p, str) or not p or Path(p).is_absolute() else str(base / p)
-
-    data = dict(data)
-    for key in ("store", "key", "base_bundle", "reference_bundle"):
-        if key in data and not (key == "store" and "://" in str(data[key])):  # a database URL is not a path
-            data[key] = fix(data[key])
-    if isinstance(data.get("trusted_keys"), list):
-        data["trusted_keys"] = [fix(p) for p in data["trusted_keys"]]
-    for table, keys in (("model", ("weights", "model_config")), ("simulator", ("dataset",)),
-                        ("console", ("tls_cert", "tls_key"))):
-        if isinstance(data.get(table), dict):
-            data[table] = {k: (fix(v) if k in keys else v) for k, v in data[table].items()}
-    if isinstance(data.get("zenoh"), dict):
-        data["zenoh"] = resolve_zenoh_paths(data["zenoh"], base)
-    return data

@@ -43,7 +43,7 @@ import numpy as np
 from a4d_edge import bundle as bundle_mod
 from a4d_edge import contract, schema
 from a4d_edge.bundle import Bundle
-from a4d_edge.errors import ConfigError, InputRejected, UserInputError
+from a4d_edge.errors import ConfigError, InputKind, InputRejected, UserInputError
 from a4d_edge.keys import SigningKey, TrustedKeys
 from a4d_edge.learning.calibration import replace_axis, replace_tables, table_row
 from a4d_edge.learning.data import LabelledSet
@@ -395,27 +395,28 @@ class DiscoveryPeer:
         try:
             robot, camera = contract.parse_robot_camera(key, "uncertain")
         except ValueError as e:
-            raise InputRejected("bad_key", str(e)) from None
+            raise InputRejected(InputKind.BAD_KEY, str(e)) from None
         if attachment is None:
-            raise InputRejected("no_attachment", f"uncertain crop on {key} has no attachment")
+            raise InputRejected(InputKind.NO_ATTACHMENT, f"uncertain crop on {key} has no attachment")
         if len(payload) > lim.max_payload_bytes or len(attachment) > lim.max_attachment_bytes:
-            raise InputRejected("too_large", f"{len(payload)}-byte crop / {len(attachment)}-byte attachment")
+            raise InputRejected(InputKind.TOO_LARGE, f"{len(payload)}-byte crop / {len(attachment)}-byte attachment")
         try:
             meta = schema.validate(schema.UNCERTAIN, json.loads(attachment))
         except (ValueError, UnicodeDecodeError, RecursionError) as e:
-            raise InputRejected("bad_attachment", f"{key}: {e}") from None
+            raise InputRejected(InputKind.BAD_ATTACHMENT, f"{key}: {e}") from None
         if meta["robot"] != robot or meta["camera"] != camera:
-            raise InputRejected("key_mismatch", f"attachment says {meta['robot']}/{meta['camera']}, key {key}")
+            raise InputRejected(InputKind.KEY_MISMATCH, f"attachment says {meta['robot']}/{meta['camera']}, key {key}")
         if meta["encoder"] != self.encoder:
-            raise InputRejected("wrong_encoder", f"crop embedded by encoder {meta['encoder']}, this peer learns for "
+            raise InputRejected(InputKind.WRONG_ENCODER,
+                                f"crop embedded by encoder {meta['encoder']}, this peer learns for "
                                 f"{self.encoder}: the robot runs another model than the peer's bundles are for; "
                                 "give the peer the robot's bundle (base_bundle) or run the peer's model on the robot")
         with np.errstate(over="ignore"):  # 1e300 becomes inf in float32: refused just below, not a warning
             emb = np.asarray(meta["embedding"], dtype=np.float32)
         if emb.shape != (self.dim,):
-            raise InputRejected("wrong_dim", f"embedding of {emb.size} values, the encoder gives {self.dim}")
+            raise InputRejected(InputKind.WRONG_DIM, f"embedding of {emb.size} values, the encoder gives {self.dim}")
         if not np.isfinite(emb).all() or not np.any(emb):  # 1e300 is inf in float32; zeros have no direction
-            raise InputRejected("bad_embedding", "embedding is all zeros or not finite in float32")
+            raise InputRejected(InputKind.BAD_EMBEDDING, "embedding is all zeros or not finite in float32")
         self._check_crop_image(payload)
         meta.pop("embedding", None)  # kept as float32 only
         return ValidCrop(payload, meta, emb, item.received_ns)
@@ -443,11 +444,11 @@ class DiscoveryPeer:
         try:
             decode_bounded(payload, "jpeg", limits, choose_scale=no_decode_if_small)
         except InputRejected as e:
-            if e.kind in SIZE_KINDS or e.kind == "payload_too_large":
-                raise InputRejected("too_large", f"{e.kind}: {e.detail}") from None
-            raise InputRejected("bad_jpeg", f"{e.kind}: {e.detail}") from None
+            if e.kind in SIZE_KINDS or e.kind == InputKind.PAYLOAD_TOO_LARGE:
+                raise InputRejected(InputKind.TOO_LARGE, f"{e.kind}: {e.detail}") from None
+            raise InputRejected(InputKind.BAD_JPEG, f"{e.kind}: {e.detail}") from None
         if small:
-            raise InputRejected("too_small", f"crop of {small[0][0]}x{small[0][1]} px")
+            raise InputRejected(InputKind.TOO_SMALL, f"crop of {small[0][0]}x{small[0][1]} px")
 
     def _served(self, bundle_id: str, version: int | None) -> bool:
         """Whether this peer served bundle ``bundle_id`` at ``version`` (accepted, or accepted then rolled back)."""
@@ -470,23 +471,23 @@ class DiscoveryPeer:
         try:
             robot = contract.parse_ack_robot(key)
         except ValueError as e:
-            raise InputRejected("bad_key", str(e)) from None
+            raise InputRejected(InputKind.BAD_KEY, str(e)) from None
         try:
             ack = json.loads(payload)
         except (ValueError, UnicodeDecodeError, RecursionError):
-            raise InputRejected("bad_ack", f"ack of {len(payload)} bytes is not JSON") from None
+            raise InputRejected(InputKind.BAD_ACK, f"ack of {len(payload)} bytes is not JSON") from None
         try:
             schema.validate(schema.ACK, ack)
         except schema.SchemaError as e:
-            raise InputRejected("bad_ack", str(e)) from None
+            raise InputRejected(InputKind.BAD_ACK, str(e)) from None
         if ack["robot"] != robot:
-            raise InputRejected("key_mismatch", f"ack says robot {ack['robot'][:64]!r}, its key {key[:200]!r}")
+            raise InputRejected(InputKind.KEY_MISMATCH, f"ack says robot {ack['robot'][:64]!r}, its key {key[:200]!r}")
         active = ack["active"]
         if ack["bundle_id"] is not None and not self._served(ack["bundle_id"], ack["version"]):
-            raise InputRejected("unknown_bundle", f"ack from {robot} decides bundle {ack['bundle_id'][:32]!r} "
+            raise InputRejected(InputKind.UNKNOWN_BUNDLE, f"ack from {robot} decides bundle {ack['bundle_id'][:32]!r} "
                                 f"v{ack['version']}, which this peer never served")
         if active["kind"] != "builtin" and not self._served(active["id"], active["version"]):
-            raise InputRejected("unknown_bundle", f"ack from {robot} says it runs {active['id'][:32]!r} "
+            raise InputRejected(InputKind.UNKNOWN_BUNDLE, f"ack from {robot} says it runs {active['id'][:32]!r} "
                                 f"v{active['version']}, which this peer never served")
         self.store.add_ack(ack)
         self.count("acks")

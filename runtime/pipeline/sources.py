@@ -25,7 +25,7 @@ from typing import Any, Protocol
 
 import zenoh
 
-from a4d_edge.errors import ConfigError, InputRejected
+from a4d_edge.errors import ConfigError, InputKind, InputRejected
 
 from ..config import RuntimeConfig, SourceCfg
 from ..intake import EncodedFrame, Frame, FrameLimits, SeqScaleChooser, frame_from_sample
@@ -71,9 +71,7 @@ SourceFactory = Callable[[SourceCfg, SourceContext], FrameSource]
 
 
 def frame_limits(cfg: RuntimeConfig) -> FrameLimits:
-    lim = cfg.limits
-    return FrameLimits(max_payload_bytes=lim.max_payload_bytes, max_pixels=lim.max_pixels, max_side=lim.max_side,
-                       max_aspect=lim.max_aspect_ratio, max_attachment_bytes=lim.max_attachment_bytes)
+    return cfg.limits.frame()
 
 
 # ---------------------------------------------------------------- Zenoh (a4d keys and ROS 2 topics)
@@ -124,7 +122,8 @@ def image_decoder(camera: str, limits: FrameLimits) -> SampleDecoder:
         received = time.time_ns()
         n = len(sample.payload)
         if n > limits.max_payload_bytes:  # before copying it out of Zenoh
-            raise InputRejected("payload_too_large", f"{n} bytes is over the {limits.max_payload_bytes}-byte limit")
+            raise InputRejected(InputKind.PAYLOAD_TOO_LARGE,
+                                f"{n} bytes is over the {limits.max_payload_bytes}-byte limit")
         att = sample.attachment
         return frame_from_sample(camera, sample.payload.to_bytes(), str(sample.encoding),
                                  None if att is None else att.to_bytes(), limits, received, choose_scale=choose_scale)
@@ -177,11 +176,11 @@ class _FileFrame:
         try:
             size = self.path.stat().st_size
             if size > self.limits.max_payload_bytes:  # never read
-                raise InputRejected("payload_too_large", f"{self.path.name}: {size} bytes is over the "
+                raise InputRejected(InputKind.PAYLOAD_TOO_LARGE, f"{self.path.name}: {size} bytes is over the "
                                     f"{self.limits.max_payload_bytes}-byte limit")
             data = self.path.read_bytes()
         except OSError as e:
-            raise InputRejected("file_unreadable", f"{self.path}: {e}") from None
+            raise InputRejected(InputKind.FILE_UNREADABLE, f"{self.path}: {e}") from None
         # no attachment: the encoding from the magic bytes, no seq (the camera counts), stamped when listed
         return frame_from_sample(self.camera, data, "", None, self.limits, self.received_ns,
                                  choose_scale=choose_scale)

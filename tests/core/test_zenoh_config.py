@@ -14,8 +14,9 @@ import pytest
 import tomli_w
 import zenoh
 
+from a4d_edge.config import load_config
 from a4d_edge.errors import ConfigError
-from a4d_edge.runtime import config as runtime_config
+from a4d_edge.runtime.config import RuntimeConfig
 from a4d_edge.zenoh_config import ZenohSettings, build_config, free_loopback_port, loopback
 
 FILE_TEXT = """// a robot's Zenoh config, as Zenoh users write it
@@ -132,7 +133,7 @@ def test_relative_file_is_resolved_against_the_toml_folder(tmp_path, monkeypatch
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
-    cfg = runtime_config.load(toml)
+    cfg = load_config(RuntimeConfig, toml)
     assert cfg.zenoh.config_file == str(cfg_dir / "zenoh.json5")
     assert cfg.zenoh.mode is None and cfg.zenoh.multicast_scouting is None  # not set in the TOML
     conf = build_config(cfg.zenoh)
@@ -140,7 +141,7 @@ def test_relative_file_is_resolved_against_the_toml_folder(tmp_path, monkeypatch
     assert get(conf, "listen/endpoints") == ["tcp/127.0.0.1:17009"]
     # --set paths and settings made in code are relative to the working directory
     with pytest.raises(ConfigError, match="no such file"):
-        build_config(runtime_config.load(toml, ["zenoh.config_file=zenoh.json5"]).zenoh)
+        build_config(load_config(RuntimeConfig, toml, ["zenoh.config_file=zenoh.json5"]).zenoh)
     monkeypatch.chdir(cfg_dir)
     assert get(build_config(ZenohSettings(config_file="zenoh.json5")), "mode") == "client"
 

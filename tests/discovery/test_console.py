@@ -47,7 +47,8 @@ from console_helpers import (
 
 from a4d_edge import bundle as B
 from a4d_edge import contract
-from a4d_edge.discovery.config import DiscoveryConfig, load_discovery_config
+from a4d_edge.config import load_config
+from a4d_edge.discovery.config import DiscoveryConfig
 from a4d_edge.discovery.console.config import ConsoleCfg, is_loopback, parse_bind
 from a4d_edge.discovery.console.server import ConsoleServer, announce
 from a4d_edge.discovery.peer import run_peer
@@ -463,10 +464,10 @@ def test_console_config_has_no_default_secret_and_binds_loopback(tmp_path, monke
     # the peer's TOML and --set reach it
     toml = tmp_path / "d.toml"
     toml.write_text('key = "k"\n[console]\nbind = "127.0.0.1:8099"\npassword_env = "A4D_CONSOLE_TEST_SECRET"\n')
-    got = load_discovery_config(toml, ['console.live_idle_s=9.0'])
+    got = load_config(DiscoveryConfig, toml, ['console.live_idle_s=9.0'])
     assert got.console.bind == "127.0.0.1:8099" and got.console.live_idle_s == 9.0
     with pytest.raises(ConfigError):
-        load_discovery_config(None, ['console.bind="127.0.0.1:8099"'])
+        load_config(DiscoveryConfig, None, ['console.bind="127.0.0.1:8099"'])
     assert isinstance(DiscoveryConfig().console, ConsoleCfg)
 
 

@@ -26,7 +26,8 @@ import zenoh
 
 from a4d_edge import bundle as B
 from a4d_edge import contract, schema
-from a4d_edge.discovery.config import DiscoveryConfig, load_discovery_config
+from a4d_edge.config import load_config
+from a4d_edge.discovery.config import DiscoveryConfig
 from a4d_edge.discovery.oracles import Crop, Label, OracleCannotAnswer, Proposal
 from a4d_edge.discovery.peer import DiscoveryPeer
 from a4d_edge.discovery.store import DiscoveryStore
@@ -609,18 +610,19 @@ def test_one_slow_vlm_request_does_not_hold_up_the_crops_behind_it(setup, monkey
 
 def test_config_errors_name_the_key(tmp_path):
     with pytest.raises(ConfigError, match="oracles"):
-        load_discovery_config(None, ['oracles=["crystal_ball"]'])
+        load_config(DiscoveryConfig, None, ['oracles=["crystal_ball"]'])
     with pytest.raises(ConfigError, match="key"):
         DiscoveryPeer(DiscoveryConfig(store=str(tmp_path / "s.sqlite")))
     with pytest.raises(ConfigError, match="tau"):
-        load_discovery_config(None, ["tau=0.5"])
+        load_config(DiscoveryConfig, None, ["tau=0.5"])
 
 
 WRITER = r"""
 import json, sys, time
-from a4d_edge.discovery.config import load_discovery_config
+from a4d_edge.config import load_config
+from a4d_edge.discovery.config import DiscoveryConfig
 from a4d_edge.discovery.peer import run_peer
-sys.exit(run_peer(load_discovery_config(sys.argv[1])))
+sys.exit(run_peer(load_config(DiscoveryConfig, sys.argv[1])))
 """
 
 

@@ -132,12 +132,13 @@ def test_unknown_backend_is_refused(toy_graph):
 
 
 def test_runtime_config_backend_key():
-    from a4d_edge.runtime.config import load
+    from a4d_edge.config import load_config
+    from a4d_edge.runtime.config import RuntimeConfig
 
-    assert load(None).backend == "onnxruntime"
-    assert load(None, ["backend=openvino"]).backend == "openvino"
+    assert load_config(RuntimeConfig, None).backend == "onnxruntime"
+    assert load_config(RuntimeConfig, None, ["backend=openvino"]).backend == "openvino"
     with pytest.raises(ConfigError, match="backend"):
-        load(None, ["backend=tensorrt"])
+        load_config(RuntimeConfig, None, ["backend=tensorrt"])
 
 
 def test_openvino_is_imported_only_when_chosen(toy_graph):
@@ -151,10 +152,12 @@ def test_openvino_is_imported_only_when_chosen(toy_graph):
 @pytest.mark.parametrize("backend", PRESENT)
 def test_the_runtime_and_its_model_swaps_run_on_the_configured_backend(toy_graph, tmp_path, backend):
     """``backend`` reaches the engine the runtime starts with and the one a model bundle gets."""
-    from a4d_edge.runtime.config import load
+    from a4d_edge.config import load_config
+    from a4d_edge.runtime.config import RuntimeConfig
     from a4d_edge.runtime.node import RuntimeNode
 
-    cfg = load(None, [f'model="{toy_graph}"', f'state_dir="{tmp_path / "state"}"', f'backend="{backend}"'])
+    cfg = load_config(RuntimeConfig, None,
+                      [f'model="{toy_graph}"', f'state_dir="{tmp_path / "state"}"', f'backend="{backend}"'])
     node = RuntimeNode(cfg)  # no Zenoh session until start()
     try:
         assert node.slot.active.engine.backend == backend

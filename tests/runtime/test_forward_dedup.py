@@ -195,17 +195,18 @@ def test_audits_never_fill_more_than_half_the_queue():
 
 
 def test_config_keys_defaults_and_checks():
+    from a4d_edge.config import load_config
     from a4d_edge.errors import ConfigError
-    from a4d_edge.runtime import config as runtime_config
+    from a4d_edge.runtime.config import RuntimeConfig
     from helpers.toy import TESTS
 
-    lim = runtime_config.load(None).limits
+    lim = load_config(RuntimeConfig, None).limits
     assert lim.dedup_threshold is None and lim.audit_fraction == 0.02 and lim.audit_seed is None
-    example = runtime_config.load(TESTS.parent / "configs" / "runtime.example.toml").limits
+    example = load_config(RuntimeConfig, TESTS.parent / "configs" / "runtime.example.toml").limits
     for k in ("dedup_threshold", "audit_fraction", "audit_rate", "audit_burst", "audit_window_s", "audit_seed"):
         assert getattr(example, k) == getattr(lim, k), k  # the example says the defaults
-    assert runtime_config.load(None, ["limits.dedup_threshold=0", "limits.audit_seed=3"]).limits.audit_seed == 3
+    assert load_config(RuntimeConfig, None, ["limits.dedup_threshold=0", "limits.audit_seed=3"]).limits.audit_seed == 3
     for bad in ("limits.audit_fraction=1.5", "limits.dedup_threshold=1.2", "limits.audit_rate=-1",
                 "limits.audit_burst=-2", "limits.dedup_threshold=-0.1"):
         with pytest.raises(ConfigError):
-            runtime_config.load(None, [bad])
+            load_config(RuntimeConfig, None, [bad])

@@ -18,7 +18,8 @@ import pytest
 import zenoh
 
 from a4d_edge import contract, schema
-from a4d_edge.runtime.config import RuntimeConfig, from_dict
+from a4d_edge.config import from_dict
+from a4d_edge.runtime.config import RuntimeConfig
 from a4d_edge.runtime.node import RuntimeNode
 from a4d_edge.runtime.pipeline import CropPlan, FrameSink, ServedFrame, plan_crops
 from a4d_edge.runtime.rois import RoiSet

@@ -8,8 +8,9 @@ import logging
 
 import pytest
 
+from a4d_edge.config import load_config
 from a4d_edge.runtime.cli import warn_if_unreachable
-from a4d_edge.runtime.config import load
+from a4d_edge.runtime.config import RuntimeConfig
 
 pytestmark = pytest.mark.lean
 ROUTER = '["tcp/127.0.0.1:7447"]'
@@ -28,7 +29,7 @@ ROUTER = '["tcp/127.0.0.1:7447"]'
 ])
 def test_zenoh_settings_that_miss_the_system_are_named_at_start(caplog, sets, level, says):
     caplog.set_level(logging.INFO, logger="a4d_edge.runtime")
-    warn_if_unreachable(load(None, sets))
+    warn_if_unreachable(load_config(RuntimeConfig, None, sets))
     said = [r for r in caplog.records if says in r.getMessage()]
     assert len(said) == 1 and said[0].levelno == level, [r.getMessage() for r in caplog.records]
 
@@ -39,5 +40,5 @@ def test_zenoh_settings_that_miss_the_system_are_named_at_start(caplog, sets, le
 ])
 def test_settings_that_reach_a_router_say_nothing(caplog, sets):
     caplog.set_level(logging.INFO, logger="a4d_edge.runtime")
-    warn_if_unreachable(load(None, sets))
+    warn_if_unreachable(load_config(RuntimeConfig, None, sets))
     assert not [r.getMessage() for r in caplog.records if r.name.startswith("a4d_edge.runtime")]

@@ -19,8 +19,9 @@ import pytest
 import zenoh
 
 from a4d_edge import contract, method
+from a4d_edge.config import from_dict
 from a4d_edge.preprocess import prepare
-from a4d_edge.runtime.config import RuntimeConfig, from_dict
+from a4d_edge.runtime.config import RuntimeConfig
 from a4d_edge.runtime.engine import Head, InferenceEngine
 from a4d_edge.runtime.infer import SharedInference
 from a4d_edge.runtime.intake import frame_from_sample

@@ -11,6 +11,7 @@ import ipaddress
 import os
 from dataclasses import dataclass
 
+from a4d_edge.config import path_field
 from a4d_edge.errors import ConfigError
 
 MIN_SECRET_LEN = 16  # the example config, docs/console.md and this check say the same
@@ -34,8 +35,8 @@ class ConsoleCfg:
     body_timeout_s: float = 30.0
     # HTTPS served by the console itself (both PEM files), else bind loopback or run behind a TLS proxy
     # (secure_cookie = true): any other bind is refused at start.
-    tls_cert: str = ""
-    tls_key: str = ""
+    tls_cert: str = path_field("")
+    tls_key: str = path_field("")
     # Failed logins: per client address (IPv6 by /64) the first login_free_failures are only slowed down,
     # then the client waits 1, 2, 4 … s (at most login_backoff_max_s) and is answered 429 + Retry-After
     # meanwhile; beyond login_failures_per_minute failures overall, every client that failed waits too.
