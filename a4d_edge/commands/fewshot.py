@@ -74,7 +74,7 @@ def _forgetting(args, ds, eng) -> int:
     from ..preprocess import load_image, prepare
     from ..train.probe import world_crops
     from ..vocabulary import AffordancePrompt
-    from ..world.generate import PROGRESS_FILE
+    from ..world.folder import is_world
 
     if not args.weights or not args.bundle:
         raise UserInputError("--forgetting needs --weights (the text tower) and --bundle (the base axes)")
@@ -85,7 +85,7 @@ def _forgetting(args, ds, eng) -> int:
                              f"{base.fingerprint[:12]}")
     # a generated world knows every object's physics label for every affordance (the simulator
     # oracle's answers); its dataset records hold the unseen affordances on test objects only
-    world = (ds.root / PROGRESS_FILE).exists()
+    world = is_world(ds.root)
     labels: dict[str, list[tuple[str, int, str]]] = {}  # affordance → (image, label, object id)
     if world:
         names = list(ds.meta.get("affordances") or sorted({r.affordance for r in ds.records}))

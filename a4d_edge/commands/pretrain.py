@@ -3,7 +3,7 @@
 ``pretrain world`` renders a label-free world (images + specs); ``pretrain run`` trains
 both towers contrastively on world folders (``a4d_edge/train/pretrain.py``);
 ``pretrain foundation`` trains the image tower on object properties and multi-view
-SupCon (``a4d_edge/train/foundation.py``, issue 18).
+SupCon (``a4d_edge/train/foundation.py``).
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ def register(sub) -> None:
 
 def _world(args) -> int:
     from ..errors import UserInputError
-    from ..train.pretrain import generate_pretrain_world
+    from ..world.pretrain_world import generate_pretrain_world
 
     if args.objects < 2 or args.views < 1 or args.scene_views < 0 or args.workers < 1:
         raise UserInputError("--objects ≥ 2, --views ≥ 1, --scene-views ≥ 0 and --workers ≥ 1 are needed")

@@ -155,7 +155,7 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-# ----------------------------------------------------------------------------- the foundation probe (issue 18)
+# ----------------------------------------------------------------------------- the foundation probe
 
 PROBE_SHOTS: tuple[int, ...] = (4, 8, 16, 32)
 
@@ -244,10 +244,11 @@ def probe_world(world, models: Sequence[str], affordances: Sequence[str] | None 
     from pathlib import Path
 
     from a4d_edge.train.probe import embed_crops, fewshot_curve, world_crops
+    from a4d_edge.world.folder import is_world
 
     root = Path(world)
     meta_path = root / "dataset.json"
-    if not meta_path.is_file() or not (root / "progress.jsonl").is_file():
+    if not meta_path.is_file() or not is_world(root):
         raise UserInputError(f"{root}: not a labelled world folder (a4d-edge world generate)")
     meta = json.loads(meta_path.read_text())
     names = list(affordances or meta.get("unseen_affordances") or [])

@@ -59,9 +59,12 @@ def model_under_test(ctx: Context) -> tuple[Predictions, str]:
 
 def oracle_check(ctx: Context, p: Predictions, n: int) -> dict[str, Any]:
     """Re-run the simulator's physics test on ``n`` deferred records: does it give the dataset's label?"""
+    from ..world.folder import is_world, progress_path
+
     root = ctx.ds.root
-    if n <= 0 or not (root / "progress.jsonl").is_file():
-        return {"checked": 0, "note": "not a generated world (no progress.jsonl): the oracle is the dataset's label"}
+    if n <= 0 or not is_world(root):
+        return {"checked": 0, "note": f"not a generated world ({progress_path(root).name} missing): the oracle is the "
+                                      "dataset's label"}
     try:
         from ..world.oracle import SimulatorOracle
     except ImportError as e:  # pybullet missing

@@ -10,7 +10,8 @@ objects; objects whose captions come out identical count as positives of each ot
 
 Seeded and resumable like :mod:`a4d_edge.train.trainer`: a checkpoint per epoch, the
 batch order and captions depend only on (seed, epoch), tqdm progress. Data are world
-dataset folders (``progress.jsonl`` holds each object's spec); labels are never read.
+folders, read by :mod:`a4d_edge.world.folder` (each object's spec and crops); labels are
+never read. The loss terms are :mod:`a4d_edge.train.caption_loss`.
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ import json
 import logging
 import math
 import time
-from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,6 +29,7 @@ import numpy as np
 from ..backbone import ModelSpec, load_backbone
 from ..errors import ConfigError, UserInputError
 from ..preprocess import PreprocessCfg, load_image, normalize, prepare
+from .caption_loss import caption_terms, contrastive_loss
 
 log = logging.getLogger(__name__)
 
@@ -84,7 +85,7 @@ class PretrainObject:
     key: int               # stable integer id (for caption seeds)
     object_id: str
     source: str
-    spec: Any              # world.objects.ObjectSpec (the world imports pybullet: not at import time)
+    spec: Any              # world.catalogue.ObjectSpec (the world is imported inside functions)
     facts: Any             # world.labels.ObjectFacts
     images: list[int]      # rows of the image array
 
@@ -103,145 +104,25 @@ def parse_source(text: str) -> tuple[Path, tuple[str, ...]]:
 def load_objects(sources: list[str], cfg: PreprocessCfg) -> tuple[list[PretrainObject], np.ndarray]:
     """Objects (spec, facts, image rows) of the chosen roles, and their images prepared as uint8."""
     from ..world.captions import object_facts
-    from ..world.catalogue import ObjectSpec
-    from ..world.generate import PROGRESS_FILE
+    from ..world.folder import world_objects
 
     objects: list[PretrainObject] = []
     images: list[np.ndarray] = []
     for si, text in enumerate(sources):
         root, roles = parse_source(text)
-        prog = root / PROGRESS_FILE
-        if not prog.is_file():
-            raise FileNotFoundError(f"{prog} does not exist: pretraining reads world folders (a4d-edge world generate)")
-        by_image_dir: dict[str, list[Path]] = {}
-        for p in sorted((root / "images").glob("*.png")):
-            by_image_dir.setdefault(p.stem.rsplit("_", 1)[0], []).append(p)
-        with open(prog) as f:
-            markers = [json.loads(line) for line in f if line.strip()]
-        for m in markers:
-            if m.get("role") not in roles:
+        for obj in world_objects(root, roles):
+            if not obj.images:
                 continue
-            files = by_image_dir.get(m["object_id"], [])
-            if len(files) < 1:
-                continue
-            spec = ObjectSpec.from_dict(m["spec"])
+            spec = obj.object_spec()
             rows = []
-            for p in files:
+            for p in obj.image_paths():
                 rows.append(len(images))
                 images.append(prepare(load_image(p), cfg))
-            objects.append(PretrainObject(key=si * 1_000_000 + int(m["index"]), object_id=m["object_id"],
+            objects.append(PretrainObject(key=si * 1_000_000 + obj.index, object_id=obj.object_id,
                                           source=str(root), spec=spec, facts=object_facts(spec), images=rows))
     if len(objects) < 2:
         raise UserInputError(f"pretrain data {sources}: fewer than two objects with images in the chosen roles")
     return objects, np.stack(images)
-
-
-# ----------------------------------------------------------------------------- a render-only world
-
-PRETRAIN_WORLD_FILE = "pretrain_world.json"
-
-
-def _render_job(args):
-    from ..world.catalogue import sample_spec
-    from ..world.generate import object_streams
-    from ..world.render import encode_png, render_object_scene_crops, render_object_views
-
-    seed, job, views, scene_views, camera = args
-    scene_rng, render_rng = object_streams(seed, job.index)
-    spec = sample_spec(job.object_type, scene_rng)
-    pngs = [(f"images/{job.object_id}_v{v}.png", encode_png(rgb))
-            for v, rgb in enumerate(render_object_views(spec, render_rng, views, camera))]
-    if scene_views:
-        pngs += [(f"images/{job.object_id}_s{v}.png", encode_png(rgb))
-                 for v, rgb in enumerate(render_object_scene_crops(spec, render_rng, scene_views, camera))]
-    return job, spec, pngs
-
-
-def generate_pretrain_world(out: str | Path, objects: int, views: int = 2, scene_views: int = 2, seed: int = 100,
-                            workers: int = 2, progress: bool = True,
-                            exclude_classes: tuple[str, ...] | None = None) -> dict:
-    """Images of ``objects`` world objects (every seen type, in turn) with their specs, and no labels.
-
-    Why not ``world generate``: pretraining never reads a label, and the physics
-    experiments cost about as much as the renders. Same layout (``images/``,
-    ``progress.jsonl`` with role ``pretrain``), same per-object seeding, resumable the
-    same way: images first, then the object's marker line.
-
-    ``exclude_classes`` (default: the world's unseen classes,
-    ``world.generate.DEFAULT_UNSEEN_CLASSES``) never appear: a foundation that has seen
-    them would make every unseen-class measurement downstream a seen one.
-    """
-    import multiprocessing
-    import os
-
-    from ..fsutil import atomic_write_bytes, atomic_write_text
-    from ..world.generate import PROGRESS_FILE, GenerateConfig, _worker_ignores_signals, plan_objects, prepare_assets
-
-    out = Path(out)
-    (out / "images").mkdir(parents=True, exist_ok=True)
-    from ..world.catalogue import type_names
-    from ..world.generate import DEFAULT_UNSEEN_CLASSES
-
-    excluded = tuple(DEFAULT_UNSEEN_CLASSES if exclude_classes is None else exclude_classes)
-    unknown = [t for t in excluded if t not in type_names()]
-    if unknown:
-        raise UserInputError(f"unknown object type(s) to exclude {unknown}; known: {', '.join(type_names())}")
-    kept = tuple(t for t in type_names() if t not in excluded)
-    if not kept:
-        raise UserInputError("every object type is excluded: nothing to render")
-    cfg = GenerateConfig(out=out, objects=objects, views=views, scene_views=scene_views, seed=seed, workers=workers,
-                         types=kept, unseen_classes=(), unseen_affordances=())
-    ident = {"seed": seed, "views": views, "scene_views": scene_views, "types": list(cfg.types)}
-    meta = out / PRETRAIN_WORLD_FILE
-    if meta.is_file() and json.loads(meta.read_text()).get("generator") != ident:
-        raise UserInputError(f"{out} holds a pretraining world with other settings; "
-                             "use a new folder or the same settings")
-    done = set()
-    prog = out / PROGRESS_FILE
-    if prog.is_file():
-        good = []
-        for line in prog.read_text().splitlines(keepends=True):
-            try:
-                d = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if line.endswith("\n") and "object_id" in d:
-                done.add(d["object_id"])
-                good.append(line)
-        atomic_write_text(prog, "".join(good))
-    jobs = [j for j in plan_objects(cfg) if j.object_id not in done]
-    prepare_assets()
-    t0 = time.monotonic()
-    args = [(seed, j, views, scene_views, cfg.camera) for j in jobs]
-    pool = None
-    try:
-        if workers > 1 and len(jobs) > 1:
-            methods = multiprocessing.get_all_start_methods()
-            ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-            pool = ctx.Pool(min(workers, len(jobs)), initializer=_worker_ignores_signals)
-            results: Iterator[Any] = pool.imap_unordered(_render_job, args, chunksize=1)
-        else:
-            results = map(_render_job, args)
-        from tqdm import tqdm
-
-        with open(prog, "a") as f:
-            for job, spec, pngs in tqdm(results, total=len(jobs), desc="pretrain world", unit="obj",
-                                        disable=not progress):
-                for rel, data in pngs:
-                    atomic_write_bytes(out / rel, data)
-                f.write(json.dumps({"object_id": job.object_id, "index": job.index, "role": "pretrain",
-                                    "spec": spec.to_dict(), "images": len(pngs)}, sort_keys=True) + "\n")
-                f.flush()
-                os.fsync(f.fileno())
-    finally:
-        if pool is not None:
-            pool.terminate()
-            pool.join()
-    info = {"generator": ident, "objects": objects, "synthetic": True, "labels": False,
-            "seconds": round(time.monotonic() - t0, 1), "new_objects": len(jobs)}
-    atomic_write_text(meta, json.dumps(info, indent=2))
-    log.info("pretraining world: %d new object(s) in %.0f s at %s", len(jobs), info["seconds"], out)
-    return info
 
 
 def _augment(batch: np.ndarray, rng: np.random.Generator, shift: int, hflip: bool) -> np.ndarray:
@@ -255,96 +136,6 @@ def _augment(batch: np.ndarray, rng: np.random.Generator, shift: int, hflip: boo
         for i, (dy, dx) in enumerate(rng.integers(0, 2 * shift + 1, size=(len(out), 2))):
             out[i] = padded[i, dy:dy + s, dx:dx + s]
     return out
-
-
-def encode_text_trimmed(model, tokens):
-    """``model.encode_text`` on tokens cut after the longest caption's end token.
-
-    Why: captions here are 5–30 tokens in a 32-token context, and the text tower's mask is
-    causal, so positions after a caption's end token never reach its pooled feature:
-    cutting them gives the same features for a fraction of the cost.
-    """
-    import torch
-    from open_clip.model import text_global_pool
-
-    mask = getattr(model, "attn_mask", None)
-    if mask is None or getattr(model, "text_pool_type", "argmax") != "argmax" or not hasattr(model, "transformer"):
-        return model.encode_text(tokens)
-    n = int(tokens.argmax(dim=-1).max()) + 1
-    t = tokens[:, :n]
-    x = model.token_embedding(t) + model.positional_embedding[:n]
-    x = model.transformer(x, attn_mask=mask[:n, :n])
-    x = model.ln_final(x)
-    x = text_global_pool(x, t, model.text_pool_type)
-    if model.text_projection is not None:
-        proj = model.text_projection
-        x = proj(x) if isinstance(proj, torch.nn.Linear) else x @ proj
-    return x
-
-
-def contrastive_loss(a, b, logit_scale, positives=None):
-    """Symmetric InfoNCE between rows of unit ``a`` and ``b``.
-
-    ``positives`` [len(a), len(b)] 0/1: which pairs match (each row and column needs one);
-    the target of each row (and column) is uniform over its matches. None: the diagonal.
-    """
-    import torch
-    import torch.nn.functional as F
-
-    logits = logit_scale * a @ b.T
-    if positives is None:
-        labels = torch.arange(len(a))
-        return (F.cross_entropy(logits, labels) + F.cross_entropy(logits.T, labels)) / 2
-    m = positives.float()
-    return (F.cross_entropy(logits, m / m.sum(1, keepdim=True))
-            + F.cross_entropy(logits.T, m.T / m.T.sum(1, keepdim=True))) / 2
-
-
-def caption_targets(keys: list[str]):
-    """Pairs with equal keys match: identical captions (or one object's images) are not negatives."""
-    import torch
-
-    return torch.tensor([[a == b for b in keys] for a in keys], dtype=torch.float32)
-
-
-def caption_terms(model, tokenizer, z_views, objects, seed: int, draw: int, focuses, scale, keys=None,
-                  per_object: int = 2):
-    """The image↔caption terms of one batch: (full-caption loss, one-property loss, caption embeddings).
-
-    ``z_views``: unit image embeddings, one [B, D] tensor per view of the same B objects;
-    ``objects``: (key, spec, facts) per row. Full captions match each other when their
-    ``keys`` are equal (default: identical text). Each object also gets ``per_object``
-    one-property captions (random properties from ``focuses``); an image matches such a
-    caption when its object has the same value of that property (``property_key``).
-    Captions come from ``caption_rng(seed, key, draw + i)``: deterministic.
-    """
-    import torch
-    import torch.nn.functional as F
-
-    from ..world.captions import caption, caption_rng, focused_caption, property_key
-
-    texts = [caption(spec, caption_rng(seed, k, draw), facts) for k, spec, facts in objects]
-    # full captions and one-property ones apart: each batch is cut at its own longest caption
-    zt = F.normalize(encode_text_trimmed(model, tokenizer(texts)).float(), dim=-1)
-
-    def all_views(z_text, pos):
-        return sum(contrastive_loss(z, z_text, scale, pos) for z in z_views) / len(z_views)
-
-    l_full = all_views(zt, caption_targets(list(keys) if keys is not None else texts))
-    l_focus = torch.zeros(())
-    if focuses and per_object:
-        f_texts, f_of = [], []
-        for j, (k, spec, facts) in enumerate(objects):
-            rng = caption_rng(seed, k, draw + 1)
-            for f in rng.choice(list(focuses), size=min(per_object, len(focuses)), replace=False):
-                f_texts.append(focused_caption(spec, rng, facts, str(f))[0])
-                f_of.append((j, str(f)))
-        values = {f: [property_key(spec, facts, f) for _, spec, facts in objects] for f in set(f for _, f in f_of)}
-        pos = torch.tensor([[values[f][i] == values[f][j] for j, f in f_of] for i in range(len(objects))],
-                           dtype=torch.float32)
-        zf = F.normalize(encode_text_trimmed(model, tokenizer(f_texts)).float(), dim=-1)
-        l_focus = all_views(zf, pos)
-    return l_full, l_focus, zt
 
 
 def _param_groups(model, weight_decay: float):
@@ -373,8 +164,8 @@ def _latest_checkpoint(out: Path) -> Path | None:
 def probe_types(bb, objects: list[PretrainObject], images: np.ndarray, limit: int = 400) -> dict:
     """Zero-shot type and material accuracy (caption-style prompts) on the first view of some objects."""
     from ..method import l2_normalize
-    from ..train.trainer import image_embeddings
     from ..world.captions import MATERIAL_WORDS, TYPE_NOUNS
+    from .trainer import image_embeddings
 
     objs = objects[:limit]
     z = l2_normalize(image_embeddings(bb, images[[o.images[0] for o in objs]]))

@@ -6,14 +6,13 @@ labelled objects (half positive, half negative; one crop each), make a prototype
 λ > ½ with :func:`a4d_edge.method.project` on every crop of the objects not drawn, and
 repeat over several draws (the draws and the references through
 :mod:`a4d_edge.fewshot_harness`). Reported next to the best constant guess and the zero-shot
-axis on the same crops. Labels come from the world's ``progress.jsonl``, which holds
-every object's physics labels (the dataset's records omit held-out affordances of
-training objects on purpose).
+axis on the same crops. Labels come from the world folder's markers
+(:mod:`a4d_edge.world.folder`), which hold every object's physics labels (the dataset's
+records omit held-out affordances of training objects on purpose).
 """
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -45,30 +44,21 @@ class WorldCrops:
 
 def world_crops(root: str | Path, roles: Sequence[str] | None = None, affordances: Sequence[str] = ()) -> WorldCrops:
     """Crops of a world folder (``roles`` None: every object) with the labels of ``affordances``."""
-    from ..world.generate import PROGRESS_FILE
+    from ..world.folder import world_objects
 
     root = Path(root)
-    files: dict[str, list[str]] = {}
-    for p in sorted((root / "images").glob("*.png")):
-        files.setdefault(p.stem.rsplit("_", 1)[0], []).append(f"images/{p.name}")
     images, oids, types = [], [], []
     labels: dict[str, list[int]] = {a: [] for a in affordances}
-    with open(root / PROGRESS_FILE) as f:
-        for line in f:
-            if not line.strip():
-                continue
-            m = json.loads(line)
-            if roles is not None and m.get("role") not in roles:
-                continue
-            missing = [a for a in affordances if a not in m["labels"]]
-            if missing:
-                raise ValueError(f"{root}: object {m['object_id']} has no label for {missing}")
-            for im in files.get(m["object_id"], []):
-                images.append(im)
-                oids.append(m["object_id"])
-                types.append(m["spec"]["object_type"])
-                for a in affordances:
-                    labels[a].append(int(m["labels"][a][0]))
+    for obj in world_objects(root, roles):
+        missing = [a for a in affordances if a not in obj.labels]
+        if missing:
+            raise ValueError(f"{root}: object {obj.object_id} has no label for {missing}")
+        for im in obj.images:
+            images.append(im)
+            oids.append(obj.object_id)
+            types.append(obj.object_type)
+            for a in affordances:
+                labels[a].append(obj.label(a))
     return WorldCrops(root, images, oids, types, {a: np.asarray(v, np.int64) for a, v in labels.items()})
 
 

@@ -182,26 +182,22 @@ class _Captioner:
 
     def __init__(self, ds: Dataset, seed: int, focuses):
         from ..world.captions import object_facts
-        from ..world.catalogue import ObjectSpec
-        from ..world.generate import PROGRESS_FILE
+        from ..world.folder import is_world, progress_path, world_objects
 
-        path = Path(ds.root) / PROGRESS_FILE
-        if not path.is_file():
-            raise ValueError(f"train.caption_weight needs a world dataset ({path} holds the object specs)")
+        if not is_world(ds.root):
+            raise ValueError(f"train.caption_weight needs a world dataset ({progress_path(ds.root)} holds the "
+                             "object specs)")
         self.seed, self.focuses = seed, list(focuses)
         self.objects: dict[str, tuple] = {}
-        with open(path) as f:
-            for line in f:
-                if line.strip():
-                    m = json.loads(line)
-                    spec = ObjectSpec.from_dict(m["spec"])
-                    self.objects[m["object_id"]] = (int(m["index"]), spec, object_facts(spec))
+        for obj in world_objects(ds.root):
+            spec = obj.object_spec()
+            self.objects[obj.object_id] = (obj.index, spec, object_facts(spec))
         self.object_of = {r.image: r.object_id for r in ds.records}
 
     def loss(self, bb: Backbone, z, batch_images: list[str], draw: int):
         import torch
 
-        from .pretrain import caption_terms
+        from .caption_loss import caption_terms
 
         oids = [self.object_of[im] for im in batch_images]
         text_trains = any(p.requires_grad for n, p in bb.model.named_parameters() if not n.startswith("visual."))

@@ -151,8 +151,8 @@ def _cmd_render(args) -> int:
     import json
 
     from ..errors import UserInputError
-    from ..train.pretrain import generate_pretrain_world
     from .camera import _stop_on_sigterm
+    from .pretrain_world import generate_pretrain_world
 
     if args.objects < 2 or args.views < 1 or args.scene_views < 0 or args.workers < 1:
         raise UserInputError("--objects ≥ 2, --views ≥ 1, --scene-views ≥ 0 and --workers ≥ 1 are needed")

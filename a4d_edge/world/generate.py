@@ -36,12 +36,12 @@ from ..errors import UserInputError
 from ..fsutil import atomic_write_bytes, atomic_write_text
 from ..vocabulary import BASE_AFFORDANCES
 from .catalogue import MESHES, ObjectSpec, _first_good_blob, sample_spec, type_names, vhacd_file
+from .folder import PROGRESS_FILE, parse_markers
 from .labels import RobotLimits, label_object
 from .render import CameraConfig, encode_png, render_object_scene_crops, render_object_views
 
 log = logging.getLogger(__name__)
 
-PROGRESS_FILE = "progress.jsonl"
 DEFAULT_AFFORDANCES: tuple[str, ...] = (*BASE_AFFORDANCES, "traversable")
 DEFAULT_UNSEEN_AFFORDANCES: tuple[str, ...] = ("traversable", "containable")
 DEFAULT_UNSEEN_CLASSES: tuple[str, ...] = ("teddy", "bin", "ramp", "lid_box", "capsule")
@@ -194,24 +194,15 @@ def _append_line(path: Path, line: str) -> None:
 
 
 def _read_progress(out: Path) -> dict[str, dict]:
-    """Done markers; a torn last line (killed mid-write) is ignored and trimmed."""
+    """Done markers; lines every reader skips (a torn last line after a kill) are trimmed."""
     path = out / PROGRESS_FILE
-    done: dict[str, dict] = {}
     if not path.is_file():
-        return done
+        return {}
     text = path.read_text()
-    good_lines = []
-    for line in text.splitlines(keepends=True):
-        try:
-            d = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if line.endswith("\n") and isinstance(d, dict) and "object_id" in d:
-            done.setdefault(d["object_id"], d)
-            good_lines.append(line)
-    if "".join(good_lines) != text:
-        atomic_write_text(path, "".join(good_lines))
-    return done
+    markers, kept = parse_markers(text)
+    if kept != text:
+        atomic_write_text(path, kept)
+    return {m["object_id"]: m for m in markers}
 
 
 def _reconcile_labels(out: Path, done: dict[str, dict]) -> int:

@@ -10,10 +10,10 @@ before, as long as :data:`~a4d_edge.world.labels.LABEL_TESTS` has a test for the
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from .catalogue import ObjectSpec
+from .folder import world_objects
 from .labels import LABEL_TESTS, LabelResult, RobotLimits
 from .scenes import SceneConfig, spec_for_object_id
 
@@ -35,13 +35,8 @@ class SimulatorOracle:
     def from_dataset(cls, root: str | Path, **kw) -> SimulatorOracle:
         """An oracle that also knows every object of a generated world dataset."""
         oracle = cls(**kw)
-        with (Path(root) / "progress.jsonl").open() as f:
-            for line in f:
-                try:
-                    d = json.loads(line)
-                except json.JSONDecodeError:
-                    continue
-                oracle.register(d["object_id"], ObjectSpec.from_dict(d["spec"]))
+        for obj in world_objects(root):
+            oracle.register(obj.object_id, obj.object_spec())
         return oracle
 
     @property

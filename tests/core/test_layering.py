@@ -23,7 +23,11 @@ The floors (docs/design.md §3):
 - the few-shot curves (``a4d-edge fewshot``, ``probe``, the report's acquisition section)
   draw and score through the one harness, ``a4d_edge/fewshot_harness.py``;
 - balanced accuracy and the best constant guess are each defined once, in
-  ``a4d_edge/metrics.py``.
+  ``a4d_edge/metrics.py``;
+- training imports the world and never the other way (the world's own commands render its
+  folders), and no two training modules import each other;
+- world folders have one reader, ``a4d_edge/world/folder.py``: only it names the markers
+  file, and only the world's writers use its line parser.
 
     .venv/bin/python -m pytest tests/core/test_layering.py -q     # the check on its own
 """
@@ -58,14 +62,15 @@ SINGLE_DEFINITIONS = {"balanced_accuracy": "balanced_accuracy", "constant guess"
 # The few-shot curves of `a4d-edge fewshot`, `a4d-edge probe` and the eval report: one protocol.
 FEWSHOT_HARNESS = "a4d_edge.fewshot_harness"
 FEWSHOT_CURVES = ("a4d_edge.discovery.fewshot", "a4d_edge.train.probe", "a4d_edge.evaluation.acquisition")
+TRAIN, WORLD = "a4d_edge.train", "a4d_edge.world"
+# World folders: one reader; the markers file is named there, and its line parser serves the writers only.
+WORLD_READER = "a4d_edge.world.folder"
+WORLD_WRITERS = ("a4d_edge.world.generate", "a4d_edge.world.pretrain_world")
+MARKERS_FILE, WRITER_NAMES = "progress.jsonl", ("PROGRESS_FILE", "parse_markers")
 # Cycles that exist today and are still to be untangled; a new one fails. An entry may go
 # once its cycle is gone (the check asserts no cycle outside this list, not that these remain).
-KNOWN_PACKAGE_CYCLES = [
-    # world/cli.py's `world pretrain-data` runs train.pretrain; train reads world folders and captions
-    {"a4d_edge.train", "a4d_edge.world"},
-]
+KNOWN_PACKAGE_CYCLES: list[set[str]] = []
 KNOWN_MODULE_CYCLES = [
-    {"a4d_edge.train.trainer", "a4d_edge.train.pretrain"},  # lazy imports both ways
     # the config checks a source's kind against the registry lazily; the sources import the config's types
     {"a4d_edge.runtime.config", "a4d_edge.runtime.pipeline.sources"},
 ]
@@ -357,3 +362,44 @@ def test_the_fewshot_curves_share_one_harness():
     graph = import_graph(top_level=False)
     missing = [m for m in FEWSHOT_CURVES if FEWSHOT_HARNESS not in graph[m]]
     assert not missing, f"few-shot curves not drawn through {FEWSHOT_HARNESS}: {missing}"
+
+
+def test_training_sits_above_the_world_and_its_modules_import_one_way():
+    graph = import_graph(top_level=False)  # lazy imports count
+    upward = [f"{mod} imports {dep}" for mod, deps in sorted(graph.items()) if within(mod, WORLD)
+              for dep in sorted(deps) if within(dep, TRAIN)]
+    assert not upward, "\n".join(upward)
+    train = {m: {d for d in deps if within(d, TRAIN)} for m, deps in graph.items() if within(m, TRAIN)}
+    assert "a4d_edge.train.trainer" in train["a4d_edge.train.pretrain"]  # the check sees the one direction
+    cycles = strongly_connected(train)
+    assert not cycles, "training modules importing each other: " + "; ".join(" <-> ".join(sorted(c)) for c in cycles)
+
+
+def _non_docstring_strings(tree: ast.Module) -> Iterator[str]:
+    """Every string constant of ``tree`` except docstrings (a docstring may name a file it does not read)."""
+    docstrings = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and node.body:
+            first = node.body[0]
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant):
+                docstrings.add(id(first.value))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings:
+            yield node.value
+
+
+def test_world_folders_have_one_reader():
+    mods = source_modules()
+    naming, parsing = [], []
+    for mod, path in sorted(mods.items()):
+        tree = ast.parse(path.read_text(), str(path))
+        if mod != WORLD_READER and any(MARKERS_FILE in text for text in _non_docstring_strings(tree)):
+            naming.append(mod)
+        if mod not in (WORLD_READER, *WORLD_WRITERS):
+            parsing += [f"{mod} imports {a.name}" for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)
+                        for a in node.names if a.name in WRITER_NAMES]
+    assert not naming, f"{MARKERS_FILE} named outside {WORLD_READER}: {naming}"
+    assert not parsing, "world markers parsed outside the reader and the writers:\n" + "\n".join(parsing)
+    readers = [m for m, deps in import_graph(top_level=False).items() if WORLD_READER in deps]
+    assert {"a4d_edge.train.pretrain", "a4d_edge.train.trainer", "a4d_edge.train.foundation", "a4d_edge.train.probe",
+            "a4d_edge.world.oracle"} <= set(readers)

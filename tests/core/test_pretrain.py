@@ -1,6 +1,5 @@
 """CLIP-style pretraining on world captions, and the shippable (folded, fp16) checkpoint."""
 
-import json
 
 import numpy as np
 import pytest
@@ -10,14 +9,9 @@ pytest.importorskip("open_clip")
 
 from a4d_edge.backbone import ModelSpec, load_backbone  # noqa: E402
 from a4d_edge.errors import ConfigError, UserInputError  # noqa: E402
-from a4d_edge.train.pretrain import (  # noqa: E402
-    PretrainConfig,
-    PretrainParams,
-    caption_targets,
-    contrastive_loss,
-    parse_source,
-    pretrain,
-)
+from a4d_edge.train.caption_loss import caption_targets, contrastive_loss  # noqa: E402
+from a4d_edge.train.pretrain import PretrainConfig, PretrainParams, parse_source, pretrain  # noqa: E402
+from a4d_edge.world.folder import read_markers  # noqa: E402
 
 
 def test_contrastive_loss_is_symmetric_infonce():
@@ -69,7 +63,7 @@ def test_sources_and_params_are_checked():
 @pytest.fixture(scope="module")
 def tiny_world(tmp_path_factory):
     pytest.importorskip("pybullet")
-    from a4d_edge.train.pretrain import generate_pretrain_world
+    from a4d_edge.world.pretrain_world import generate_pretrain_world
 
     out = tmp_path_factory.mktemp("pre_world")
     info = generate_pretrain_world(out, objects=10, views=2, scene_views=0, seed=5, workers=1, progress=False)
@@ -78,9 +72,9 @@ def tiny_world(tmp_path_factory):
 
 
 def test_pretrain_world_has_specs_and_images_and_resumes(tiny_world):
-    from a4d_edge.train.pretrain import generate_pretrain_world
+    from a4d_edge.world.pretrain_world import generate_pretrain_world
 
-    lines = [json.loads(x) for x in (tiny_world / "progress.jsonl").read_text().splitlines()]
+    lines = read_markers(tiny_world)
     assert len(lines) == 10 and all(d["role"] == "pretrain" and "labels" not in d for d in lines)
     assert len(list((tiny_world / "images").glob("*.png"))) == 20
     again = generate_pretrain_world(tiny_world, objects=10, views=2, scene_views=0, seed=5, workers=1, progress=False)

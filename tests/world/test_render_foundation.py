@@ -1,20 +1,18 @@
 """`world render`: label-free foundation data — specs per object, no unseen class, deterministic, resumable."""
 
-import json
-
 import pytest
 
 pytest.importorskip("pybullet")
 
 from a4d_edge.errors import UserInputError  # noqa: E402
-from a4d_edge.train.pretrain import generate_pretrain_world  # noqa: E402
+from a4d_edge.world.folder import read_markers  # noqa: E402
 from a4d_edge.world.generate import DEFAULT_UNSEEN_CLASSES  # noqa: E402
+from a4d_edge.world.pretrain_world import generate_pretrain_world  # noqa: E402
 
 
 def _markers(folder):
     """Marker lines by object (workers finish in any order)."""
-    return sorted((json.loads(x) for x in (folder / "progress.jsonl").read_text().splitlines()),
-                  key=lambda d: d["index"])
+    return sorted(read_markers(folder), key=lambda d: d["index"])
 
 
 @pytest.fixture(scope="module")
