@@ -8,6 +8,12 @@ a deliberately tiny subset of the idea: nested specs built from :class:`Obj`,
 :class:`OneOf`, plus cross-field checks (every per-affordance list has one entry per
 name) in plain Python. :func:`validate` raises :class:`SchemaError` naming the path of
 the first problem, e.g. ``crops[2].prob[0]: expected a number in [0, 1]``.
+
+Every spec answers twice: :meth:`Spec.ok` says only whether a value passes (no path is
+built, nothing raised: the runtime checks every message it publishes, once per frame), and
+:meth:`Spec.check` raises the :class:`SchemaError` that names the problem. :func:`validate`
+runs ``check`` only for a value ``ok`` refused; ``ok`` accepts exactly what ``check``
+accepts (``tests/core/test_schema.py`` compares the two on mutated messages).
 """
 
 from __future__ import annotations
@@ -70,11 +76,30 @@ class Spec:
     def check(self, v: Any, path: str) -> None:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def ok(self, v: Any) -> bool:
+        """Whether ``check`` accepts ``v``, without building paths or raising (the fast path)."""
+        try:
+            self.check(v, "")
+        except SchemaError:
+            return False
+        return True
+
+
+def _is_number(v: Any) -> bool:
+    """A finite int or float that is not a bool (what :class:`Num` takes)."""
+    t = type(v)
+    if t is float:
+        return math.isfinite(v)
+    return not isinstance(v, bool) and isinstance(v, (int, float)) and _finite(v)
+
 
 @dataclass
 class Anything(Spec):
     def check(self, v: Any, path: str) -> None:
         pass
+
+    def ok(self, v: Any) -> bool:
+        return True
 
 
 @dataclass
@@ -96,12 +121,18 @@ class Null(Spec):
         if v is not None:
             raise SchemaError(path, "expected null")
 
+    def ok(self, v: Any) -> bool:
+        return v is None
+
 
 @dataclass
 class Bool(Spec):
     def check(self, v: Any, path: str) -> None:
         if not isinstance(v, bool):
             raise SchemaError(path, f"expected a boolean, got {type(v).__name__}")
+
+    def ok(self, v: Any) -> bool:
+        return isinstance(v, bool)
 
 
 @dataclass
@@ -115,6 +146,9 @@ class Num(Spec):
         if (self.lo is not None and v < self.lo) or (self.hi is not None and v > self.hi):
             raise SchemaError(path, f"expected a number in [{self.lo}, {self.hi}], got {_short(v)}")
 
+    def ok(self, v: Any) -> bool:
+        return _is_number(v) and not ((self.lo is not None and v < self.lo) or (self.hi is not None and v > self.hi))
+
 
 @dataclass
 class Int(Spec):
@@ -126,6 +160,10 @@ class Int(Spec):
             raise SchemaError(path, f"expected an integer, got {v!r}")
         if (self.lo is not None and v < self.lo) or (self.hi is not None and v > self.hi):
             raise SchemaError(path, f"expected an integer in [{self.lo}, {self.hi}], got {_short(v)}")
+
+    def ok(self, v: Any) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool) and not (
+            (self.lo is not None and v < self.lo) or (self.hi is not None and v > self.hi))
 
 
 @dataclass
@@ -142,6 +180,10 @@ class Str(Spec):
         if self.enum is not None and v not in self.enum:
             raise SchemaError(path, f"expected one of {list(self.enum)}, got {v!r}")
 
+    def ok(self, v: Any) -> bool:
+        return isinstance(v, str) and self.min_len <= len(v) <= self.max_len and (
+            self.enum is None or v in self.enum)
+
 
 @dataclass
 class Arr(Spec):
@@ -157,6 +199,11 @@ class Arr(Spec):
         for i, x in enumerate(v):
             self.items.check(x, f"{path}[{i}]")
 
+    def ok(self, v: Any) -> bool:
+        if not isinstance(v, list) or not (self.min_items <= len(v) <= self.max_items):
+            return False
+        return all(map(self.items.ok, v))
+
 
 @dataclass
 class OneOf(Spec):
@@ -171,6 +218,9 @@ class OneOf(Spec):
             except SchemaError as e:
                 errors.append(e.problem)
         raise SchemaError(path, " or ".join(errors))
+
+    def ok(self, v: Any) -> bool:
+        return any(opt.ok(v) for opt in self.options)
 
 
 @dataclass
@@ -194,6 +244,21 @@ class Obj(Spec):
             if unknown:
                 raise SchemaError(path, f"unexpected keys {sorted(unknown)}")
 
+    def ok(self, v: Any) -> bool:
+        if not isinstance(v, dict):
+            return False
+        for k, spec in self.required.items():
+            if k not in v or not spec.ok(v[k]):
+                return False
+        for k, spec in self.optional.items():
+            if k in v and not spec.ok(v[k]):
+                return False
+        if not self.extra:
+            for k in v:
+                if k not in self.required and k not in self.optional:
+                    return False
+        return True
+
 
 @dataclass
 class Map(Spec):
@@ -211,6 +276,10 @@ class Map(Spec):
         for k, x in v.items():
             self.keys.check(k, _join(path, str(k)))
             self.values.check(x, _join(path, str(k)))
+
+    def ok(self, v: Any) -> bool:
+        return isinstance(v, dict) and len(v) <= self.max_items and all(
+            self.keys.ok(k) and self.values.ok(x) for k, x in v.items())
 
 
 def _join(path: str, key: str) -> str:
@@ -434,7 +503,8 @@ def validate(kind: str, msg: Any) -> dict[str, Any]:
         spec = SPECS[kind]
     except KeyError:
         raise SchemaError("", f"unknown schema {kind!r}") from None
-    spec.check(msg, "")
+    if not spec.ok(msg):
+        spec.check(msg, "")
     if kind == AFFORDANCE:
         k = len(msg["names"])
         dim = None

@@ -1,5 +1,7 @@
 """Wire messages are checked by a4d_edge.schema, which names the path of the first problem."""
 
+import copy
+
 import pytest
 
 from a4d_edge import schema
@@ -36,3 +38,65 @@ def test_schema_accepts_and_names_the_problem():
         schema.validate(schema.AFFORDANCE, _aff_msg(tau=float("nan")))
     assert not schema.is_valid(schema.ROIS, {"seq": 1, "boxes": [[0, 0, 1]]})
     assert schema.is_valid(schema.ROIS, {"seq": 1, "boxes": [[0, 0, 1, 1]], "extra": "ok"})
+
+
+def _leaves(v, path=()):
+    """Every (path, value) of a JSON message, containers included."""
+    yield path, v
+    if isinstance(v, dict):
+        for k, x in v.items():
+            yield from _leaves(x, (*path, k))
+    elif isinstance(v, list):
+        for i, x in enumerate(v):
+            yield from _leaves(x, (*path, i))
+
+
+def _replaced(msg, path, new):
+    out = copy.deepcopy(msg)
+    if not path:
+        return new
+    node = out
+    for k in path[:-1]:
+        node = node[k]
+    node[path[-1]] = new
+    return out
+
+
+# What a mutated leaf becomes: wrong types, bounds, lengths, non-finite and huge numbers, extra keys.
+MUTATIONS = (None, True, False, 0, -1, 1, 0.5, 1.5, -0.5, 2 ** 63, 10 ** 400, float("nan"), float("inf"), "", "x",
+             "x" * 5000, "uncertain", [], [0], [0, 0, 4, 4], [True], {}, {"extra": 1})
+
+
+def test_the_fast_path_accepts_exactly_what_check_accepts():
+    """``Spec.ok`` (what validate runs first) and ``Spec.check`` agree on every message kind,
+    with each leaf of its example replaced by values of every type, and with keys removed."""
+    from a4d_edge import protocol
+
+    accepted = refused = 0
+    for kind, spec in schema.SPECS.items():
+        if kind not in protocol.EXAMPLES:
+            continue
+        base = protocol.example(kind)
+        variants = [base]
+        for path, value in list(_leaves(base)):
+            variants += [_replaced(base, path, m) for m in MUTATIONS]
+            if path and isinstance(value, dict):
+                variants.append(_replaced(base, path, {**value, "unexpected_key": 1}))
+            if path:
+                parent = copy.deepcopy(base)
+                node = parent
+                for k in path[:-1]:
+                    node = node[k]
+                if isinstance(node, dict):
+                    del node[path[-1]]
+                    variants.append(parent)
+        for v in variants:
+            try:
+                spec.check(v, "")
+                checked = True
+            except schema.SchemaError:
+                checked = False
+            assert spec.ok(v) == checked, (kind, v)
+            accepted += checked
+            refused += not checked
+    assert accepted > 100 and refused > 1000  # both verdicts compared, many times
