@@ -152,6 +152,11 @@ class Dedup:
         while self._items and now - self._items[0].t > self.window_s:
             self._items.popleft()
 
+    def remembers(self) -> bool:
+        """Whether any crop of the last ``window_s`` is remembered (none: nothing can match)."""
+        self._expire(self.clock())
+        return bool(self._items)
+
     @staticmethod
     def _unit(emb: np.ndarray | None) -> np.ndarray | None:
         if emb is None:
@@ -284,12 +289,14 @@ class UncertainForwarder:
         """
         audit = not requested and meta.get("reason") == "audit"
         key = None
-        if not requested:
-            key = identity_key(meta.get("camera"), meta.get("object_id"), crop_rgb)
         encoder = str(meta.get("encoder", ""))
         dedup, bucket = (self.audit_dedup, self.audit_bucket) if audit else (self.dedup, self.bucket)
         if not requested:
             with self._lock:
+                # the identity (a pixel hash without an object id, ~0.1 ms) is needed only against
+                # remembered crops, or to remember this one once queued
+                if dedup.remembers():
+                    key = identity_key(meta.get("camera"), meta.get("object_id"), crop_rgb)
                 rule = dedup.match(embedding, key, encoder, graph_cosine)
                 if rule is not None:
                     self.stats.uncertain(False, "duplicate", audit=audit, rule=rule)
@@ -306,6 +313,8 @@ class UncertainForwarder:
             self.stats.uncertain(False, "queue_full", audit=audit)
             return False
         if not requested:  # remembered once queued: a crop dropped for its budget may come again
+            if key is None:
+                key = identity_key(meta.get("camera"), meta.get("object_id"), crop_rgb)
             with self._lock:
                 dedup.add(embedding, key, encoder)
         return True

@@ -42,24 +42,32 @@ def affordance_message(*, robot: str, camera: str, seq: int, stamp_ns: int, sour
                        include_embedding: bool) -> dict[str, Any]:
     """``crops`` is [(box, object_id, detector_label)], ``outputs`` the engine's dict (None without crops)."""
     out_crops = []
-    # What planners act on (a4d_edge.method.state): from η and the τ the graph was run with.
-    states = method.state(outputs["prob"], active.tau) if outputs is not None and len(crops) else None
-    for i, (box, oid, label) in enumerate(crops):
-        if outputs is None or states is None:
+    if crops:
+        if outputs is None:
             raise ValueError("crops without engine outputs")
-        c: dict[str, Any] = {
-            "box": [int(v) for v in box],
-            "object_id": oid,
-            "prob": outputs["prob"][i].tolist(),
-            "label": [bool(v) for v in outputs["label"][i]],
-            "uncertain": [bool(v) for v in outputs["uncertain"][i]],
-            "state": [str(v) for v in states[i]],
-        }
-        if label is not None:
-            c["detector_label"] = label
-        if include_embedding:
-            c["embedding"] = outputs["embedding"][i].tolist()
-        out_crops.append(c)
+        # whole arrays to Python lists at once (floats, bools, strs), then one row per crop
+        n = len(crops)
+        probs = outputs["prob"][:n]
+        prob_rows = probs.tolist()
+        label_rows = np.asarray(outputs["label"][:n], dtype=bool).tolist()
+        unc_rows = np.asarray(outputs["uncertain"][:n], dtype=bool).tolist()
+        # What planners act on (a4d_edge.method.state): from η and the τ the graph was run with.
+        state_rows = method.state(probs, active.tau).tolist()
+        emb_rows = outputs["embedding"][:n].tolist() if include_embedding else None
+        for i, (box, oid, label) in enumerate(crops):
+            c: dict[str, Any] = {
+                "box": [int(v) for v in box],
+                "object_id": oid,
+                "prob": prob_rows[i],
+                "label": label_rows[i],
+                "uncertain": unc_rows[i],
+                "state": state_rows[i],
+            }
+            if label is not None:
+                c["detector_label"] = label
+            if emb_rows is not None:
+                c["embedding"] = emb_rows[i]
+            out_crops.append(c)
     msg = {
         "schema": schema.AFFORDANCE,
         "robot": robot,

@@ -166,11 +166,12 @@ class CameraWorker:
                 out: dict[str, np.ndarray] | None = None
                 if batch is not None:
                     out = active.engine.run(batch, active.head, active.tau)
-                    if self.keep_crops is not None:
-                        self.keep_crops(batch)
                 t3 = time.perf_counter()
                 timings = {**base, "preprocess": (t2 - t1) * 1e3, "inference": (t3 - t2) * 1e3}
-                return self._hand_out(frame, seq, rois, plan, kept, out, active, timings, t_start, t3)
+                served = self._hand_out(frame, seq, rois, plan, kept, out, active, timings, t_start, t3)
+            if batch is not None and self.keep_crops is not None:  # once the message is out: off its latency
+                self.keep_crops(batch)
+            return served
         pcfg = shared.active_preprocess()
         for _ in range(3):  # a model swap between prepare and the run: prepare again (bounded)
             t1 = time.perf_counter()
