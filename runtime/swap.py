@@ -37,7 +37,7 @@ from a4d_edge.keys import TrustedKeys
 from a4d_edge.method import predict
 from a4d_edge.preprocess import prepare
 
-from .active import Active, ActiveSlot, active_from_bundle, builtin_active
+from .active import Active, ActiveSlot, active_from_bundle
 from .engine import InferenceEngine
 from .status import Stats
 
@@ -426,5 +426,4 @@ class BundleManager:
         return False
 
 
-__all__ = ["Active", "ActiveSlot", "BundleManager", "Claim", "read_claim", "builtin_active", "active_from_bundle",
-           "smoke_test", "SMOKE_FAILED", "ACTIVE_FILE"]
+__all__ = ["BundleManager", "Claim", "read_claim", "smoke_test", "SMOKE_FAILED", "ACTIVE_FILE"]

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from a4d_edge import method, schema
+from a4d_edge.runtime.active import builtin_active
 from a4d_edge.runtime.engine import Head, InferenceEngine
 from a4d_edge.runtime.messages import affordance_message
-from a4d_edge.runtime.swap import builtin_active
 from helpers.runtime import scene
 from helpers.toy import TOY_GRAPH, toy_head
 

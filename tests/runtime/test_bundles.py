@@ -9,9 +9,10 @@ from a4d_edge import bundle as B
 from a4d_edge.contract import ack_key, bundle_key
 from a4d_edge.errors import RejectReason
 from a4d_edge.keys import SigningKey, TrustedKeys
+from a4d_edge.runtime.active import ActiveSlot, builtin_active
 from a4d_edge.runtime.engine import InferenceEngine
 from a4d_edge.runtime.status import Stats
-from a4d_edge.runtime.swap import ActiveSlot, BundleManager, builtin_active, read_claim
+from a4d_edge.runtime.swap import BundleManager, read_claim
 from helpers.runtime import BLOCK, Collector, free_port, make_bundle, status
 
 pytestmark = pytest.mark.lean

@@ -139,7 +139,8 @@ def test_the_shipped_v1_model_serves_a_lambda_fitted_bundle_as_method(tmp_path):
     were fitted on λ, the runtime's η (and the swap's smoke test) is method.py's."""
     from a4d_edge import bundle as B
     from a4d_edge.keys import SigningKey, TrustedKeys
-    from a4d_edge.runtime.swap import Active, smoke_test
+    from a4d_edge.runtime.active import Active
+    from a4d_edge.runtime.swap import smoke_test
     from helpers.runtime import save_pub
 
     eng = InferenceEngine(DEFAULT / "model.onnx", threads=1)

@@ -21,13 +21,13 @@ import zenoh
 from a4d_edge import contract, method
 from a4d_edge.config import from_dict
 from a4d_edge.preprocess import prepare
+from a4d_edge.runtime.active import ActiveSlot, builtin_active
 from a4d_edge.runtime.config import RuntimeConfig
 from a4d_edge.runtime.engine import Head, InferenceEngine
 from a4d_edge.runtime.infer import SharedInference
 from a4d_edge.runtime.intake import frame_from_sample
 from a4d_edge.runtime.node import RuntimeNode
 from a4d_edge.runtime.rois import crop_boxes, reduced_scale
-from a4d_edge.runtime.swap import ActiveSlot, builtin_active
 from helpers.runtime import (
     BLOCK,
     Collector,

@@ -9,12 +9,13 @@ import pytest
 from a4d_edge.bundle import pack
 from a4d_edge.errors import InputRejected
 from a4d_edge.keys import SigningKey, TrustedKeys
+from a4d_edge.runtime.active import ActiveSlot, builtin_active
 from a4d_edge.runtime.engine import InferenceEngine
 from a4d_edge.runtime.forward import Dedup, TokenBucket
 from a4d_edge.runtime.intake import frame_from_sample
 from a4d_edge.runtime.rois import RoiBoard, crop_boxes, parse_rois
 from a4d_edge.runtime.status import Stats
-from a4d_edge.runtime.swap import ACTIVE_FILE, ActiveSlot, BundleManager, builtin_active, smoke_test
+from a4d_edge.runtime.swap import ACTIVE_FILE, BundleManager, smoke_test
 from helpers.runtime import encode, make_bundle, npy, resign, scene
 
 pytestmark = pytest.mark.lean
