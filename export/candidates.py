@@ -8,7 +8,9 @@ machine, replaces it. An OpenVINO candidate must also pass when its graph runs o
 onnxruntime (the robot's default backend), so what ships is safe either way.
 
 Names: onnxruntime candidates keep the graph's name (``fp32``, ``int8`` = dynamic
-MatMul-only, ``int8-static`` = QDQ per-channel, ``int8-nncf``); OpenVINO ones are
+MatMul-only, ``int8-pc`` = the same with per-channel weights, ``int8-mixed`` = dynamic except
+the blocks a per-block scan found sensitive (export/sensitivity.py), ``int8-static`` = QDQ
+per-channel, ``int8-nncf``); OpenVINO ones are
 ``openvino:<graph>`` plus ``openvino:bf16`` (the fp32 graph, encoder computed in bf16).
 """
 
@@ -31,6 +33,7 @@ log = logging.getLogger(__name__)
 
 BASELINE = "fp32"
 ORT, OV = "onnxruntime", "openvino"
+DYNAMIC = ("int8", "int8-pc", "int8-mixed")  # onnxruntime's dynamic-quantisation kernels: no OpenVINO twin
 
 
 @dataclass
@@ -94,13 +97,18 @@ def _nncf_available() -> bool:
 
 def build_graphs(encoder: onnx.ModelProto, wrap: Callable[[onnx.ModelProto, str], bytes], *, int8: str,
                  conv_share: float, calib_pixels: np.ndarray | None, backends: Sequence[str],
-                 ) -> tuple[dict[str, bytes], dict[str, str]]:
+                 score: Callable[[onnx.ModelProto], ParityReport] | None = None, limits: Limits | None = None,
+                 sensitivity_out: list | None = None) -> tuple[dict[str, bytes], dict[str, str]]:
     """The graphs worth trying for this encoder, and a note for each one tried or skipped.
 
     ``wrap(encoder, precision)`` fuses an encoder with the head (bytes). ``conv_share`` is the
-    Conv share of the encoder's FLOPs: static QDQ is for convolutional encoders. Static and NNCF
-    int8 need ``calib_pixels`` (normalised crops of the dataset's ``calib`` split).
+    Conv share of the encoder's FLOPs: static QDQ over every op is for convolutional encoders,
+    static MatMul-only and the per-block scan for transformers. Static and NNCF int8 need
+    ``calib_pixels`` (normalised crops of the dataset's ``calib`` split); the scan and the mixed
+    graph need ``score`` (an int8 encoder → its parity on those crops, export/sensitivity.py),
+    and append the scan's rows to ``sensitivity_out``.
     """
+    from . import sensitivity
     from .compact import expand_fp16
     from .quantize import quantize_encoder_dynamic, quantize_encoder_nncf, quantize_encoder_static
 
@@ -112,21 +120,44 @@ def build_graphs(encoder: onnx.ModelProto, wrap: Callable[[onnx.ModelProto, str]
     plain = expand_fp16(encoder)  # quantisers must see the weights where a Conv or MatMul reads them
     graphs["int8"] = wrap(quantize_encoder_dynamic(plain), "int8")
     notes["int8"] = "dynamic, MatMul-only"
+    transformer = conv_share < 0.5
+    if transformer:
+        graphs["int8-pc"] = wrap(quantize_encoder_dynamic(plain, per_channel=True), "int8")
+        notes["int8-pc"] = "dynamic, MatMul-only, per-channel weights"
     if calib_pixels is None or not len(calib_pixels):
         notes["int8-static"] = notes["int8-nncf"] = "not built: no calibration dataset (--calib-dataset)"
+        if transformer:
+            notes["int8-mixed"] = "not built: no calibration dataset (--calib-dataset)"
         return graphs, notes
     n = len(calib_pixels)
-    if conv_share >= 0.5:
+    if not transformer:
         graphs["int8-static"] = wrap(quantize_encoder_static(plain, calib_pixels), "int8")
         notes["int8-static"] = f"static QDQ, per-channel int8 weights, uint8 activations, MinMax over {n} calib crops"
     else:
-        notes["int8-static"] = f"not built: Conv is {conv_share:.0%} of the FLOPs (static QDQ is for CNNs)"
+        graphs["int8-static"] = wrap(quantize_encoder_static(plain, calib_pixels, op_types=("MatMul",)), "int8")
+        notes["int8-static"] = (f"static QDQ MatMul-only, per-channel int8 weights, uint8 activations, MinMax over "
+                                f"{n} calib crops")
+        if score is None:
+            notes["int8-mixed"] = "not built: nothing to score blocks with"
+        else:
+            lim = limits or Limits()
+            groups = sensitivity.matmul_groups(plain)
+            rows = sensitivity.scan(plain, score, groups)
+            if sensitivity_out is not None:
+                sensitivity_out.extend(rows)
+            graph, kept, p = sensitivity.mixed(plain, score, rows, groups, lim.max_flip_rate, lim.max_prob_drift)
+            if not kept:
+                notes["int8-mixed"] = "not built: every block in int8 already passes on the calib crops (= int8)"
+            else:
+                graphs["int8-mixed"] = wrap(graph, "int8")
+                notes["int8-mixed"] = (f"dynamic int8 except {', '.join(kept)} (the most sensitive on {n} calib "
+                                       f"crops; there {p.decision_flips}/{p.decisions} flips, max |Δη| "
+                                       f"{p.max_abs_prob:.4f})")
     if OV not in backends:
         notes["int8-nncf"] = "not built: openvino not among the backends"
     elif not _nncf_available():
         notes["int8-nncf"] = "not built: nncf is not installed (pip install 'a4d-edge[openvino]')"
     else:
-        transformer = conv_share < 0.5
         graphs["int8-nncf"] = wrap(quantize_encoder_nncf(plain, calib_pixels, transformer=transformer), "int8")
         notes["int8-nncf"] = (f"NNCF post-training quantisation ({'transformer' if transformer else 'CNN'} preset, "
                               f"{n} calib crops)")
@@ -142,7 +173,7 @@ def candidates(graphs: dict[str, bytes], backends: Sequence[str], notes: dict[st
     out = [Candidate(k, ORT, k, b, notes.get(k, "")) for k, b in graphs.items()]
     if OV in backends:
         for k, b in graphs.items():
-            if k == "int8":  # dynamic quantisation is an onnxruntime kernel; OpenVINO has its own int8 (NNCF)
+            if k in DYNAMIC:  # dynamic quantisation is an onnxruntime kernel; OpenVINO has its own int8 (NNCF)
                 continue
             out.append(Candidate(f"{OV}:{k}", OV, k, b, notes.get(k, "")))
         if bf16 is None:

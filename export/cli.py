@@ -57,6 +57,9 @@ def register_bench(bench_sub) -> None:
                    help="keep MobileOne/FastViT train-time branches on both sides (to see what folding buys)")
     b.add_argument("--save-graphs", default=None, metavar="DIR",
                    help="also write every candidate graph (<graph>.onnx) and the chosen one (model.onnx) here")
+    b.add_argument("--sensitivity", default=None, metavar="PNG",
+                   help="print the per-block int8 sensitivity scan (a transformer, with calibration crops) and plot "
+                        "it here: which blocks move η, and so why int8 failed the gate and what int8-mixed keeps float")
     b.add_argument("--json", default=None, help="also write rows, gate and peak as JSON")
     b.add_argument("--png", default=None, help="also plot latency against batch size per backend (PNG)")
     b.set_defaults(func=_bench)
@@ -245,6 +248,7 @@ def _bench(args) -> int:
     from .flops import graph_flops, matmul_peak
     from .pipeline import candidate_weight_bytes
     from .quantize import encoder_input_name
+    from .sensitivity import calib_score
     from .verify import verify_against
 
     backends = cand.resolve_backends(args.backends)
@@ -295,11 +299,15 @@ def _bench(args) -> int:
     images = _verification_images(args, cfg)
     calib = _calibration_images(args, cfg)
     flops = graph_flops(enc, {encoder_input_name(enc): normalize(images[:1], cfg)})
+    head = Head(axes, tables)
+    limits = cand.Limits(args.max_flip_rate, args.max_prob_drift)
+    score = None if calib is None or not len(calib) else calib_score(wrap, enc, calib, head, tau, args.threads)
+    scanned: list = []
     graphs, notes = cand.build_graphs(enc, wrap, int8="off" if args.no_int8 else "auto", conv_share=flops["conv_share"],
-                                      calib_pixels=None if calib is None else normalize(calib, cfg), backends=backends)
+                                      calib_pixels=None if calib is None else normalize(calib, cfg), backends=backends,
+                                      score=score, limits=limits, sensitivity_out=scanned)
     cands = cand.candidates(graphs, backends, notes)
     engines = cand.engines(cands, args.threads)
-    head = Head(axes, tables)
     if torch_fn is not None:
         ref = m.predict(image_embeddings(bb, images), axes, tables, tau)
     else:
@@ -310,7 +318,6 @@ def _bench(args) -> int:
                         repeats=args.repeats, batches=args.batches, tau=tau, gflops_per_image=flops["gflops"],
                         weight_bytes=wbytes, clock="cpu" if args.cpu_time else "wall")
     batch1 = {r["backend"]: r for r in rows if r["batch"] == min(args.batches)}
-    limits = cand.Limits(args.max_flip_rate, args.max_prob_drift)
     decision = cand.choose(cands, parity, batch1, limits)
     peak = None if args.no_peak else matmul_peak(args.threads, openvino=cand.OV in backends)
     print(format_table(rows))
@@ -322,13 +329,25 @@ def _bench(args) -> int:
     print(f"gate ({len(images)} images × {axes.k} axes, against the fp32 "
           f"{'torch model' if torch_fn else 'graph'}; ratios at batch {min(args.batches)}):")
     _print_decision({"decision": decision.to_dict(), "graph_notes": notes})
+    if args.sensitivity:
+        from .sensitivity import format_sensitivity, plot_sensitivity
+
+        if not scanned:
+            raise UserInputError("no sensitivity scan ran: it needs a transformer encoder, int8 on and calibration "
+                                 "crops (--verify-dataset or --calib-dataset)")
+        print(f"int8 sensitivity, one block at a time against the float graph ({len(calib)} calib crops × "
+              f"{axes.k} axes):")
+        print(format_sensitivity(scanned))
+        plot_sensitivity(scanned, args.sensitivity, f"{arch}: int8 one block at a time", args.max_prob_drift)
+        print(f"wrote {args.sensitivity}")
     if args.json:
         Path(args.json).write_text(json.dumps({
             "arch": arch, "rows": rows, "gflops_per_image": flops["gflops"], "gflops_by_op": flops["by_op"],
             "weight_bytes": wbytes, "peak_gflops_s": peak, "parity": {k: p.to_dict() for k, p in parity.items()},
             "decision": decision.to_dict(), "graph_notes": notes, "backends": list(backends),
             "reparameterized_blocks": folded, "verify_images": len(images),
-            "calibration_crops": 0 if calib is None else len(calib)}, indent=2))
+            "calibration_crops": 0 if calib is None else len(calib),
+            "int8_sensitivity": [r.to_dict() for r in scanned]}, indent=2))
     if args.png:
         plot_latency(rows, args.png, f"{arch}, K={axes.k}, {args.threads} threads")
     if args.save_graphs:

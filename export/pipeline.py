@@ -71,6 +71,7 @@ def export_fused(bb, axes: AxisSet, tables: CalibrationTables, opts: ExportOptio
     from .flops import graph_flops
     from .quantize import encoder_input_name
     from .reparam import reparameterizable
+    from .sensitivity import calib_score
 
     torch.set_num_threads(opts.threads)
     backends = cand.resolve_backends(opts.backends)
@@ -103,11 +104,15 @@ def export_fused(bb, axes: AxisSet, tables: CalibrationTables, opts: ExportOptio
         return data
 
     calib_px = normalize(calib, bb.preprocess) if calib is not None and len(calib) else None
+    head = Head(axes, tables)
+    limits = cand.Limits(opts.max_flip_rate, opts.max_prob_drift, opts.min_speedup)
+    score = None if calib_px is None else calib_score(wrap, enc, calib, head, opts.tau, opts.threads)
+    scanned: list = []
     graphs, notes = cand.build_graphs(enc, wrap, int8=opts.int8, conv_share=flops["conv_share"],
-                                      calib_pixels=calib_px, backends=backends)
+                                      calib_pixels=calib_px, backends=backends, score=score, limits=limits,
+                                      sensitivity_out=scanned)
     cands = cand.candidates(graphs, backends, notes)
     engines = cand.engines(cands, opts.threads)
-    head = Head(axes, tables)
     ref = m.predict(image_embeddings(bb, images), axes, tables, opts.tau)
     parity: dict[str, ParityReport] = {k: verify_against(e, images, ref, head, opts.tau) for k, e in engines.items()}
     for k, p in parity.items():
@@ -118,7 +123,6 @@ def export_fused(bb, axes: AxisSet, tables: CalibrationTables, opts: ExportOptio
     one = images[:1]
     timing = interleaved({k: (lambda e=e: e.run(one, head, opts.tau)) for k, e in engines.items()},
                          repeats=opts.timing_repeats)
-    limits = cand.Limits(opts.max_flip_rate, opts.max_prob_drift, opts.min_speedup)
     decision = cand.choose(cands, parity, timing, limits, opts.int8)
     chosen = next(c for c in cands if c.name == decision.chosen)
     dedup = None
@@ -151,6 +155,7 @@ def export_fused(bb, axes: AxisSet, tables: CalibrationTables, opts: ExportOptio
         "fp16_weight_rounding": rounding,
         "weights_stored_fp16": stored_fp16_fraction(onnx.load_from_string(graphs["fp32"])),
         "dedup": dedup,
+        "int8_sensitivity": [r.to_dict() for r in scanned],
     }
     atomic_write_text(out / "export_report.json", json.dumps(report, indent=2))
     log.info("wrote %s (%s): %s", out / "model.onnx", decision.chosen, decision.why)

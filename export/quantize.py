@@ -1,6 +1,7 @@
 """int8 for the encoder, three ways, each tried only where it can pay and kept only if the gate passes.
 
-- :func:`quantize_encoder_dynamic`: dynamic, MatMul-only (transformer MatMuls gain most).
+- :func:`quantize_encoder_dynamic`: dynamic, MatMul-only (transformer MatMuls gain most),
+  per-tensor or per-channel, all MatMuls or a chosen set (export/sensitivity.py).
 - :func:`quantize_encoder_static`: static QDQ with per-channel weights, activations
   calibrated on real dataset crops, for convolutional encoders.
 - :func:`quantize_encoder_nncf`: NNCF post-training quantisation (the ``openvino`` extra),
@@ -39,14 +40,32 @@ def _pre_processed(encoder: onnx.ModelProto, tmp: str) -> Path:
     return pre
 
 
-def quantize_encoder_dynamic(encoder: onnx.ModelProto) -> onnx.ModelProto:
+def quantize_encoder_dynamic(encoder: onnx.ModelProto, *, per_channel: bool = False,
+                             only: tuple[str, ...] | None = None, exclude: tuple[str, ...] = ()) -> onnx.ModelProto:
+    """Dynamic int8 MatMuls. ``only`` / ``exclude`` name encoder nodes: a sensitivity scan
+    quantises one block at a time, a mixed-precision graph keeps its sensitive blocks float."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     with tempfile.TemporaryDirectory() as tmp:
         pre, dst = _pre_processed(encoder, tmp), Path(tmp, "enc.int8.onnx")
+        renamed = _renamed(onnx.load(str(pre))) if only is not None or exclude else {}
         quantize_dynamic(str(pre), str(dst), op_types_to_quantize=["MatMul"], weight_type=QuantType.QInt8,
-                         per_channel=False)
+                         per_channel=per_channel,
+                         nodes_to_quantize=None if only is None else [m for n in only for m in renamed.get(n, [n])],
+                         nodes_to_exclude=[m for n in exclude for m in renamed.get(n, [n])] or None)
         return onnx.load(str(dst))
+
+
+def _renamed(pre: onnx.ModelProto) -> dict[str, list[str]]:
+    """Encoder node name → the names pre-processing gave it (a MatMul fused with its Add becomes the
+    Gemm ``<name>/MatMulAddFusion``, which the quantiser splits again into ``…_MatMul``), so nodes
+    chosen on the exported graph are found after it."""
+    out: dict[str, list[str]] = {}
+    for n in pre.graph.node:
+        if n.op_type in ("MatMul", "Gemm") and n.name:
+            names = [n.name] if n.op_type == "MatMul" else [n.name, n.name + "_MatMul"]
+            out.setdefault(n.name.split("/MatMulAddFusion")[0], []).extend(names)
+    return out
 
 
 def encoder_input_name(encoder: onnx.ModelProto) -> str:
