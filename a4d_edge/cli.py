@@ -25,7 +25,7 @@ SUBCOMMAND_MODULES = [
     "a4d_edge.commands.calibrate",
     "a4d_edge.commands.evaluate",
     "a4d_edge.commands.demo",
-    "a4d_edge.recipe",
+    "a4d_edge.apps.recipe",
     "a4d_edge.export.cli",
     "a4d_edge.world.cli",
     "a4d_edge.commands.record",  # the sink beside the world's camera sources

@@ -39,7 +39,9 @@ from .fsutil import atomic_write_text
 from .vocabulary import check_name
 
 FORMAT = "a4d.dataset/v1"
-SPLITS = ("train", "calib", "test_A", "test_B", "test_C", "test_D")
+# The settings of the paper's Table 1: seen/unseen classes × seen/unseen affordances (README, "Dataset format").
+TEST_SPLITS = ("test_A", "test_B", "test_C", "test_D")
+SPLITS = ("train", "calib", *TEST_SPLITS)
 LABELS_FILE = "labels.jsonl"
 META_FILE = "dataset.json"
 SPLIT_LETTERS = "paper"  # dataset.json's marker: test_B/test_C carry the paper's letters

@@ -18,8 +18,12 @@ log = logging.getLogger(__name__)
 _PACKAGE = Path(__file__).resolve().parent
 _CHECKOUT = _PACKAGE.parent
 
+# The shipped model's signing key pair: publicly known (it ships in the repository), so it signs the
+# shipped bundle and the demo's bundles and nothing a real robot should trust.
+DEMO_KEY = "demo_key.DEMO-ONLY.pem"
+DEMO_PUB = "demo_key.pub"
 # The files of models/default a robot needs (model.pt and the reports stay in the checkout).
-DEFAULT_MODEL_FILES = ("model.onnx", "bundle.a4db", "demo_key.pub", "MODEL_CARD.md", "a4d-small-cnn.json")
+DEFAULT_MODEL_FILES = ("model.onnx", "bundle.a4db", DEMO_PUB, "MODEL_CARD.md", "a4d-small-cnn.json")
 # The default model path a config or `a4d-edge run` names (runtime/config.py's default).
 DEFAULT_MODEL_REL = Path("models") / "default" / "model.onnx"
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..learning import LEARNERS
 from .cliutil import add_parser
 
 CHECKOUT_MODELS = Path(__file__).resolve().parents[2] / "models" / "default"
@@ -19,7 +20,7 @@ def register(sub) -> None:
     p.add_argument("--frames", type=int, default=8, help="annotated frames to save")
     p.add_argument("--task", default="drive onto the low platform", help="the planner's task")
     p.add_argument("--affordance", default="traversable", help="the affordance the task needs")
-    p.add_argument("--learner", choices=("prototype", "text"), default="prototype", help="discovery learner")
+    p.add_argument("--learner", choices=LEARNERS, default="prototype", help="discovery learner")
     p.add_argument("--min-labels", type=int, default=16, help="labels before a new axis is learned")
     p.add_argument("--seed", type=int, default=0, help="world camera seed")
     p.add_argument("--work", default=None, help="keep configs, stores and logs here (default: a temp folder)")
@@ -27,7 +28,7 @@ def register(sub) -> None:
 
 
 def _demo(args) -> int:
-    from ..demo import DemoOptions, run_demo
+    from ..apps.demo import DemoOptions, run_demo
 
     # Absolute paths: the demo's processes run in their own folder, and it may start from any directory.
     model_dir = (Path(args.model_dir) if args.model_dir else CHECKOUT_MODELS).resolve()

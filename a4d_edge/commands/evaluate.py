@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import UserInputError
+from ..train import VARIANTS
 from .cliutil import add_parser, load_engine
 
 
@@ -87,7 +88,7 @@ def _register_report(sub) -> None:
                    help="open_clip architecture (default: the model folder's, else a4d-small-cnn)")
     r.add_argument("--init-weights", default=None,
                    help="weights the variants start from, e.g. a pretrained checkpoint (default: random init)")
-    r.add_argument("--variant", choices=["frozen_text", "frozen_vision", "unfrozen"], default=None,
+    r.add_argument("--variant", choices=VARIANTS, default=None,
                    help="the variant the single-model experiments train (default: the model folder's recipe, "
                         "else frozen_text)")
     r.add_argument("--epochs", type=int, default=None, help="training epochs (default: the recipe's, else 10)")

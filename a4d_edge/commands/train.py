@@ -8,6 +8,7 @@ import re
 from pathlib import Path
 
 from ..errors import UserInputError
+from ..train import VARIANTS
 from .cliutil import add_parser, quiet_open_clip
 
 # What a resumed run must share with the run whose checkpoints it finds.
@@ -22,7 +23,7 @@ def register(sub) -> None:
                         "(all keys: --print-config)")
     p.add_argument("--dataset", default=None, help="= --set dataset=DIR (an a4d.dataset/v1 folder)")
     p.add_argument("--out", default=None, help="= --set out=DIR (checkpoints, model.pt, train_report.json)")
-    p.add_argument("--variant", choices=["frozen_text", "frozen_vision", "unfrozen"], default=None,
+    p.add_argument("--variant", choices=VARIANTS, default=None,
                    help="= --set train.variant=V: which tower trains (default: frozen_vision)")
     p.add_argument("--no-resume", action="store_true", help="start again even if checkpoints exist")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (for logs)")

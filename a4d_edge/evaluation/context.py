@@ -24,11 +24,11 @@ import numpy as np
 from ..dataset import FORMAT, LABELS_FILE, META_FILE, Dataset, Record, load_dataset
 from ..errors import UserInputError
 from ..fsutil import atomic_write_text
+from ..train import VARIANTS
 
 log = logging.getLogger("a4d_edge.evaluation")
 
 CODE_VERSION = "eval-report/1"  # bump when a section's arithmetic changes: its cached results are redone
-VARIANTS = ("frozen_text", "frozen_vision", "unfrozen")
 SECTIONS = ("settings", "per_affordance", "acquisition", "noise", "incremental", "uncertainty", "conformal",
             "fidelity")
 INCREMENTAL_ADDED = ("graspable", "movable", "supportable")  # the paper's three rounds, where the dataset has them

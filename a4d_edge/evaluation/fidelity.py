@@ -13,10 +13,11 @@ from typing import Any
 import numpy as np
 
 from .. import method as m
+from ..dataset import TEST_SPLITS
 from ..evaluate import graph_outputs
 from ..preprocess import load_image, prepare
 from .context import Context
-from .models import LETTER, TEST_SPLITS
+from .models import LETTER
 
 
 def compute(ctx: Context) -> dict:

@@ -20,7 +20,6 @@ from ..vocabulary import PROMPT_TEMPLATE, AffordancePrompt
 from .context import Context, TrainedModel
 from .metrics import Predictions, from_embeddings, from_graph_outputs
 
-TEST_SPLITS = ("test_A", "test_B", "test_C", "test_D")
 #: how tables and conformal sets are fitted; part of the cache key of every section that fits them
 CALIBRATION_FIT = "lambda"  # unclipped λ (graph contract a4d.fused/v2); before: r = clip(λ, 0, 1)
 LETTER = {"test_A": "A", "test_B": "B", "test_C": "C", "test_D": "D"}

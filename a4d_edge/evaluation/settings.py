@@ -13,13 +13,14 @@ from typing import Any
 
 import numpy as np
 
+from ..dataset import TEST_SPLITS
 from ..evaluate import SETTINGS
 from ..metrics import constant_guess
 from ..preprocess import load_image, prepare
 from . import paper
 from .context import VARIANTS, Context, seen_lists
 from .metrics import Predictions, decision_summary
-from .models import CALIBRATION_FIT, TEST_SPLITS, calibrated, graph_predictions, torch_predictions
+from .models import CALIBRATION_FIT, calibrated, graph_predictions, torch_predictions
 
 
 def _summaries(pred: Predictions, tau: float) -> dict:

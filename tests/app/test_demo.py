@@ -19,7 +19,7 @@ DEFAULT = ROOT / "models" / "default"
 
 @pytest.mark.slow
 def test_the_loop_tells_the_truth_about_a_new_affordance(tmp_path):
-    from a4d_edge.demo import DemoOptions, run_demo
+    from a4d_edge.apps.demo import DemoOptions, run_demo
     from a4d_edge.discovery.gate import ACCEPTED, VERDICTS
 
     res = run_demo(DemoOptions(model_dir=DEFAULT, out=tmp_path / "frames", work=tmp_path / "work", duration=140.0,

@@ -29,7 +29,7 @@ def _overlap(a, b):
 
 
 def test_one_panel_per_box_inside_the_picture_and_none_overlapping():
-    from a4d_edge.demo import place_labels
+    from a4d_edge.apps.demo import place_labels
 
     # a crowded scene: small boxes next to each other, one at each corner
     boxes = [(57, 97, 250, 267), (310, 78, 565, 375), (194, 327, 222, 353), (232, 300, 250, 320),
@@ -47,7 +47,7 @@ def test_one_panel_per_box_inside_the_picture_and_none_overlapping():
 def test_annotated_frame_draws_only_boxes_and_their_panels():
     import cv2
 
-    from a4d_edge import demo
+    from a4d_edge.apps import demo
 
     boxes = [[57, 97, 250, 267], [310, 78, 565, 375], [194, 327, 222, 353], [232, 300, 250, 320]]
     msg = _msg(boxes)
@@ -60,7 +60,7 @@ def test_annotated_frame_draws_only_boxes_and_their_panels():
     for x0, y0, x1, y1 in boxes:  # the box outline (thickness 2, antialiasing off)
         allowed[max(0, y0 - 2):y1 + 3, max(0, x0 - 2):x1 + 3] = True
         allowed[y0 + 2:y1 - 1, x0 + 2:x1 - 1] = False
-    lh, _ = demo._line_metrics()
+    lh, _ = demo.line_metrics()
     footer = "bundle v1  (synthetic world)"
     fw = cv2.getTextSize(footer, demo.FONT, demo.FONT_SCALE, 1)[0][0] + 8
     allowed[480 - lh - 4:, :fw] = True
@@ -93,16 +93,9 @@ def _status(recent, labels=20):
 
 
 def _story():
-    import threading
-    import time
+    from a4d_edge.apps.demo import Narrator
 
-    from a4d_edge.demo import LoopDemo, StoryLog
-
-    d = LoopDemo.__new__(LoopDemo)  # the story's state alone: no processes, no model folder
-    d.opts, d.story, d._lock, d.t0 = _Opts(), StoryLog(), threading.Lock(), time.monotonic()
-    d._seen_candidates, d._narrate_lock, d._pending_acks, d._pushed = set(), threading.RLock(), [], set()
-    d._last_progress, d._peer_status, d._wake = "", None, threading.Event()
-    return d
+    return Narrator(_Opts())  # the story alone: no processes, no model folder
 
 
 def _index(lines, text):
@@ -143,3 +136,51 @@ def test_an_ack_without_its_candidate_is_told_at_the_end():
     assert not any("runtime:" in line for line in d.story.lines)
     d.tell(None, final=True)
     assert any("runtime: bundle v7 refused (not_newer" in line for line in d.story.lines), d.story.lines
+
+
+class _Bytes:
+    def __init__(self, data: bytes):
+        self.data = data
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+class _Sample:
+    def __init__(self, payload: bytes, attachment: bytes | None = None):
+        self.payload, self.attachment = _Bytes(payload), (_Bytes(attachment) if attachment is not None else None)
+
+
+def test_the_listener_writes_frames_on_its_own_thread_never_on_the_callers(tmp_path, monkeypatch):
+    """A Zenoh callback only hands a frame to the writer: the PNG is written by the listener's worker thread,
+    with the story's counters under its lock; close() drains the writer, and frames_to_save bounds the frames."""
+    import json
+    import threading
+
+    import cv2
+
+    from a4d_edge.apps.demo import listener as L
+
+    written_on: list[str] = []
+    real_imwrite = cv2.imwrite
+
+    def imwrite(path, img):
+        written_on.append(threading.current_thread().name)
+        return real_imwrite(path, img)
+
+    monkeypatch.setattr(cv2, "imwrite", imwrite)
+    story, acks = L.StoryLog(), []
+    lst = L.DemoListener("demo", "front", "traversable", tmp_path, frames_to_save=2, save_every_s=0.0,
+                         story=story, on_ack=acks.append)
+    ok, jpeg = cv2.imencode(".jpg", np.full((480, 640, 3), 90, np.uint8))
+    assert ok
+    for seq in range(5):
+        lst._on_image(_Sample(jpeg.tobytes(), json.dumps({"seq": seq}).encode()))
+        lst._on_affordance(_Sample(json.dumps({**_msg([[10, 10, 200, 200]]), "seq": seq}).encode()))
+    lst._on_ack(_Sample(json.dumps({"version": 2}).encode()))
+    lst._on_uncertain(_Sample(b""))
+    lst.close(timeout=30)
+    saved = lst.saved
+    assert len(saved) == 2 and all(Path(f).read_bytes()[:4] == b"\x89PNG" for f in saved), saved
+    assert written_on == ["demo-frames"] * 2, written_on
+    assert story.messages == 5 and story.versions == [1] and story.uncertain_seen == 1 and acks == [{"version": 2}]

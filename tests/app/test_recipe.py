@@ -28,7 +28,7 @@ def test_recipe_flags_have_their_types_and_booleans_are_switches():
 
 
 def test_model_card_template_is_data_with_every_field_filled():
-    from a4d_edge.recipe import load_template
+    from a4d_edge.apps.recipe import load_template
 
     t = load_template()
     fields = {m.group("named") or m.group("braced") for m in t.pattern.finditer(t.template)} - {None}
@@ -40,9 +40,9 @@ def test_recipe_builds_a_verified_model_with_a_card(tmp_path):
     pytest.importorskip("torch")
     pytest.importorskip("pybullet")
     from a4d_edge import bundle as B
+    from a4d_edge.apps.recipe import RecipeOptions, build_default
     from a4d_edge.backbone import ModelSpec, load_backbone
     from a4d_edge.keys import TrustedKeys
-    from a4d_edge.recipe import RecipeOptions, build_default
     from a4d_edge.runtime.engine import InferenceEngine
     from a4d_edge.vocabulary import BASE_AFFORDANCES
 

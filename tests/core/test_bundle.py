@@ -134,7 +134,7 @@ def test_keys_save_load_and_trust_file(tmp_path):
 
 
 def test_demo_keys_are_recognised_by_their_comment(tmp_path):
-    from a4d_edge.recipe import DEMO_COMMENT
+    from a4d_edge.apps.recipe import DEMO_COMMENT
 
     demo, real = SigningKey.generate(DEMO_COMMENT), SigningKey.generate("ops key")
     demo.save(tmp_path / "demo")

@@ -206,7 +206,7 @@ def test_foundation_architectures_are_data_within_the_budget(arch, size, max_mb)
 def test_the_recipe_fine_tunes_on_a_foundation_and_frozen_vision_keeps_its_embedding(world, tmp_path):
     """`recipe default --foundation F --variant frozen_vision`: the shipped image tower is the foundation's."""
     pytest.importorskip("pybullet")
-    from a4d_edge.recipe import RecipeOptions, build_default
+    from a4d_edge.apps.recipe import RecipeOptions, build_default
 
     found = train_foundation(FoundationConfig(data=[str(world)], out=str(tmp_path / "found"),
                                               model=ModelSpec(arch="a4d-tiny", seed=1),
@@ -235,7 +235,7 @@ def test_the_recipe_fine_tunes_on_a_foundation_and_frozen_vision_keeps_its_embed
 
 
 def test_recipe_refuses_a_missing_foundation_and_two_starts(tmp_path):
-    from a4d_edge.recipe import RecipeOptions
+    from a4d_edge.apps.recipe import RecipeOptions
 
     with pytest.raises(UserInputError, match="no such file"):
         RecipeOptions(foundation=str(tmp_path / "none.pt"))

@@ -13,6 +13,7 @@ user would make; this only strings them together and records what came out.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -25,10 +26,13 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from a4d_edge.config import write_config
+from a4d_edge.dataset import TEST_SPLITS
+from a4d_edge.shipped import DEMO_KEY, DEMO_PUB
+from a4d_edge.train import VARIANTS
+
 log = logging.getLogger(__name__)
 
-DEMO_KEY = "demo_key.DEMO-ONLY.pem"
-DEMO_PUB = "demo_key.pub"
 DEMO_COMMENT = "DEMO KEY - publicly known, shipped in the repo; never trust it on a real robot"
 CHECKPOINT = "model.pt"
 UNSEEN_PROBE = ("containable", "traversable")  # held-out affordances whose few-shot curves the card reports
@@ -64,7 +68,7 @@ class RecipeOptions:
     foundation: str = _opt("", "image-tower weights from `a4d-edge pretrain foundation` (its foundation.pt); the "
                            "A4D fine-tuning starts from them, e.g. with --variant frozen_vision (docs/foundation.md)")
     # stage 2: A4D fine-tuning
-    variant: str = _opt("frozen_text", "which tower trains: frozen_text, frozen_vision or unfrozen (the "
+    variant: str = _opt("frozen_text", f"which tower trains: {', '.join(VARIANTS[:-1])} or {VARIANTS[-1]} (the "
                         "shipped default: frozen_text, its text tower is random)")
     epochs: int = _opt(15, "A4D fine-tuning epochs")
     lr: float = _opt(1e-3, "A4D fine-tuning learning rate")
@@ -78,14 +82,14 @@ class RecipeOptions:
     fewshot_draws: int = _opt(5, "random label draws per shot count in the few-shot table")
 
     def __post_init__(self) -> None:
-        from .errors import UserInputError
+        from a4d_edge.errors import UserInputError
 
         if self.objects < 2 or self.views < 1 or self.scene_views < 0 or self.workers < 1:
             raise UserInputError("--objects ≥ 2, --views ≥ 1, --scene-views ≥ 0, --workers ≥ 1 are needed")
         if self.pretrain_epochs < 0 or self.pretrain_objects < 0 or self.epochs < 1:
             raise UserInputError("--pretrain-epochs and --pretrain-objects must be ≥ 0, --epochs ≥ 1")
-        if self.variant not in ("frozen_text", "frozen_vision", "unfrozen"):
-            raise UserInputError(f"--variant {self.variant!r}: expected frozen_text, frozen_vision or unfrozen")
+        if self.variant not in VARIANTS:
+            raise UserInputError(f"--variant {self.variant!r}: expected {', '.join(VARIANTS[:-1])} or {VARIANTS[-1]}")
         if self.foundation and self.pretrain_epochs:
             raise UserInputError("--foundation and --pretrain-epochs are two ways to start the image tower: choose one")
         if self.foundation and not Path(self.foundation).is_file():
@@ -94,7 +98,7 @@ class RecipeOptions:
 
 
 def _cli(*argv: str) -> None:
-    from .cli import main
+    from a4d_edge.cli import main
 
     log.info("$ a4d-edge %s", " ".join(argv))
     rc = main(list(argv))
@@ -102,25 +106,60 @@ def _cli(*argv: str) -> None:
         raise RuntimeError(f"a4d-edge {' '.join(argv)} failed with exit code {rc}")
 
 
+def pretrain_config(opts: RecipeOptions, sources: typing.Sequence[str], out: Path):
+    """Stage 1's ``a4d-edge pretrain run`` config: the recipe's architecture, seed and pretraining options.
+
+    Paths are absolute: the config file is read relative to its own folder (a source keeps its ``:roles``).
+    """
+    from a4d_edge.train.pretrain import PretrainConfig
+
+    d = PretrainConfig()
+    return dataclasses.replace(
+        d, data=[_absolute_source(s) for s in sources], out=str(out.resolve()),
+        model=dataclasses.replace(d.model, arch=opts.arch, seed=opts.seed),
+        pretrain=dataclasses.replace(d.pretrain, epochs=opts.pretrain_epochs, lr=opts.pretrain_lr,
+                                     batch_size=opts.pretrain_batch_size, seed=opts.seed,
+                                     view_weight=opts.view_weight, bf16=opts.bf16))
+
+
+def _absolute_source(source: str) -> str:
+    path, sep, roles = source.rpartition(":") if ":" in source else (source, "", "")
+    return f"{Path(path).resolve()}{sep}{roles}"
+
+
+def train_config(opts: RecipeOptions, data: Path, out: Path, init_weights: str | None):
+    """Stage 2's ``a4d-edge train`` config: the A4D fine-tuning options, from ``init_weights`` when given."""
+    from a4d_edge.train.trainer import TrainConfig
+
+    d = TrainConfig()
+    model = dataclasses.replace(d.model, arch=opts.arch, seed=opts.seed,
+                                weights=str(Path(init_weights).resolve()) if init_weights else d.model.weights)
+    return dataclasses.replace(
+        d, dataset=str(data.resolve()), out=str(out.resolve()), model=model,
+        train=dataclasses.replace(d.train, variant=opts.variant, epochs=opts.epochs, lr=opts.lr,
+                                  batch_size=opts.batch_size, seed=opts.seed, caption_weight=opts.caption_weight,
+                                  bf16=opts.bf16))
+
+
 def zero_shot_baseline(arch: str, seed: int, dataset: Path, weights: str | None = None,
                        names: typing.Sequence[str] | None = None) -> dict:
     """Zero-shot axes (default prompts) of a model that never saw the A4D loss, per split."""
-    from .backbone import ModelSpec, load_backbone
-    from .dataset import load_dataset
-    from .train.trainer import ImageCache, evaluate, prompts_for
-    from .vocabulary import PROMPT_TEMPLATE
+    from a4d_edge.backbone import ModelSpec, load_backbone
+    from a4d_edge.dataset import load_dataset
+    from a4d_edge.train.trainer import ImageCache, evaluate, prompts_for
+    from a4d_edge.vocabulary import PROMPT_TEMPLATE
 
     ds = load_dataset(dataset)
     bb = load_backbone(ModelSpec(arch=arch, seed=seed, weights=weights))
     axes = bb.axes(prompts_for(list(names or ds.affordances), PROMPT_TEMPLATE))
     cache = ImageCache(ds, bb.preprocess)
-    return {s: evaluate(bb, ds, cache, axes, s) for s in ("test_A", "test_B", "test_C", "test_D")}
+    return {s: evaluate(bb, ds, cache, axes, s) for s in TEST_SPLITS}
 
 
-def constant_baseline(ds, splits=("test_A", "test_B", "test_C", "test_D"), names=None) -> dict:
+def constant_baseline(ds, splits=TEST_SPLITS, names=None) -> dict:
     """The best constant guess per affordance, chosen on the split itself: an upper bound for
     anything that ignores the image (labels are imbalanced; a rare affordance is mostly 0)."""
-    from .metrics import constant_guess
+    from a4d_edge.metrics import constant_guess
 
     out = {}
     for split in splits:
@@ -136,7 +175,7 @@ def split_meanings(ds) -> dict[str, dict]:
     """What each test split holds, read from its records (not from its name): seen/unseen classes and affordances."""
     seen_c, seen_a = set(ds.meta.get("seen_classes", [])), set(ds.meta.get("seen_affordances", []))
     out = {}
-    for split in ("test_A", "test_B", "test_C", "test_D"):
+    for split in TEST_SPLITS:
         recs = ds.split(split)
         if not recs:
             continue
@@ -159,13 +198,13 @@ def calibrate_base(data: Path, train_report: Path, key: Path, out: Path, tau: fl
     held-out ``traversable`` into the base bundle that discovery is meant to teach.
     Names without calibration records (held-out ``containable``) keep identity tables.
     """
-    from . import bundle
-    from .backbone import ModelSpec, load_backbone
-    from .calibrate import calibrate, reliability_diagram
-    from .dataset import load_dataset
-    from .keys import SigningKey
-    from .train.trainer import embed_dataset, load_report, prompts_for
-    from .vocabulary import PROMPT_TEMPLATE, AffordancePrompt
+    from a4d_edge import bundle
+    from a4d_edge.backbone import ModelSpec, load_backbone
+    from a4d_edge.calibrate import calibrate, reliability_diagram
+    from a4d_edge.dataset import load_dataset
+    from a4d_edge.keys import SigningKey
+    from a4d_edge.train.trainer import embed_dataset, load_report, prompts_for
+    from a4d_edge.vocabulary import PROMPT_TEMPLATE, AffordancePrompt
 
     rep = load_report(train_report)
     spec = ModelSpec(**{**rep["model"], "weights": rep["weights"]})
@@ -192,10 +231,10 @@ def fewshot_stage(engine, data: Path, checkpoint: Path, arch: str, names: typing
     Test and unseen-class objects never reached pretraining or fine-tuning, and the
     world folder keeps every object's labels (``progress.jsonl``).
     """
-    from .backbone import ModelSpec, load_backbone
-    from .train.probe import embed_crops, fewshot_curve, world_crops
-    from .train.trainer import prompts_for
-    from .vocabulary import PROMPT_TEMPLATE
+    from a4d_edge.backbone import ModelSpec, load_backbone
+    from a4d_edge.train.probe import embed_crops, fewshot_curve, world_crops
+    from a4d_edge.train.trainer import prompts_for
+    from a4d_edge.vocabulary import PROMPT_TEMPLATE
 
     crops = world_crops(data, roles=("test", "unseen"), affordances=names)
     z = embed_crops(crops, lambda x: engine.run(x)["embedding"], engine.size, engine.info.preprocess)
@@ -210,8 +249,8 @@ def ship_checkpoint(src: Path, out: Path, arch: str) -> dict:
     """The fp16 checkpoint (both towers) and its model config, next to the graph."""
     import torch
 
-    from .backbone import CONFIG_DIR
-    from .train.ship import save_fp16
+    from a4d_edge.backbone import CONFIG_DIR
+    from a4d_edge.train.ship import save_fp16
 
     save_fp16(torch.load(src, map_location="cpu", weights_only=True), out / CHECKPOINT)
     cfg = CONFIG_DIR / f"{arch}.json"
@@ -222,13 +261,13 @@ def ship_checkpoint(src: Path, out: Path, arch: str) -> dict:
 
 
 def build_default(opts: RecipeOptions) -> dict:
-    from . import bundle as B
-    from .dataset import load_dataset
-    from .evaluate import evaluate_graph
-    from .keys import SigningKey, TrustedKeys
-    from .runtime.engine import Head, InferenceEngine
-    from .train.ship import shippable_checkpoint
-    from .vocabulary import BASE_AFFORDANCES
+    from a4d_edge import bundle as B
+    from a4d_edge.dataset import load_dataset
+    from a4d_edge.evaluate import evaluate_graph
+    from a4d_edge.keys import SigningKey, TrustedKeys
+    from a4d_edge.runtime.engine import Head, InferenceEngine
+    from a4d_edge.train.ship import shippable_checkpoint
+    from a4d_edge.vocabulary import BASE_AFFORDANCES
 
     t_start = time.monotonic()
     out, work = Path(opts.out), Path(opts.work)
@@ -271,27 +310,14 @@ def build_default(opts: RecipeOptions) -> dict:
             sources.append(str(pre_world))
         lap("pretrain_world_s")
         pre_run = work / "pretrain"
-        argv = ["pretrain", "run", "--out", str(pre_run), "--no-progress",
-                "--set", f"model.arch={json.dumps(opts.arch)}", "--set", f"model.seed={opts.seed}",
-                "--set", f"pretrain.epochs={opts.pretrain_epochs}", "--set", f"pretrain.lr={opts.pretrain_lr}",
-                "--set", f"pretrain.batch_size={opts.pretrain_batch_size}", "--set", f"pretrain.seed={opts.seed}",
-                "--set", f"pretrain.view_weight={opts.view_weight}",
-                "--set", f"pretrain.bf16={json.dumps(opts.bf16)}"]
-        for s in sources:
-            argv += ["--data", s]
-        _cli(*argv)
+        _cli("pretrain", "run", "--config", str(write_config(pretrain_config(opts, sources, pre_run),
+                                                             work / "pretrain.toml")), "--no-progress")
         pre_report = json.loads((pre_run / "pretrain_report.json").read_text())
         init_weights = pre_report["weights"]
         lap("pretrain_s")
     run = work / "train"
-    argv = ["train", "--dataset", str(data), "--out", str(run), "--variant", opts.variant, "--no-progress",
-            "--set", f"model.arch={json.dumps(opts.arch)}", "--set", f"model.seed={opts.seed}",
-            "--set", f"train.epochs={opts.epochs}", "--set", f"train.lr={opts.lr}",
-            "--set", f"train.batch_size={opts.batch_size}", "--set", f"train.seed={opts.seed}",
-            "--set", f"train.caption_weight={opts.caption_weight}", "--set", f"train.bf16={json.dumps(opts.bf16)}"]
-    if init_weights:
-        argv += ["--set", f"model.weights={json.dumps(init_weights)}"]
-    _cli(*argv)
+    _cli("train", "--config", str(write_config(train_config(opts, data, run, init_weights), work / "train.toml")),
+         "--no-progress")
     lap("train_s")
     report = json.loads((run / "train_report.json").read_text())
     rounded = run / "model_shippable.pt"
@@ -322,7 +348,7 @@ def build_default(opts: RecipeOptions) -> dict:
     trained = evaluate_graph(eng, head, ds)
     untrained = zero_shot_baseline(opts.arch, opts.seed, data, names=b.names)
     foundation = zero_shot_baseline(opts.arch, opts.seed, data, init_weights, names=b.names) if init_weights else {}
-    from .world.scene_eval import evaluate_scenes
+    from a4d_edge.world.scene_eval import evaluate_scenes
 
     scenes = evaluate_scenes(eng, head, scenes=opts.eval_scenes)
     lap("evaluate_s")
@@ -445,7 +471,7 @@ def model_card(r: dict) -> str:
     last = pre["history"][-1] if pre and pre.get("history") else {}
     fs = r.get("fewshot")
     if fs:
-        from .train.probe import fewshot_table
+        from a4d_edge.train.probe import fewshot_table
 
         fewshot_intro = (f"Held-out affordances (never in any caption, label or prompt during training), learnt from n "
                          f"labelled objects (half positive; one crop each) of the {fs['objects']} ({fs['crops']} "
