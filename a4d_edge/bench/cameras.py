@@ -20,6 +20,7 @@ from typing import Any
 import cv2
 
 from a4d_edge import contract
+from a4d_edge.procs import query_status
 from a4d_edge.zenoh_config import free_loopback_port
 
 from .fixtures import (
@@ -43,14 +44,6 @@ def _variant_settings(variant: str) -> tuple[str, bool]:
     if variant not in VARIANTS:
         raise ValueError(f"variant {variant!r}; expected one of {VARIANTS}")
     return mode, extra == "reduced"
-
-
-def _status(session: Any, robot: str) -> dict[str, Any]:
-    for r in session.get(contract.status_key(robot), timeout=3.0):
-        if r.ok is not None:
-            reply: dict[str, Any] = json.loads(r.ok.payload.to_bytes())
-            return reply
-    raise RuntimeError("the runtime did not answer its status query")
 
 
 def run_cameras_once(model: Path, n_cams: int, variant: str, *, hz: float = 30.0, seconds: float = 10.0,
@@ -92,7 +85,7 @@ def run_cameras_once(model: Path, n_cams: int, variant: str, *, hz: float = 30.0
 
     try:
         sub = session.declare_subscriber(contract.affordance_key("bench", "*"), on_msg)
-        wait_alive(session, proc, tmp)
+        wait_alive(session, proc)
         jpegs, pubs = [], []
         boxes = roi_boxes(width, height, crops) if crops > 0 else None
         for i, c in enumerate(cams):
@@ -128,7 +121,7 @@ def run_cameras_once(model: Path, n_cams: int, variant: str, *, hz: float = 30.0
 
         stream(warmup_s, 0)
         time.sleep(0.3)
-        st0 = _status(session, "bench")
+        st0 = query_status(session, contract.status_key("bench"))
         with lock:
             received.clear()
             sent.clear()
@@ -137,7 +130,7 @@ def run_cameras_once(model: Path, n_cams: int, variant: str, *, hz: float = 30.0
         time.sleep(0.3)  # the last frames' answers
         wall = time.perf_counter() - w0
         cpu1 = proc_cpu_s(proc.pid)
-        st1 = _status(session, "bench")
+        st1 = query_status(session, contract.status_key("bench"))
         rss, hwm = proc_mem_mb(proc.pid)
         del sub
     finally:

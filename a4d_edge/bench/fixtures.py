@@ -1,18 +1,16 @@
 """What the benches share: the model they run, synthetic camera frames, a runtime process, /proc figures.
 
 A bench runs ``python -m a4d_edge.runtime run`` as its own process on loopback
-(:func:`spawn_runtime`, :func:`wait_alive`, :func:`stop_runtime`) and reads the process's CPU
-and memory from ``/proc``. Without ``--model`` it runs the shipped default model,
-``models/default/model.onnx`` of the working directory, else the copy installed with
-a4d-edge or the checkout's (:func:`a4d_edge.shipped.default_model_dir`; :func:`resolve_model`).
+(:func:`spawn_runtime`, :func:`wait_alive`, :func:`stop_runtime`, through the process harness
+:mod:`a4d_edge.procs`) and reads the process's CPU and memory from ``/proc``. Without
+``--model`` it runs the shipped default model, ``models/default/model.onnx`` of the working
+directory, else the copy installed with a4d-edge or the checkout's
+(:func:`a4d_edge.shipped.default_model_dir`; :func:`resolve_model`).
 """
 
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -22,6 +20,8 @@ import numpy as np
 
 from a4d_edge import contract
 from a4d_edge.errors import UserInputError
+from a4d_edge.procs import ManagedProcess, runtime_argv
+from a4d_edge.procs import wait_alive as wait_alive_key
 from a4d_edge.shipped import DEFAULT_MODEL_REL, default_model_dir
 
 DEFAULT_MODEL = DEFAULT_MODEL_REL  # relative to the working directory
@@ -77,30 +77,20 @@ def pct(x: Sequence[float], q: float) -> float:
 
 
 
-def spawn_runtime(cfg_path: Path, tmp: Path) -> subprocess.Popen[bytes]:
-    """``a4d-edge run`` as its own process, logging to ``tmp/runtime.log``."""
-    with open(tmp / "runtime.log", "w") as logf:  # the child keeps its own copy of the descriptor
-        return subprocess.Popen([sys.executable, "-m", "a4d_edge.runtime", "run", "-c", str(cfg_path)],
-                                stdout=logf, stderr=subprocess.STDOUT, cwd=str(tmp))
+def spawn_runtime(cfg_path: Path, tmp: Path) -> ManagedProcess:
+    """``a4d-edge run`` as its own process in ``tmp``, logging to ``tmp/runtime.log``."""
+    return ManagedProcess("runtime", runtime_argv(cfg_path), tmp / "runtime.log", cwd=tmp)
 
 
-def wait_alive(session: Any, proc: subprocess.Popen[bytes], tmp: Path, timeout_s: float = 60.0) -> None:
-    """Until the runtime's liveliness token shows (bounded); its log if it died or never came up."""
-    deadline = time.monotonic() + timeout_s
-    while not list(session.liveliness().get(contract.alive_key("bench"), timeout=0.5)):
-        if proc.poll() is not None or time.monotonic() > deadline:
-            raise RuntimeError(f"runtime did not start:\n{(tmp / 'runtime.log').read_text()}")
-        time.sleep(0.05)
+def wait_alive(session: Any, proc: ManagedProcess, timeout_s: float = 60.0) -> float:
+    """Seconds until the bench runtime's liveliness token shows (bounded); its log if it died or never came up."""
+    return wait_alive_key(session, contract.alive_key("bench"), timeout_s, [proc])
 
 
-def stop_runtime(session: Any, proc: subprocess.Popen[bytes]) -> None:
+def stop_runtime(session: Any, proc: ManagedProcess) -> None:
     """Close the bench's session, then the runtime process it started (killed after 10 s)."""
     session.close()
-    proc.terminate()
-    try:
-        proc.wait(10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
+    proc.stop()
 
 
 def two_columns(rows: Sequence[tuple[str, str]]) -> str:

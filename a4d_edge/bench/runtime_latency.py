@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import tempfile
 import threading
@@ -32,6 +31,7 @@ import cv2
 import numpy as np
 
 from a4d_edge import contract
+from a4d_edge.procs import ManagedProcess, wait_for
 from a4d_edge.zenoh_config import free_loopback_port
 
 from .echo import PING, PONG
@@ -70,8 +70,8 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
     t_spawn = time.perf_counter()
     proc = spawn_runtime(cfg_path, tmp)
     echo_port = free_loopback_port()
-    echo = subprocess.Popen([sys.executable, "-m", "a4d_edge.bench.echo", str(echo_port)], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, cwd=str(tmp))
+    echo = ManagedProcess("echo", [sys.executable, "-m", "a4d_edge.bench.echo", str(echo_port)], tmp / "echo.log",
+                          cwd=tmp, stdout_pipe=True)
     session = zenoh.open(build_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{port}"])))
     echo_session: Any = None
     received: dict[int, float] = {}
@@ -96,13 +96,13 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
             cond.notify_all()
 
     try:
-        if echo.stdout is None or echo.stdout.readline().strip() != b"ready":
-            raise RuntimeError(f"the echo process did not start (exit {echo.poll()})")
+        if echo.proc.stdout is None or echo.proc.stdout.readline().strip() != "ready":
+            raise RuntimeError(f"the echo process did not start (exit {echo.returncode}):\n{echo.tail()}")
         echo_session = zenoh.open(build_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{echo_port}"])))
         echo_sub = echo_session.declare_subscriber(PONG, on_pong)
         ping_pub = echo_session.declare_publisher(PING)
         sub = session.declare_subscriber(contract.affordance_key("bench", "cam0"), on_msg)
-        wait_alive(session, proc, tmp)
+        wait_alive(session, proc)
         startup_s = time.perf_counter() - t_spawn
         img = textured_frame(width, height)
         ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
@@ -142,9 +142,8 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
         for s in range(-20, 0):  # warm-up every path
             ping(s + 10_000_000)
             engine.run(batch)
-        deadline = time.monotonic() + 10.0  # the echo's subscription reaches this session (bounded)
-        while not ping_pub.matching_status.matching and time.monotonic() < deadline:
-            time.sleep(0.01)
+        # the echo's subscription reaches this session (bounded)
+        wait_for(lambda: ping_pub.matching_status.matching, 10.0, interval=0.01)
         for s in range(20):
             echo_ping(10_000_000 + s)
         e2e, bare_pipe, bare_inf, echo_rt = [], [], [], []
@@ -192,11 +191,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
     finally:
         if echo_session is not None:
             echo_session.close()
-        echo.terminate()
-        try:
-            echo.wait(10)
-        except subprocess.TimeoutExpired:
-            echo.kill()
+        echo.stop()
         stop_runtime(session, proc)
     res: dict[str, Any] = {
         "model": str(model), "frame": f"{width}x{height} JPEG {len(jpeg) // 1024} KB", "crops": max(crops, 1),

@@ -135,14 +135,13 @@ def alive_robots(session: Any, timeout: float = 2.0) -> list[str]:
 
 def _active_id(session: Any, robot: str) -> str | None:
     from .. import contract
+    from ..procs import query_status
 
-    for r in session.get(contract.status_key(robot), timeout=2.0):
-        if r.ok is not None:
-            try:
-                return str(json.loads(r.ok.payload.to_bytes())["active"]["id"])
-            except (ValueError, KeyError, TypeError):
-                return None
-    return None
+    try:
+        st = query_status(session, contract.status_key(robot), 2.0, required=False)
+        return None if st is None else str(st["active"]["id"])
+    except (ValueError, KeyError, TypeError):
+        return None
 
 
 def _push(args: Any) -> int:

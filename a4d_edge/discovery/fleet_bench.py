@@ -46,6 +46,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from a4d_edge.procs import query_status, wait_until
+
 log = logging.getLogger("a4d_edge.discovery.fleet_bench")
 
 MAX_ROBOTS, MAX_RATE, MAX_SECONDS = 500, 50.0, 3600.0
@@ -512,20 +514,7 @@ def _offer(bench: _Bench, robots: list[_Robot], t0: float, t_end: float) -> None
 def _status(session: Any, timeout: float = 2.0) -> dict | None:
     from a4d_edge import contract
 
-    for r in session.get(contract.peer_status_key(PEER), timeout=timeout):
-        if r.ok is not None:
-            return json.loads(r.ok.payload.to_bytes())
-    return None
-
-
-def _wait(pred: Any, timeout: float, what: str, every: float = 0.05) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(every)
-    raise TimeoutError(f"fleet bench: timed out after {timeout:g} s waiting for {what}")
+    return query_status(session, contract.peer_status_key(PEER), timeout, required=False)
 
 
 @contextlib.contextmanager
@@ -560,12 +549,12 @@ def _started(opts: BenchOptions, tmp: Path) -> Iterator[tuple[_Bench, subprocess
                 raise RuntimeError(f"the peer exited with {peer.returncode}; see {tmp / 'peer.log'}")
             return _status(observer, 1.0)
 
-        _wait(peer_up, opts.start_timeout_s, "the peer's status through the router", every=0.2)
+        wait_until(peer_up, opts.start_timeout_s, "the peer's status through the router", interval=0.2)
         for i in range(opts.robots):
             r = _Robot(bench, f"robot{i:03d}")
             r.open()
             robots.append(r)
-        _wait(lambda: all(r.routed() for r in robots), opts.start_timeout_s,
+        wait_until(lambda: all(r.routed() for r in robots), opts.start_timeout_s,
               "every robot's route to the peer's subscription")
         for r in robots:
             r.startup_query()
@@ -640,7 +629,7 @@ def run_bench(opts: BenchOptions, tmp: Path) -> dict:
                 got = 0
                 for r in away:
                     r.open()
-                    _wait(r.routed, 20, f"{r.name} routed again")
+                    wait_until(r.routed, 20, f"{r.name} routed again")
                     newest = r.startup_query()
                     if newest is not None and newest[0] == bench.base_id:
                         got += 1

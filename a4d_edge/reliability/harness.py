@@ -1,20 +1,18 @@
 """The fault campaign's processes and sessions, all on 127.0.0.1 with multicast scouting off.
 
-:class:`Proc` (a child with its stdout and stderr in files, ended by its own pid only),
-:class:`Runtime` (``python -m a4d_edge.runtime run`` on a TOML config written here), the
-runtime's status query, a :class:`Listener` of affordance messages and acks, and a
-:class:`Camera` publishing campaign inputs. The campaign's robot is :data:`ROBOT`, its camera :data:`CAM`.
+Children are :class:`a4d_edge.procs.ManagedProcess` (stdout and stderr in files, ended by
+their own pid only; :func:`start_proc`), :class:`Runtime` is ``python -m a4d_edge.runtime
+run`` on a TOML config written here, :func:`status` the runtime's status query
+(:func:`a4d_edge.procs.query_status`), a :class:`Listener` of affordance messages and acks,
+and a :class:`Camera` publishing campaign inputs. The campaign's robot is :data:`ROBOT`,
+its camera :data:`CAM`.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
-import os
 import re
-import signal
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -23,6 +21,7 @@ from typing import Any
 
 from a4d_edge import contract
 from a4d_edge.extras import require
+from a4d_edge.procs import ManagedProcess, query_status, runtime_argv, wait_alive, wait_for
 from a4d_edge.runtime.config import ROBOT_RETRY
 from a4d_edge.zenoh_config import ZenohSettings
 
@@ -69,39 +68,9 @@ def reset_hwm(pid: int) -> bool:
         return False
 
 
-class Proc:
-    """A child process with its stdout and stderr in files; ended by its own pid only."""
-
-    def __init__(self, argv: Sequence[str], workdir: Path, name: str):
-        self.out_path, self.err_path = workdir / f"{name}.out", workdir / f"{name}.err"
-        with open(self.out_path, "w") as out, open(self.err_path, "w") as err:
-            self.proc = subprocess.Popen(list(argv), stdout=out, stderr=err, cwd=str(workdir),
-                                         env=dict(os.environ, PYTHONUNBUFFERED="1"))
-
-    @property
-    def pid(self) -> int:
-        return int(self.proc.pid)
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def kill9(self) -> None:
-        if self.alive():
-            os.kill(self.pid, signal.SIGKILL)
-        self.proc.wait(10)
-
-    def stop(self, timeout: float = 10.0) -> None:
-        if self.alive():
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.kill9()
-
-    def stderr_lines(self) -> list[str]:
-        with contextlib.suppress(OSError):
-            return self.err_path.read_text(errors="replace").splitlines()
-        return []
+def start_proc(argv: Sequence[str], workdir: Path, name: str) -> ManagedProcess:
+    """A child running in ``workdir`` with its stdout in ``name.out`` and its stderr in ``name.err``."""
+    return ManagedProcess(name, argv, workdir / f"{name}.out", stderr_path=workdir / f"{name}.err", cwd=workdir)
 
 
 def raw_stderr_lines(lines: Sequence[str]) -> list[str]:
@@ -109,7 +78,7 @@ def raw_stderr_lines(lines: Sequence[str]) -> list[str]:
     return [ln for ln in lines if ln.strip() and not LOG_LINE.match(ln)]
 
 
-class Runtime(Proc):
+class Runtime(ManagedProcess):
     """``python -m a4d_edge.runtime run`` on a loopback port (or connecting to a router)."""
 
     def __init__(self, workdir: Path, name: str, model: Path, port: int, *, keys: Sequence[Path] = (),
@@ -128,26 +97,17 @@ class Runtime(Proc):
             cfg[k] = {**cfg[k], **v} if isinstance(v, Mapping) and isinstance(cfg.get(k), dict) else v
         path = workdir / f"{name}.toml"
         write_toml(path, cfg)
-        super().__init__([sys.executable, "-m", "a4d_edge.runtime", "run", "-c", str(path)], workdir, name)
+        super().__init__(name, runtime_argv(path), workdir / f"{name}.out", stderr_path=workdir / f"{name}.err",
+                         cwd=workdir)
 
     def wait_alive(self, s: Any, timeout: float = 60.0) -> float:
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < timeout:
-            if not self.alive():
-                raise RuntimeError(f"runtime {self.name} exited:\n" + "\n".join(self.stderr_lines()[-30:]))
-            with contextlib.suppress(Exception):
-                if list(s.liveliness().get(contract.alive_key(ROBOT), timeout=0.5)):
-                    return time.monotonic() - t0
-            time.sleep(0.05)
-        raise TimeoutError(f"runtime {self.name} not alive after {timeout} s")
+        """Seconds until the runtime's liveliness token shows (its log lines if it died first)."""
+        return wait_alive(s, contract.alive_key(ROBOT), timeout, [self])
 
 
 def status(s: Any, timeout: float = 3.0) -> dict[str, Any]:
-    for r in s.get(contract.status_key(ROBOT), timeout=timeout):
-        if r.ok is not None:
-            msg: dict[str, Any] = json.loads(r.ok.payload.to_bytes())
-            return msg
-    raise TimeoutError("no status reply")
+    """The campaign robot's status (:func:`a4d_edge.procs.query_status`); ``TimeoutError`` without a reply."""
+    return query_status(s, contract.status_key(ROBOT), timeout)
 
 
 def cam_counts(st: Mapping[str, Any]) -> dict[str, Any]:
@@ -181,14 +141,8 @@ class Listener:
             self.cond.notify_all()
 
     def wait(self, pred: Callable[[], bool], timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
-        with self.cond:
-            while not pred():
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self.cond.wait(min(left, 0.1))
-        return True
+        """``pred()`` (evaluated under the listener's lock) came true within ``timeout`` seconds."""
+        return bool(wait_for(pred, timeout, interval=0.1, cond=self.cond))
 
 
 class Camera:
@@ -215,9 +169,6 @@ class Camera:
         self.img.put(inp.payload, **kw)
 
     def matched(self, timeout: float = 10.0) -> bool:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.img.matching_status.matching and self.rois.matching_status.matching:
-                return True
-            time.sleep(0.02)
-        return False
+        """The runtime subscribes to both keys (within ``timeout`` seconds)."""
+        return bool(wait_for(lambda: self.img.matching_status.matching and self.rois.matching_status.matching,
+                             timeout, interval=0.02))

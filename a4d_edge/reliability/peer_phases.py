@@ -23,11 +23,12 @@ from typing import Any
 import numpy as np
 
 from a4d_edge import contract
+from a4d_edge.procs import ManagedProcess, query_status, wait_for
 from a4d_edge.zenoh_config import free_loopback_port
 
 from .campaign import CampaignBase
 from .chat_server import ChatServer, Reply, completion
-from .harness import CAM, ROBOT, Proc, mem_mb, reset_hwm, session, write_toml
+from .harness import CAM, ROBOT, mem_mb, reset_hwm, session, start_proc, write_toml
 from .inputs import jpeg, jpeg_declaring, scene
 
 VLM_CYCLE = ("up", "down", "slow", "http_500", "http_429", "malformed_json", "drip", "negative_usage", "huge_usage")
@@ -129,9 +130,9 @@ class PeerPhases(CampaignBase):
         argv = [sys.executable, "-m", "a4d_edge.cli", "discover", "-c", str(work / "peer.toml")]
         s = session(port)
         res: dict[str, Any] = {}
-        peer: Proc | None = None
+        peer: ManagedProcess | None = None
         try:
-            peer = Proc(argv, work, "peer0")
+            peer = start_proc(argv, work, "peer0")
             st = self._peer_status(s, peer)
             if st is None:
                 self.results["peer"] = {"skipped": "the discovery peer did not start: "
@@ -171,12 +172,12 @@ class PeerPhases(CampaignBase):
                                 "stored": (st or {}).get("store", {}).get("crops", 0), "good_sent": self.n["peer_good"],
                                 "by_kind": {k: v for k, v in intake.items() if k.startswith("rejected_")}}
             res["attacks"] = self._peer_attacks(s, peer, key, dim)
-            peer.kill9()
+            peer.kill()
             # kill -9 while it writes: a peer restarted on the same store reports (its status
             # queryable's store counts) every crop the killed one reported; that it opens and
             # counts the store after each kill is the integrity check
             rounds = []
-            peer = Proc(argv, work, "peer1")
+            peer = start_proc(argv, work, "peer1")
             if self._peer_status(s, peer) is None:
                 raise RuntimeError("the peer did not restart")
             for i in range(self.n["peer_kill_rounds"]):
@@ -190,8 +191,8 @@ class PeerPhases(CampaignBase):
                     if j % 5 == 0:
                         st = self._peer_status(s, peer, timeout=1.0)
                         reported = max(reported, (st or {}).get("store", {}).get("crops", 0))
-                peer.kill9()
-                peer = Proc(argv, work, f"peer{i + 2}")
+                peer.kill()
+                peer = start_proc(argv, work, f"peer{i + 2}")
                 st = self._peer_status(s, peer)
                 rows = None if st is None else int(st["store"]["crops"])
                 rounds.append({"reported": reported, "in_store": rows,
@@ -245,7 +246,7 @@ class PeerPhases(CampaignBase):
         block = zenoh.CongestionControl.BLOCK
         key = contract.uncertain_key(ROBOT, CAM)
         s = session(port)
-        peer: Proc | None = None
+        peer: ManagedProcess | None = None
         modes = [*(VLM_CYCLE * self.n["vlm_cycles"])]
         res: dict[str, Any] = {"modes": [], "timeout_s": timeout_s, "slow_s": vlm.slow_s,
                                "mode_s": self.n["vlm_mode_s"], "crops_per_s": self.n["vlm_crops_per_s"]}
@@ -280,7 +281,7 @@ class PeerPhases(CampaignBase):
 
         try:
             vlm.set_mode("up")
-            peer = Proc(argv, work, "peer-vlm")
+            peer = start_proc(argv, work, "peer-vlm")
             if self._peer_status(s, peer) is None:
                 res["skipped"] = "the peer did not start: " + " | ".join(peer.stderr_lines()[-3:])[-300:]
                 return
@@ -329,7 +330,7 @@ class PeerPhases(CampaignBase):
             while final["alive"] and final["crops"] < sent and time.monotonic() < deadline:
                 time.sleep(0.1)
                 final = snapshot()
-            res.update({"sent": sent, "peer_alive": final["alive"] and peer.alive(),
+            res.update({"sent": sent, "peer_alive": final["alive"] and peer.running,
                         "recovered_s": recovered_s, "recovered": recovered_s is not None})
             if final["alive"]:
                 res.update({"stored": final["crops"], "labels": final["labels"],
@@ -350,7 +351,7 @@ class PeerPhases(CampaignBase):
                 res["peer_exit"] = peer.proc.returncode
             self.results["peer_vlm"] = res
 
-    def _peer_attacks(self, s: Any, peer: Proc, key: str, dim: int) -> dict[str, Any]:
+    def _peer_attacks(self, s: Any, peer: ManagedProcess, key: str, dim: int) -> dict[str, Any]:
         """Hostile inputs against the running peer: JPEG bombs, forged acks, an ack flood, 10**30 numbers."""
         import zenoh
 
@@ -464,7 +465,8 @@ class PeerPhases(CampaignBase):
                "console": {"bind": f"127.0.0.1:{web}", "token": token, "header_timeout_s": 2.0},
                "zenoh": {"listen": [f"tcp/127.0.0.1:{free_loopback_port()}"], "multicast_scouting": False}}
         write_toml(work / "peer.toml", cfg)
-        peer = Proc([sys.executable, "-m", "a4d_edge.cli", "discover", "-c", str(work / "peer.toml")], work, "peer")
+        peer = start_proc([sys.executable, "-m", "a4d_edge.cli", "discover", "-c", str(work / "peer.toml")], work,
+                          "peer")
         res: dict[str, Any] = {}
 
         def login(secret: str, source: str = "127.0.0.1") -> tuple[int, str]:
@@ -495,13 +497,13 @@ class PeerPhases(CampaignBase):
 
         try:
             deadline = time.monotonic() + 60
-            while time.monotonic() < deadline and peer.alive():
+            while time.monotonic() < deadline and peer.running:
                 try:
                     if get("/login", "")[0] == 200:
                         break
                 except OSError:
                     time.sleep(0.1)
-            if not peer.alive() or time.monotonic() >= deadline:
+            if not peer.running or time.monotonic() >= deadline:
                 res["skipped"] = "the console did not start: " + " | ".join(peer.stderr_lines()[-3:])[-300:]
                 return
             status_ok, cookie = login(token, "127.0.0.9")
@@ -583,24 +585,27 @@ class PeerPhases(CampaignBase):
                 finally:
                     c.close()
             res["login_ok"] = status_ok
-            res["peer_alive"] = peer.alive()
+            res["peer_alive"] = peer.running
         finally:
             peer.stop()
             res["peer_tracebacks"] = sum("Traceback" in ln for ln in peer.stderr_lines())
             self.results["peer_console"] = res
 
-    def _peer_status(self, s: Any, peer: Proc, timeout: float = 60.0) -> dict[str, Any] | None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if not peer.alive():
-                return None
-            for r in s.get(contract.peer_status_key("lab"), timeout=0.5):
-                if r.ok is not None:
-                    msg: dict[str, Any] = json.loads(r.ok.payload.to_bytes())
-                    if "store" in msg:  # not the empty status of a peer still starting
-                        return msg
-            time.sleep(0.1)
-        return None
+    def _peer_status(self, s: Any, peer: ManagedProcess, timeout: float = 60.0) -> dict[str, Any] | None:
+        """The lab peer's status once it reports its store; None if it exits first or the time is up."""
+        found: list[dict[str, Any]] = []
+
+        def done() -> bool:
+            if not peer.running:
+                return True
+            msg = query_status(s, contract.peer_status_key("lab"), 0.5, required=False)
+            if msg is not None and "store" in msg:  # not the empty status of a peer still starting
+                found.append(msg)
+                return True
+            return False
+
+        wait_for(done, timeout, interval=0.1)
+        return found[0] if found else None
 
     def _uncertain_meta(self, seq: int, dim: int) -> dict[str, Any]:
         emb = np.random.default_rng(seq).normal(size=dim)

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from a4d_edge import contract
+from a4d_edge.procs import ManagedProcess, wait_until
 from a4d_edge.zenoh_config import free_loopback_port
 
 from .campaign import CampaignBase
@@ -28,13 +29,13 @@ from .harness import (
     ROBOT,
     Camera,
     Listener,
-    Proc,
     Runtime,
     cam_counts,
     mem_mb,
     raw_stderr_lines,
     reset_hwm,
     session,
+    start_proc,
     status,
 )
 from .inputs import (
@@ -359,7 +360,7 @@ class RuntimePhases(CampaignBase):
                         last_acked = version
                         acked += 1
             finally:
-                rt.kill9()
+                rt.kill()
                 s.close()
         rt = Runtime(self.work, "kill9-final", self.model, port, keys=[self.pub], state_dir=state)
         s = session(port)
@@ -384,14 +385,10 @@ class RuntimePhases(CampaignBase):
                        "c.insert_json5('scouting/multicast/enabled', 'false')\n"
                        "s = zenoh.open(c)\nprint('up', flush=True)\ntime.sleep(3600)\n")
 
-        def start_router(i: int) -> tuple[Proc, float]:
-            p = Proc([sys.executable, "-c", router_code], self.work, f"router-{i}")
-            deadline = time.monotonic() + 30
-            while time.monotonic() < deadline:
-                if "up" in p.out_path.read_text():
-                    return p, time.perf_counter()
-                time.sleep(0.01)
-            raise TimeoutError("router did not start")
+        def start_router(i: int) -> tuple[ManagedProcess, float]:
+            p = start_proc([sys.executable, "-c", router_code], self.work, f"router-{i}")
+            wait_until(lambda: "up" in p.log(), 30, f"router {i} to start", interval=0.01)
+            return p, time.perf_counter()
 
         router, _ = start_router(0)
         rt = Runtime(self.work, "routed", self.model, free_loopback_port(), listen=False,
@@ -406,7 +403,7 @@ class RuntimePhases(CampaignBase):
             for i in range(self.n["router_rounds"]):
                 if self.ping(listener, cam, good) is None:
                     raise RuntimeError("no answer through the router before the restart")
-                router.kill9()
+                router.kill()
                 time.sleep(1.0)
                 router, t_up = start_router(i + 1)
                 answered_at = None
@@ -426,7 +423,7 @@ class RuntimePhases(CampaignBase):
         finally:
             s.close()
             rt.stop()
-            router.kill9()
+            router.kill()
         worst = [r["reconnect_s"] for r in rounds]
         self.results["router"] = {"rounds": rounds,
                                   "worst_reconnect_s": None if None in worst or not worst else max(worst)}

@@ -1,4 +1,4 @@
-"""The README's robot side as a new user runs it (issue 12), on real processes and real Zenoh on loopback.
+"""The README's robot side as a new user runs it, on real processes and real Zenoh on loopback.
 
 - the robot command on a fresh clone's example config, trusting the README's own key, serves
   `a4d-edge camera` with both commands' defaults;
@@ -14,7 +14,6 @@ import shutil
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -23,7 +22,8 @@ import pytest
 from a4d_edge import bundle as B
 from a4d_edge import cli, contract, schema
 from a4d_edge.keys import SigningKey
-from helpers.runtime import Collector, client_session, free_port, make_bundle, scene, status, stop_process
+from a4d_edge.procs import ManagedProcess, wait_alive, wait_for
+from helpers.runtime import Collector, client_session, free_port, make_bundle, scene, status
 from helpers.toy import TOY_GRAPH
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -52,16 +52,6 @@ def _frames(folder: Path, n: int = 3) -> Path:
 
 
 
-def _wait_alive(session, robot: str, proc: subprocess.Popen, log: Path, timeout: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        assert proc.poll() is None, log.read_text()[-3000:]
-        if list(session.liveliness().get(contract.alive_key(robot), timeout=0.5)):
-            return
-        time.sleep(0.2)
-    raise TimeoutError(log.read_text()[-3000:])
-
-
 @pytest.mark.skipif(not (ROOT / "models" / "default" / "model.onnx").is_file(), reason="no shipped default model")
 def test_the_readme_robot_command_serves_the_camera_with_both_defaults(tmp_path):
     if not _port_free(DEFAULT_PORT):
@@ -76,13 +66,11 @@ def test_the_readme_robot_command_serves_the_camera_with_both_defaults(tmp_path)
     assert r.returncode == 0, r.stderr
     frames = _frames(clone / "frames")
     log = tmp_path / "run.log"
-    with open(log, "w") as f:
-        rt = subprocess.Popen(a4d("run", "--config", "configs/runtime.example.toml"), cwd=clone, stdout=f,
-                              stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    rt = ManagedProcess("runtime", a4d("run", "--config", "configs/runtime.example.toml"), log, cwd=clone)
     session = None
     try:
         session = client_session(DEFAULT_PORT)
-        _wait_alive(session, "robot", rt, log)
+        wait_alive(session, contract.alive_key("robot"), 30.0, [rt])
         # the status lists the configured cameras before any frame arrived
         assert {"cam0", "wrist"} <= set(status(session, "robot")["cameras"])
         col = Collector(session, "robot")
@@ -99,7 +87,7 @@ def test_the_readme_robot_command_serves_the_camera_with_both_defaults(tmp_path)
     finally:
         if session is not None:
             session.close()
-        assert stop_process(rt) == 0, log.read_text()[-3000:]
+        assert rt.stop() == 0, log.read_text()[-3000:]
 
 
 def test_camera_says_when_nobody_listens(tmp_path, capsys):
@@ -114,17 +102,15 @@ def test_a_runtime_nobody_can_reach_warns_at_start(tmp_path):
     cfg = tmp_path / "rt.toml"
     cfg.write_text(f'model = "{TOY_GRAPH}"\nstate_dir = "{tmp_path / "st"}"\nquery_bundles_at_start = false\n')
     log = tmp_path / "rt.log"
-    with open(log, "w") as f:
-        proc = subprocess.Popen(a4d("run", "--config", cfg), stdout=f, stderr=subprocess.STDOUT, cwd=tmp_path,
-                                env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    proc = ManagedProcess("runtime", a4d("run", "--config", cfg), log, cwd=tmp_path)
     try:
-        deadline = time.monotonic() + 20
-        while "nothing can reach this runtime" not in log.read_text() and time.monotonic() < deadline:
-            assert proc.poll() is None, log.read_text()
-            time.sleep(0.2)
-        assert "nothing can reach this runtime" in log.read_text()
+        def warned() -> bool:
+            assert proc.running, log.read_text()
+            return "nothing can reach this runtime" in log.read_text()
+
+        assert wait_for(warned, 20, interval=0.2), log.read_text()
     finally:
-        stop_process(proc)
+        proc.stop()
 
 
 def test_bundle_push_prints_each_robots_ack(tmp_path, capsys, start_runtime, peer):

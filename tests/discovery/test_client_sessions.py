@@ -1,4 +1,4 @@
-"""Client commands never listen: ``discover status`` while a real peer process runs (issue 21 item 1).
+"""Client commands never listen: ``discover status`` while a real peer process runs.
 
 Before, ``discover status`` opened a session with the peer's own Zenoh settings: it bound the
 peer's listen port ("Address already in use" while the peer ran), and with ``listen = []`` it was
@@ -25,6 +25,7 @@ from a4d_edge import bundle as B
 from a4d_edge import cli, contract
 from a4d_edge.keys import SigningKey
 from a4d_edge.method import AxisSet, CalibrationTables
+from a4d_edge.procs import query_status
 from a4d_edge.zenoh_config import (
     ZenohSettings,
     build_config,
@@ -56,10 +57,7 @@ def write_peer_config(tmp: Path, listen_port: int, connect_port: int) -> Path:
 
 
 def peer_status(session: zenoh.Session) -> dict | None:
-    for r in session.get(contract.peer_status_key("lab"), timeout=2.0):
-        if r.ok is not None:
-            return json.loads(r.ok.payload.to_bytes())
-    return None
+    return query_status(session, contract.peer_status_key("lab"), 2.0, required=False)
 
 
 @pytest.fixture()

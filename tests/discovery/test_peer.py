@@ -34,6 +34,7 @@ from a4d_edge.discovery.store import DiscoveryStore
 from a4d_edge.errors import ConfigError, InputRejected
 from a4d_edge.keys import SigningKey, TrustedKeys
 from a4d_edge.method import AxisSet, CalibrationTables, l2_normalize
+from a4d_edge.procs import query_status
 from a4d_edge.zenoh_config import ZenohSettings, build_config, free_loopback_port
 from helpers.wait import wait_until
 
@@ -128,10 +129,7 @@ def _uncertain_publisher(robot):
 
 
 def _status(session, peer="lab") -> dict | None:
-    for r in session.get(contract.peer_status_key(peer), timeout=1.0):
-        if r.ok is not None:
-            return json.loads(r.ok.payload.to_bytes())
-    return None
+    return query_status(session, contract.peer_status_key(peer), 1.0, required=False)
 
 
 def test_peer_learns_a_new_affordance_gates_signs_and_pushes(setup):
@@ -196,7 +194,7 @@ def test_peer_learns_a_new_affordance_gates_signs_and_pushes(setup):
 
         st = _wait(settled, 20, "status, pushes and queries to agree")
         assert NEW in st["bundles"]["accepted"]
-        # learning can finish before the intake has stored the last crops (CI saw 66 of 80): every one must land
+        # learning can finish before the intake has stored the last crops: every one must land
         st = _wait(lambda: (s := _status(robot)) and s["store"]["crops"] >= len(objects) and s, 20,
                    f"all {len(objects)} crops stored")
         assert st["store"]["crops"] == len(objects)
@@ -284,7 +282,7 @@ def _feed(peer: DiscoveryPeer, objects: dict[str, np.ndarray], learn_every: int,
 
 
 def test_labels_without_signal_push_nothing_in_20_loops(setup):
-    """The issue's first claim: on labels that carry no signal, the real peer (its store, labeller, learning
+    """The gate's first promise: on labels that carry no signal, the real peer (its store, labeller, learning
     passes and gate) pushes nothing — 20 loops, each with another order of objects and other labels."""
     verdicts: list[str] = []
     pushed = 0

@@ -1,4 +1,4 @@
-"""The discovery peer's inputs, built from their generated examples alone, are accepted (issue 21 item 6).
+"""The discovery peer's inputs, built from their generated examples alone, are accepted.
 
 The ``a4d.uncertain/v1`` and ``a4d.ack/v1`` examples are read from the committed reference
 (docs/schemas/*.schema.json) and sent unchanged to a real peer over Zenoh on loopback. The
@@ -25,6 +25,7 @@ from a4d_edge.discovery.peer import DiscoveryPeer
 from a4d_edge.discovery.store import DiscoveryStore
 from a4d_edge.keys import SigningKey
 from a4d_edge.method import AxisSet, CalibrationTables
+from a4d_edge.procs import query_status
 from a4d_edge.protocol import schema_file_name
 from a4d_edge.zenoh_config import ZenohSettings, build_config, free_loopback_port
 from helpers.wait import wait_until
@@ -48,10 +49,7 @@ class NoOracle:
 
 
 def peer_status(session) -> dict | None:
-    for r in session.get(contract.peer_status_key("lab"), timeout=1.0):
-        if r.ok is not None:
-            return json.loads(r.ok.payload.to_bytes())
-    return None
+    return query_status(session, contract.peer_status_key("lab"), 1.0, required=False)
 
 
 def test_generated_uncertain_and_ack_examples_are_accepted_by_a_real_peer(tmp_path):

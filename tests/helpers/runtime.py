@@ -10,8 +10,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import json
-import os
-import signal
 import subprocess
 import sys
 import threading
@@ -29,6 +27,9 @@ from a4d_edge import bundle as B
 from a4d_edge import contract
 from a4d_edge.keys import SigningKey, public_line
 from a4d_edge.method import AxisSet, CalibrationTables
+from a4d_edge.procs import ManagedProcess, query_status, runtime_argv, wait_for, wait_until
+from a4d_edge.procs import stop_process as stop_process  # the tests' helper processes end the same way
+from a4d_edge.procs import wait_alive as wait_alive_key
 from a4d_edge.runtime.engine import InferenceEngine
 from a4d_edge.zenoh_config import ZenohSettings, build_config, free_loopback_port
 
@@ -72,18 +73,6 @@ def start_helper(name: str, *args: object, **kw: Any) -> subprocess.Popen[str]:
 
 
 # ---------------------------------------------------------------- frames
-
-def stop_process(proc: subprocess.Popen) -> int | None:
-    """SIGTERM, 15 s to exit, then SIGKILL; the exit code."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-    return proc.returncode
-
 
 def run_json_script(script: str, cwd: Path, timeout: float = 180) -> tuple[Any, str]:
     """``python -c script`` in a fresh process (its own fd 2, threads, native state) →
@@ -239,52 +228,22 @@ def write_config(tmp: Path, port: int, **kw: Any) -> Path:
     return path
 
 
-class RuntimeProc:
-    """``python -m a4d_edge.runtime run`` in a subprocess, its log in a file."""
+class RuntimeProc(ManagedProcess):
+    """``python -m a4d_edge.runtime run`` in a subprocess (:class:`a4d_edge.procs.ManagedProcess`), its log in a file.
+
+    It runs in the log's folder, not the source tree: ``python -m`` puts the working
+    directory first on ``sys.path``, and the lean env must import the installed package.
+    """
 
     def __init__(self, config: Path, log_path: Path, args: Iterable[str] = ()):
-        self.log_path = log_path
-        with open(log_path, "w") as log:  # the child keeps its own copy of the descriptor
-            self.proc = subprocess.Popen([PY, "-m", "a4d_edge.runtime", "run", "-c", str(config), *args],
-                                         stdout=log, stderr=subprocess.STDOUT,
-                                         env=dict(os.environ, PYTHONUNBUFFERED="1"),
-                                         # not the source tree: `python -m` puts cwd first on sys.path,
-                                         # and the lean env must import the installed package
-                                         cwd=str(log_path.parent))
+        super().__init__("runtime", runtime_argv(config, *args), log_path, cwd=log_path.parent)
 
     def wait_alive(self, session: zenoh.Session, robot: str, timeout: float = 20.0) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"runtime exited with {self.proc.returncode}:\n{self.log()}")
-            try:
-                if list(session.liveliness().get(contract.alive_key(robot), timeout=0.5)):
-                    return
-            except Exception:  # noqa: BLE001 - not connected yet
-                pass
-            time.sleep(0.1)
-        raise TimeoutError(f"runtime not alive after {timeout} s:\n{self.log()}")
-
-    def log(self) -> str:
-        return self.log_path.read_text()
-
-    def stop(self, timeout: float = 10.0) -> int | None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        return self.proc.returncode
+        wait_alive_key(session, contract.alive_key(robot), timeout, [self])
 
 
 def status(session: zenoh.Session, robot: str, timeout: float = 3.0) -> dict[str, Any]:
-    for r in session.get(contract.status_key(robot), timeout=timeout):
-        if r.ok is not None:
-            reply: dict[str, Any] = json.loads(r.ok.payload.to_bytes())
-            return reply
-    raise TimeoutError("no status reply")
+    return query_status(session, contract.status_key(robot), timeout)
 
 
 class Collector:
@@ -314,14 +273,8 @@ class Collector:
         return [json.loads(p) for _, p, _ in self.of(key)]
 
     def wait(self, pred: Callable[[], bool], timeout: float = 10.0) -> bool:
-        deadline = time.monotonic() + timeout
-        with self._cond:
-            while not pred():
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self._cond.wait(min(left, 0.2))
-            return True
+        """``pred()`` (evaluated under the collector's lock) came true within ``timeout`` seconds."""
+        return bool(wait_for(pred, timeout, interval=0.2, cond=self._cond))
 
 
 def wait_for_subscribers(session: zenoh.Session, keys: Iterable[str], timeout_s: float = 10.0) -> None:
@@ -329,13 +282,12 @@ def wait_for_subscribers(session: zenoh.Session, keys: Iterable[str], timeout_s:
     routed would be served as a whole frame (a start-up race, not a runtime fault)."""
     keys = list(keys)
     pubs = [session.declare_publisher(k) for k in keys]
-    deadline = time.monotonic() + timeout_s
-    while not all(p.matching_status.matching for p in pubs):
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"no subscriber on {keys} after {timeout_s} s")
-        time.sleep(0.02)
-    for p in pubs:
-        p.undeclare()
+    try:
+        wait_until(lambda: all(p.matching_status.matching for p in pubs), timeout_s, f"a subscriber on {keys}",
+                   interval=0.02)
+    finally:
+        for p in pubs:
+            p.undeclare()
 
 
 @contextlib.contextmanager
