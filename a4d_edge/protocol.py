@@ -1,4 +1,4 @@
-"""The protocol reference, generated from :mod:`a4d_edge.schema` (one source; issue 21 item 6).
+"""The protocol reference, generated from :mod:`a4d_edge.schema`, so the two cannot disagree.
 
 ``a4d-edge protocol --write docs/`` (or ``python -m a4d_edge.protocol docs/``) writes
 ``docs/protocol.md`` — every message with its key expression, direction, every field with

@@ -1,4 +1,4 @@
-"""``a4d-edge bench dedup``: which objects the forwarder's dedup merges on a world pass, old rule vs new.
+"""``a4d-edge bench dedup``: which objects the forwarder's dedup merges on a world pass, rule by rule.
 
 The crops of a dataset whose ``labels.jsonl`` carries object ids (``a4d-edge world generate``)
 go through the runtime's own :class:`~a4d_edge.runtime.forward.Dedup` with the model's real
@@ -8,7 +8,7 @@ of a simulated clock, with the runtime's window and size (``limits.dedup_window_
 ``limits.dedup_max``). Dedup only: no token bucket, no queue (they drop for other causes).
 
 Rules, side by side on the same pass:
-- ``old``: embedding cosine ≥ 0.97 (the former default of ``limits.dedup_threshold``);
+- ``old``: embedding cosine ≥ 0.97 alone, a fixed threshold with no identity keys (the baseline);
 - ``ids``: the detector's object id (the world camera's ROIs carry them), the rule in force
   when a detector sends ids;
 - ``pixels``: no ids — the crop's pixel hash, plus the graph's ``a4d.dedup_cosine`` when it
@@ -121,7 +121,7 @@ def run_dedup_bench(model: Path, dataset: Path, *, window_s: float, max_items: i
     common: dict[str, Any] = dict(window_s=window_s, max_items=max_items, interval_s=interval_s)
     rules: dict[str, dict[str, Any]] = {
         "old": run_rule(ids, pixels, emb, use_ids=False, threshold=OLD_RULE, graph_cosine=None, **common)}
-    # the old rule had no identity keys: embedding only (a pixel hash never matches across views anyway)
+    # the baseline has no identity keys: embedding only (a pixel hash never matches across views anyway)
     rules["ids"] = run_rule(ids, pixels, emb, use_ids=True, threshold=None, graph_cosine=graph_cos, **common)
     rules["pixels"] = run_rule(ids, pixels, emb, use_ids=False, threshold=None, graph_cosine=graph_cos, **common)
     if measured is not None and measured.get("threshold") is not None:

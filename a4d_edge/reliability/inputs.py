@@ -114,7 +114,7 @@ def _amplification_inputs() -> tuple[Input, ...]:
 
 
 def amplification_inputs() -> list[Input]:
-    """The four small inputs that made the old runtime do huge work (docs/runtime.md, bounded work).
+    """Four small inputs that make an unbounded decoder do huge work (docs/runtime.md, bounded work).
 
     The last one is served (the frame is fine); its 64 boxes are refused as ``roi_too_small``.
     Made once per process (the PNG takes seconds to compress).

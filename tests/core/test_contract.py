@@ -53,7 +53,7 @@ def test_graph_names_are_pinned():
 def test_tau_range_is_open_everywhere(tau):
     with pytest.raises(UserInputError):
         C.check_tau(tau)
-    # the wire schema uses the same check (it used to accept the closed interval)
+    # the wire schema uses the same check: the closed interval is refused there too
     with pytest.raises(schema.SchemaError):
         schema.Tau().check(tau, "tau")
 

@@ -1,4 +1,4 @@
-"""A new user's first hour (issue 12): each common mistake is one clear line and exit 2, never a traceback.
+"""A new user's first hour: each common mistake is one clear line and exit 2, never a traceback.
 
 In-process through ``a4d_edge.cli.main`` (what the ``a4d-edge`` script runs), so the line
 checked is exactly what the user reads on stderr.

@@ -161,7 +161,7 @@ def test_project_path_matches_open_clip_encode_image_on_noisy_frames():
     assert cosines(rt["embedding"]).min() >= 0.9995
     assert int(np.sum(rt["label"] != ref.label)) == 0
 
-    # the test can fail: the pipeline before the fix (OpenCV bicubic) on the same frames
+    # the test can fail: an OpenCV-bicubic pipeline (not open_clip's resize) on the same frames
     old = PreprocessCfg(**{**eng.info.preprocess.to_dict(), "interpolation": "bicubic"})
     before = eng.run(np.stack([prepare(f, old) for f in frames]), head, 0.1)
     assert cosines(before["embedding"]).min() < 0.9995

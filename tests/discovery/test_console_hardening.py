@@ -1,4 +1,4 @@
-"""The console as a server that faces people (issue 19 items 2, 3, 5, 6, 10): real peer, real console, real sockets.
+"""The console as a server that faces people: real peer, real console, real sockets.
 
 Slow clients are dropped and never take a real request's place; failed logins spend a budget
 per client address and overall (429 + Retry-After) while another client still logs in; a

@@ -1,6 +1,6 @@
 """The gate's statistics and verdicts (a4d_edge/discovery/gate.py), on synthetic embeddings.
 
-The claims under test are the ones the issue measured broken from outside: a candidate
+The claims under test are the gate's promises, each checked from outside: a candidate
 learnt from labels that carry no signal is never pushed, however many times it is
 tried; a refit that is worse on objects it never saw is refused; a table that can never
 leave the uncertain band is refused as ``never_decides``; too few objects is a verdict
@@ -102,7 +102,7 @@ def test_paired_bound_is_zero_for_identical_decisions_and_positive_for_a_clear_g
 
 def test_tables_that_never_decide_are_recognised():
     assert not table_decides(np.array([0.212, 0.212], np.float32), 0.1)[0]  # flat
-    ok, why = table_decides(np.array([0.125, 0.5, 0.556], np.float32), 0.1)  # the accepted one from the issue
+    ok, why = table_decides(np.array([0.125, 0.5, 0.556], np.float32), 0.1)  # a table that looks decisive and is not
     assert not ok and "present" in why and "absent" in why
     ok, why = table_decides(np.array([0.0, 0.6], np.float32), 0.1)
     assert not ok and "present" in why and "absent" not in why

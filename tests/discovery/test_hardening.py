@@ -1,4 +1,4 @@
-"""The discovery peer under attack (issue 19): bounded intake, acks bound to their key, bounded numbers.
+"""The discovery peer under attack: bounded intake, acks bound to their key, bounded numbers.
 
 Real peers (the ``a4d-edge discover`` process, or :class:`DiscoveryPeer` started on Zenoh),
 real Zenoh on loopback (explicit tcp/127.0.0.1 endpoints, no multicast scouting). Every wait
@@ -220,8 +220,8 @@ def test_after_kill_9_during_a_push_the_restarted_peer_answers_and_stores_new_cr
     """The peer process learns from a VLM stand-in and pushes; it is killed the moment its push reaches the
     robot, and restarted on the same port. The robot session that stayed open (with the runtime's
     connect/retry, as real robots have) gets the status answered again, the restarted peer serves the pushed
-    bundle and stores the crops sent after the restart. (Issue 19's probe waited 3 s with Zenoh's default
-    connect/retry — 1 s, ×2, at most 4 s — so its session retried at 1, 3, 7 s whatever the peer did.)"""
+    bundle and stores the crops sent after the restart. (With Zenoh's default connect/retry — 1 s, ×2, at
+    most 4 s — a session retries at 1, 3, 7 s whatever the peer does, so a 3 s wait would prove nothing.)"""
     import base64
     import os
     import signal

@@ -1,4 +1,4 @@
-"""The VLM client against a hostile server (issue 19 items 8, 9): a deadline per request, a size cap, honest usage.
+"""The VLM client against a hostile server: a deadline per request, a size cap, honest usage.
 
 Real HTTP on 127.0.0.1: a socket server that drips its reply, the chat-completions test
 server answering 40 MB or negative / 10**30 usage, and the real peer storing what it got.

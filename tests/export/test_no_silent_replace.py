@@ -1,4 +1,4 @@
-"""Signed artefacts are never replaced silently (issue 21 item 3).
+"""Signed artefacts are never replaced silently.
 
 ``calibrate`` twice on one ``--out`` made two different bundles with the same version (a robot
 that took the first refuses the second as not_newer); ``export`` overwrote its folder and a

@@ -36,7 +36,7 @@ AFFORDANCES = affordance_key("r1", "cam0")
 
 
 def _old_prepare(image: np.ndarray, cfg: PreprocessCfg) -> np.ndarray:
-    """prepare() as it was before the bound: the pixels every accepted crop must still get."""
+    """prepare() without the bound: the pixels every accepted crop must still get."""
     h, w = image.shape[:2]
     s = int(cfg.size)
     scale = s / min(h, w)

@@ -1,4 +1,4 @@
-"""``a4d-edge echo`` / ``hz`` / ``top`` against a real runtime process on loopback (issue 21 item 5).
+"""``a4d-edge echo`` / ``hz`` / ``top`` against a real runtime process on loopback.
 
 Each command runs as its own process (the CLI a user types), a Zenoh client of the runtime,
 while the test publishes camera frames; every wait is bounded by the command's own

@@ -2,8 +2,8 @@
 
 fd 2 is shared by every thread of the runtime process: while a JPEG decodes under the
 capture lock, onnxruntime, OpenVINO or Zenoh may write there too. Those lines must be
-logged and never make a valid JPEG ``bad_image`` (the audit of issue 11 had 131 of 200
-valid JPEGs refused by a thread writing an onnxruntime-style line every 3 ms), while a
+logged and never make a valid JPEG ``bad_image`` (a thread writing an onnxruntime-style
+line every 3 ms would otherwise get most valid JPEGs refused), while a
 corrupt JPEG is still refused in the same noise. The message formats are checked against
 what OpenCV's bundled libjpeg-turbo, libpng and imgcodecs really print, provoked here.
 ``tests/runtime/test_bounded.py`` has the test without noise (corrupt refused, nothing raw

@@ -3,7 +3,7 @@
 The messages are read from the committed reference (docs/schemas/*.schema.json, generated
 from a4d_edge/schema.py) and sent unchanged: a frame whose attachment is the
 ``a4d.image_meta/v1`` example, the ``a4d.rois/v1`` example for it, then the
-``a4d.discovery_request/v1`` example (issue 21 item 6).
+``a4d.discovery_request/v1`` example.
 """
 
 from __future__ import annotations

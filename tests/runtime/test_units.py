@@ -149,5 +149,16 @@ def test_swap_accepts_persists_and_rejects(manager, tmp_path):
     assert m2.resume().version == 2
 
 
-def test_smoke_test_on_builtin(toy_graph):
-    smoke_test(builtin_active(InferenceEngine(toy_graph), 0.2))
+def test_smoke_test_passes_the_builtin_head_and_refuses_broken_outputs(toy_graph, monkeypatch):
+    active = builtin_active(InferenceEngine(toy_graph), 0.2)
+    smoke_test(active)  # finite, consistent outputs of the graph's own head: no ValueError
+    run = active.engine.run
+
+    def nan_prob(images, head, tau):
+        out = dict(run(images, head, tau))
+        out["prob"] = np.full_like(out["prob"], np.nan)
+        return out
+
+    monkeypatch.setattr(active.engine, "run", nan_prob)
+    with pytest.raises(ValueError, match="prob"):
+        smoke_test(active)

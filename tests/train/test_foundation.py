@@ -1,4 +1,4 @@
-"""The world foundation (issue 18): property heads + multi-view SupCon, resumable; and the probe that judges it.
+"""The world foundation: property heads + multi-view SupCon, resumable; and the probe that judges it.
 
 The data here are drawn with OpenCV (a shape per type, its colour and size from the
 spec), in the layout `world render` writes, so the training and probe code run for real

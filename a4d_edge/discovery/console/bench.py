@@ -1,6 +1,6 @@
 """``a4d-edge bench console``: do open console tabs delay the peer's intake and pushes?
 
-The issue's promise is that a slow browser or a hundred open tabs never delay storing crops
+The console promises that a slow browser or a hundred open tabs never delay storing crops
 or pushing bundles. This bench measures it on this machine, in one run, side by side:
 
 1. *quiet*: a real :class:`DiscoveryPeer` with its console on loopback (Zenoh on
