@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from .cliutil import quiet_open_clip
+from .config import path_field
 from .errors import UserInputError
 from .method import AxisSet
 from .preprocess import PreprocessCfg
@@ -35,9 +36,9 @@ class ModelSpec:
     """Which model to build and from which file; data, so it lives in TOML configs."""
 
     arch: str = "ViT-B-32"
-    weights: str | None = None          # local file; None = random init (tests, from-scratch training)
+    weights: str | None = path_field(None)  # local file; None = random init (tests, from-scratch training)
     quick_gelu: bool | None = None      # None: from the arch name / weights (OpenAI weights need it)
-    config_file: str | None = None      # extra open_clip JSON model config to register
+    config_file: str | None = path_field(None)  # extra open_clip JSON model config to register
     image_size: int | None = None       # override the config's input size
     preprocess: dict = field(default_factory=dict)  # overrides of the preprocess config
     seed: int = 0                       # for random init

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..learning import LEARNERS
+from ..learning import LEARNERS, PROTOTYPE
 from .cliutil import add_parser
 
 CHECKOUT_MODELS = Path(__file__).resolve().parents[2] / "models" / "default"
@@ -20,7 +20,7 @@ def register(sub) -> None:
     p.add_argument("--frames", type=int, default=8, help="annotated frames to save")
     p.add_argument("--task", default="drive onto the low platform", help="the planner's task")
     p.add_argument("--affordance", default="traversable", help="the affordance the task needs")
-    p.add_argument("--learner", choices=LEARNERS, default="prototype", help="discovery learner")
+    p.add_argument("--learner", choices=LEARNERS, default=PROTOTYPE, help="discovery learner")
     p.add_argument("--min-labels", type=int, default=16, help="labels before a new axis is learned")
     p.add_argument("--seed", type=int, default=0, help="world camera seed")
     p.add_argument("--work", default=None, help="keep configs, stores and logs here (default: a temp folder)")

@@ -19,6 +19,7 @@ import numpy as np
 
 from a4d_edge.errors import UserInputError
 from a4d_edge.fewshot_harness import FEW_TEST_OBJECTS, ONE_CLASS, fewshot_draws, reference_figures
+from a4d_edge.learning import LEARNERS, PROTOTYPE, TEXT
 from a4d_edge.learning.data import Examples, LabelledSet, stratified_sample
 from a4d_edge.learning.prototype import PrototypeConfig, PrototypeLearner
 from a4d_edge.learning.text_learner import TextLearner, TextLearnerConfig
@@ -34,7 +35,7 @@ MIN_TEST_OBJECTS = 3  # per class among the objects not drawn, for a shot count 
 def _learner_spec(spec: str) -> tuple[str, str | None]:
     """``"prototype"``, ``"prototype:lda"`` (a prototype method), or ``"text"``."""
     kind, _, variant = spec.partition(":")
-    if kind not in ("prototype", "text"):
+    if kind not in LEARNERS:
         raise UserInputError(f"unknown learner {spec!r}: use 'text', 'prototype' or 'prototype:<method>'")
     return kind, variant or None
 
@@ -47,7 +48,7 @@ def _agg(values: list[float | None]) -> dict:
 
 
 def measure_fewshot(embeddings: np.ndarray, labels: np.ndarray, object_ids: Sequence[str],
-                    shots: Sequence[int] = (4, 8, 16, 32), learners: Sequence[str] = ("prototype", "text"),
+                    shots: Sequence[int] = (4, 8, 16, 32), learners: Sequence[str] = (PROTOTYPE, TEXT),
                     seeds: int = 5, *, name: str = "new_affordance", zero_shot_axes: AxisSet | None = None,
                     backbone=None, prompts: Sequence[AffordancePrompt] | None = None,
                     replay: Examples | None = None, prototype: PrototypeConfig | None = None,

@@ -8,4 +8,5 @@ constant guess) are ``a4d_edge/metrics.py``; the few-shot protocol every curve f
 ``a4d_edge/fewshot_harness.py``.
 """
 
-LEARNERS = ("text", "prototype")  # the learner names of [learn] learner and of the eval report
+TEXT, PROTOTYPE = "text", "prototype"
+LEARNERS = (TEXT, PROTOTYPE)  # the learner names of [learn] learner, of --learner and of the eval report

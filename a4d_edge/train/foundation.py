@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from ..backbone import ModelSpec, load_backbone
+from ..config import path_field
 from ..errors import ConfigError, UserInputError
 from ..preprocess import PreprocessCfg, load_image, normalize, prepare
 
@@ -114,8 +115,8 @@ class FoundationParams:
 class FoundationConfig:
     """``data``: folders written by ``a4d-edge world render`` (or ``world generate``: its labels are never read)."""
 
-    data: list[str] = field(default_factory=list)
-    out: str = "runs/foundation"
+    data: list[str] = path_field(default_factory=list)
+    out: str = path_field("runs/foundation")
     model: ModelSpec = field(default_factory=lambda: ModelSpec(arch="a4d-small-cnn"))
     foundation: FoundationParams = field(default_factory=FoundationParams)
 

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from ..backbone import ModelSpec, load_backbone
+from ..config import path_field
 from ..errors import ConfigError, UserInputError
 from ..preprocess import PreprocessCfg, load_image, normalize, prepare
 from .caption_loss import caption_terms, contrastive_loss
@@ -74,8 +75,8 @@ class PretrainParams:
 class PretrainConfig:
     """``data``: world dataset folders, each optionally ``PATH:role+role`` to keep only those roles."""
 
-    data: list[str] = field(default_factory=list)
-    out: str = "runs/pretrain"
+    data: list[str] = path_field(default_factory=list)
+    out: str = path_field("runs/pretrain")
     model: ModelSpec = field(default_factory=lambda: ModelSpec(arch="a4d-small-cnn"))
     pretrain: PretrainParams = field(default_factory=PretrainParams)
 

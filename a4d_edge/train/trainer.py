@@ -17,13 +17,14 @@ from pathlib import Path
 import numpy as np
 
 from ..backbone import Backbone, ModelSpec, load_backbone
+from ..config import path_field
 from ..dataset import Dataset, Record, load_dataset
 from ..method import AxisSet, decide, project
 from ..preprocess import load_image, normalize, prepare
-from ..vocabulary import AffordancePrompt
+from ..vocabulary import PROMPT_TEMPLATE, AffordancePrompt
+from . import VARIANTS
 
 log = logging.getLogger(__name__)
-VARIANTS = ("frozen_text", "frozen_vision", "unfrozen")
 
 
 @dataclass
@@ -36,7 +37,7 @@ class TrainParams:
     temperature: float = 0.07
     seed: int = 0
     threads: int = 2
-    prompt_template: str = "a photo of an object that is {word}"
+    prompt_template: str = PROMPT_TEMPLATE
     max_steps_per_epoch: int = 0   # 0: the whole split
     hflip: bool = True             # mirror images at random: a mirrored object affords the same
     # Keep the pretrained foundation: also pull each image to a caption of its object's properties
@@ -56,8 +57,8 @@ class TrainParams:
 
 @dataclass
 class TrainConfig:
-    dataset: str = ""
-    out: str = "runs/train"
+    dataset: str = path_field("")  # in a config file: relative to its folder, like every path field
+    out: str = path_field("runs/train")
     model: ModelSpec = field(default_factory=ModelSpec)
     train: TrainParams = field(default_factory=TrainParams)
 

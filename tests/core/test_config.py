@@ -64,3 +64,19 @@ def test_path_fields_are_relative_to_the_config_file_and_set_paths_to_the_workin
     with pytest.raises(ConfigError, match=r"^trusted_keys\[0\]: expected a string, got 3$"):
         f.write_text(tomli_w.dumps({"trusted_keys": [3]}))
         load_config(RuntimeConfig, f)
+
+
+def test_training_configs_resolve_their_paths_like_every_config(tmp_path, monkeypatch):
+    from a4d_edge.train.pretrain import PretrainConfig
+
+    folder = tmp_path / "runs"
+    folder.mkdir()
+    f = folder / "train.toml"
+    f.write_text(tomli_w.dumps({"dataset": "../data/world", "out": "r1", "model": {"weights": "w.pt"}}))
+    monkeypatch.chdir(tmp_path)
+    cfg = load_config(TrainConfig, f, ['model.config_file="arch.json"'])
+    assert cfg.dataset == str(folder / "../data/world") and cfg.out == str(folder / "r1")
+    assert cfg.model.weights == str(folder / "w.pt") and cfg.model.config_file == "arch.json"
+    p = folder / "pretrain.toml"
+    p.write_text(tomli_w.dumps({"data": ["world:train+calib", "/abs/other"]}))
+    assert load_config(PretrainConfig, p).data == [f"{folder / 'world'}:train+calib", "/abs/other"]
