@@ -17,8 +17,11 @@ Threads, each with one job, so that nothing slow runs in a Zenoh callback:
   what passes — everything accepted in one pass as one bundle;
 - **status** refreshes the snapshot the status queryable answers with.
 
-State lives in the SQLite store (``store.py``): a restart resumes from it, and the
-accepted bundle it serves is the newest accepted one of its lineage. See
+State lives in the store (``store/``, an SQLite file or a PostgreSQL database): a restart
+resumes from it, and the accepted bundle it serves is the newest accepted one of its lineage.
+Several peers may share one PostgreSQL store: each crop is stored once, each is labelled by the
+peer holding its lease, and only the peer holding the lineage's lock learns, signs and pushes
+(the others serve the newest accepted bundle and take the lock over when its holder dies). See
 ``docs/discovery.md``.
 """
 
@@ -61,6 +64,9 @@ from .vocab import VocabularyMemory
 log = logging.getLogger("a4d_edge.discovery.peer")
 
 _STOP = object()
+# A crop's labelling lease in a store peers share: longer than any oracle's answer with its retries;
+# a dead peer's leases end by themselves and its crops are swept up by the others.
+LABEL_LEASE_S = 300.0
 ACK_MAX_BYTES = 64 << 10  # an a4d.ack/v1 message is well under 8 KiB; larger ones are refused unread
 
 
@@ -81,12 +87,13 @@ class DiscoveryPeer:
             raise ConfigError("key: the peer needs its private signing key (a4d-edge keys new) to sign bundles")
         self.key = SigningKey.load(cfg.key)
         self.trusted = TrustedKeys.load(cfg.trusted_keys) if cfg.trusted_keys else TrustedKeys()
-        self.store = DiscoveryStore(cfg.store, max_crops=cfg.max_crops)
+        self.store = DiscoveryStore(cfg.store, max_crops=cfg.max_crops, keep_acks=cfg.keep_acks)
         self.current = self._resume_bundle()
         self._reference = (bundle_mod.verify(bundle_mod.read(cfg.reference_bundle),
                                              self.trusted.with_key(self.key.public, "this peer"))
                            if cfg.reference_bundle else None)
         self.lineage = self.current.lineage
+        self._leader = self.store.leader_lock(self.lineage, owner=cfg.peer)  # who learns, signs and pushes
         self.encoder = cfg.encoder or self.current.fingerprint
         self.dim = self.current.axes.dim
         self.tau = cfg.tau if cfg.tau is not None else self.current.tau_default
@@ -115,7 +122,9 @@ class DiscoveryPeer:
         self._label_q: queue.Queue[Any] = queue.Queue(maxsize=cfg.labeling.queue)
         # crops the oracle was unavailable for, oldest first: asked again once it answers (bounded)
         self._deferred: collections.OrderedDict[int, None] = collections.OrderedDict()
-        self._asked: set[int] = set()  # crops whose discovery ran to an end in this run (answered or not)
+        # crops whose discovery ran to an end in this run (answered or not), the newest few thousand
+        self._asked: collections.OrderedDict[int, None] = collections.OrderedDict()
+        self._asked_max = max(4096, 4 * cfg.labeling.queue)
         self._labelling: set[int] = set()  # crops a labeller worker is asking about now
         self._label_lock = threading.Lock()  # _deferred, _asked, _labelling: shared by the labeller workers
         self._vocab_lock = threading.RLock()
@@ -154,9 +163,14 @@ class DiscoveryPeer:
             raise ConfigError("base_bundle: the peer needs the bundle the robots start from "
                               "(e.g. models/default/bundle.a4db) when its store has none")
         if self.store.bundle(base.bundle_id) is None:
-            self.store.add_bundle(base.bundle_id, base.lineage, base.version, base.names,
-                                  parent_version=base.manifest.get("parent_version"), status="accepted",
-                                  learner="base", figures={"source": str(self.cfg.base_bundle)}, packed=base.pack())
+            try:
+                self.store.add_bundle(base.bundle_id, base.lineage, base.version, base.names,
+                                      parent_version=base.manifest.get("parent_version"), status="accepted",
+                                      learner="base", figures={"source": str(self.cfg.base_bundle)},
+                                      packed=base.pack())
+            except UserInputError:  # another peer sharing the store recorded it meanwhile
+                if self.store.bundle(base.bundle_id) is None:
+                    raise
         return base
 
     def _resume_vocab(self) -> VocabularyMemory:
@@ -551,7 +565,14 @@ class DiscoveryPeer:
                     continue  # queued twice (intake and sweep); the other worker has it
                 self._labelling.add(crop_id)
             try:
-                self.discover(crop_id)
+                if not self._claim(crop_id):
+                    self._mark_asked(crop_id)  # another peer asks about it
+                    continue
+                try:
+                    self.discover(crop_id)
+                finally:
+                    if self.store.shared:
+                        self.store.release_crop(crop_id, self.cfg.peer)
             except OracleUnavailable as e:
                 self.count("oracle_unavailable")
                 self._defer(crop_id)
@@ -566,12 +587,28 @@ class DiscoveryPeer:
             finally:
                 with self._label_lock:
                     self._labelling.discard(crop_id)
-            with self._label_lock:
-                self._asked.add(crop_id)
+            self._mark_asked(crop_id)
             if delay:
                 delay = 0.0
                 n = self._requeue_deferred()
                 log.info("oracle answers again; %d waiting crop(s) queued again", n)
+
+    def _mark_asked(self, crop_id: int) -> None:
+        """Remember that ``crop_id`` was asked about (bounded: the oldest are forgotten, the sweep may ask again)."""
+        with self._label_lock:
+            self._asked[crop_id] = None
+            self._asked.move_to_end(crop_id)
+            while len(self._asked) > self._asked_max:
+                self._asked.popitem(last=False)
+
+    def _claim(self, crop_id: int) -> bool:
+        """In a store peers share: take the crop's lease, so no other peer asks about it meanwhile."""
+        if not self.store.shared:
+            return True
+        if self.store.claim_crop(crop_id, self.cfg.peer, LABEL_LEASE_S):
+            return True
+        self.count("claimed_elsewhere")
+        return False
 
     def _defer(self, crop_id: int) -> None:
         with self._label_lock:
@@ -682,12 +719,45 @@ class DiscoveryPeer:
     # ------------------------------------------------------------ learning
 
     def _learn_loop(self) -> None:
-        while not self._stop.wait(self.cfg.learn_interval_s):
-            try:
-                self.learn_once()
-            except Exception:  # noqa: BLE001 - a failed attempt is retried with more labels
-                self.count("learn_failed")
-                log.exception("learning attempt failed")
+        """Learn, sign and push while holding the lineage's lock; otherwise follow the peer that holds it.
+
+        On an SQLite store the lock is always held. On a store peers share, the lock is tried
+        every ``learn_interval_s``: the holder's death ends its database session and the lock with
+        it, so another peer takes over within an interval, starting from the newest accepted
+        bundle in the store.
+        """
+        try:
+            while not self._stop.wait(self.cfg.learn_interval_s):
+                try:
+                    leader = self._leader.try_acquire()
+                    self.follow_store()
+                    if leader:
+                        self.learn_once()
+                except Exception:  # noqa: BLE001 - a failed attempt is retried with more labels
+                    self.count("learn_failed")
+                    log.exception("learning attempt failed")
+        finally:
+            self._leader.release()
+
+    def follow_store(self) -> Bundle | None:
+        """Serve the store's newest accepted bundle of the lineage if another peer sharing it signed a newer one.
+
+        Every peer sharing a store signs with the same key, so the bundle verifies against this
+        peer's own key (or a trusted one). Returns the bundle taken over, else None.
+        """
+        newest = self.store.latest_accepted_version(self.lineage)
+        if newest is None or newest <= self.current.version:
+            return None
+        stored = self.store.latest_accepted(self.lineage)
+        if stored is None or not stored.packed:
+            return None
+        b = bundle_mod.verify(stored.packed, self.trusted.with_key(self.key.public, "this peer"))
+        with self._bundle_lock:
+            self.current = b
+        self._pushed[b.bundle_id] = b.version
+        self.count("bundles_followed")
+        log.info("following the store: %s (signed by another peer sharing it)", b.summary())
+        return b
 
     def examples(self, names: list[str], audit: bool | None = False) -> dict[str, LabelledSet]:
         """Each name's labelled crops from the store (``audit``: only audited crops, or none of them)."""
@@ -827,6 +897,12 @@ class DiscoveryPeer:
         calibration = {"method": "isotonic", "input": "lambda",
                        "per_affordance": {c.name: c.calibration for c in accepted}}
         version = cur.version + 1
+        # the next version is the store's, checked while holding the lineage's lock: versions never fork
+        if not self._leader.try_acquire() or (self.store.latest_accepted_version(self.lineage) or 0) >= version:
+            self.count("publish_not_leader")
+            log.warning("not signing v%d of %s: another peer holds the lineage or signed it", version, self.lineage)
+            self.follow_store()
+            return cur
         b = bundle_mod.build(axes=axes, tables=tables, prompts=prompts, calibration=_jsonable(calibration),
                              extra=_jsonable(extra), encoder_fingerprint=cur.fingerprint, version=version,
                              key=self.key, lineage=self.lineage, parent_version=cur.version, tau_default=self.tau)

@@ -21,6 +21,8 @@ import logging
 import os
 import re
 import sqlite3
+from collections.abc import Iterator
+from contextlib import contextmanager
 from hashlib import sha256
 from pathlib import Path
 from typing import Any
@@ -72,6 +74,7 @@ class SQLiteBackend:
     begin_read = "BEGIN"
     tiebreak = "rowid DESC"  # the newest row among bundles of one version and time
     integrity_errors: tuple[type[BaseException], ...] = (sqlite3.IntegrityError,)
+    transient_errors: tuple[type[BaseException], ...] = ()  # the file's lock is taken up front
 
     def __init__(self, path: Path, *, create: bool, busy_timeout_s: float):
         self.path = path
@@ -127,6 +130,11 @@ class SQLiteBackend:
     def serialize(self, c: Any, what: str) -> None:
         """Nothing to do: ``BEGIN IMMEDIATE`` already serialises every writer of the file."""
 
+    @contextmanager
+    def exclusive(self, conn: Any, what: str) -> Iterator[None]:
+        """Nothing to do: the write transaction inside serialises (see :meth:`PostgresBackend.exclusive`)."""
+        yield
+
     @staticmethod
     def schema_version(c: Any) -> int:
         return int(c.execute("PRAGMA user_version").fetchone()[0])
@@ -149,7 +157,7 @@ class SQLiteBackend:
     def object_id(value: Any) -> Any:
         return value
 
-    def leader(self, name: str) -> AlwaysLeader:
+    def leader(self, name: str, owner: str = "") -> AlwaysLeader:
         return AlwaysLeader()
 
 
@@ -227,8 +235,8 @@ class LeaderLock:
     network) loses its session, and with it the lock, so another peer's next try gets it.
     """
 
-    def __init__(self, backend: PostgresBackend, name: str):
-        self._backend, self.name, self.key = backend, name, lock_key(name)
+    def __init__(self, backend: PostgresBackend, name: str, owner: str = ""):
+        self._backend, self.name, self.key, self.owner = backend, name, lock_key(name), owner
         self._conn: PgConnection | None = None
         self.held = False
 
@@ -237,7 +245,7 @@ class LeaderLock:
         try:
             if self._conn is None or self._conn.closed:
                 self.held = False
-                self._conn = self._backend.connect(application_name="a4d-edge leader")
+                self._conn = self._backend.connect(application_name=f"a4d-edge leader {self.owner}".strip())
             if self.held:
                 self._conn.execute("SELECT 1")  # the lock lives as long as this session does
             else:
@@ -282,6 +290,8 @@ class PostgresBackend:
         self.path = redact(url)
         psycopg = _psycopg()
         self.integrity_errors: tuple[type[BaseException], ...] = (psycopg.errors.IntegrityError,)
+        self.transient_errors: tuple[type[BaseException], ...] = (psycopg.errors.DeadlockDetected,
+                                                                   psycopg.errors.SerializationFailure)
 
     @property
     def location(self) -> str:
@@ -322,15 +332,30 @@ class PostgresBackend:
         """Writers of ``what`` in every peer take turns until this transaction ends."""
         c.execute("SELECT pg_advisory_xact_lock(?)", (lock_key(f"store:{what}"),))
 
+    @contextmanager
+    def exclusive(self, conn: Any, what: str) -> Iterator[None]:
+        """Other peers wait for ``what`` (a session lock, taken before a transaction begins, so that the
+        transaction that follows sees what the previous holder committed, the catalog included)."""
+        key = lock_key(f"store:{what}")
+        conn.execute("SELECT pg_advisory_lock(?)", (key,))
+        try:
+            yield
+        finally:
+            conn.execute("SELECT pg_advisory_unlock(?)", (key,))
+
     @staticmethod
-    def schema_version(c: Any) -> int:
-        if c.execute("SELECT to_regclass('a4d_store_meta')").fetchone()[0] is None:
+    def _has_meta(c: Any) -> bool:
+        return c.execute("SELECT count(*) FROM pg_catalog.pg_tables WHERE schemaname = current_schema() "
+                         "AND tablename = 'a4d_store_meta'").fetchone()[0] > 0
+
+    def schema_version(self, c: Any) -> int:
+        if not self._has_meta(c):
             return 0
         r = c.execute("SELECT value FROM a4d_store_meta WHERE name = 'user_version'").fetchone()
         return 0 if r is None else int(r[0])
 
     def claim_empty(self, c: Any) -> None:
-        if c.execute("SELECT to_regclass('a4d_store_meta')").fetchone()[0] is not None:
+        if self._has_meta(c):
             app = c.execute("SELECT value FROM a4d_store_meta WHERE name = 'application_id'").fetchone()
             if app is None or int(app[0]) != APPLICATION_ID:
                 raise UserInputError(f"{self.path}: a PostgreSQL database that is not a discovery store")
@@ -358,5 +383,5 @@ class PostgresBackend:
 
         return None if value is None else Jsonb(value)
 
-    def leader(self, name: str) -> LeaderLock:
-        return LeaderLock(self, name)
+    def leader(self, name: str, owner: str = "") -> LeaderLock:
+        return LeaderLock(self, name, owner)

@@ -49,13 +49,17 @@ class StoreBase:
         """Whether other peers may write this store at the same time (PostgreSQL)."""
         return self._db.shared
 
-    def leader_lock(self, lineage: str) -> Any:
-        """The lock that lets one peer at a time learn, sign and push ``lineage`` (``try_acquire`` / ``release``)."""
-        return self._db.leader(f"lineage:{lineage}")
+    def leader_lock(self, lineage: str, owner: str = "") -> Any:
+        """The lock that lets one peer at a time learn, sign and push ``lineage`` (``try_acquire`` / ``release``).
+
+        On PostgreSQL a session-level advisory lock on a connection of its own (named
+        ``a4d-edge leader <owner>`` in ``pg_stat_activity``); on SQLite always held.
+        """
+        return self._db.leader(f"lineage:{lineage}", owner)
 
     def _migrate(self) -> None:
         db = self._db
-        with self._lock:
+        with self._lock, db.exclusive(self._conn, "migrate"):  # peers opening one database at once: one migrates
             version = db.schema_version(self._conn)
             if version > SCHEMA_VERSION:
                 raise UserInputError(f"{self.path}: store schema version {version} is newer than this code knows "
@@ -63,7 +67,6 @@ class StoreBase:
             if version == SCHEMA_VERSION:
                 return
             with self._write() as c:
-                db.serialize(c, "migrate")
                 version = db.schema_version(c)  # another process may have won
                 if version == 0:
                     db.claim_empty(c)

@@ -70,15 +70,27 @@ class CropsMixin(StoreBase):
                 out.append(e)
         if not rows:
             return out
-        first_new: int | None = None
-        with self._write() as c:
-            for i, values, scores in rows:
-                crop_id, new = self._insert_crop(c, values, scores)
-                out[i] = (crop_id, new)
-                if new and first_new is None:
-                    first_new = crop_id
-            if self.max_crops is not None and first_new is not None:
-                self._evict_older(c, self.max_crops, first_new)
+        if self._db.shared:  # peers committing overlapping groups take the rows' locks in one order: no deadlock
+            rows.sort(key=lambda r: r[1][0])
+        for attempt in range(3):
+            got: dict[int, tuple[int, bool]] = {}
+            first_new: int | None = None
+            try:
+                with self._write() as c:
+                    for i, values, scores in rows:
+                        crop_id, new = self._insert_crop(c, values, scores)
+                        got[i] = (crop_id, new)
+                        if new and (first_new is None or crop_id < first_new):
+                            first_new = crop_id
+                    if self.max_crops is not None and first_new is not None:
+                        self._evict_older(c, self.max_crops, first_new)
+                break
+            except self._db.transient_errors:  # a deadlock or a serialisation failure: the group again
+                if attempt == 2:
+                    raise
+                log.debug("group commit of %d crops retried", len(rows), exc_info=True)
+        for i, res in got.items():
+            out[i] = res
         return out
 
     def _crop_insert(self, jpeg: bytes, meta: dict, embedding: np.ndarray, received_ns: int
