@@ -26,6 +26,7 @@ from a4d_edge.dataset import load_dataset
 from a4d_edge.discovery.oracles.base import Label, Proposal, Usage
 from a4d_edge.discovery.store import MIGRATIONS, SCHEMA_VERSION, DiscoveryStore, UnknownCrop
 from a4d_edge.errors import InputRejected, UserInputError
+from helpers.wait import wait_until
 
 HERE = Path(__file__).resolve().parent
 
@@ -470,3 +471,57 @@ def test_committed_crops_survive_kill_9(tmp_path):
             _, new = s.add_crop(jpeg, meta, emb, 1)
             assert new  # still takes writes
     assert len(reported) >= 3 * 40
+
+
+def test_acks_keep_the_newest_per_robot(location):
+    with DiscoveryStore(location, keep_acks=3) as s:
+        for v in range(1, 7):
+            s.add_ack({**ack("r1", v), "stamp_ns": v})
+        s.add_ack({**ack("r2", 1), "stamp_ns": 1})
+        s.add_ack({**ack("r1", 6), "stamp_ns": 6})  # the same ack again (a second peer heard it too): stored once
+        fleet = s.fleet()
+        assert fleet["r1"]["acks"] == 3 and fleet["r1"]["version"] == 6 and fleet["r2"]["acks"] == 1
+    with pytest.raises(UserInputError, match="keep_acks"):
+        DiscoveryStore(location, keep_acks=0)
+
+
+def test_label_leases(location):
+    with DiscoveryStore(location) as s, DiscoveryStore(location) as other:
+        a, b = add(s, 1), add(s, 2)
+        assert s.claim_crop(a, "lab-a", 60) and s.claim_crop(a, "lab-a", 60)  # the owner renews
+        assert not other.claim_crop(a, "lab-b", 60)  # another owner waits for the lease
+        assert other.claim_crop(b, "lab-b", 60) and not s.claim_crop(b, "lab-a", 60)
+        s.release_crop(a, "lab-a")
+        assert other.claim_crop(a, "lab-b", 60)
+        assert s.claim_crop(b, "lab-a", 60, now_ns=time.time_ns() + 61 * 10**9)  # an expired lease is taken
+        assert not s.claim_crop(9999, "lab-a", 60)  # no such crop
+        assert set(s.claims()) == {a, b}
+
+
+@pytest.mark.postgres
+def test_postgres_leader_lock_is_exclusive_and_taken_over_when_its_session_ends(postgres_url):
+    with DiscoveryStore(postgres_url) as s1, DiscoveryStore(postgres_url) as s2:
+        assert s1.shared and s1.backend == "postgresql"
+        a, b = s1.leader_lock("base", owner="a"), s2.leader_lock("base", owner="b")
+        assert a.try_acquire() and a.try_acquire() and not b.try_acquire()
+        assert s2.leader_lock("other").try_acquire()  # one lock per lineage
+        a._conn.raw.close()  # the session ends (as with kill -9): the lock goes with it
+        wait_until(b.try_acquire, 10, "the other store to take the lock")
+        assert not a.try_acquire() and b.try_acquire()
+        a.release()
+        b.release()
+
+
+@pytest.mark.postgres
+def test_postgres_refuses_a_database_that_is_not_a_store(postgres_url):
+    import psycopg
+
+    with psycopg.connect(postgres_url, autocommit=True) as c:
+        c.execute("CREATE TABLE other_app (x int)")
+    with pytest.raises(UserInputError, match="not a discovery store"):
+        DiscoveryStore(postgres_url)
+
+
+def test_sqlite_is_not_shared_and_always_leads(tmp_path):
+    with DiscoveryStore(tmp_path / "s.db") as s:
+        assert not s.shared and s.backend == "sqlite" and s.leader_lock("base").try_acquire()
