@@ -71,10 +71,10 @@ def _discover(args) -> int:
 def _export(args) -> int:
     from pathlib import Path
 
-    from ..discovery.store import DiscoveryStore
+    from ..discovery.store import DiscoveryStore, is_database_url
     from ..errors import UserInputError
 
-    if not Path(args.store).is_file():
+    if not is_database_url(args.store) and not Path(args.store).is_file():
         raise UserInputError(f"no discovery store at {args.store}")
     with DiscoveryStore(args.store, create=False) as store:
         out = store.export_dataset(args.out, affordances=args.affordance, calib_fraction=args.calib_fraction,

@@ -209,14 +209,14 @@ def run_label(store_path: str | os.PathLike, *, affordances: Sequence[str] | Non
               who: str | None = None, out_dir: str | os.PathLike | None = None, need: int = 20,
               input_fn: InputFn = input, output_fn: OutputFn = print) -> LabelSession:
     """The ``a4d-edge label`` loop: ask, write each answer at once, stop at q, EOF or ``limit`` questions."""
-    from .store import DiscoveryStore
+    from .store import DiscoveryStore, is_database_url
 
     if limit is not None and limit < 0:
         raise UserInputError(f"--limit must be >= 0, got {limit}")
     if need < 1:
         raise UserInputError(f"--need must be >= 1, got {need}")
-    path = Path(store_path)
-    if not path.is_file():
+    path: str | Path = str(store_path) if is_database_url(store_path) else Path(store_path)  # or a URL
+    if isinstance(path, Path) and not path.is_file():
         raise UserInputError(f"{path}: no such discovery store")
     with DiscoveryStore(path, create=False) as store:
         plan = plan_affordances(store, affordances, need)
@@ -224,9 +224,9 @@ def run_label(store_path: str | os.PathLike, *, affordances: Sequence[str] | Non
         out.mkdir(parents=True, exist_ok=True)
         antonyms = {e.name: e.antonym for e in store.vocab() if e.antonym}
         oracle = HumanOracle(input_fn, output_fn, who, image_dir=out, antonyms=antonyms)
-        session = LabelSession(store=str(path), out_dir=str(out), affordances=[a for a, _ in plan])
+        session = LabelSession(store=str(store.path), out_dir=str(out), affordances=[a for a, _ in plan])
         if not plan:
-            output_fn(f"nothing to label in {path}: every affordance has at least {need} labels")
+            output_fn(f"nothing to label in {store.path}: every affordance has at least {need} labels")
             return session
         output_fn(f"labelling as {oracle.name}; crops are saved under {out}")
         for affordance, wanted in plan:
@@ -254,5 +254,5 @@ def run_label(store_path: str | os.PathLike, *, affordances: Sequence[str] | Non
             if session.quit:
                 break
         output_fn(f"\nlabelled {session.labelled} (yes {session.yes}, no {session.no}), skipped {session.skipped}"
-                  f"{', quit' if session.quit else ''}; stored in {path}")
+                  f"{', quit' if session.quit else ''}; stored in {store.path}")
     return session
