@@ -2,7 +2,7 @@
 
 The web layer (``app.py``) runs each call in a small bounded thread pool, never on its
 event loop, and each call is one or a few short store transactions (the store's own, see
-``store.py``): the peer's intake waits at most one such transaction for the store's lock,
+``store/``): the peer's intake waits at most one such transaction for the store's lock,
 however many browsers are open. Bad input raises a :class:`UserInputError` subclass whose
 *type* says which HTTP status it gets (``app.py`` maps types, never message text) and
 changes nothing. See ``docs/console.md``.
