@@ -12,12 +12,18 @@ import io
 import onnx
 
 
-def export_encoder(model, image_size: int, opset: int = 17, reparameterize: bool = True) -> onnx.ModelProto:
+def export_encoder(model, image_size: int, opset: int = 17, reparameterize: bool = True,
+                   cls_only: bool = True) -> onnx.ModelProto:
+    """``cls_only``: a ViT pooling its class token computes its last block for that token alone
+    (export/cls_only.py): the same features for 6.5 % less work on ViT-B-32."""
     import torch
 
+    from . import cls_only as co
     from .reparam import reparameterized
 
     visual = reparameterized(model.visual)[0] if reparameterize else model.visual
+    if cls_only and co.eligible(visual):
+        visual = co.cls_only_tower(visual)
 
     class Visual(torch.nn.Module):
         def __init__(self, tower):

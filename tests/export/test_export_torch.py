@@ -53,7 +53,7 @@ def test_tiny_model_export_int8_gate_and_report(tmp_path, shapes_dataset):
     # a ViT: static QDQ of its MatMuls, per-channel dynamic, and a per-block scan on the calib crops
     assert "MatMul-only" in rep["graph_notes"]["int8-static"] and {"int8-static", "int8-pc"} <= set(rep["parity"])
     assert rep["int8_sensitivity"] and all(r["decisions"] == len(calib) * 8 for r in rep["int8_sensitivity"])
-    assert ("int8-mixed" in rep["parity"]) == ("except block" in rep["graph_notes"]["int8-mixed"])
+    assert ("int8-mixed" in rep["parity"]) == rep["graph_notes"]["int8-mixed"].startswith("dynamic int8 except")
     assert rep["gflops_per_image"] > 0 and rep["reparameterized_blocks"] == 0
     eng = InferenceEngine(tmp_path / "model.onnx", backend=rep["backend"])
     assert eng.info.fingerprint == bb.encoder_fingerprint()
