@@ -113,7 +113,10 @@ def decode_bounded(data: bytes, encoding: str, limits: ImageLimits | None = None
     decoded: np.ndarray | None = None
     with (capture or _no_capture)(decoder) as messages:
         try:
-            decoded = _decode_jpeg_reduced(data, header, scale) if scale > 1 else decode_image(data, expect=encoding)
+            if scale > 1:
+                decoded = _decode_jpeg_reduced(data, header, scale)
+            else:  # the header read above, not read again
+                decoded = decode_image(data, expect=encoding, header=header)
         except InputRejected as e:
             failure = e
         except cv2.error as e:  # pragma: no cover - OpenCV raising instead of returning None

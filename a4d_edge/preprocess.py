@@ -289,17 +289,18 @@ def _jpeg_header(data: bytes) -> ImageHeader:
                         f"{_MAX_SEGMENTS} segments")
 
 
-def decode_image(data: bytes, expect: str | None = None) -> np.ndarray:
+def decode_image(data: bytes, expect: str | None = None, header: ImageHeader | None = None) -> np.ndarray:
     """JPEG/PNG bytes → RGB uint8; raises :class:`InputRejected` whose ``kind`` says what was wrong.
 
     With ``expect`` (the declared format) any other format is ``unknown_encoding``; without
     it, only JPEG and PNG magic bytes are decoded (OpenCV would decode BMP, TIFF, WebP, ...).
     A JPEG with no end-of-image marker after its scan is ``bad_image`` (truncated); bytes
-    after that marker are ignored.
+    after that marker are ignored. ``header``: this payload's :func:`read_header`, when the
+    caller has read it already.
     """
     if not data:
         raise InputRejected(InputKind.BAD_IMAGE, "empty image payload")
-    header = read_header(data, expect)
+    header = read_header(data, expect) if header is None else header
     if header.format == "jpeg" and data.find(b"\xff\xd9", header.scan_offset) < 0:
         raise InputRejected(InputKind.BAD_IMAGE, f"truncated JPEG ({len(data)} bytes, no end-of-image marker)")
     if header.format == "png" and data.find(b"IEND", 33) < 0:

@@ -110,6 +110,8 @@ class NativeStderr:
         os.set_blocking(w, False)
         os.set_blocking(r, False)
         self._r = r
+        self._poll = select.poll()  # "is there anything to read?" without a read that raises
+        self._poll.register(r, select.POLLIN)
         self._old_stderr = sys.stderr
         self.stream = io.TextIOWrapper(io.FileIO(self.saved_fd, "w", closefd=False), line_buffering=True,
                                        encoding=getattr(sys.stderr, "encoding", None) or "utf-8",
@@ -135,6 +137,11 @@ class NativeStderr:
 
     def _read_lines(self) -> list[str]:
         """Every complete line in the pipe now (caller holds the lock)."""
+        try:
+            if not self._poll.poll(0):  # the usual case around a decode: nothing written
+                return []  # (the partial line in _buf, if any, stays there)
+        except (OSError, ValueError):
+            return []
         chunks = [self._buf]
         while True:
             try:
