@@ -177,13 +177,16 @@ class Dedup:
                    graph_cosine: float | None = None) -> tuple[str, _Seen] | None:
         """:meth:`match` with the recent crop it matched (the most similar one for ``embedding``)."""
         self._expire(self.clock())
+        if not self._items:
+            return None
         if key is not None:
             same = next((it for it in self._items if it.key == key), None)
             if same is not None:
                 return ("object_id" if key[0] == "id" else "image_hash"), same
             if key[0] == "id":
                 return None
-        thr, e = self.cosine(graph_cosine), self._unit(emb)
+        thr = self.cosine(graph_cosine)
+        e = None if thr is None else self._unit(emb)
         if thr is None or e is None:
             return None
         recent = [it for it in self._items if it.emb is not None and it.encoder == encoder and it.emb.shape == e.shape]

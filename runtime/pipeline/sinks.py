@@ -81,7 +81,8 @@ class AffordanceJsonSink:
         self._pubs: dict[str, zenoh.Publisher] = {}
 
     def declare(self, session: zenoh.Session, robot: str, camera: str) -> None:
-        self._pubs[camera] = session.declare_publisher(M.affordance_key(robot, camera))
+        # express: one message per frame, sent at once instead of waiting to be batched with others
+        self._pubs[camera] = session.declare_publisher(M.affordance_key(robot, camera), express=True)
 
     def serve(self, served: ServedFrame) -> None:
         payload = json.dumps(served.message).encode()
