@@ -104,3 +104,28 @@ def test_shipped_base_bundle_is_the_base_vocabulary():
 
     b = B.verify(B.read(DEFAULT / "bundle.a4db"), TrustedKeys.load([DEFAULT / "demo_key.pub"]))
     assert list(b.names) == list(BASE_AFFORDANCES)
+
+
+def test_the_recipe_hands_train_a_config_file_with_its_options(tmp_path, capsys):
+    """The recipe writes train.toml from its options (no --set strings); `train --config` reads back every one."""
+    pytest.importorskip("torch")
+    from a4d_edge.apps.recipe import RecipeOptions, pretrain_config, train_config
+    from a4d_edge.cli import main
+    from a4d_edge.config import load_config, write_config
+    from a4d_edge.train.pretrain import PretrainConfig
+
+    opts = RecipeOptions(arch="a4d-tiny", seed=3, variant="frozen_vision", epochs=4, lr=0.02, batch_size=8,
+                         caption_weight=0.5, bf16=True, pretrain_epochs=2, pretrain_lr=0.01)
+    toml = write_config(train_config(opts, tmp_path / "data", tmp_path / "run", "w.pt"), tmp_path / "train.toml")
+    capsys.readouterr()
+    assert main(["train", "--config", str(toml), "--print-config"]) == 0
+    cfg = json.loads(capsys.readouterr().out)
+    assert cfg["dataset"] == str(tmp_path / "data") and cfg["out"] == str(tmp_path / "run")
+    assert cfg["model"]["arch"] == "a4d-tiny" and cfg["model"]["seed"] == 3
+    assert cfg["model"]["weights"] == str(Path("w.pt").resolve())
+    t = cfg["train"]
+    assert (t["variant"], t["epochs"], t["lr"], t["batch_size"], t["seed"], t["caption_weight"], t["bf16"]) == (
+        "frozen_vision", 4, 0.02, 8, 3, 0.5, True)
+    pre = pretrain_config(opts, [f"{tmp_path / 'data'}:train+calib"], tmp_path / "pre")
+    back = load_config(PretrainConfig, write_config(pre, tmp_path / "pretrain.toml"))
+    assert back == pre and back.pretrain.epochs == 2 and back.data == [f"{tmp_path / 'data'}:train+calib"]
