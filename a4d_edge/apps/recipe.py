@@ -29,7 +29,7 @@ from typing import Any
 from a4d_edge.config import write_config
 from a4d_edge.dataset import TEST_SPLITS
 from a4d_edge.shipped import DEMO_KEY, DEMO_PUB
-from a4d_edge.train import VARIANTS
+from a4d_edge.train import VARIANTS, finished_epochs
 
 log = logging.getLogger(__name__)
 
@@ -104,6 +104,14 @@ def _cli(*argv: str) -> None:
     rc = main(list(argv))
     if rc != 0:
         raise RuntimeError(f"a4d-edge {' '.join(argv)} failed with exit code {rc}")
+
+
+def _report_arch(run: Path) -> str | None:
+    try:
+        arch = (json.loads((run / "train_report.json").read_text()).get("model") or {}).get("arch")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return arch if isinstance(arch, str) else None
 
 
 def pretrain_config(opts: RecipeOptions, sources: typing.Sequence[str], out: Path):
@@ -316,8 +324,12 @@ def build_default(opts: RecipeOptions) -> dict:
         init_weights = pre_report["weights"]
         lap("pretrain_s")
     run = work / "train"
-    _cli("train", "--config", str(write_config(train_config(opts, data, run, init_weights), work / "train.toml")),
-         "--no-progress")
+    cfg = write_config(train_config(opts, data, run, init_weights), work / "train.toml")
+    done = finished_epochs(run)
+    if done is not None and done >= opts.epochs and _report_arch(run) == opts.arch:
+        log.info("training: %s is a finished run of %d epochs; resuming the recipe after it", run, done)
+    else:
+        _cli("train", "--config", str(cfg), "--no-progress")
     lap("train_s")
     report = json.loads((run / "train_report.json").read_text())
     rounded = run / "model_shippable.pt"

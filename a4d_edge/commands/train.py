@@ -8,7 +8,7 @@ import re
 from pathlib import Path
 
 from ..errors import UserInputError
-from ..train import VARIANTS
+from ..train import VARIANTS, finished_epochs
 from .cliutil import add_parser, quiet_open_clip
 
 # What a resumed run must share with the run whose checkpoints it finds.
@@ -44,7 +44,8 @@ def check_resume(cfg) -> None:
         return
     last = ckpts[-1]
     done = _epoch_of(last)
-    if (out / "train_report.json").is_file() and done >= cfg.train.epochs:
+    finished = finished_epochs(out)
+    if finished is not None and finished >= cfg.train.epochs:
         raise UserInputError(f"{out} is a finished run ({done} epoch(s), train.epochs = {cfg.train.epochs}); its "
                              "results stay as they are: pass --no-resume to train again from the start, raise "
                              "train.epochs to train on, or choose another --out")

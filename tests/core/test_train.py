@@ -82,3 +82,14 @@ def test_malformed_dataset_line_names_the_line(shapes_dataset, tmp_path, line, m
         n = sum(1 for _ in f)
     with pytest.raises(DatasetError, match=rf"labels.jsonl:{n}: .*{msg}"):
         load_dataset(ds)
+
+
+def test_finished_epochs_needs_the_report_and_counts_checkpoints_numerically(tmp_path):
+    from a4d_edge.train import finished_epochs
+
+    assert finished_epochs(tmp_path) is None
+    for e in (1, 2, 10):
+        (tmp_path / f"checkpoint_epoch{e}.pt").write_bytes(b"")
+    assert finished_epochs(tmp_path) is None  # checkpoints without a report: a run still going or killed
+    (tmp_path / "train_report.json").write_text("{}")
+    assert finished_epochs(tmp_path) == 10
