@@ -123,26 +123,29 @@ class UncertainCropSink:
         if out is None:
             return
         cam, frame, boxes, active = served.camera, served.frame, served.crops, served.active
-        unc = out["uncertain"]
+        # the message's rows (Python lists of the same outputs): no array work per frame
+        rows: list[dict[str, Any]] = served.message["crops"]
         requested, req_task = self.requests.take(cam)
         audits: list[int] = []  # confident crops drawn for an audit (reason "audit")
         if requested:
-            chosen = np.arange(min(len(boxes), self.max_crops))
+            chosen = list(range(min(len(boxes), self.max_crops)))
             self.stats.request("served")
         else:
-            unsure = unc.any(axis=1)
-            chosen = np.flatnonzero(unsure)
-            audits = self.forwarder.draw_audits(np.flatnonzero(~unsure))
+            unsure = [any(row["uncertain"]) for row in rows]
+            chosen = [i for i, u in enumerate(unsure) if u]
+            audits = self.forwarder.draw_audits([i for i, u in enumerate(unsure) if not u])
+        if not chosen and not audits:
+            return
         task = req_task if req_task is not None else served.task
         cosine = graph_dedup_cosine(getattr(active.engine, "metadata", None))
         for i, reason in [(i, "requested" if requested else "uncertain") for i in chosen] + \
                 [(i, "audit") for i in audits]:
-            box, oid, label = boxes[int(i)]
+            box, oid, label = boxes[i]
             x0, y0, x1, y1 = box if frame.scale == 1 else clamp_box(frame.in_image(box), frame.image.shape[1],
                                                                       frame.image.shape[0])
             meta = M.uncertain_meta(robot=self.robot, camera=cam, seq=served.seq, stamp_ns=frame.stamp_ns, box=box,
                                     object_id=oid, detector_label=label, task=task, active=active,
-                                    prob=out["prob"][i], unc=unc[i], embedding=out["embedding"][i],
+                                    prob=rows[i]["prob"], unc=rows[i]["uncertain"], embedding=out["embedding"][i],
                                     reason=reason)
             self.forwarder.offer(frame.image[y0:y1, x0:x1], out["embedding"][i], meta, requested=requested,
                                  graph_cosine=cosine)
