@@ -1009,7 +1009,9 @@ class DiscoveryPeer:
                                                              "version": self.current.version,
                                                              "names": list(self.current.names)},
                         "by_status": counts.get("bundles", {}), "recent": list(self._recent),
-                        "accepted": dict(self._accepted)},
+                        "accepted": dict(self._accepted),
+                        # holds the lineage's lock: learns, signs and pushes (always, on an SQLite store)
+                        "leader": bool(self._leader.held)},
             "fleet": counts.get("fleet", {}),
             "intake": intake,
             "oracles": oracle_stats,

@@ -208,6 +208,7 @@ def test_two_peers_share_the_work_and_the_survivor_signs_the_next_version(tmp_pa
                        10, f"{signer_name}'s status to count its push")
             st_other = wait_until(lambda: _status(robots[0], other), 10, f"{other}'s status")
             assert st_other["intake"].get("bundles_pushed", 0) == 0  # one signer
+            assert st_other["bundles"]["leader"] is False and st_other["bundles"]["current"]["version"] >= 1
             v_before = store.latest_accepted_version("base")
             assert v_before == first.version >= 2
 
@@ -225,8 +226,8 @@ def test_two_peers_share_the_work_and_the_survivor_signs_the_next_version(tmp_pa
             assert nxt.version == v_before + 1 and FIRST in nxt.names, (nxt.version, nxt.names)
             assert _leader_of(postgres_url) == {other}
             wait_until(lambda: all_labelled(store), 60, "every crop of both phases stored and asked about")
-            wait_until(lambda: (s := _status(robots[0], other)) and s["intake"].get("bundles_pushed", 0) >= 1,
-                       10, f"{other}'s status to count its push")
+            wait_until(lambda: (s := _status(robots[0], other)) and s["intake"].get("bundles_pushed", 0) >= 1
+                       and s["bundles"]["leader"], 10, f"{other}'s status to count its push as the leader")
 
             # nothing lost, nothing twice: each crop stored once, proposed for once, each label once
             crops = [store.crop(cid) for cid in store.crop_ids()]
