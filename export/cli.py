@@ -299,6 +299,10 @@ def _bench(args) -> int:
     images = _verification_images(args, cfg)
     calib = _calibration_images(args, cfg)
     flops = graph_flops(enc, {encoder_input_name(enc): normalize(images[:1], cfg)})
+    if args.sensitivity and (args.no_int8 or calib is None or not len(calib) or flops["conv_share"] >= 0.5):
+        raise UserInputError("--sensitivity scans a transformer's blocks in int8: it needs int8 on, calibration crops "
+                             f"(--verify-dataset or --calib-dataset) and an encoder that is not convolutional (Conv is "
+                             f"{flops['conv_share']:.0%} of this one's FLOPs)")
     head = Head(axes, tables)
     limits = cand.Limits(args.max_flip_rate, args.max_prob_drift)
     score = None if calib is None or not len(calib) else calib_score(wrap, enc, calib, head, tau, args.threads)
@@ -332,11 +336,8 @@ def _bench(args) -> int:
     if args.sensitivity:
         from .sensitivity import format_sensitivity, plot_sensitivity
 
-        if not scanned:
-            raise UserInputError("no sensitivity scan ran: it needs a transformer encoder, int8 on and calibration "
-                                 "crops (--verify-dataset or --calib-dataset)")
-        print(f"int8 sensitivity, one block at a time against the float graph ({len(calib)} calib crops × "
-              f"{axes.k} axes):")
+        print(f"int8 sensitivity, one block at a time against the float graph ({scanned[0].decisions // axes.k} "
+              f"calib crops × {axes.k} axes):")
         print(format_sensitivity(scanned))
         plot_sensitivity(scanned, args.sensitivity, f"{arch}: int8 one block at a time", args.max_prob_drift)
         print(f"wrote {args.sensitivity}")

@@ -38,21 +38,20 @@ def eligible(tower) -> bool:
 
 
 def cls_only_tower(tower):
-    """A module computing ``tower(pixels)`` with the last block on the class token only (shares weights)."""
+    """A module computing ``tower(pixels)`` with the last block on the class token only (shares weights).
+
+    The last block is a submodule named ``resblocks_<index>``, so its nodes carry the block's
+    index in their names as the other blocks' do (the int8 sensitivity scan groups by it)."""
     import torch
     import torch.nn.functional as F  # noqa: N812
 
-    class ClsOnly(torch.nn.Module):
-        def __init__(self, t):
+    class ClsOnlyBlock(torch.nn.Module):
+        def __init__(self, block):
             super().__init__()
-            self.t = t
+            self.block = block
 
-        def forward(self, pixels):
-            t = self.t
-            x = t._embeds(pixels)
-            for r in t.transformer.resblocks[:-1]:
-                x = r(x)
-            last = t.transformer.resblocks[-1]
+        def forward(self, x):
+            last = self.block
             attn = last.attn
             n, length, c = x.shape
             y = last.ln_1(x)  # keys and values need every token
@@ -64,7 +63,22 @@ def cls_only_tower(tower):
             v = F.linear(y, w_v, b_v).reshape(n, length, heads, hd).transpose(1, 2)
             a = F.scaled_dot_product_attention(q, k, v, scale=attn.scale).transpose(1, 2).reshape(n, 1, c)
             cls = x[:, :1] + last.ls_1(attn.out_drop(attn.out_proj(a)))
-            cls = cls + last.ls_2(last.mlp(last.ln_2(cls)))
+            return cls + last.ls_2(last.mlp(last.ln_2(cls)))
+
+    class ClsOnly(torch.nn.Module):
+        def __init__(self, t):
+            super().__init__()
+            self.t = t
+            blocks = t.transformer.resblocks
+            self.last_name = f"resblocks_{len(blocks) - 1}"
+            self.add_module(self.last_name, ClsOnlyBlock(blocks[-1]))
+
+        def forward(self, pixels):
+            t = self.t
+            x = t._embeds(pixels)
+            for r in t.transformer.resblocks[:-1]:
+                x = r(x)
+            cls = getattr(self, self.last_name)(x)
             pooled = t.ln_post(cls[:, 0])  # LayerNorm is per token: the same before or after pooling
             return pooled @ t.proj if t.proj is not None else pooled
 

@@ -148,3 +148,19 @@ def test_static_int8_for_a_cnn_is_calibrated_on_calib_crops_and_keeps_the_head_f
     sub = axes.select(axes.names[:3])
     out = eng.run(images_for(bb, 2), Head(sub, CalibrationTables.identity(3)), 0.1)
     assert out["lambda"].shape == (2, 3)
+
+
+def test_bench_export_sensitivity_prints_the_scan_and_plots_it(shapes_dataset, tmp_path, capsys):
+    from a4d_edge.cli import main
+
+    png = tmp_path / "sens.png"
+    common = ["bench", "export", "--arch", "a4d-tiny", "--verify-dataset", str(shapes_dataset), "--verify-images",
+              "8", "--calib-images", "8", "--batches", "1", "--repeats", "2", "--no-peak", "--sensitivity", str(png)]
+    assert main(common) == 0
+    out = capsys.readouterr().out
+    table = out[out.index("int8 sensitivity"):]
+    assert "block 0" in table and "block 1" in table and "/64" in table  # 8 crops × 8 axes per row
+    assert png.stat().st_size > 1000
+    # refused before any work when no scan can run
+    assert main([*common, "--no-int8"]) == 2
+    assert "--sensitivity scans a transformer" in capsys.readouterr().err
