@@ -21,7 +21,7 @@ def test_recipe_flags_have_their_types_and_booleans_are_switches():
     a = _parse("--epochs", "3", "--lr", "0.5", "--no-fold-batchnorm", "--arch", "a4d-tiny")
     assert a.epochs == 3 and isinstance(a.epochs, int) and a.lr == 0.5 and a.fold_batchnorm is False
     assert _parse().fold_batchnorm is True and _parse("--fold-batchnorm").fold_batchnorm is True
-    with pytest.raises(SystemExit):  # "--fold-batchnorm False" used to read as true
+    with pytest.raises(SystemExit):  # a switch takes no value: "--fold-batchnorm False" must not read as true
         _parse("--fold-batchnorm", "False")
     with pytest.raises(SystemExit):
         _parse("--epochs", "2.5")

@@ -41,13 +41,12 @@ class StoryLog:
 
 def query_json(session: Any, key: str, timeout: float = 2.0) -> dict | None:
     """The first JSON reply to a Zenoh query on ``key``; None when nothing answered (a missed status is retried)."""
+    from a4d_edge.procs import query_status
+
     try:
-        for r in session.get(key, timeout=timeout):
-            if r.ok is not None:
-                return json.loads(r.ok.payload.to_bytes())
+        return query_status(session, key, timeout, required=False)
     except Exception:  # noqa: BLE001 - a missed status is retried
         return None
-    return None
 
 
 class DemoListener:
