@@ -739,6 +739,11 @@ class DiscoveryPeer:
         finally:
             self._leader.release()
 
+    def leads(self) -> bool:
+        """Whether this peer holds its lineage's signing lock, taking it if it is free: only the holder
+        signs, so a person's push or rollback on a shared store goes through it too."""
+        return bool(self._leader.try_acquire())
+
     def follow_store(self) -> Bundle | None:
         """Serve the store's newest accepted bundle of the lineage if another peer sharing it signed a newer one.
 

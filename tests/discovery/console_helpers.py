@@ -164,13 +164,14 @@ def make_base_bundle(key: SigningKey, path: Path) -> B.Bundle:
 
 @contextlib.contextmanager
 def running_rig(tmp: Path, *, n_crops: int = 40, oracle_knows: int = 28, learn: bool = True,
-                console: dict | None = None) -> Iterator[Rig]:
-    """Peer + console; with ``learn`` it waits until the peer learned ``ORACLE_KNOWS`` (bundle v2)."""
+                console: dict | None = None, store: str | None = None) -> Iterator[Rig]:
+    """Peer + console; with ``learn`` it waits until the peer learned ``ORACLE_KNOWS`` (bundle v2).
+    ``store``: the store's path or URL (default an SQLite file in ``tmp``)."""
     key = SigningKey.generate("console test peer")
     key.save(tmp / "peer")
     base = make_base_bundle(key, tmp / "base.a4db")
     port = free_loopback_port()
-    cfg = DiscoveryConfig(peer="lab", store=str(tmp / "store.sqlite"), key=str(tmp / "peer"),
+    cfg = DiscoveryConfig(peer="lab", store=store or str(tmp / "store.sqlite"), key=str(tmp / "peer"),
                           base_bundle=str(tmp / "base.a4db"), trusted_keys=[str(tmp / "peer.pub")],
                           learn_interval_s=0.2, status_interval_s=0.5, refit_every=0, batch_size=32,
                           zenoh=ZenohSettings(listen=[f"tcp/127.0.0.1:{port}"], multicast_scouting=False))

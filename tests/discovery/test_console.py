@@ -572,3 +572,28 @@ def test_console_server_refuses_a_missing_secret_before_binding(tmp_path, monkey
 
     with pytest.raises(ConfigError, match="unset"):  # before it looks at the peer or binds
         ConsoleServer(None, ConsoleCfg(bind="127.0.0.1:0", password_env="A4D_CONSOLE_TEST_SECRET"))
+
+
+@pytest.mark.postgres
+def test_on_a_shared_store_only_the_lock_holder_pushes_or_rolls_back(tmp_path, postgres_url):
+    with running_rig(tmp_path, store=postgres_url) as rig:
+        ana = rig.client("ana")
+        v2 = rig.peer.current
+        v1_id = json.loads(B.read(tmp_path / "base.a4db")[B.MANIFEST])["bundle_id"]
+        # another peer on the same database takes the lineage's lock (a real advisory lock, its own session)
+        other = rig.peer.store.leader_lock(rig.peer.lineage, owner="other peer")
+
+        def other_holds():
+            rig.peer._leader.release()  # the peer's learner retries every 0.2 s: race it for the lock
+            return other.try_acquire()
+
+        wait(other_holds, 10, "the other peer holding the lock")
+        try:
+            pushed = rig.peer.counters["bundles_pushed"]
+            for path, bid in (("/bundles/push", v2.bundle_id), ("/bundles/rollback", v1_id)):
+                status, _, body = ana.post_form(path, {"bundle_id": bid}, accept_json=True)
+                assert status == 409 and b"holds the signing lock" in body, (path, body)
+            assert rig.peer.counters["bundles_pushed"] == pushed and rig.peer.current.bundle_id == v2.bundle_id
+        finally:
+            other.release()
+        assert ana.post_form("/bundles/push", {"bundle_id": v2.bundle_id})[0] == 303  # the lock is free again

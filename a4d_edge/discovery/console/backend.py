@@ -492,10 +492,16 @@ class ConsoleBackend:
         self.peer.push(b)  # the peer's own advanced publisher (it counts push_failed itself)
         return int(self.peer.counters.get("bundles_pushed", 0)) > before
 
+    def _must_lead(self, what: str) -> None:
+        if not self.peer.leads():
+            raise Conflict(f"another peer on this store holds the signing lock of lineage {self.peer.lineage!r}; "
+                           f"{what} from that peer's console")
+
     def push(self, who: str, bundle_id: Any) -> dict:
         """Re-publish an accepted bundle through the peer's publisher (robots refuse one older than theirs)."""
         who = check_who(who)
         _, b = self._own_accepted(bundle_id)
+        self._must_lead("push")
         if not self._push(b):
             raise PushFailed(f"the peer could not publish bundle v{b.version}; see its log")
         log.info("human:%s pushed %s", who, b.summary())
@@ -510,6 +516,7 @@ class ConsoleBackend:
         """
         who = check_who(who)
         stored, old = self._own_accepted(bundle_id)
+        self._must_lead("roll back")
         cur = self.peer.current
         if old.version >= cur.version:
             raise Conflict(f"bundle v{old.version} is not older than the running v{cur.version}; push it instead")
