@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from ...errors import A4DError, InputRejected
+from ...errors import A4DError, InputKind, InputRejected
 from .base import StoreBase, bump
 from .rows import StoredCrop, UnknownCrop
 
@@ -97,10 +97,10 @@ class CropsMixin(StoreBase):
                      ) -> tuple[tuple, list[tuple[str, float, int]]]:
         """The crops row's values (sha256 first) and its scores; :class:`InputRejected` (``bad_crop``)."""
         if not jpeg.startswith(_JPEG_MAGIC):
-            raise InputRejected("bad_crop", "crop bytes are not a JPEG")
+            raise InputRejected(InputKind.BAD_CROP, "crop bytes are not a JPEG")
         emb = np.asarray(embedding, dtype=np.float32)
         if emb.ndim != 1 or emb.shape[0] == 0 or not np.all(np.isfinite(emb)):
-            raise InputRejected("bad_crop", f"embedding must be a finite 1-D vector, got shape {emb.shape}")
+            raise InputRejected(InputKind.BAD_CROP, f"embedding must be a finite 1-D vector, got shape {emb.shape}")
         row, scores = _crop_row(meta)
         values = (sha256(jpeg).hexdigest(), jpeg, emb.astype("<f4").tobytes(), int(emb.shape[0]), row["robot"],
                   row["camera"], row["seq"], row["stamp_ns"], int(received_ns), self._db.object_id(row["object_id"]),
@@ -226,11 +226,11 @@ def _crop_row(meta: dict) -> tuple[dict, list[tuple[str, float, int]]]:
             "encoder": meta.get("encoder"), "reason": str(meta.get("reason") or "uncertain"),
         }
     except (KeyError, TypeError, ValueError) as e:
-        raise InputRejected("bad_crop", f"uncertain metadata: {type(e).__name__}: {e}") from None
+        raise InputRejected(InputKind.BAD_CROP, f"uncertain metadata: {type(e).__name__}: {e}") from None
     if not (len(names) == len(probs) == len(unc)) or len(box) != 4:
-        raise InputRejected("bad_crop", "names, probs and uncertain differ in length, or box is not 4 numbers")
+        raise InputRejected(InputKind.BAD_CROP, "names, probs and uncertain differ in length, or box is not 4 numbers")
     if row["object_id"] is not None and not isinstance(row["object_id"], (int, str)):
-        raise InputRejected("bad_crop", f"object_id must be an int, a string or null, got {row['object_id']!r}")
+        raise InputRejected(InputKind.BAD_CROP, f"object_id must be an int, a string or null, got {row['object_id']!r}")
     return row, list(zip(names, probs, unc, strict=True))
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 
 from ... import schema as S
-from ...errors import InputRejected
+from ...errors import InputKind, InputRejected
 from .base import StoreBase
 
 
@@ -20,7 +20,7 @@ class FleetMixin(StoreBase):
         try:
             S.validate(S.ACK, ack)
         except S.SchemaError as e:
-            raise InputRejected("bad_ack", str(e)) from None
+            raise InputRejected(InputKind.BAD_ACK, str(e)) from None
         now = time.time_ns() if received_ns is None else int(received_ns)
         active = ack["active"]
         with self._write() as c:
