@@ -87,6 +87,10 @@ class LabelingCfg:
     resolution: bool = True  # publish each oracle answer back to the robot (the fallback)
     retry_max_s: float = 30.0  # an unavailable oracle is asked again after 1, 2, 4, ... s, at most this
     sweep_s: float = 60.0  # when idle, crops stored but never asked about (a full queue) are queued again
+    # A peer's lease on a crop it labels (peers sharing a store label each crop once): longer than
+    # any oracle's answer with its retries; a peer killed mid-label leaves its crops to the others'
+    # sweep when the lease runs out.
+    lease_s: float = 300.0
     label_audit: bool = True  # label audited crops (random confident ones) for every axis of the bundle
     # When the gate finds the evidence for an affordance short: stored crops with no label for it
     # are queued (at most evidence_batch), and with request_frames > 0 the robots that sent crops
@@ -109,6 +113,8 @@ class LabelingCfg:
                               "labeling.request_sources ≥ 0")
         if self.request_interval_s <= 0:
             raise ConfigError("labeling.request_interval_s must be positive")
+        if not self.lease_s > 0:  # also refuses NaN
+            raise ConfigError(f"labeling.lease_s must be positive (seconds), not {self.lease_s}")
 
 
 @dataclass

@@ -64,9 +64,6 @@ from .vocab import VocabularyMemory
 log = logging.getLogger("a4d_edge.discovery.peer")
 
 _STOP = object()
-# A crop's labelling lease in a store peers share: longer than any oracle's answer with its retries;
-# a dead peer's leases end by themselves and its crops are swept up by the others.
-LABEL_LEASE_S = 300.0
 ACK_MAX_BYTES = 64 << 10  # an a4d.ack/v1 message is well under 8 KiB; larger ones are refused unread
 
 
@@ -605,7 +602,7 @@ class DiscoveryPeer:
         """In a store peers share: take the crop's lease, so no other peer asks about it meanwhile."""
         if not self.store.shared:
             return True
-        if self.store.claim_crop(crop_id, self.cfg.peer, LABEL_LEASE_S):
+        if self.store.claim_crop(crop_id, self.cfg.peer, self.cfg.labeling.lease_s):
             return True
         self.count("claimed_elsewhere")
         return False

@@ -613,6 +613,11 @@ def test_config_errors_name_the_key(tmp_path):
         DiscoveryPeer(DiscoveryConfig(store=str(tmp_path / "s.sqlite")))
     with pytest.raises(ConfigError, match="tau"):
         load_config(DiscoveryConfig, None, ["tau=0.5"])
+    assert load_config(DiscoveryConfig, None, ["labeling.lease_s=20.0"]).labeling.lease_s == 20.0
+    assert DiscoveryConfig().labeling.lease_s == 300.0
+    for bad in ("0.0", "-1.0", "nan"):
+        with pytest.raises(ConfigError, match="labeling.lease_s"):
+            load_config(DiscoveryConfig, None, [f"labeling.lease_s={bad}"])
 
 
 WRITER = r"""
