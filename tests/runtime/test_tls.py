@@ -71,18 +71,24 @@ def test_mtls_serves_the_authenticated_and_refuses_everyone_else(tmp_path, peer)
         disc = tls_session(port, ca[0], discovery)
         sessions += [cam, disc]
         rt.wait_alive(cam, "r1", timeout=60)
+        rt.wait_alive(disc, "r1", timeout=60)  # the runtime's declarations reached the discovery session too
         msgs: list[dict] = []
         acks: list[dict] = []
         subs = [cam.declare_subscriber(AFFORDANCES, lambda s: msgs.append(json.loads(s.payload.to_bytes()))),
                 cam.declare_subscriber(ACKS, lambda s: acks.append(json.loads(s.payload.to_bytes())))]
-        time.sleep(0.5)
-        for seq in range(3):
+        def first_answered() -> bool:  # sent again until answered: then the subscriptions reached the runtime
+            put_frame(cam, "r1", "cam0", 0, fmt="jpeg", rois=True)
+            return _received(msgs, 0.3, lambda m: any(x["seq"] == 0 for x in m))
+
+        assert _received([None], 20, lambda _: first_answered()), rt.log()
+        for seq in range(1, 3):
             put_frame(cam, "r1", "cam0", seq, fmt="jpeg", rois=True)
             assert _received(msgs, 10, lambda m, seq=seq: any(x["seq"] == seq for x in m)), rt.log()
         assert all(m["rois"] == "detector" for m in msgs)
         # access control: a validly signed bundle from the camera's identity never reaches the runtime ...
         cam.put(bundle_key("evil", "base"), make_bundle(peer.key, 7).pack(), congestion_control=BLOCK)
-        time.sleep(1.0)
+        # the status query follows the put on the same session: the runtime answers it after the put arrived
+        # (or was denied); v3 accepted below proves v7 was never taken (v3 would then be refused as not newer)
         assert acks == [] and status(cam, "r1")["swaps"]["accepted"] == 0
         # ... the discovery peer's identity may publish one
         disc.put(bundle_key("lab", "base"), make_bundle(peer.key, 3).pack(), congestion_control=BLOCK)
@@ -96,7 +102,7 @@ def test_mtls_serves_the_authenticated_and_refuses_everyone_else(tmp_path, peer)
             seen: list[bytes] = []
             sub = bad.declare_subscriber(affordance_key("r1", "*"),
                                          lambda s, seen=seen: seen.append(s.payload.to_bytes()))
-            time.sleep(1.0)
+            assert list(bad.get(status_key("r1"), timeout=1.0)) == []  # no route: the session never connected
             for seq in range(100, 105):
                 put_frame(bad, "r1", "cam0", seq, fmt="jpeg", rois=False)
             good = 200 + len(sessions)
