@@ -125,7 +125,8 @@ def _leader_of(url: str) -> set[str]:
     return {r[0].removeprefix("a4d-edge leader ") for r in rows if r[0].startswith("a4d-edge leader ")}
 
 
-def test_two_peers_share_the_work_and_the_survivor_signs_the_next_version(tmp_path, postgres_url):
+def _keys_and_base_bundle(tmp_path) -> SigningKey:
+    """``peer``/``peer.pub`` and ``base.a4db`` (version 1 of lineage ``base``) in ``tmp_path``."""
     key = SigningKey.generate("shared peers")
     key.save(tmp_path / "peer")  # every peer sharing the store signs with the same key
     rng = np.random.default_rng(0)
@@ -134,6 +135,11 @@ def test_two_peers_share_the_work_and_the_survivor_signs_the_next_version(tmp_pa
     base = B.build(axes, CalibrationTables.identity(n), prompts=None, encoder_fingerprint=ENCODER, version=1,
                    key=key, lineage="base")
     B.write(base, tmp_path / "base.a4db")
+    return key
+
+
+def test_two_peers_share_the_work_and_the_survivor_signs_the_next_version(tmp_path, postgres_url):
+    key = _keys_and_base_bundle(tmp_path)
     vlm = RuleVLM()
     server = ChatServer()
     server.route = vlm
@@ -265,3 +271,57 @@ def test_two_peers_share_the_work_and_the_survivor_signs_the_next_version(tmp_pa
         for p in procs.values():
             stop_process(p)
         server.close()
+
+
+def test_a_discover_process_keeps_storing_across_a_restart_of_the_database(tmp_path, postgres_server, postgres_url):
+    """pg_ctl restart under a running ``a4d-edge discover``: it stays up, stores the crops sent after the
+    restart, loses none stored before, holds the lineage's lock again and says so once in its log."""
+    _keys_and_base_bundle(tmp_path)
+    port = free_loopback_port()
+    toml = tmp_path / "lab.toml"
+    toml.write_text(tomli_w.dumps({
+        "peer": "lab", "store": postgres_url, "key": "peer", "base_bundle": "base.a4db",
+        "trusted_keys": ["peer.pub"], "oracles": ["simulator"], "learn_interval_s": 0.3,
+        "status_interval_s": 0.3, "summary_interval_s": 0,
+        "labeling": {"propose": False, "label_uncertain": False, "label_audit": False},
+        "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"], "multicast_scouting": False},
+    }))
+    with open(tmp_path / "lab.log", "w") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "a4d_edge.cli", "discover", "-c", str(toml)],
+                                cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=log)
+    robot = zenoh.open(build_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{port}"], multicast_scouting=False)))
+    sent: list[str] = []
+
+    def offer(first: int, n: int) -> None:
+        for i, z in enumerate(objects_around(FIRST, n, first), start=first):
+            jpeg = _jpeg(50_000 + i)
+            sent.append(hashlib.sha256(jpeg).hexdigest())
+            robot.put(contract.uncertain_key("r0", "cam0"), jpeg,
+                      attachment=json.dumps(_meta("r0", i, z, f"obj-{i}")).encode())
+
+    def stored(store: DiscoveryStore) -> list[str]:
+        return sorted(store.crop(cid).sha256 for cid in store.crop_ids())
+
+    try:
+        wait_until(lambda: (s := _status(robot, "lab")) and s["bundles"]["leader"], 90, "the peer to lead")
+        with DiscoveryStore(postgres_url) as store:
+            offer(0, 6)
+            wait_until(lambda: stored(store) == sorted(sent), 30, "the crops sent before the restart")
+            postgres_server.restart()
+            assert proc.poll() is None
+            offer(6, 6)
+            wait_until(lambda: stored(store) == sorted(sent), 30, "the crops sent after the restart")
+            status = wait_until(lambda: (s := _status(robot, "lab")) and s["bundles"]["leader"]
+                                and s["store"]["crops"] == len(sent) and s, 30,
+                                "the peer's status from the database, holding the lock again")
+            assert status["intake"].get("stored", 0) == len(sent) and not status["intake"].get("intake_failed")
+            assert proc.poll() is None
+        text = (tmp_path / "lab.log").read_text()
+        assert text.count("lost the connection to the database") == 1, text[-3000:]
+        assert text.count("the database is back") == 1, text[-3000:]
+    except BaseException:
+        print("--- lab.log\n" + (tmp_path / "lab.log").read_text()[-4000:], file=sys.stderr)
+        raise
+    finally:
+        robot.close()
+        stop_process(proc)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import queue
 import signal
@@ -525,3 +526,63 @@ def test_postgres_refuses_a_database_that_is_not_a_store(postgres_url):
 def test_sqlite_is_not_shared_and_always_leads(tmp_path):
     with DiscoveryStore(tmp_path / "s.db") as s:
         assert not s.shared and s.backend == "sqlite" and s.leader_lock("base").try_acquire()
+
+
+def _store_waits_on_a_lock(url: str) -> bool:
+    import psycopg
+
+    with psycopg.connect(url, autocommit=True) as c:
+        return bool(c.execute("SELECT count(*) FROM pg_stat_activity WHERE application_name = 'a4d-edge store' "
+                              "AND wait_event_type = 'Lock'").fetchone()[0])
+
+
+@pytest.mark.postgres
+def test_postgres_store_and_leader_lock_outlive_a_restart_of_the_database(postgres_server, postgres_url, caplog):
+    """pg_ctl restart ends every session: the store re-opens its connection on the next call (one WARNING,
+    one INFO), crops sent after it are stored, none stored before is lost, the lock is taken again."""
+    caplog.set_level(logging.INFO, logger="a4d_edge.discovery.store")
+    with DiscoveryStore(postgres_url) as s, DiscoveryStore(postgres_url) as other:
+        before = [add(s, k) for k in range(5)]
+        lock, rival = s.leader_lock("base", owner="a"), other.leader_lock("base", owner="b")
+        assert lock.try_acquire() and not rival.try_acquire()
+        postgres_server.restart()
+        after = [add(s, k) for k in range(5, 10)]  # the first call re-opens the connection
+        assert s.counts()["crops"] == 10 and [c.id for c in s.crops()] == before + after
+        assert other.crop_ids() == before + after
+        lost = [r for r in caplog.records if r.levelno == logging.WARNING and "lost the connection" in r.message]
+        back = [r for r in caplog.records if r.levelno == logging.INFO and "database is back" in r.message]
+        assert len(lost) == 2 and len(back) == 2  # once per store object, not once per call
+        # the lock's session went with the restart: the next tries take it again, and only one holds it
+        wait_until(lambda: lock.try_acquire() or rival.try_acquire(), 10, "a peer to take the lock again")
+        assert lock.held != rival.held and lock.try_acquire() == lock.held
+        assert s.next_version("base") == 1
+        lock.release()
+        rival.release()
+
+
+@pytest.mark.postgres
+def test_postgres_transaction_cut_short_by_a_restart_runs_again_as_a_whole(postgres_server, postgres_url):
+    """A restart while add_crop's transaction waits inside the database: the server rolls it back, the store
+    runs it again on a new connection, and the crop is stored once and reported new only after COMMIT."""
+    import psycopg
+
+    with DiscoveryStore(postgres_url) as s:
+        first = add(s, 0)
+        blocker = psycopg.connect(postgres_url, autocommit=True)
+        try:
+            blocker.execute("BEGIN")
+            blocker.execute("LOCK TABLE crops IN EXCLUSIVE MODE")  # SELECTs pass, the store's INSERT waits
+            got: queue.Queue = queue.Queue()
+            jpeg, emb, meta = crop_for(1)
+            t = threading.Thread(target=lambda: got.put(s.add_crop(jpeg, meta, emb, received_ns=1)), daemon=True)
+            t.start()
+            wait_until(lambda: _store_waits_on_a_lock(postgres_url), 10, "add_crop to wait inside its transaction")
+            assert got.empty()
+            postgres_server.restart()  # ends the blocker's session and the store's transaction with it
+            crop_id, new = got.get(timeout=30)
+            t.join(timeout=10)
+        finally:
+            blocker.close()
+        assert new and crop_id != first
+        assert s.crop_ids() == [first, crop_id] and s.crop(crop_id).sha256 == hashlib.sha256(jpeg).hexdigest()
+        assert s.add_crop(jpeg, meta, emb, received_ns=2) == (crop_id, False)

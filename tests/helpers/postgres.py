@@ -71,6 +71,11 @@ class PostgresServer:
         self._run(str(self.bindir / "pg_ctl"), "-D", str(self.data), "-l", str(self.log), "-w", "-t", "60",
                   "-o", opts, "start")
 
+    def restart(self) -> None:
+        """``pg_ctl restart -m fast``: every session is terminated, the server is back (same port) on return."""
+        self._run(str(self.bindir / "pg_ctl"), "-D", str(self.data), "-l", str(self.log), "-m", "fast", "-w",
+                  "-t", "60", "restart", timeout=120.0)
+
     def stop(self) -> None:
         try:
             self._run(str(self.bindir / "pg_ctl"), "-D", str(self.data), "-m", "fast", "-w", "-t", "30", "stop",

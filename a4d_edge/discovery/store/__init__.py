@@ -10,7 +10,9 @@ WAL mode with ``synchronous=FULL`` so a committed row survives ``kill -9`` or a 
 **PostgreSQL** (``store = "postgresql://…"``), a database several peers share: intake from all
 of them stores each crop once (by its JPEG's sha256), each crop is labelled by the one peer
 holding its lease (:meth:`~DiscoveryStore.claim_crop`), and one peer at a time learns, signs
-and pushes a lineage (:meth:`~DiscoveryStore.leader_lock`). Both have the same schema versions
+and pushes a lineage (:meth:`~DiscoveryStore.leader_lock`); a restart of the database costs a
+call a wait, not the store (the connection is re-opened and a transaction cut short runs again
+as a whole, ``backends.PgConnection``). Both have the same schema versions
 and apply the same :data:`MIGRATIONS` in order at open, each in its own transaction; a store
 written by a newer version of the code is refused (:class:`~a4d_edge.errors.UserInputError`)
 rather than guessed at.
@@ -28,7 +30,7 @@ The table groups live in their own modules (``crops``, ``labels``, ``vocab``, ``
 from __future__ import annotations
 
 from .backends import is_database_url
-from .base import counter
+from .base import counter, replayed
 from .bundles import BundlesMixin
 from .crops import CropsMixin
 from .export import ExportMixin
@@ -64,6 +66,7 @@ class DiscoveryStore(CropsMixin, LabelsMixin, VocabMixin, BundlesMixin, FleetMix
     ``create=False`` refuses an SQLite path that does not exist yet.
     """
 
+    @replayed
     def counts(self) -> dict:
         """A JSON-able summary for the peer's status queryable (string keys throughout)."""
         with self._read() as c:

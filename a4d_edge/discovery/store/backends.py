@@ -7,7 +7,11 @@
   database several peers share. The schema version lives in the table ``a4d_store_meta``;
   statements that must not interleave across peers (migrations, vocabulary upserts, acks) take a
   transaction-level advisory lock (:meth:`PostgresBackend.serialize`); the learner's lock is a
-  session-level advisory lock on a connection of its own (:class:`LeaderLock`).
+  session-level advisory lock on a connection of its own (:class:`LeaderLock`). The store's
+  connection outlives a database restart (:class:`PgConnection`): a lost connection is re-opened
+  with backoff for up to ``busy_timeout_s``, a statement outside a transaction is sent again, and
+  a transaction the loss cut short raises :class:`TransactionLost`, which the store answers by
+  running the whole transaction again (``base.replayed``).
 
 The table modules write their SQL once, with ``?`` placeholders; this module is where the
 dialects differ: the placeholder style, the column types of the migrations
@@ -21,6 +25,7 @@ import logging
 import os
 import re
 import sqlite3
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from hashlib import sha256
@@ -51,6 +56,15 @@ def open_backend(location: str | os.PathLike, *, create: bool,
 def lock_key(name: str) -> int:
     """A stable signed 64-bit advisory-lock key for ``name`` (the same in every peer)."""
     return int.from_bytes(sha256(f"a4d-edge:{name}".encode()).digest()[:8], "big", signed=True)
+
+
+class TransactionLost(Exception):
+    """The connection to the database went away inside a transaction: the server rolled it back.
+
+    The store runs the transaction again, as a whole, on the re-opened connection. A COMMIT cut
+    short this way may have committed; the replay then finds its rows (a crop comes back as
+    already stored), never a half of them.
+    """
 
 
 class AlwaysLeader:
@@ -110,6 +124,10 @@ class SQLiteBackend:
             conn.close()
             raise
         return conn
+
+    def store_connection(self) -> sqlite3.Connection:
+        """The store object's own connection."""
+        return self.connect()
 
     def snapshot_connection(self) -> sqlite3.Connection:
         """A second connection for one long read (an export) that does not block this store's writers."""
@@ -207,17 +225,90 @@ def _psycopg() -> Any:
 
 
 class PgConnection:
-    """A psycopg connection that takes the store's ``?`` placeholders (autocommit; BEGIN/COMMIT explicit)."""
+    """A psycopg connection that takes the store's ``?`` placeholders (autocommit; BEGIN/COMMIT explicit).
 
-    def __init__(self, raw: Any):
+    With ``backend`` (the store's own connection) it outlives the database: when the connection is
+    lost (the server restarted, the network dropped it) it is re-opened, retrying with backoff
+    (0.05 s doubling to 1 s) for up to the backend's ``reconnect_s``. A statement outside a
+    transaction (a BEGIN, a lone SELECT) is then sent again; inside one, the loss raises
+    :class:`TransactionLost` (the server has rolled the transaction back) and the caller runs it
+    again. One WARNING when the database goes away, one INFO when it is back.
+    """
+
+    def __init__(self, raw: Any, backend: PostgresBackend | None = None, application_name: str = ""):
         self.raw = raw
+        self._backend, self._application_name = backend, application_name
+        self._tx = False  # a BEGIN has been sent and no COMMIT/ROLLBACK yet
+        self._down_since: float | None = None
 
     def execute(self, sql: str, args: Any = ()) -> Any:
-        return self.raw.execute(_placeholders(sql), tuple(args) if args else None)
+        q, a = _placeholders(sql), (tuple(args) if args else None)
+        if self._backend is None:
+            return self.raw.execute(q, a)
+        head = sql.lstrip()[:8].upper()
+        if self._tx:
+            if head.startswith(("COMMIT", "ROLLBACK")):
+                self._tx = False
+            try:
+                return self.raw.execute(q, a)
+            except self._backend.connection_errors as e:
+                if not self.raw.closed:
+                    raise
+                self._tx = False
+                self._went_away(e)
+                raise TransactionLost(f"{self._backend.path}: the connection was lost inside a transaction "
+                                      f"({str(e).strip()})") from e
+        cur = self._send_again(q, a)
+        if head.startswith("BEGIN"):
+            self._tx = True
+        return cur
+
+    def _send_again(self, q: str, a: Any) -> Any:
+        """Outside a transaction nothing is lost with the connection: re-open it and send ``q`` again."""
+        backend = self._backend
+        assert backend is not None
+        deadline: float | None = None
+        delay = 0.05
+        while True:
+            try:
+                if self.raw.closed:
+                    self.raw = backend.raw_connect(self._application_name)
+                cur = self.raw.execute(q, a)
+            except backend.connection_errors as e:
+                if not self.raw.closed:  # an error of the statement itself, on a live connection
+                    raise
+                self._went_away(e)
+                now = time.monotonic()
+                deadline = now + backend.reconnect_s if deadline is None else deadline
+                if now >= deadline:
+                    raise
+                time.sleep(min(delay, max(0.0, deadline - now)))
+                delay = min(1.0, delay * 2)
+                continue
+            if self._down_since is not None:
+                log.info("%s: the database is back after %.1f s", backend.path, time.monotonic() - self._down_since)
+                self._down_since = None
+            return cur
+
+    def _went_away(self, e: BaseException) -> None:
+        if self._down_since is None:
+            self._down_since = time.monotonic()
+            assert self._backend is not None
+            log.warning("%s: lost the connection to the database (%s); re-opening it (each call waits up to "
+                        "%.0f s)", self._backend.path, str(e).strip().splitlines()[0] if str(e).strip() else
+                        type(e).__name__, self._backend.reconnect_s)
 
     def executemany(self, sql: str, seq: Any) -> None:
-        with self.raw.cursor() as cur:
-            cur.executemany(_placeholders(sql), list(seq))
+        try:
+            with self.raw.cursor() as cur:
+                cur.executemany(_placeholders(sql), list(seq))
+        except Exception as e:
+            if self._backend is None or not self._tx or not isinstance(e, self._backend.connection_errors) \
+                    or not self.raw.closed:
+                raise
+            self._tx = False
+            self._went_away(e)
+            raise TransactionLost(f"{self._backend.path}: the connection was lost inside a transaction") from e
 
     @property
     def closed(self) -> bool:
@@ -289,32 +380,51 @@ class PostgresBackend:
         self.busy_timeout_s = busy_timeout_s
         self.path = redact(url)
         psycopg = _psycopg()
+        self.reconnect_s = float(busy_timeout_s)  # how long a call waits for a lost database to come back
         self.integrity_errors: tuple[type[BaseException], ...] = (psycopg.errors.IntegrityError,)
         self.transient_errors: tuple[type[BaseException], ...] = (psycopg.errors.DeadlockDetected,
                                                                    psycopg.errors.SerializationFailure)
+        # what a lost connection raises (it is closed afterwards; a statement's own errors leave it open)
+        self.connection_errors: tuple[type[BaseException], ...] = (psycopg.OperationalError, psycopg.InterfaceError)
 
     @property
     def location(self) -> str:
         return self.path
 
-    def connect(self, application_name: str = "a4d-edge store") -> PgConnection:
+    def raw_connect(self, application_name: str) -> Any:
+        """A psycopg connection (autocommit, the store's lock timeout); psycopg's error if none."""
+        raw = _psycopg().connect(self.url, autocommit=True, connect_timeout=max(1, int(self.busy_timeout_s)),
+                                 application_name=application_name)
+        try:
+            raw.execute(f"SET lock_timeout = {int(self.busy_timeout_s * 1000)}")
+        except BaseException:
+            raw.close()
+            raise
+        return raw
+
+    def connect(self, application_name: str = "a4d-edge store", *, reconnect: bool = False) -> PgConnection:
+        """A connection; with ``reconnect``, one re-opened when the database goes away (:class:`PgConnection`)."""
         psycopg = _psycopg()
         try:
-            raw = psycopg.connect(self.url, autocommit=True, connect_timeout=max(1, int(self.busy_timeout_s)),
-                                  application_name=application_name)
+            raw = self.raw_connect(application_name)
         except psycopg.Error as e:
             raise UserInputError(f"{self.path}: cannot connect to the store ({str(e).strip()})") from None
-        conn = PgConnection(raw)
-        conn.execute(f"SET lock_timeout = {int(self.busy_timeout_s * 1000)}")
-        return conn
+        return PgConnection(raw, self if reconnect else None, application_name)
+
+    def store_connection(self) -> PgConnection:
+        """The store object's own connection, which outlives a restart of the database."""
+        return self.connect(reconnect=True)
 
     def snapshot_connection(self) -> PgConnection:
         return self.connect(application_name="a4d-edge export")
 
     @staticmethod
     def in_transaction(conn: Any) -> bool:
+        """Whether a transaction is open on ``conn`` (not on a connection that was lost: nothing to roll back)."""
         from psycopg.pq import TransactionStatus
 
+        if conn.raw.closed:
+            return False
         return bool(conn.raw.info.transaction_status != TransactionStatus.IDLE)
 
     @staticmethod

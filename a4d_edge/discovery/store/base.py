@@ -2,18 +2,53 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, TypeVar
 
 from ...errors import UserInputError
-from .backends import open_backend
+from .backends import TransactionLost, open_backend
 from .migrations import MIGRATIONS, SCHEMA_VERSION
 
 log = logging.getLogger("a4d_edge.discovery.store")
+
+F = TypeVar("F", bound=Callable[..., Any])
+REPLAYS = 3  # a store call whose transaction the database's loss cut short runs again at most this often
+
+
+def replayed(fn: F) -> F:
+    """A store method run again, as a whole, when its transaction was lost with the connection.
+
+    Only on PostgreSQL (:class:`~.backends.TransactionLost`): the server has rolled the
+    transaction back, the connection is re-opened by the next statement, and nothing the
+    method returns was reported before its COMMIT, so running it again is what a caller sees
+    as one call. A method called inside another leaves the replay to the outermost one.
+    """
+
+    @functools.wraps(fn)
+    def call(self: StoreBase, *args: Any, **kwargs: Any) -> Any:
+        local = self._calls
+        outer = not getattr(local, "depth", 0)
+        local.depth = getattr(local, "depth", 0) + 1
+        try:
+            for attempt in range(REPLAYS + 1):
+                try:
+                    return fn(self, *args, **kwargs)
+                except TransactionLost as e:
+                    if not outer or attempt == REPLAYS:
+                        if outer and e.__cause__ is not None:
+                            raise e.__cause__ from None
+                        raise
+                    log.debug("%s: %s runs again on the re-opened connection", self.path, fn.__name__)
+            raise AssertionError("unreachable")
+        finally:
+            local.depth -= 1
+
+    return call  # type: ignore[return-value]
 
 
 class StoreBase:
@@ -32,7 +67,8 @@ class StoreBase:
         self._db = open_backend(path, create=create, busy_timeout_s=self.busy_timeout_s)
         self.path: Any = self._db.location  # the SQLite file's Path, or the database URL without its password
         self._lock = threading.RLock()
-        self._conn: Any = self._db.connect()
+        self._calls = threading.local()  # how deep this thread is in replayed store methods
+        self._conn: Any = self._db.store_connection()
         try:
             self._migrate()
         except BaseException:
@@ -57,6 +93,7 @@ class StoreBase:
         """
         return self._db.leader(f"lineage:{lineage}", owner)
 
+    @replayed
     def _migrate(self) -> None:
         db = self._db
         with self._lock, db.exclusive(self._conn, "migrate"):  # peers opening one database at once: one migrates

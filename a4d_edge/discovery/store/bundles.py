@@ -8,11 +8,12 @@ from collections.abc import Sequence
 from typing import Any
 
 from ...errors import UserInputError
-from .base import StoreBase
+from .base import StoreBase, replayed
 from .rows import BUNDLE_STATUSES, StoredBundle
 
 
 class BundlesMixin(StoreBase):
+    @replayed
     def add_bundle(self, bundle_id: str, lineage: str, version: int, affordances: Sequence[str], *,
                    parent_version: int | None = None, status: str = "candidate", learner: str | None = None,
                    figures: dict | None = None, packed: bytes | None = None,
@@ -35,6 +36,7 @@ class BundlesMixin(StoreBase):
             raise UserInputError(f"bundle {bundle_id!r} is already in the store") from None
         return b
 
+    @replayed
     def set_bundle_status(self, bundle_id: str, status: str, figures: dict | None = None) -> StoredBundle:
         """The gate's verdict; ``figures`` (gate metrics) are merged into the stored ones."""
         if status not in BUNDLE_STATUSES:

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from ...errors import A4DError, InputKind, InputRejected
-from .base import StoreBase, bump
+from .base import StoreBase, bump, replayed
 from .rows import StoredCrop, UnknownCrop
 
 log = logging.getLogger("a4d_edge.discovery.store")
@@ -25,6 +25,7 @@ _INSERT_CROP = ("INSERT INTO crops (sha256, jpeg, embedding, dim, robot, camera,
 
 
 class CropsMixin(StoreBase):
+    @replayed
     def add_crop(self, jpeg: bytes, meta: dict, embedding: np.ndarray, received_ns: int) -> tuple[int, bool]:
         """Store one uncertain crop (``meta``: the validated ``a4d.uncertain/v1`` attachment).
 
@@ -51,6 +52,7 @@ class CropsMixin(StoreBase):
                       [(crop_id, k, n, p, u) for k, (n, p, u) in enumerate(scores)])
         return crop_id, True
 
+    @replayed
     def add_crops(self, crops: Sequence[tuple[bytes, dict, np.ndarray, int]]
                   ) -> list[tuple[int, bool] | InputRejected]:
         """Store several crops in ONE transaction (a group commit): ``(jpeg, meta, embedding, received_ns)`` each.
@@ -134,11 +136,15 @@ class CropsMixin(StoreBase):
 
     def crop(self, crop_id: int) -> StoredCrop:
         """One crop with its JPEG and embedding; :class:`UnknownCrop` if absent."""
-        with self._read() as c:
-            got = load_crops(c, [int(crop_id)])
+        got = self._load([int(crop_id)])
         if not got:
             raise UnknownCrop(int(crop_id))
         return got[0]
+
+    @replayed
+    def _load(self, ids: list[int]) -> list[StoredCrop]:
+        with self._read() as c:
+            return load_crops(c, ids)
 
     def has_crop(self, crop_id: int) -> bool:
         with self._lock:
@@ -168,11 +174,11 @@ class CropsMixin(StoreBase):
         """Iterate crops one at a time (the lock is not held between items; evicted ones are skipped)."""
         for crop_id in self.crop_ids(robot=robot, unlabelled_for=unlabelled_for, limit=limit,
                                      newest_first=newest_first):
-            with self._read() as c:
-                got = load_crops(c, [crop_id])
+            got = self._load([crop_id])
             if got:
                 yield got[0]
 
+    @replayed
     def crops_to_label(self, affordance: str, limit: int | None = None) -> list[StoredCrop]:
         """Crops with no label for ``affordance``, most informative first.
 

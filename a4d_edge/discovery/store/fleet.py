@@ -6,10 +6,11 @@ import time
 
 from ... import schema as S
 from ...errors import InputKind, InputRejected
-from .base import StoreBase
+from .base import StoreBase, replayed
 
 
 class FleetMixin(StoreBase):
+    @replayed
     def add_ack(self, ack: dict, *, received_ns: int | None = None) -> int:
         """Record a robot's ``a4d.ack/v1`` message; :class:`InputRejected` (``bad_ack``) if malformed.
 
@@ -42,6 +43,7 @@ class FleetMixin(StoreBase):
                           (ack["robot"], ack["robot"], int(self.keep_acks)))
             return ack_id
 
+    @replayed
     def fleet(self) -> dict[str, dict]:
         """Per robot: the bundle it runs (from its latest ack), that ack, and ack counts (of the acks kept)."""
         out: dict[str, dict] = {}

@@ -12,7 +12,7 @@ import numpy as np
 from ...errors import UserInputError
 from ...vocabulary import check_name
 from ..oracles.base import CONFIDENCES, Label, Proposal, Usage
-from .base import StoreBase
+from .base import StoreBase, replayed
 from .crops import require_crop
 from .migrations import _HOUR_NS
 from .rows import AUDIT, StoredLabel, StoredProposal
@@ -25,6 +25,7 @@ _LATEST_LABELS = ("SELECT l.* FROM labels l WHERE l.id = "
 
 
 class LabelsMixin(StoreBase):
+    @replayed
     def add_proposal(self, crop_id: int, proposal: Proposal, *, created_ns: int | None = None) -> int:
         """Record an oracle's affordance proposal for a crop (one transaction, with its usage)."""
         now = time.time_ns() if created_ns is None else int(created_ns)
@@ -59,6 +60,7 @@ class LabelsMixin(StoreBase):
                                                           cost=r[9], attempts=r[10]), created_ns=r[11])
                 for r in rows]
 
+    @replayed
     def add_label(self, crop_id: int, label: Label, who: str | None = None, *, created_ns: int | None = None) -> int:
         """Record one (crop, affordance) label (one transaction, with its usage); returns its id.
 
@@ -87,6 +89,7 @@ class LabelsMixin(StoreBase):
             add_usage(c, label.oracle, u, now)
             return lid
 
+    @replayed
     def delete_label(self, label_id: int, *, oracle: str | None = None) -> StoredLabel | None:
         """Withdraw one label (a person's undo of a mis-keyed answer) in one transaction.
 
@@ -191,6 +194,7 @@ class LabelsMixin(StoreBase):
                 out.setdefault(oracle, {})[aff] = int(n)
         return out
 
+    @replayed
     def record_usage(self, oracle: str, usage: Usage, *, at_ns: int | None = None) -> None:
         """Count an oracle call that stored nothing (unusable reply, skipped) against its budget."""
         with self._write() as c:
@@ -217,6 +221,7 @@ class LabelsMixin(StoreBase):
 
     # ------------------------------------------------------------ the label queue across peers
 
+    @replayed
     def claim_crop(self, crop_id: int, owner: str, lease_s: float, *, now_ns: int | None = None) -> bool:
         """Take the lease on labelling ``crop_id`` for ``lease_s``: False while another owner's lease runs.
 
@@ -235,6 +240,7 @@ class LabelsMixin(StoreBase):
                 (int(crop_id), owner, now + int(lease_s * 1e9), now))
             return int(cur.rowcount) == 1
 
+    @replayed
     def release_crop(self, crop_id: int, owner: str) -> None:
         """End ``owner``'s lease on ``crop_id`` (its labelling ran to an end, or waits for the oracle)."""
         with self._write() as c:

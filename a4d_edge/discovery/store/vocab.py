@@ -9,11 +9,12 @@ from typing import Any
 
 from ...errors import UserInputError
 from ...vocabulary import check_name
-from .base import StoreBase
+from .base import StoreBase, replayed
 from .rows import VOCAB_STATUSES, VocabEntry
 
 
 class VocabMixin(StoreBase):
+    @replayed
     def vocab_upsert(self, name: str, antonym: str | None = None, status: str | None = None,
                      provenance: dict | None = None) -> VocabEntry:
         """Insert or update a vocabulary entry.
@@ -41,6 +42,7 @@ class VocabMixin(StoreBase):
                       (entry.antonym, entry.status, json.dumps(prov, sort_keys=True), now, name))
             return entry
 
+    @replayed
     def vocab_propose(self, name: str, antonym: str | None, proposed_by: str, *, crop_id: int | None = None,
                       at_ns: int | None = None) -> VocabEntry:
         """Note that an oracle proposed ``name`` for a crop: new names enter as ``proposed``.
