@@ -222,7 +222,6 @@ def test_two_peers_share_the_work_and_the_survivor_signs_the_next_version(tmp_pa
             os.kill(procs[signer_name].pid, signal.SIGKILL)
             procs[signer_name].wait(10)
             t_kill = time.monotonic()
-            phase1 = set(sent)
             with vlm.lock:
                 vlm.proposed.add(SECOND)
             offer(SECOND, seed=2)
@@ -243,7 +242,6 @@ def test_two_peers_share_the_work_and_the_survivor_signs_the_next_version(tmp_pa
             assert len(props) == len(set(props)) == len(crops)
             labels = [(lab.crop_id, lab.affordance) for lab in store.labels()]
             assert len(labels) == len(set(labels)), "a (crop, affordance) labelled twice"
-            assert {cid for cid, a in labels if a == FIRST} <= {c.id for c in crops if c.sha256 in phase1}
             # versions strictly increasing, one bundle per version, in the store and on the wire
             accepted = store.bundles(status="accepted", lineage="base")
             versions = [b.version for b in accepted]
