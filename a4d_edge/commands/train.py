@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import re
 from pathlib import Path
 
 from ..errors import UserInputError
-from ..train import VARIANTS, finished_epochs
+from ..train import VARIANTS, checkpoint_epoch, finished_epochs
 from .cliutil import add_parser, quiet_open_clip
 
 # What a resumed run must share with the run whose checkpoints it finds.
@@ -31,19 +30,14 @@ def register(sub) -> None:
     p.set_defaults(func=_train)
 
 
-def _epoch_of(path: Path) -> int:
-    m = re.search(r"epoch(\d+)", path.stem)
-    return int(m.group(1)) if m else -1
-
-
 def check_resume(cfg) -> None:
     """Refuse what resuming ``cfg.out`` would get wrong: a finished run, another model."""
     out = Path(cfg.out)
-    ckpts = sorted(out.glob("checkpoint_epoch*.pt"), key=_epoch_of)
+    ckpts = sorted(out.glob("checkpoint_epoch*.pt"), key=checkpoint_epoch)
     if not ckpts:
         return
     last = ckpts[-1]
-    done = _epoch_of(last)
+    done = checkpoint_epoch(last)
     finished = finished_epochs(out)
     if finished is not None and finished >= cfg.train.epochs:
         raise UserInputError(f"{out} is a finished run ({done} epoch(s), train.epochs = {cfg.train.epochs}); its "

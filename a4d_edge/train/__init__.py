@@ -5,16 +5,20 @@
 VARIANTS = ("frozen_text", "frozen_vision", "unfrozen")
 
 
-def finished_epochs(out) -> int | None:
-    """How many epochs the finished run in folder ``out`` trained (its report written), None if none finished there."""
+def checkpoint_epoch(path) -> int:
+    """The epoch a ``…epoch<N>.pt`` checkpoint holds (-1 for a name without one): sorts checkpoints by number."""
     import re
     from pathlib import Path
 
-    def epoch(p: Path) -> int:
-        m = re.search(r"epoch(\d+)", p.stem)
-        return int(m.group(1)) if m else -1
+    m = re.search(r"epoch(\d+)", Path(path).stem)
+    return int(m.group(1)) if m else -1
 
-    ckpts = sorted(Path(out).glob("checkpoint_epoch*.pt"), key=epoch)
+
+def finished_epochs(out) -> int | None:
+    """How many epochs the finished run in folder ``out`` trained (its report written), None if none finished there."""
+    from pathlib import Path
+
+    ckpts = sorted(Path(out).glob("checkpoint_epoch*.pt"), key=checkpoint_epoch)
     if not ckpts or not (Path(out) / "train_report.json").is_file():
         return None
-    return epoch(ckpts[-1])
+    return checkpoint_epoch(ckpts[-1])

@@ -22,7 +22,7 @@ from ..dataset import Dataset, Record, load_dataset
 from ..method import AxisSet, decide, project
 from ..preprocess import load_image, normalize, prepare
 from ..vocabulary import PROMPT_TEMPLATE, AffordancePrompt
-from . import VARIANTS
+from . import VARIANTS, checkpoint_epoch
 
 log = logging.getLogger(__name__)
 
@@ -235,7 +235,7 @@ class FrozenFeatures:
 
 
 def _latest_checkpoint(out: Path) -> Path | None:
-    ckpts = sorted(out.glob("checkpoint_epoch*.pt"), key=lambda p: int(p.stem.split("epoch")[1]))
+    ckpts = sorted(out.glob("checkpoint_epoch*.pt"), key=checkpoint_epoch)
     return ckpts[-1] if ckpts else None
 
 
