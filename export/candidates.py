@@ -118,7 +118,8 @@ def build_graphs(encoder: onnx.ModelProto, wrap: Callable[[onnx.ModelProto, str]
         notes["int8"] = "not built (--int8 off)"
         return graphs, notes
     plain = expand_fp16(encoder)  # quantisers must see the weights where a Conv or MatMul reads them
-    graphs["int8"] = wrap(quantize_encoder_dynamic(plain), "int8")
+    full_int8 = quantize_encoder_dynamic(plain)
+    graphs["int8"] = wrap(full_int8, "int8")
     notes["int8"] = "dynamic, MatMul-only"
     transformer = conv_share < 0.5
     if transformer:
@@ -145,7 +146,8 @@ def build_graphs(encoder: onnx.ModelProto, wrap: Callable[[onnx.ModelProto, str]
             rows = sensitivity.scan(plain, score, groups)
             if sensitivity_out is not None:
                 sensitivity_out.extend(rows)
-            graph, kept, p = sensitivity.mixed(plain, score, rows, groups, lim.max_flip_rate, lim.max_prob_drift)
+            graph, kept, p = sensitivity.mixed(plain, score, rows, groups, lim.max_flip_rate, lim.max_prob_drift,
+                                               full=full_int8)
             if not kept:
                 notes["int8-mixed"] = "not built: every block in int8 already passes on the calib crops (= int8)"
             else:

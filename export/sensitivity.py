@@ -35,11 +35,12 @@ def matmul_groups(encoder: onnx.ModelProto) -> dict[str, list[str]]:
             continue
         m = _BLOCK.search(n.name)
         groups.setdefault(f"block {int(m.group(1))}" if m else OUTSIDE, []).append(n.name)
+    return {k: groups[k] for k in sorted(groups, key=block_order)}
 
-    def order(k: str) -> int:
-        return int(k.split()[1]) if k != OUTSIDE else 10**6
 
-    return {k: groups[k] for k in sorted(groups, key=order)}
+def block_order(group: str) -> tuple[bool, int]:
+    """Blocks by index, ``OUTSIDE`` last."""
+    return (group == OUTSIDE, int(group.split()[1]) if group != OUTSIDE else 0)
 
 
 @dataclass
@@ -78,14 +79,15 @@ def scan(plain: onnx.ModelProto, score: Score, groups: dict[str, list[str]] | No
 
 def mixed(plain: onnx.ModelProto, score: Score, rows: list[Sensitivity], groups: dict[str, list[str]],
           max_flip_rate: float, max_prob_drift: float, max_float: int | None = None,
-          ) -> tuple[onnx.ModelProto, list[str], ParityReport]:
+          full: onnx.ModelProto | None = None) -> tuple[onnx.ModelProto, list[str], ParityReport]:
     """int8 except the most sensitive blocks, kept float one more at a time until the calib crops pass
-    (at most ``max_float`` blocks, default half); the last graph tried, the blocks kept float, its parity."""
+    (at most ``max_float`` blocks, default half); the last graph tried, the blocks kept float, its parity.
+    ``full``: ``plain`` already quantised whole (the ``int8`` candidate), so it is not quantised again."""
     from .quantize import quantize_encoder_dynamic
 
     limit = max_float if max_float is not None else max(1, len(rows) // 2)
     kept: list[str] = []
-    graph = quantize_encoder_dynamic(plain)
+    graph = full if full is not None else quantize_encoder_dynamic(plain)
     p = score(graph)
     for r in rows[:limit]:
         if p.flip_rate <= max_flip_rate and p.max_abs_prob <= max_prob_drift:
@@ -101,7 +103,7 @@ def mixed(plain: onnx.ModelProto, score: Score, rows: list[Sensitivity], groups:
 def format_sensitivity(rows: list[Sensitivity]) -> str:
     head = f"{'int8 only in':<16} {'MatMuls':>7} {'flips':>11} {'max |Δη|':>9} {'p99 |Δη|':>9}"
     lines = [head, "-" * len(head)]
-    for r in sorted(rows, key=lambda r: (r.group == OUTSIDE, int(r.group.split()[1]) if r.group != OUTSIDE else 0)):
+    for r in sorted(rows, key=lambda r: block_order(r.group)):
         lines.append(f"{r.group:<16} {r.matmuls:>7} {f'{r.flips}/{r.decisions}':>11} {r.max_abs_prob:>9.4f} "
                      f"{r.p99_abs_prob:>9.4f}")
     return "\n".join(lines)
@@ -115,7 +117,7 @@ def plot_sensitivity(rows: list[Sensitivity], path: str | Path, title: str = "",
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = sorted(rows, key=lambda r: (r.group == OUTSIDE, int(r.group.split()[1]) if r.group != OUTSIDE else 0))
+    rows = sorted(rows, key=lambda r: block_order(r.group))
     labels = [r.group.replace("block ", "") if r.group != OUTSIDE else "other" for r in rows]
     fig, ax = plt.subplots(figsize=(max(6.0, 0.45 * len(rows) + 2), 4.2))
     ax.bar(range(len(rows)), [r.max_abs_prob for r in rows], color="tab:blue", label="max |Δη|")
