@@ -20,6 +20,7 @@ Standard library only: the Zenoh sessions are the caller's.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -55,20 +56,15 @@ def wait_for(pred: Callable[[], T], timeout: float, *, interval: float = 0.05,
     ``interval`` seconds. ``pred`` is evaluated at least once, even with ``timeout`` ≤ 0.
     """
     deadline = time.monotonic() + timeout
-    if cond is not None:
-        with cond:
-            while True:
-                v = pred()
-                left = deadline - time.monotonic()
-                if v or left <= 0:
-                    return v or None
-                cond.wait(min(left, interval))
-    while True:
-        v = pred()
-        left = deadline - time.monotonic()
-        if v or left <= 0:
-            return v or None
-        time.sleep(min(left, interval))
+    held: contextlib.AbstractContextManager = cond if cond is not None else contextlib.nullcontext()
+    pause = cond.wait if cond is not None else time.sleep
+    with held:
+        while True:
+            v = pred()
+            left = deadline - time.monotonic()
+            if v or left <= 0:
+                return v or None
+            pause(min(left, interval))
 
 
 def wait_until(pred: Callable[[], T], timeout: float, what: str, *, interval: float = 0.05,
