@@ -74,6 +74,10 @@ class RecipeOptions:
     lr: float = _opt(1e-3, "A4D fine-tuning learning rate")
     batch_size: int = _opt(32, "A4D fine-tuning batch size (images)")
     caption_weight: float = _opt(0.0, "keep the pretraining's caption terms during fine-tuning at this weight")
+    distill_weight: float = _opt(0.0, "keep the starting image tower's embedding (e.g. --foundation) during "
+                                 "fine-tuning: weight of mean(1 − cos) to a frozen copy of it (train.distill_weight)")
+    vision_lr_scale: float = _opt(1.0, "the image tower's fine-tuning learning rate is --lr × this "
+                                  "(train.vision_lr_scale)")
     bf16: bool = _opt(False, "bfloat16 autocast in both training stages (fp32 weights; the export is fp32)")
     tau: float = _opt(0.1, "uncertainty band τ of the shipped graph: uncertain ⇔ τ < η < 1 − τ")
     fold_batchnorm: bool = _opt(True, "fold BatchNorm scales into convolutions so graph weights store as fp16 "
@@ -92,6 +96,14 @@ class RecipeOptions:
             raise UserInputError(f"--variant {self.variant!r}: expected {', '.join(VARIANTS[:-1])} or {VARIANTS[-1]}")
         if self.foundation and self.pretrain_epochs:
             raise UserInputError("--foundation and --pretrain-epochs are two ways to start the image tower: choose one")
+        if self.distill_weight < 0 or self.vision_lr_scale <= 0:
+            raise UserInputError("--distill-weight must be ≥ 0 and --vision-lr-scale > 0")
+        if self.distill_weight > 0 and not (self.foundation or self.pretrain_epochs):
+            raise UserInputError("--distill-weight keeps the starting image tower's embedding: it needs --foundation "
+                                 "or --pretrain-epochs (train.distill_weight needs model.weights)")
+        if self.variant == "frozen_vision" and (self.distill_weight > 0 or self.vision_lr_scale != 1.0):
+            raise UserInputError("--distill-weight and --vision-lr-scale act on the image tower, which "
+                                 "--variant frozen_vision does not train")
         if self.foundation and not Path(self.foundation).is_file():
             raise UserInputError(f"--foundation {self.foundation}: no such file (a foundation.pt from "
                                  "`a4d-edge pretrain foundation`)")
@@ -146,6 +158,7 @@ def train_config(opts: RecipeOptions, data: Path, out: Path, init_weights: str |
         d, dataset=str(data.resolve()), out=str(out.resolve()), model=model,
         train=dataclasses.replace(d.train, variant=opts.variant, epochs=opts.epochs, lr=opts.lr,
                                   batch_size=opts.batch_size, seed=opts.seed, caption_weight=opts.caption_weight,
+                                  distill_weight=opts.distill_weight, vision_lr_scale=opts.vision_lr_scale,
                                   bf16=opts.bf16))
 
 
@@ -526,7 +539,12 @@ def model_card(r: dict) -> str:
         "seed": o["seed"], "variant": o["variant"], "epochs": o["epochs"], "lr": o["lr"], "batch_size": o["batch_size"],
         "finetune_extra": (f", with the pretraining's caption terms kept at weight {o['caption_weight']} so the image "
                            "tower keeps the property structure new affordances are read from"
-                           if o.get("caption_weight") else ""),
+                           if o.get("caption_weight") else "")
+                          + (f", with a distillation term (weight {o['distill_weight']}, mean 1 − cosine) towards "
+                             "a frozen copy of the starting image tower, to keep its embedding"
+                             if o.get("distill_weight") else "")
+                          + (f", the image tower at {o['vision_lr_scale']} × the learning rate"
+                             if o.get("vision_lr_scale", 1.0) != 1.0 else ""),
         "bf16": "yes" if o.get("bf16") else "no",
         "fold_note": (f" after folding the scale of {ship['batchnorm_folded']} BatchNorm layers into their "
                       "convolutions (`a4d_edge/train/ship.py`; eval-mode function unchanged)"

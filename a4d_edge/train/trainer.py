@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..backbone import Backbone, ModelSpec, load_backbone
-from ..config import path_field
+from ..config import ConfigError, path_field
 from ..dataset import Dataset, Record, load_dataset
 from ..method import AxisSet, decide, project
 from ..preprocess import load_image, normalize, prepare
@@ -45,6 +45,11 @@ class TrainParams:
     caption_weight: float = 0.0
     caption_focuses: list[str] = field(default_factory=lambda: ["type", "material", "size", "shape"])
     bf16: bool = False             # bfloat16 autocast for the training passes (fp32 weights; evaluation stays fp32)
+    # Keep the starting image tower's embedding (``model.weights``, e.g. a world foundation): add
+    # distill_weight · mean(1 − cos(z, z_start)) over the batch's unit image embeddings, z_start from a
+    # frozen copy of the starting tower (eval mode) on the same augmented crops. 0 = the A4D loss alone.
+    distill_weight: float = 0.0
+    vision_lr_scale: float = 1.0   # the image tower's learning rate is lr × this (the text tower's stays lr)
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -53,6 +58,15 @@ class TrainParams:
             raise ValueError("epochs, batch_size, lr and temperature must be positive")
         if self.caption_weight < 0:
             raise ValueError("caption_weight must be ≥ 0")
+        if self.distill_weight < 0:
+            raise ValueError("train.distill_weight must be ≥ 0")
+        if self.distill_weight > 0 and self.variant == "frozen_vision":
+            raise ValueError("train.distill_weight > 0 with variant frozen_vision: the image tower does not train, "
+                             "there is nothing to keep")
+        if self.vision_lr_scale <= 0:
+            raise ValueError("train.vision_lr_scale must be > 0")
+        if self.vision_lr_scale != 1.0 and self.variant == "frozen_vision":
+            raise ValueError("train.vision_lr_scale ≠ 1 with variant frozen_vision: the image tower does not train")
 
 
 @dataclass
@@ -105,6 +119,37 @@ def set_trainable(model, variant: str) -> list:
     for p in chosen:
         p.requires_grad_(True)
     return chosen
+
+
+def param_groups(model, params: list, lr: float, vision_lr_scale: float) -> list:
+    """The optimizer's parameters: one group at ``lr``, or the image tower's at ``lr × vision_lr_scale``."""
+    if vision_lr_scale == 1.0:
+        return params
+    vis = {id(p) for p in model.visual.parameters()}
+    groups = [{"params": [p for p in params if id(p) in vis], "lr": lr * vision_lr_scale},
+              {"params": [p for p in params if id(p) not in vis], "lr": lr}]
+    return [g for g in groups if g["params"]]
+
+
+class _Teacher:
+    """A frozen copy of the starting image tower: the ``distill_weight`` term's targets."""
+
+    def __init__(self, spec: ModelSpec):
+        import torch
+
+        self.bb = load_backbone(spec)
+        self.bb.model.eval()
+        for p in self.bb.model.parameters():
+            p.requires_grad_(False)
+        self.bb.model.visual.to(memory_format=torch.channels_last)
+
+    def loss(self, x, z):
+        """mean(1 − cos) between the student's unit embeddings ``z`` and the teacher's on crops ``x``."""
+        import torch
+
+        with torch.no_grad():
+            zt = torch.nn.functional.normalize(self.bb.model.encode_image(x).float(), dim=-1)
+        return (1.0 - (z * zt).sum(-1)).mean()
 
 
 def set_train_mode(model, variant: str) -> None:
@@ -247,6 +292,9 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
     from .loss import a4d_loss
 
     p = cfg.train
+    if p.distill_weight > 0 and not cfg.model.weights:
+        raise ConfigError("train.distill_weight > 0 needs starting weights (model.weights): distillation keeps "
+                         "the embedding of the tower the run starts from, a random tower has none")
     torch.set_num_threads(p.threads)
     seed_everything(p.seed)
     ds = load_dataset(cfg.dataset)
@@ -261,7 +309,9 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     params = set_trainable(bb.model, p.variant)
     bb.model.visual.to(memory_format=torch.channels_last)  # ~1.5× faster CPU convolutions; same weights
-    opt = torch.optim.AdamW(params, lr=p.lr, weight_decay=p.weight_decay)
+    opt = torch.optim.AdamW(param_groups(bb.model, params, p.lr, p.vision_lr_scale), lr=p.lr,
+                            weight_decay=p.weight_decay)
+    teacher = _Teacher(cfg.model) if p.distill_weight > 0 else None
     history, start_epoch, zero_shot = [], 0, None
     ck = _latest_checkpoint(out) if resume else None
     if ck is not None:
@@ -289,7 +339,7 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
             steps = steps[: p.max_steps_per_epoch]
         torch.manual_seed(p.seed * 1000 + epoch)
         set_train_mode(bb.model, p.variant)
-        losses = []
+        losses, distills = [], []
         bar = tqdm(steps, desc=f"epoch {epoch + 1}/{p.epochs}", disable=not progress, unit="batch")
         for s in bar:
             batch_images = [images[i] for i in order[s:s + p.batch_size]]
@@ -310,11 +360,15 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
                         z = torch.nn.functional.normalize(torch.from_numpy(frozen.get(batch_images, flip)), dim=-1)
                     cap = (captioner.loss(bb, z, batch_images, epoch * 100_000 + s)
                            if captioner is not None else None)
+                    dist = teacher.loss(x, z) if teacher is not None else None
                 # the axes in float32: z_a − z_ā can be short, and bfloat16 would round it away
                 zp, zn = text_axes(bb, prompts)
                 loss = a4d_loss(z[img_idx], zp, zn, aff, lab, p.temperature)
                 if cap is not None:
                     loss = loss + p.caption_weight * cap
+                if dist is not None:
+                    loss = loss + p.distill_weight * dist
+                    distills.append(dist.item())
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -323,6 +377,7 @@ def train(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
         axes = bb.axes(prompts)
         ev = {split: evaluate(bb, ds, cache, axes, split, frozen) for split in ("train", "calib", "test_A")}
         history.append({"epoch": epoch + 1, "loss": float(np.mean(losses)),
+                        **({"distill": float(np.mean(distills))} if distills else {}),
                         **{k: v.get("accuracy") for k, v in ev.items()}})
         log.info("epoch %d: loss %.4f, accuracy train %s calib %s test_A %s", epoch + 1, history[-1]["loss"],
                  ev["train"].get("accuracy"), ev["calib"].get("accuracy"), ev["test_A"].get("accuracy"))
