@@ -75,6 +75,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
     session = zenoh.open(build_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{port}"])))
     echo_session: Any = None
     received: dict[int, float] = {}
+    stages: dict[int, dict[str, float]] = {}  # the runtime's own timings_ms of each answered frame
     echoed: dict[int, float] = {}
     reply_bytes = [0]  # size of the runtime's last affordance message: the echo answers as much
     cond = threading.Condition()
@@ -82,9 +83,11 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
     def on_msg(sample: Any) -> None:  # a zenoh.Sample
         t = time.perf_counter()
         payload = sample.payload.to_bytes()
-        seq = json.loads(payload)["seq"]
+        msg = json.loads(payload)
+        seq = msg["seq"]
         with cond:
             received[seq] = t
+            stages[seq] = msg.get("timings_ms", {})
             reply_bytes[0] = len(payload)
             cond.notify_all()
 
@@ -169,6 +172,8 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
                 if rt is not None:
                     echo_rt.append(rt)
         lost = frames - len(e2e)
+        timed = [(received[q] - sent[q]) * 1e3 for q in range(frames) if q in received]
+        worker = [stages[q] for q in range(frames) if q in received]
         echo_lost = len(bare_pipe) - len(echo_rt)
         del echo_sub
         del engine
@@ -207,9 +212,30 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
         "echo_payload_bytes": len(jpeg), "echo_reply_bytes": reply_bytes[0],
     }
     res["overhead_p50_ms"] = round(res["e2e_p50_ms"] - res["bare_pipeline_p50_ms"] - res["echo_p50_ms"], 3)
+    # Where the overhead is, from the runtime's own timings_ms of the same frames: its
+    # decode + prepare + run against the bare one (the same work, cold on the worker), the
+    # rest of its worker time up to the end of inference (ROI wait, crop plan), and what lies
+    # outside those stages (transport both ways, the hand-off to the worker, building and
+    # publishing the message) beyond the echo's round trip.
+    res.update(overhead_split(timed, worker, res["bare_pipeline_p50_ms"], res["echo_p50_ms"]))
     res["ratio_vs_bare_pipeline"] = res["e2e_p50_ms"] / res["bare_pipeline_p50_ms"]
     res["ratio_vs_bare_inference"] = res["e2e_p50_ms"] / res["bare_inference_p50_ms"]
     return res
+
+
+def overhead_split(e2e_ms: list[float], timings: list[dict[str, float]], bare_pipeline_p50: float,
+                   echo_p50: float) -> dict[str, float]:
+    """The overhead's three parts (p50s; they add up to about the overhead, not exactly: medians)."""
+    pipe = [t.get("decode", 0.0) + t.get("preprocess", 0.0) + t.get("inference", 0.0) for t in timings]
+    rest = [t.get("total", 0.0) - p for t, p in zip(timings, pipe, strict=True)]
+    outside = [e - t.get("total", 0.0) for e, t in zip(e2e_ms, timings, strict=True)]
+    if not pipe:
+        return {}
+    return {"runtime_pipeline_p50_ms": pct(pipe, 50),
+            "overhead_pipeline_ms": round(pct(pipe, 50) - bare_pipeline_p50, 3),
+            "overhead_worker_rest_ms": pct(rest, 50),
+            "outside_worker_p50_ms": pct(outside, 50),
+            "overhead_outside_ms": round(pct(outside, 50) - echo_p50, 3)}
 
 
 def format_table(r: dict[str, Any]) -> str:
@@ -228,6 +254,17 @@ def format_table(r: dict[str, Any]) -> str:
          f'{r["echo_p50_ms"]:.2f} / {r["echo_p99_ms"]:.2f} ms ({r["echo_payload_bytes"] // 1024} KB out, '
          f'{r["echo_reply_bytes"]} B back, {r["echo_lost"]} lost)'),
         ("runtime's own overhead (p50)", f'{r["overhead_p50_ms"]:.2f} ms (e2e − bare pipeline − echo)'),
+    ]
+    if "overhead_pipeline_ms" in r:
+        rows += [
+            ("  decode+prepare+run on the worker", f'{r["runtime_pipeline_p50_ms"]:.2f} ms p50: '
+                                                   f'{r["overhead_pipeline_ms"]:+.2f} ms against bare'),
+            ("  ROI wait and crop plan", f'{r["overhead_worker_rest_ms"]:.2f} ms p50'),
+            ("  outside the worker's stages", f'{r["outside_worker_p50_ms"]:.2f} ms p50: '
+                                              f'{r["overhead_outside_ms"]:+.2f} ms against the echo '
+                                              f'(hand-off, message, publish, transport)'),
+        ]
+    rows += [
         ("saturation (offered)", f'{r["saturation_fps"]:.1f} fps ({r["published_per_s"]:.0f} frames/s offered)'),
         ("runtime CPU at saturation", f'{r["cpu_percent_of_one_core"]:.0f} % of one core'),
         ("runtime resident memory", f'{r["rss_mb"]:.0f} MB (peak {r["peak_rss_mb"]:.0f} MB)'),
