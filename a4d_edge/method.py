@@ -127,6 +127,7 @@ def uncertain(prob: np.ndarray, tau: float) -> np.ndarray:
 
 # The three states of one affordance, in the order of their codes (see :func:`state`).
 STATES = ("absent", "uncertain", "present")
+_STATE_NAMES = np.asarray(STATES, dtype=object)  # indexed by the codes, built once
 
 
 def state(prob: npt.ArrayLike, tau: float) -> np.ndarray:
@@ -139,7 +140,7 @@ def state(prob: npt.ArrayLike, tau: float) -> np.ndarray:
     p = np.asarray(prob, dtype=F32)
     t = F32(tau)
     code = np.where(p >= F32(1.0) - t, 2, np.where(p <= t, 0, 1))
-    out: np.ndarray = np.asarray(STATES, dtype=object)[code]
+    out: np.ndarray = _STATE_NAMES[code]
     return out
 
 

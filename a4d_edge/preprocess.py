@@ -14,6 +14,7 @@ to the model size would otherwise build millions of pixels per crop; docs/runtim
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -86,10 +87,11 @@ class PreprocessCfg:
 def clamp_box(box, width: int, height: int) -> tuple[int, int, int, int]:
     """Integer pixel box inside the image; raises if it is empty after clamping."""
     x0, y0, x1, y1 = (float(v) for v in box)
-    if not all(np.isfinite([x0, y0, x1, y1])):
+    # math, not numpy: per crop on the camera worker, where numpy's call cost on four scalars shows
+    if not all(math.isfinite(v) for v in (x0, y0, x1, y1)):
         raise UserInputError(f"box {box} has non-finite coordinates")
-    ix0, iy0 = max(0, int(np.floor(x0))), max(0, int(np.floor(y0)))
-    ix1, iy1 = min(width, int(np.ceil(x1))), min(height, int(np.ceil(y1)))
+    ix0, iy0 = max(0, math.floor(x0)), max(0, math.floor(y0))
+    ix1, iy1 = min(width, math.ceil(x1)), min(height, math.ceil(y1))
     if ix1 - ix0 < 2 or iy1 - iy0 < 2:
         raise UserInputError(f"box {list(box)} is empty or outside the {width}x{height} image")
     return ix0, iy0, ix1, iy1
