@@ -98,7 +98,8 @@ def _nncf_available() -> bool:
 def build_graphs(encoder: onnx.ModelProto, wrap: Callable[[onnx.ModelProto, str], bytes], *, int8: str,
                  conv_share: float, calib_pixels: np.ndarray | None, backends: Sequence[str],
                  score: Callable[[onnx.ModelProto], ParityReport] | None = None, limits: Limits | None = None,
-                 sensitivity_out: list | None = None) -> tuple[dict[str, bytes], dict[str, str]]:
+                 sensitivity_out: list | None = None,
+                 baseline: bytes | None = None) -> tuple[dict[str, bytes], dict[str, str]]:
     """The graphs worth trying for this encoder, and a note for each one tried or skipped.
 
     ``wrap(encoder, precision)`` fuses an encoder with the head (bytes). ``conv_share`` is the
@@ -106,13 +107,14 @@ def build_graphs(encoder: onnx.ModelProto, wrap: Callable[[onnx.ModelProto, str]
     static MatMul-only and the per-block scan for transformers. Static and NNCF int8 need
     ``calib_pixels`` (normalised crops of the dataset's ``calib`` split); the scan and the mixed
     graph need ``score`` (an int8 encoder → its parity on those crops, export/sensitivity.py),
-    and append the scan's rows to ``sensitivity_out``.
+    and append the scan's rows to ``sensitivity_out``. ``baseline``: ``wrap(encoder, "fp32")`` when
+    the caller has made it already (the score's reference), so it is not serialised twice.
     """
     from . import sensitivity
     from .compact import expand_fp16
     from .quantize import quantize_encoder_dynamic, quantize_encoder_nncf, quantize_encoder_static
 
-    graphs = {BASELINE: wrap(encoder, "fp32")}
+    graphs = {BASELINE: wrap(encoder, "fp32") if baseline is None else baseline}
     notes = {BASELINE: "the exported encoder"}
     if int8 == "off":
         notes["int8"] = "not built (--int8 off)"

@@ -305,11 +305,12 @@ def _bench(args) -> int:
                              f"{flops['conv_share']:.0%} of this one's FLOPs)")
     head = Head(axes, tables)
     limits = cand.Limits(args.max_flip_rate, args.max_prob_drift)
-    score = None if calib is None or not len(calib) else calib_score(wrap, enc, calib, head, tau, args.threads)
+    fp32 = wrap(enc, "fp32")  # the baseline candidate and the int8 scan's reference: serialised once
+    score = None if calib is None or not len(calib) else calib_score(wrap, fp32, calib, head, tau, args.threads)
     scanned: list = []
     graphs, notes = cand.build_graphs(enc, wrap, int8="off" if args.no_int8 else "auto", conv_share=flops["conv_share"],
                                       calib_pixels=None if calib is None else normalize(calib, cfg), backends=backends,
-                                      score=score, limits=limits, sensitivity_out=scanned)
+                                      score=score, limits=limits, sensitivity_out=scanned, baseline=fp32)
     cands = cand.candidates(graphs, backends, notes)
     engines = cand.engines(cands, args.threads)
     if torch_fn is not None:

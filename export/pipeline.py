@@ -106,11 +106,12 @@ def export_fused(bb, axes: AxisSet, tables: CalibrationTables, opts: ExportOptio
     calib_px = normalize(calib, bb.preprocess) if calib is not None and len(calib) else None
     head = Head(axes, tables)
     limits = cand.Limits(opts.max_flip_rate, opts.max_prob_drift, opts.min_speedup)
-    score = None if calib_px is None else calib_score(wrap, enc, calib, head, opts.tau, opts.threads)
+    fp32 = wrap(enc, "fp32")  # the baseline candidate and the int8 scan's reference: serialised once
+    score = None if calib_px is None else calib_score(wrap, fp32, calib, head, opts.tau, opts.threads)
     scanned: list = []
     graphs, notes = cand.build_graphs(enc, wrap, int8=opts.int8, conv_share=flops["conv_share"],
                                       calib_pixels=calib_px, backends=backends, score=score, limits=limits,
-                                      sensitivity_out=scanned)
+                                      sensitivity_out=scanned, baseline=fp32)
     cands = cand.candidates(graphs, backends, notes)
     engines = cand.engines(cands, opts.threads)
     ref = m.predict(image_embeddings(bb, images), axes, tables, opts.tau)

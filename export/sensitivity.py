@@ -140,11 +140,11 @@ def plot_sensitivity(rows: list[Sensitivity], path: str | Path, title: str = "",
     plt.close(fig)
 
 
-def calib_score(wrap: Callable[[onnx.ModelProto, str], bytes], reference: onnx.ModelProto, images, head,
+def calib_score(wrap: Callable[[onnx.ModelProto, str], bytes], reference: bytes, images, head,
                 tau: float, threads: int = 2) -> Score:
-    """A :data:`Score` on uint8 ``images``: each int8 encoder fused with the head (``wrap``) against the
-    float encoder ``reference`` fused the same way, both on onnxruntime (the reference is run once, on
-    the first call: a CNN, which is never scanned, pays nothing)."""
+    """A :data:`Score` on uint8 ``images``: each int8 encoder fused with the head (``wrap``) against
+    ``reference``, the float graph fused the same way (the one export ships as ``fp32``), both on
+    onnxruntime (the reference is run once, on the first call: a CNN, which is never scanned, pays nothing)."""
     import numpy as np
 
     from a4d_edge import method as m
@@ -159,7 +159,7 @@ def calib_score(wrap: Callable[[onnx.ModelProto, str], bytes], reference: onnx.M
 
     def score(encoder: onnx.ModelProto) -> ParityReport:
         if not ref:
-            ref.append(m.predict(embed(InferenceEngine(wrap(reference, "fp32"), threads=threads)), head.axes,
+            ref.append(m.predict(embed(InferenceEngine(reference, threads=threads)), head.axes,
                                  head.tables, tau))
         return verify_against(InferenceEngine(wrap(encoder, "int8"), threads=threads), images, ref[0], head, tau)
 

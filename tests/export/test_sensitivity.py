@@ -128,7 +128,7 @@ def test_groups_and_quantising_only_or_all_but_named_nodes(setup):
 
 def test_the_scan_ranks_the_damaged_block_first_and_the_mixed_graph_keeps_it_float(setup):
     enc, wrap, head, calib, _ = setup
-    score = sens.calib_score(wrap, enc, calib, head, 0.1, threads=1)
+    score = sens.calib_score(wrap, wrap(enc, "fp32"), calib, head, 0.1, threads=1)
     rows = sens.scan(enc, score)
     assert rows[0].group == f"block {DAMAGED}" and rows[0].max_abs_prob > 0.05
     assert all(r.max_abs_prob < rows[0].max_abs_prob / 2 for r in rows[1:])
@@ -140,7 +140,7 @@ def test_the_scan_ranks_the_damaged_block_first_and_the_mixed_graph_keeps_it_flo
 
 def test_every_int8_kind_is_gated_and_the_chosen_one_decides_as_the_numpy_reference(setup, tmp_path):
     enc, wrap, head, calib, verify = setup
-    score = sens.calib_score(wrap, enc, calib, head, 0.1, threads=1)
+    score = sens.calib_score(wrap, wrap(enc, "fp32"), calib, head, 0.1, threads=1)
     scanned: list = []
     graphs, notes = cand.build_graphs(enc, wrap, int8="auto", conv_share=0.0, calib_pixels=normalize(calib, CFG),
                                       backends=("onnxruntime",), score=score, limits=cand.Limits(),
