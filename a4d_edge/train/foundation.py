@@ -69,6 +69,10 @@ class FoundationParams:
     weight_decay: float = 0.05          # not on gains, biases or norms
     temperature: float = 0.1            # SupCon
     supcon_weight: float = 1.0
+    # SupCon's positives: "instance" (the views of one object; other objects of its type are
+    # negatives, which spreads each type apart) or "type" (every crop of the same type in the
+    # batch: supervised contrast, which pulls a type together for a probe fitted on few objects)
+    supcon_positives: str = "instance"
     type_weight: float = 1.0
     material_weight: float = 0.5
     size_weight: float = 0.5
@@ -109,6 +113,9 @@ class FoundationParams:
             raise ConfigError("foundation.crop_scale: 0 < low ≤ high ≤ 1")
         if not 0 <= self.val_fraction < 0.5:
             raise ConfigError("foundation.val_fraction must be in [0, 0.5)")
+        if self.supcon_positives not in ("instance", "type"):
+            raise ConfigError("foundation.supcon_positives must be 'instance' or 'type', "
+                              f"not {self.supcon_positives!r}")
 
 
 @dataclass
@@ -535,7 +542,7 @@ def train_foundation(cfg: FoundationConfig, resume: bool = True, progress: bool 
                 z = F.normalize(feats.float(), dim=-1)
                 inst = torch.arange(b).repeat(p.views_per_object)
                 losses = head_losses(heads, z, t, p)
-                losses["supcon"] = supcon_loss(z, inst, p.temperature)
+                losses["supcon"] = supcon_loss(z, t["type"] if p.supcon_positives == "type" else inst, p.temperature)
                 loss = (p.supcon_weight * losses["supcon"] + p.type_weight * losses["type"]
                         + p.material_weight * losses["material"] + p.size_weight * losses["size"]
                         + p.shape_weight * losses["shape"] + p.colour_weight * losses["colour"])

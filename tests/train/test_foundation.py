@@ -94,6 +94,8 @@ def test_params_are_checked():
         FoundationParams(views_per_object=1)
     with pytest.raises(ConfigError):
         FoundationParams(crop_scale=[0.5, 1.5])
+    with pytest.raises(ConfigError, match="supcon_positives"):
+        FoundationParams(supcon_positives="class")
 
 
 def test_augment_is_plausible_and_seeded():
@@ -132,6 +134,23 @@ def test_unseen_classes_are_refused(tmp_path):
     leak = write_world(tmp_path / "leak", 4, types=("cube", "teddy"))
     with pytest.raises(UserInputError, match="teddy"):
         train_foundation(_cfg(leak, tmp_path / "run", batch_objects=2), progress=False)
+
+
+def test_supcon_by_type_rewards_a_type_together_and_instance_supcon_does_not():
+    g = torch.Generator().manual_seed(0)
+    kinds = torch.nn.functional.normalize(torch.randn(2, 16, generator=g), dim=-1)
+    types = torch.tensor([0, 0, 0, 0, 1, 1, 1, 1]).repeat(2)  # 8 objects of 2 types, 2 views each
+    inst = torch.arange(8).repeat(2)
+    collapsed = kinds[types]  # every object of a type at one point: its type's
+    spread = torch.nn.functional.normalize(collapsed + 0.6 * torch.randn(16, 16, generator=g), dim=-1)
+    spread = torch.cat([spread[:8], spread[:8]])  # the two views of an object still agree
+    assert supcon_loss(collapsed, types, 0.1) < supcon_loss(spread, types, 0.1)
+    assert supcon_loss(collapsed, inst, 0.1) > supcon_loss(spread, inst, 0.1)
+
+
+def test_training_with_type_positives_runs(world, tmp_path):
+    r = train_foundation(_cfg(world, tmp_path, epochs=2, supcon_positives="type"), progress=False)
+    assert r["history"][-1]["loss"] < r["history"][0]["loss"]
 
 
 def test_training_learns_resumes_exactly_and_loads_as_weights(world, tmp_path):
