@@ -103,3 +103,18 @@ def test_the_cli_and_the_recipe_refuse_distillation_without_a_start(shapes_datas
         RecipeOptions(distill_weight=1.0)
     with pytest.raises(UserInputError, match="frozen_vision"):
         RecipeOptions(vision_lr_scale=0.1, variant="frozen_vision")
+
+
+def test_the_recipe_hands_both_keys_to_train(start, tmp_path, capsys):
+    import json
+
+    from a4d_edge.apps.recipe import RecipeOptions, train_config
+    from a4d_edge.cli import main
+    from a4d_edge.config import write_config
+
+    opts = RecipeOptions(arch="a4d-tiny", foundation=start, distill_weight=2.0, vision_lr_scale=0.3)
+    toml = write_config(train_config(opts, tmp_path / "data", tmp_path / "run", start), tmp_path / "train.toml")
+    capsys.readouterr()
+    assert main(["train", "--config", str(toml), "--print-config"]) == 0
+    t = json.loads(capsys.readouterr().out)["train"]
+    assert (t["distill_weight"], t["vision_lr_scale"]) == (2.0, 0.3)
