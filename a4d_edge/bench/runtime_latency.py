@@ -150,6 +150,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
         for s in range(20):
             echo_ping(10_000_000 + s)
         e2e, bare_pipe, bare_inf, echo_rt = [], [], [], []
+        worker: list[dict[str, float]] = []  # the runtime's timings_ms of each frame in e2e, in its order
         seq = 0
         block = 25
         while seq < frames:
@@ -157,6 +158,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
                 lat = ping(seq)
                 if lat is not None:
                     e2e.append(lat)
+                    worker.append(stages[seq])
                 seq += 1
             for _ in range(block):
                 t0 = time.perf_counter()
@@ -172,8 +174,6 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
                 if rt is not None:
                     echo_rt.append(rt)
         lost = frames - len(e2e)
-        timed = [(received[q] - sent[q]) * 1e3 for q in range(frames) if q in received]
-        worker = [stages[q] for q in range(frames) if q in received]
         echo_lost = len(bare_pipe) - len(echo_rt)
         del echo_sub
         del engine
@@ -217,7 +217,7 @@ def run_bench(model: Path, *, frames: int = 300, saturation_s: float = 5.0, widt
     # rest of its worker time up to the end of inference (ROI wait, crop plan), and what lies
     # outside those stages (transport both ways, the hand-off to the worker, building and
     # publishing the message) beyond the echo's round trip.
-    res.update(overhead_split(timed, worker, res["bare_pipeline_p50_ms"], res["echo_p50_ms"]))
+    res.update(overhead_split(e2e, worker, res["bare_pipeline_p50_ms"], res["echo_p50_ms"]))
     res["ratio_vs_bare_pipeline"] = res["e2e_p50_ms"] / res["bare_pipeline_p50_ms"]
     res["ratio_vs_bare_inference"] = res["e2e_p50_ms"] / res["bare_inference_p50_ms"]
     return res
@@ -231,11 +231,10 @@ def overhead_split(e2e_ms: list[float], timings: list[dict[str, float]], bare_pi
     outside = [e - t.get("total", 0.0) for e, t in zip(e2e_ms, timings, strict=True)]
     if not pipe:
         return {}
-    return {"runtime_pipeline_p50_ms": pct(pipe, 50),
-            "overhead_pipeline_ms": round(pct(pipe, 50) - bare_pipeline_p50, 3),
+    pipe_p50, outside_p50 = pct(pipe, 50), pct(outside, 50)
+    return {"runtime_pipeline_p50_ms": pipe_p50, "overhead_pipeline_ms": round(pipe_p50 - bare_pipeline_p50, 3),
             "overhead_worker_rest_ms": pct(rest, 50),
-            "outside_worker_p50_ms": pct(outside, 50),
-            "overhead_outside_ms": round(pct(outside, 50) - echo_p50, 3)}
+            "outside_worker_p50_ms": outside_p50, "overhead_outside_ms": round(outside_p50 - echo_p50, 3)}
 
 
 def format_table(r: dict[str, Any]) -> str:
