@@ -254,10 +254,7 @@ class PgConnection:
             except self._backend.connection_errors as e:
                 if not self.raw.closed:
                     raise
-                self._tx = False
-                self._went_away(e)
-                raise TransactionLost(f"{self._backend.path}: the connection was lost inside a transaction "
-                                      f"({str(e).strip()})") from e
+                raise self._lost_in_transaction(e) from e
         cur = self._send_again(q, a)
         if head.startswith("BEGIN"):
             self._tx = True
@@ -290,6 +287,14 @@ class PgConnection:
                 self._down_since = None
             return cur
 
+    def _lost_in_transaction(self, e: BaseException) -> TransactionLost:
+        """The transaction is gone with the connection (the server rolled it back): what the caller raises."""
+        assert self._backend is not None
+        self._tx = False
+        self._went_away(e)
+        return TransactionLost(f"{self._backend.path}: the connection was lost inside a transaction "
+                               f"({str(e).strip()})")
+
     def _went_away(self, e: BaseException) -> None:
         if self._down_since is None:
             self._down_since = time.monotonic()
@@ -306,9 +311,7 @@ class PgConnection:
             if self._backend is None or not self._tx or not isinstance(e, self._backend.connection_errors) \
                     or not self.raw.closed:
                 raise
-            self._tx = False
-            self._went_away(e)
-            raise TransactionLost(f"{self._backend.path}: the connection was lost inside a transaction") from e
+            raise self._lost_in_transaction(e) from e
 
     @property
     def closed(self) -> bool:
