@@ -81,8 +81,10 @@ class AffordanceJsonSink:
         self._pubs: dict[str, zenoh.Publisher] = {}
 
     def declare(self, session: zenoh.Session, robot: str, camera: str) -> None:
-        # express: one message per frame, sent at once instead of waiting to be batched with others
-        self._pubs[camera] = session.declare_publisher(M.affordance_key(robot, camera), express=True)
+        # not express: an express message goes out in a transmission batch of its own; with both cores
+        # busy, back-to-back frames lost served messages (test_pipeline's source test: 1 of 6 runs
+        # express, 0 of 10 batched), most likely Zenoh dropping puts on a full transmission queue
+        self._pubs[camera] = session.declare_publisher(M.affordance_key(robot, camera))
 
     def serve(self, served: ServedFrame) -> None:
         payload = json.dumps(served.message).encode()
